@@ -1,0 +1,801 @@
+"""PushT / PushObj: a pymunk pushing task as a TorchRL environment.
+
+A kinematic circular agent, driven by a PD controller toward a relative target, pushes a rigid
+polygonal block on a 512 x 512 px table (SPEC §3). One TorchRL step is one action block of 5
+low-level actions; the frame is rendered once, at the end of the block. The keys and hooks follow
+``docs/environments.md``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence, Union
+
+import numpy as np
+import pymunk
+import torch
+from PIL import Image, ImageDraw
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "SHAPES",
+    "BlockGeometry",
+    "ExploratoryGoalSource",
+    "ExploratoryPusher",
+    "PushEnv",
+    "push_success",
+]
+
+SHAPES = ("T", "L", "Z", "plus", "I", "small_T", "square")
+
+CANVAS = 512.0
+WALL_LO, WALL_HI = 5.0, 506.0
+WALL_RADIUS = 2.0
+AGENT_RADIUS = 15.0
+SIM_DT = 0.01
+SUBSTEPS = 10  # 100 Hz simulation under a 10 Hz controller
+FRAMESKIP = 5  # low-level actions per action block
+ACTION_SCALE = 100.0  # px of target offset per unit of action
+GOAL_OFFSET = 25  # low-level steps between the start and the goal state
+ANCHOR_POSE = (256.0, 256.0, math.pi / 4)
+SUCCESS_POS_TOL = 20.0
+SUCCESS_ANGLE_TOL = math.pi / 9
+STATE_DIM = 7
+
+_WALL_COLLISION_RADIUS = 50.0
+# The agent is kinematic, so walls cannot stop it: keep its PD target inside them instead.
+_TARGET_LO = WALL_LO + WALL_RADIUS + AGENT_RADIUS
+_TARGET_HI = WALL_HI - WALL_RADIUS - AGENT_RADIUS
+
+_COLORS = {
+    "agent": (65, 105, 225),  # RoyalBlue
+    "block": (119, 136, 153),  # LightSlateGray
+    "anchor": (144, 238, 144),  # LightGreen
+}
+_WALL_COLOR = (211, 211, 211)  # LightGray, as gym-pusht draws its walls
+_BACKGROUND = (255, 255, 255)
+_SUPERSAMPLE = 4
+
+# Boxes (x0, y0, x1, y1) in px, body frame, y pointing down. See ``BlockGeometry`` for the table.
+_BOXES = {
+    "T": [(-60, 0, 60, 30), (-15, 30, 15, 120)],
+    "L": [(0, 0, 40, 120), (40, 80, 80, 120)],
+    "Z": [(0, 0, 80, 40), (40, 40, 120, 80)],
+    "plus": [(-60, -20, 60, 20), (-20, -60, 20, -20), (-20, 20, 20, 60)],
+    "I": [(-20, -60, 20, 60)],
+    "small_T": [(-60, 0, 60, 40), (-20, 40, 20, 80)],
+    "square": [(-40, -40, 40, 40)],
+}
+
+
+@dataclass(frozen=True)
+class BlockGeometry:
+    """Geometry of a pushable block, in its body frame (px, y down, angle as pymunk's).
+
+    The block's pose ``(x, y, angle)`` in the state is the pose of the body origin; pymunk's centre
+    of gravity is the area-weighted centroid (mass 1 spread uniformly; for the T that is
+    (0, 40.7), where gym-pusht puts the mean of its two boxes' centres, (0, 45)). The T keeps
+    gym-pusht's origin (top-centre of the bar) so its states read like gym-pusht's; every other
+    shape is re-centred so that its origin is its centroid.
+
+    ========  =====  ===============================================  ==========================
+    shape     scale  boxes (x0, y0, x1, y1) before re-centring         origin
+    ========  =====  ===============================================  ==========================
+    T         30     bar (-60, 0, 60, 30), stem (-15, 30, 15, 120)     bar top-centre
+    L         40     leg (0, 0, 40, 120), foot (40, 80, 80, 120)       centroid
+    Z         40     (0, 0, 80, 40), (40, 40, 120, 80)                 centroid
+    plus      40     (-60, -20, 60, 20), (-20, -60, 20, -20),         centroid
+                     (-20, 20, 20, 60)
+    I         40     (-20, -60, 20, 60)                                centroid
+    small_T   40     bar (-60, 0, 60, 40), stem (-20, 40, 20, 80)      centroid
+    square    40     (-40, -40, 40, 40)                                centroid
+    ========  =====  ===============================================  ==========================
+
+    Args:
+        name (str): one of :data:`SHAPES`.
+        polygons (tuple of np.ndarray): convex pieces, each ``(4, 2)`` vertices in the body frame.
+        centroid (np.ndarray): ``(2,)`` centre of mass in the body frame.
+
+    Examples:
+        >>> geom = BlockGeometry.make("T")
+        >>> geom.centroid.round(2)
+        array([ 0.  , 40.71])
+        >>> geom.world_vertices(np.array([256.0, 256.0, 0.0])).shape
+        (8, 2)
+    """
+
+    name: str
+    polygons: tuple
+    centroid: np.ndarray
+
+    @classmethod
+    def make(cls, name: str) -> "BlockGeometry":
+        if name not in _BOXES:
+            raise ValueError(f"Unknown shape {name!r}; expected one of {SHAPES}.")
+        boxes = np.asarray(_BOXES[name], dtype=np.float64)
+        areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+        centres = np.stack([boxes[:, [0, 2]].mean(1), boxes[:, [1, 3]].mean(1)], axis=1)
+        centroid = (areas[:, None] * centres).sum(0) / areas.sum()
+        if name != "T":
+            boxes = boxes - np.tile(centroid, 2)
+            centroid = np.zeros(2)
+        polygons = tuple(
+            np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]) for x0, y0, x1, y1 in boxes
+        )
+        return cls(name=name, polygons=polygons, centroid=centroid)
+
+    @property
+    def areas(self) -> np.ndarray:
+        return np.array([np.ptp(p[:, 0]) * np.ptp(p[:, 1]) for p in self.polygons])
+
+    def world_polygons(self, pose: np.ndarray) -> list[np.ndarray]:
+        """Each convex piece's vertices in world px for a body-origin pose ``(x, y, angle)``."""
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        rot = np.array([[c, s], [-s, c]])  # right-multiplied: v @ rot == R(angle) v
+        return [p @ rot + pose[:2] for p in self.polygons]
+
+    def world_vertices(self, pose: np.ndarray) -> np.ndarray:
+        return np.concatenate(self.world_polygons(pose), axis=0)
+
+    def world_centroid(self, pose: np.ndarray) -> np.ndarray:
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        x, y = self.centroid
+        return np.array([pose[0] + c * x - s * y, pose[1] + s * x + c * y])
+
+
+def push_success(
+    state: np.ndarray,
+    goal_state: np.ndarray,
+    pos_tol: float = SUCCESS_POS_TOL,
+    angle_tol: float = SUCCESS_ANGLE_TOL,
+) -> np.ndarray:
+    """Success predicate: block within ``pos_tol`` px and ``angle_tol`` rad of the goal pose.
+
+    Angles are compared on the circle, so 0.05 and 2π − 0.05 are 0.1 apart. Broadcasts over
+    leading dimensions.
+
+    Args:
+        state (np.ndarray): ``(..., 7)`` push states.
+        goal_state (np.ndarray): ``(..., 7)`` goal states.
+        pos_tol (float, optional): position tolerance in px. Defaults to 20.
+        angle_tol (float, optional): angle tolerance in rad. Defaults to π/9.
+
+    Examples:
+        >>> s = np.array([0, 0, 100, 100, 0.05, 0, 0])
+        >>> g = np.array([0, 0, 119, 100, 2 * np.pi - 0.05, 0, 0])
+        >>> bool(push_success(s, g))
+        True
+    """
+    state, goal_state = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
+    dist = np.linalg.norm(state[..., 2:4] - goal_state[..., 2:4], axis=-1)
+    dangle = state[..., 4] - goal_state[..., 4]
+    dangle = np.abs(np.arctan2(np.sin(dangle), np.cos(dangle)))
+    return (dist < pos_tol) & (dangle < angle_tol)
+
+
+def _pd_low_level_step(
+    pos: np.ndarray, vel: np.ndarray, action: np.ndarray, k_p: float, k_v: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Agent motion over one low-level step, with the arithmetic of ``PushEnv.step_low_level``.
+
+    The agent is kinematic, so contacts never change its motion and this is exact.
+    """
+    target = np.clip(pos + np.clip(action, -1.0, 1.0) * ACTION_SCALE, _TARGET_LO, _TARGET_HI)
+    pos, vel = pos.copy(), vel.copy()
+    for _ in range(SUBSTEPS):
+        vel += (k_p * (target - pos) - k_v * vel) * SIM_DT
+        pos += vel * SIM_DT
+    return pos, vel
+
+
+class PushEnv(EnvBase):
+    """PushT / PushObj: push a polygonal block with a PD-driven disc, observed as top-down frames.
+
+    Physics (pymunk, SPEC §3): 512 x 512 px table with walls at 5 and 506 px, gravity 0 and space
+    damping 0 (a block stops as soon as nothing pushes it, as in gym-pusht), 100 Hz simulation,
+    10 Hz control. The agent is a kinematic disc of radius 15 whose velocity follows
+    ``k_p (target - pos) - k_v vel`` with ``target = pos + 100 * action`` (relative actions in
+    [-1, 1], clipped so the target stays inside the walls). The block (mass 1, friction 1) is one
+    of :data:`SHAPES`; its geometry is tabulated in :class:`BlockGeometry`.
+
+    One ``step`` runs an action block of 5 low-level actions (``action`` of shape ``(5, 2)``) and
+    renders one frame. Frames show the LightGreen goal anchor (the block's shape at the fixed pose
+    (256, 256, π/4), as in gym-pusht), the LightSlateGray block and the RoyalBlue agent on white,
+    anti-aliased by drawing at 4x and box-filtering down.
+
+    Each reset draws a start state and a goal state 25 low-level steps later on one trajectory of
+    ``goal_source``; pairs whose start already satisfies the success predicate are redrawn (up to
+    a bound), since they would count as solved without acting. The goal frame is rendered with the
+    current render settings, drawn from the goal state (as ``set_state(goal) -> render ->
+    restore`` would, without touching the simulation).
+
+    Args:
+        shape (str, optional): block shape, one of :data:`SHAPES`. Defaults to ``"T"``.
+        image_size (int, optional): side of the square frames in px. Defaults to 64.
+        k_p (float, optional): nominal proportional gain of the agent's controller. Defaults to 100.
+        k_v (float, optional): nominal velocity gain of the agent's controller. Defaults to 20.
+        terminate_on_success (bool, optional): if ``True``, ``terminated = success``; otherwise
+            the env never terminates (truncation is left to ``StepCounter``). Defaults to False.
+        goal_source (array or callable, optional): held-out trajectories of states, either an
+            array ``(N, T, 7)`` with ``T > 25`` (one row per low-level step) or a callable
+            ``(env, rng) -> (N, T, 7)`` called at each reset. Defaults to
+            :class:`ExploratoryGoalSource`, which rolls :class:`ExploratoryPusher` from a random
+            state under the nominal gains.
+        seed (int, optional): seed of the generator that draws start/goal pairs.
+        device (torch.device, optional): device of the output tensors. Defaults to ``"cpu"``.
+
+    Examples:
+        >>> env = PushEnv(shape="T", image_size=64, seed=0)
+        >>> td = env.reset()
+        >>> td["pixels"].shape, td["pixels"].dtype
+        (torch.Size([64, 64, 3]), torch.uint8)
+        >>> td = env.rand_step(td)
+        >>> td["next", "state"].shape
+        torch.Size([7])
+        >>> env.scale_dynamics("k_v", 2.0)
+        >>> env.dynamics_value("k_v")
+        40.0
+    """
+
+    dynamics_params = ("k_p", "k_v")
+
+    def __init__(
+        self,
+        shape: str = "T",
+        image_size: int = 64,
+        k_p: float = 100.0,
+        k_v: float = 20.0,
+        terminate_on_success: bool = False,
+        goal_source: Union[np.ndarray, Callable, None] = None,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+    ):
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.block_shape = shape
+        self.geometry = BlockGeometry.make(shape)
+        self.image_size = int(image_size)
+        self.terminate_on_success = terminate_on_success
+        self._nominal = {"k_p": float(k_p), "k_v": float(k_v)}
+        self._gains = dict(self._nominal)
+        self._colors = dict(_COLORS)
+        self._color_version = 0
+        self._base_layer = None  # walls + anchor at supersampled size, cached per colour version
+        self.goal_source = self._check_goal_source(goal_source)
+        self._build_space()
+        self._goal_state = np.zeros(STATE_DIM)
+        self._goal_frame = None
+        self._goal_frame_version = -1
+        self._set_seed(seed)
+        self._make_specs()
+
+    # ---------------------------------------------------------------- construction
+    @staticmethod
+    def _check_goal_source(goal_source):
+        if goal_source is None:
+            return ExploratoryGoalSource()
+        if callable(goal_source):
+            return goal_source
+        trajs = np.asarray(goal_source, dtype=np.float64)
+        if trajs.ndim != 3 or trajs.shape[-1] != STATE_DIM or trajs.shape[1] <= GOAL_OFFSET:
+            raise ValueError(
+                f"goal_source must be (N, T, {STATE_DIM}) with T > {GOAL_OFFSET}, "
+                f"got {trajs.shape}."
+            )
+        return trajs
+
+    def _build_space(self) -> None:
+        space = pymunk.Space()
+        space.gravity = (0.0, 0.0)
+        space.damping = 0.0
+        # Thick collision walls with the inner faces of gym-pusht's 2 px walls at 5 and 506 px:
+        # a thin wall lets a block squeezed by the (infinitely strong) kinematic agent tunnel out.
+        r = _WALL_COLLISION_RADIUS
+        lo, hi = WALL_LO + WALL_RADIUS - r, WALL_HI - WALL_RADIUS + r
+        a, b = lo - r, hi + r
+        ends = (((lo, a), (lo, b)), ((hi, a), (hi, b)), ((a, lo), (b, lo)), ((a, hi), (b, hi)))
+        walls = [pymunk.Segment(space.static_body, p, q, r) for p, q in ends]
+        for wall in walls:
+            wall.friction = 1.0
+        agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        agent_shape = pymunk.Circle(agent, AGENT_RADIUS)
+        agent_shape.friction = 1.0
+        block = pymunk.Body()
+        areas = self.geometry.areas
+        block_shapes = []
+        for poly, area in zip(self.geometry.polygons, areas):
+            piece = pymunk.Poly(block, [tuple(v) for v in poly])
+            # pymunk derives the body's mass, moment and centre of gravity from the pieces.
+            piece.mass = float(area / areas.sum())
+            piece.friction = 1.0
+            block_shapes.append(piece)
+        space.add(*walls, agent, agent_shape, block, *block_shapes)
+        self._space, self._agent = space, agent
+        self._block, self._block_shapes = block, block_shapes
+
+    def _make_specs(self) -> None:
+        h = self.image_size
+        frame = Bounded(0, 255, shape=(h, h, 3), dtype=torch.uint8, device=self.device)
+        flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.observation_spec = Composite(
+            pixels=frame,
+            goal_pixels=frame.clone(),
+            proprio=Unbounded(shape=(4,), dtype=torch.float32, device=self.device),
+            goal_proprio=Unbounded(shape=(4,), dtype=torch.float32, device=self.device),
+            state=Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=self.device),
+            goal_state=Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=self.device),
+            success=flag.clone(),
+            distance=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
+            device=self.device,
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(FRAMESKIP, 2), device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), device=self.device
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    # ---------------------------------------------------------------- hooks (shift transforms)
+    def _check_param(self, name: str) -> None:
+        if name not in self.dynamics_params:
+            raise ValueError(
+                f"Unknown dynamics parameter {name!r}; expected {self.dynamics_params}."
+            )
+
+    def scale_dynamics(self, name: str, factor: float) -> None:
+        """Sets ``name`` to ``factor`` times its nominal value (never compounds)."""
+        self._check_param(name)
+        self._gains[name] = self._nominal[name] * float(factor)
+
+    def dynamics_value(self, name: str) -> float:
+        self._check_param(name)
+        return self._gains[name]
+
+    @property
+    def render_colors(self) -> dict:
+        """Render colours, name -> (r, g, b) in 0-255: ``"agent"``, ``"block"``, ``"anchor"``."""
+        return dict(self._colors)
+
+    def set_color(self, name: str, rgb: Sequence[int]) -> None:
+        """Changes a render colour; the next rendered frame (goal frame included) uses it."""
+        if name not in self._colors:
+            raise ValueError(f"Unknown colour {name!r}; expected one of {tuple(self._colors)}.")
+        rgb = tuple(int(c) for c in rgb)
+        if len(rgb) != 3 or not all(0 <= c <= 255 for c in rgb):
+            raise ValueError(f"rgb must be three values in [0, 255], got {rgb}.")
+        self._colors[name] = rgb
+        self._color_version += 1
+        self._base_layer = None
+
+    # ---------------------------------------------------------------- raw access
+    def step_low_level(self, action_2d) -> None:
+        """Executes one low-level action (10 physics substeps of 0.01 s), without rendering."""
+        action = np.clip(np.asarray(action_2d, dtype=np.float64).reshape(2), -1.0, 1.0)
+        agent, k_p, k_v = self._agent, self._gains["k_p"], self._gains["k_v"]
+        px, py = agent.position
+        tx = min(max(px + action[0] * ACTION_SCALE, _TARGET_LO), _TARGET_HI)
+        ty = min(max(py + action[1] * ACTION_SCALE, _TARGET_LO), _TARGET_HI)
+        for _ in range(SUBSTEPS):
+            px, py = agent.position
+            vx, vy = agent.velocity
+            vx += (k_p * (tx - px) - k_v * vx) * SIM_DT
+            vy += (k_p * (ty - py) - k_v * vy) * SIM_DT
+            agent.velocity = (vx, vy)
+            self._space.step(SIM_DT)
+
+    def get_state(self) -> np.ndarray:
+        """(agent x, agent y, block x, block y, block angle in [0, 2π), agent vx, agent vy)."""
+        ax, ay = self._agent.position
+        vx, vy = self._agent.velocity
+        bx, by = self._block.position
+        return np.array([ax, ay, bx, by, self._block.angle % (2 * math.pi), vx, vy])
+
+    def set_state(self, state) -> None:
+        """Places agent and block at ``state`` (block at rest); inverse of :meth:`get_state`."""
+        state = np.asarray(state, dtype=np.float64).reshape(STATE_DIM)
+        # A fresh space drops cached contacts and pair order, so what follows depends on the
+        # state alone (~0.1 ms).
+        self._build_space()
+        self._agent.position = (state[0], state[1])
+        self._agent.velocity = (state[5], state[6])
+        # pymunk turns a body about its centre of gravity: set the angle first, then the origin.
+        self._block.angle = state[4]
+        self._block.position = (state[2], state[3])
+        self._block.velocity = (0.0, 0.0)
+        self._block.angular_velocity = 0.0
+
+    def proprio(self) -> np.ndarray:
+        """Agent (x, y, vx, vy) in px and px/s."""
+        return self.get_state()[[0, 1, 5, 6]]
+
+    def is_success(self, state, goal_state) -> bool:
+        return bool(push_success(state, goal_state))
+
+    def random_state(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        """A random state as in gym-pusht: agent in [50, 450)², block in [100, 400)², any angle.
+
+        The agent is redrawn until it does not overlap the block.
+        """
+        rng = self.rng if rng is None else rng
+        block = np.array([*rng.uniform(100, 400, 2), rng.uniform(0, 2 * math.pi)])
+        polys = self.geometry.world_polygons(block)
+        while True:
+            agent = rng.uniform(50, 450, 2)
+            if all(_disc_clear_of_box(agent, AGENT_RADIUS, p) for p in polys):
+                return np.array([*agent, *block, 0.0, 0.0])
+
+    # ---------------------------------------------------------------- rendering
+    def _to_canvas(self, xy: np.ndarray) -> np.ndarray:
+        # PIL samples pixel centres at integer coordinates.
+        return xy * (self.image_size * _SUPERSAMPLE / CANVAS) - 0.5
+
+    def _render_base(self) -> Image.Image:
+        if self._base_layer is None:
+            size = self.image_size * _SUPERSAMPLE
+            img = Image.new("RGB", (size, size), _BACKGROUND)
+            draw = ImageDraw.Draw(img)
+            lo = self._to_canvas(np.array([WALL_LO - WALL_RADIUS, WALL_LO + WALL_RADIUS]))
+            hi = self._to_canvas(np.array([WALL_HI - WALL_RADIUS, WALL_HI + WALL_RADIUS]))
+            span = (lo[0], hi[1])
+            for a, b in (lo, hi):
+                draw.rectangle([span[0], a, span[1], b], fill=_WALL_COLOR)
+                draw.rectangle([a, span[0], b, span[1]], fill=_WALL_COLOR)
+            for poly in self.geometry.world_polygons(np.array(ANCHOR_POSE)):
+                draw.polygon([tuple(v) for v in self._to_canvas(poly)], fill=self._colors["anchor"])
+            self._base_layer = img
+        return self._base_layer
+
+    def render_frame(self, state=None) -> np.ndarray:
+        """Renders the current state, or ``state`` if given, as an ``(H, W, 3)`` uint8 frame.
+
+        Drawing a given state leaves the simulation untouched; it is what
+        ``set_state(state) -> render_frame() -> restore`` would give.
+        """
+        if state is None:
+            state = self.get_state()
+        state = np.asarray(state, dtype=np.float64)
+        img = self._render_base().copy()
+        draw = ImageDraw.Draw(img)
+        for poly in self.geometry.world_polygons(state[2:5]):
+            draw.polygon([tuple(v) for v in self._to_canvas(poly)], fill=self._colors["block"])
+        ax, ay = self._to_canvas(state[0:2])
+        r = AGENT_RADIUS * self.image_size * _SUPERSAMPLE / CANVAS
+        draw.ellipse([ax - r, ay - r, ax + r, ay + r], fill=self._colors["agent"])
+        return np.asarray(img.reduce(_SUPERSAMPLE))
+
+    def _goal_pixels(self) -> np.ndarray:
+        if self._goal_frame_version != self._color_version:
+            self._goal_frame = self.render_frame(self._goal_state)
+            self._goal_frame_version = self._color_version
+        return self._goal_frame
+
+    # ---------------------------------------------------------------- start / goal
+    def sample_start_goal(
+        self, rng: np.random.Generator | None = None, max_tries: int = 100
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Draws a (start, goal) pair 25 low-level steps apart on a ``goal_source`` trajectory.
+
+        Pairs already solved at the start are redrawn; after ``max_tries`` the last pair is kept.
+        """
+        rng = self.rng if rng is None else rng
+        trajs = None
+        for attempt in range(max_tries):
+            if trajs is None or (callable(self.goal_source) and attempt % 10 == 0):
+                trajs = self._trajectories(rng)
+            n = rng.integers(trajs.shape[0])
+            t = rng.integers(trajs.shape[1] - GOAL_OFFSET)
+            start, goal = trajs[n, t], trajs[n, t + GOAL_OFFSET]
+            if not push_success(start, goal):
+                return start.copy(), goal.copy()
+        logger.warning("No unsolved start/goal pair in %d draws; keeping a solved one.", max_tries)
+        return start.copy(), goal.copy()
+
+    def _trajectories(self, rng: np.random.Generator) -> np.ndarray:
+        if not callable(self.goal_source):
+            return self.goal_source
+        return self._check_goal_source(np.asarray(self.goal_source(self, rng)))
+
+    # ---------------------------------------------------------------- EnvBase
+    def _observation(self) -> dict:
+        state = self.get_state()
+        success = self.is_success(state, self._goal_state)
+        dev = self.device
+        return {
+            "pixels": torch.from_numpy(self.render_frame().copy()).to(dev),
+            "goal_pixels": torch.from_numpy(self._goal_pixels().copy()).to(dev),
+            "proprio": torch.tensor(state[[0, 1, 5, 6]], dtype=torch.float32, device=dev),
+            "goal_proprio": torch.tensor(
+                self._goal_state[[0, 1, 5, 6]], dtype=torch.float32, device=dev
+            ),
+            "state": torch.tensor(state, dtype=torch.float32, device=dev),
+            "goal_state": torch.tensor(self._goal_state, dtype=torch.float32, device=dev),
+            "success": torch.tensor([success], device=dev),
+            "distance": torch.tensor(
+                [np.linalg.norm(state[2:4] - self._goal_state[2:4])],
+                dtype=torch.float32,
+                device=dev,
+            ),
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and "start_state" in tensordict.keys():
+            start = tensordict.get("start_state").detach().cpu().double().numpy()
+            goal = tensordict.get("goal_state").detach().cpu().double().numpy()
+        else:
+            start, goal = self.sample_start_goal()
+        self._goal_state = np.asarray(goal, dtype=np.float64).reshape(STATE_DIM)
+        self._goal_frame_version = -1
+        self.set_state(start)
+        obs = self._observation()
+        false = torch.zeros(1, dtype=torch.bool, device=self.device)
+        obs.update(done=false, terminated=false.clone(), truncated=false.clone())
+        return TensorDict(obs, batch_size=[], device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get("action").detach().cpu().double().numpy().reshape(FRAMESKIP, 2)
+        for action in actions:
+            self.step_low_level(action)
+        obs = self._observation()
+        success = obs["success"]
+        terminated = success.clone() if self.terminate_on_success else torch.zeros_like(success)
+        obs.update(
+            reward=success.float(),
+            done=terminated.clone(),
+            terminated=terminated,
+            truncated=torch.zeros_like(success),
+        )
+        return TensorDict(obs, batch_size=[], device=self.device)
+
+
+def _disc_clear_of_box(centre: np.ndarray, radius: float, box: np.ndarray) -> bool:
+    """Whether a disc misses a convex polygon given by its (counter)clockwise vertices."""
+    edges = np.roll(box, -1, axis=0) - box
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    signed = ((centre - box) * normals).sum(1)
+    if np.all(signed <= 0) or np.all(signed >= 0):
+        return False  # centre inside the polygon
+    # Distance from the centre to the polygon's boundary.
+    t = np.clip(((centre - box) * edges).sum(1) / (edges**2).sum(1), 0.0, 1.0)
+    closest = box + t[:, None] * edges
+    return bool(np.linalg.norm(closest - centre, axis=1).min() >= radius)
+
+
+def _ray_to_box(origin: np.ndarray, direction: np.ndarray, lo: float, hi: float) -> float:
+    """Distance along a unit ``direction`` from ``origin`` to the boundary of ``[lo, hi]²``.
+
+    Zero when ``origin`` lies outside the square and the ray leads further out.
+    """
+    with np.errstate(divide="ignore"):
+        exits = np.where(direction > 0, (hi - origin) / direction, (lo - origin) / direction)
+    exits = np.where(np.abs(direction) < 1e-12, np.inf, exits)
+    return float(max(0.0, exits.min()))
+
+
+class ExploratoryPusher:
+    """Exploratory pushing policy for data collection: purposeful pushes mixed with wandering.
+
+    With probability ``p_push`` a new plan is a push: draw a push direction (near the previous
+    push's half of the time, else away from the agent's side of the block or uniform, and inward
+    near a wall), drive the agent round the block to a point behind its centroid (offset sideways
+    at random, to make it turn), then push through it for 80-240 px at 15-40 px per low-level
+    step, cut short so the centroid stays 110 px from the walls when it can. Otherwise the plan
+    is 3-8 low-level steps of smooth random motion. Plans run across action blocks. The agent is
+    kinematic, so its motion under the PD controller is predicted exactly: each action is the one
+    that brings the agent closest to the plan's next waypoint, and a jump in the agent's position
+    (a new trajectory) starts a new plan by itself. Over 50 random starts of 20 blocks the block
+    moves (> 1 px or > 0.02 rad) in about 75% of the blocks for the T, 77-81% for the others.
+    Call :meth:`reset` at the start of a trajectory to make the plan depend on the seed alone.
+
+    Args:
+        shape (str, optional): block shape used when :meth:`actions` gets a bare state.
+            Defaults to ``"T"``.
+        p_push (float, optional): probability that a new plan is a push. Defaults to 0.8.
+        k_p (float, optional): controller gain assumed for a bare state. Defaults to 100.
+        k_v (float, optional): controller gain assumed for a bare state. Defaults to 20.
+        seed (int, optional): seed of the pusher's own generator (used when ``rng`` is None).
+
+    Examples:
+        >>> env = PushEnv(shape="T", seed=0)
+        >>> env.set_state(env.random_state())
+        >>> pusher = ExploratoryPusher(seed=0)
+        >>> block = pusher.actions(env)
+        >>> block.shape
+        (5, 2)
+        >>> for a in block:
+        ...     env.step_low_level(a)
+    """
+
+    _CLEARANCE = AGENT_RADIUS + 8.0  # gap kept between the block and the agent's centre
+    _MAX_STRIDE = 60.0  # px per low-level step while approaching
+    _MAX_APPROACH = 15  # low-level steps before an approach is abandoned
+    _KEEP_IN = (110.0, CANVAS - 110.0)  # pushes end with the centroid inside this square
+
+    def __init__(
+        self,
+        shape: str = "T",
+        p_push: float = 0.8,
+        k_p: float = 100.0,
+        k_v: float = 20.0,
+        seed: int | None = None,
+    ):
+        self.geometry = BlockGeometry.make(shape)
+        self.p_push = p_push
+        self.k_p, self.k_v = k_p, k_v
+        self._rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self._plan = None
+        self._last_theta = None
+        self._expected_pos = None
+
+    def actions(self, env_or_state, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Next action block, ``(5, 2)`` in [-1, 1], for a :class:`PushEnv` or a ``(7,)`` state."""
+        rng = self._rng if rng is None else rng
+        if isinstance(env_or_state, PushEnv):
+            env = env_or_state
+            state, geom = env.get_state(), env.geometry
+            k_p, k_v = env.dynamics_value("k_p"), env.dynamics_value("k_v")
+        else:
+            state, geom = np.asarray(env_or_state, dtype=np.float64), self.geometry
+            k_p, k_v = self.k_p, self.k_v
+        pos, vel = state[0:2].copy(), state[5:7].copy()
+        if self._expected_pos is None or np.abs(pos - self._expected_pos).max() > 1.0:
+            self._plan = None
+        centroid = geom.world_centroid(state[2:5])
+        rel = geom.world_vertices(state[2:5]) - centroid  # (V, 2) block corners about the centroid
+        # Away from the walls, the position after a step is free + gain * 100 * action.
+        gain = _pd_low_level_step(np.zeros(2), np.zeros(2), np.ones(2), k_p, k_v)[0][0]
+        gain /= ACTION_SCALE
+        block = np.zeros((FRAMESKIP, 2))
+        for k in range(FRAMESKIP):
+            if self._plan is None:
+                self._plan = self._new_plan(pos, centroid, rel, rng)
+            waypoint = self._waypoint(pos, centroid, rel)
+            if waypoint is None:
+                plan = self._plan
+                plan["a"] = np.clip(0.6 * plan["a"] + 0.5 * rng.normal(size=2), -1.0, 1.0)
+                block[k] = plan["a"]
+            else:
+                free = _pd_low_level_step(pos, vel, np.zeros(2), k_p, k_v)[0]
+                block[k] = np.clip((waypoint - free) / (ACTION_SCALE * gain), -1.0, 1.0)
+            self._advance_plan()
+            pos, vel = _pd_low_level_step(pos, vel, block[k], k_p, k_v)
+        self._expected_pos = pos
+        return block
+
+    def _new_plan(self, pos, centroid, rel, rng: np.random.Generator) -> dict:
+        if rng.random() < self.p_push:
+            margin = np.minimum(centroid - WALL_LO, WALL_HI - centroid).min()
+            fallback = None
+            for _ in range(20):
+                if margin < 150:
+                    inward = math.atan2(*(CANVAS / 2 - centroid)[::-1])
+                    theta = inward + rng.uniform(-math.pi / 2, math.pi / 2)
+                elif self._last_theta is not None and rng.random() < 0.5:
+                    theta = self._last_theta + rng.normal(0.0, 0.4)
+                elif rng.random() < 0.6:
+                    # Away from the agent's side of the block: a short approach, a longer push.
+                    ahead = math.atan2(*(centroid - pos)[::-1])
+                    theta = ahead + rng.uniform(-math.pi / 2, math.pi / 2)
+                else:
+                    theta = rng.uniform(-math.pi, math.pi)
+                u = np.array([math.cos(theta), math.sin(theta)])
+                perp = np.array([-u[1], u[0]])
+                side = np.abs(rel @ perp).max()
+                plan = {
+                    "kind": "approach",
+                    "u": u,
+                    "perp": perp,
+                    "lateral": rng.uniform(-0.4, 0.4) * side,
+                    "speed": rng.uniform(15.0, 40.0),
+                    "length": rng.uniform(80.0, 240.0),
+                    "steps": 0,
+                }
+                # Keep the route inside the walls and, when there is room, the block's centroid
+                # away from them; a block against a wall is still pushed along or off it.
+                route = np.stack(self._route(plan, pos, centroid, rel))
+                if np.all((route > _TARGET_LO) & (route < _TARGET_HI)):
+                    room = _ray_to_box(centroid, u, self._KEEP_IN[0], self._KEEP_IN[1])
+                    if room > 30.0:
+                        plan["length"] = min(plan["length"], room)
+                        self._last_theta = theta
+                        return plan
+                    fallback = fallback or plan
+            if fallback is not None:
+                fallback["length"] = 60.0
+                self._last_theta = math.atan2(fallback["u"][1], fallback["u"][0])
+                return fallback
+        self._last_theta = None
+        return {"kind": "random", "steps": 0, "length": int(rng.integers(3, 9)), "a": np.zeros(2)}
+
+    def _route(self, plan: dict, pos, centroid, rel) -> list[np.ndarray]:
+        """Points the agent visits on its way round the block to the push's start point."""
+        u, perp = plan["u"], plan["perp"]
+        along, across = (pos - centroid) @ u, (pos - centroid) @ perp
+        back, side = (rel @ -u).max(), np.abs(rel @ perp).max()
+        behind = self._behind_point(plan, centroid, rel)
+        if along <= -back:
+            return [behind]
+        out = (1.0 if across >= 0 else -1.0) * (side + self._CLEARANCE)
+        corner = centroid - (back + self._CLEARANCE) * u + out * perp
+        if abs(across) < side + self._CLEARANCE:
+            # In the block's lane, in front of its back: step out sideways first.
+            return [centroid + along * u + (out + np.sign(out) * 10.0) * perp, corner, behind]
+        return [corner, behind]
+
+    def _behind_point(self, plan: dict, centroid, rel) -> np.ndarray:
+        back = (rel @ -plan["u"]).max()
+        return centroid + plan["lateral"] * plan["perp"] - (back + AGENT_RADIUS + 3.0) * plan["u"]
+
+    def _waypoint(self, pos, centroid, rel):
+        """Where the agent should be after this low-level step; None for random motion."""
+        plan = self._plan
+        if plan["kind"] == "random":
+            return None
+        if plan["kind"] == "approach":
+            behind = self._behind_point(plan, centroid, rel)
+            if np.linalg.norm(behind - pos) < 12.0:
+                plan.update(kind="push", waypoint=pos.copy(), travelled=0.0)
+            else:
+                step = self._route(plan, pos, centroid, rel)[0] - pos
+                norm = np.linalg.norm(step)
+                return pos + step * min(1.0, self._MAX_STRIDE / max(norm, 1e-9))
+        plan["waypoint"] = plan["waypoint"] + plan["speed"] * plan["u"]
+        plan["travelled"] += plan["speed"]
+        return plan["waypoint"]
+
+    def _advance_plan(self) -> None:
+        plan = self._plan
+        plan["steps"] += 1
+        finished = (
+            (plan["kind"] == "random" and plan["steps"] >= plan["length"])
+            or (plan["kind"] == "approach" and plan["steps"] >= self._MAX_APPROACH)
+            or (plan["kind"] == "push" and plan["travelled"] >= plan["length"])
+        )
+        if finished:
+            self._plan = None
+
+
+class ExploratoryGoalSource:
+    """Default ``goal_source``: one trajectory of :class:`ExploratoryPusher` from a random state.
+
+    Rolls the pusher for ``n_steps`` low-level steps under the env's *nominal* gains, so that a
+    dynamics shift never changes which start/goal pairs are drawn, and returns the visited states
+    (initial state included).
+
+    Args:
+        n_steps (int, optional): low-level steps per trajectory (at least 25). Defaults to 60.
+        p_push (float, optional): the pusher's probability of a push plan. Defaults to 0.8.
+
+    Examples:
+        >>> env = PushEnv(seed=0)
+        >>> ExploratoryGoalSource(n_steps=30)(env, np.random.default_rng(0)).shape
+        (1, 31, 7)
+    """
+
+    def __init__(self, n_steps: int = 60, p_push: float = 0.8):
+        if n_steps < GOAL_OFFSET:
+            raise ValueError(f"n_steps must be at least {GOAL_OFFSET}, got {n_steps}.")
+        self.n_steps = n_steps
+        self.p_push = p_push
+
+    def __call__(self, env: PushEnv, rng: np.random.Generator) -> np.ndarray:
+        gains = dict(env._gains)
+        env._gains = dict(env._nominal)
+        pusher = ExploratoryPusher(shape=env.block_shape, p_push=self.p_push)
+        env.set_state(env.random_state(rng))
+        states = [env.get_state()]
+        while len(states) <= self.n_steps:
+            for action in pusher.actions(env, rng):
+                env.step_low_level(action)
+                states.append(env.get_state())
+        env._gains = gains
+        return np.stack(states[: self.n_steps + 1])[None]

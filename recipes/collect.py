@@ -1,0 +1,182 @@
+"""Offline data collection with a random exploration policy, into an on-disk TorchRL ReplayBuffer.
+
+Usage::
+
+    python recipes/collect.py --task medium_maze --episodes 1600 --blocks-per-episode 20 \\
+        --seed 0 --heldout-fraction 0.0625 --out data/medium_maze
+
+On-disk format (``--out DIR``):
+
+- ``DIR/``: the training buffer, saved with ``ReplayBuffer.dumps``; its ``LazyMemmapStorage``
+  lives in ``DIR/storage/`` (one memory-mapped file per key, so checkpoints copy nothing).
+- ``DIR/heldout/``: the held-out trajectories, same format (absent when none are held out).
+- ``DIR/collect_progress.json``: the run's configuration and how many trajectories are complete.
+
+Each trajectory of ``T`` action blocks is stored as ``T + 1`` consecutive rows. Row ``t`` holds
+observation ``t`` and the action block taken from it:
+
+==================  ===========  ========  ==================================================
+key                 shape        dtype     meaning
+==================  ===========  ========  ==================================================
+``pixels``          (H, W, 3)    uint8     frame of observation ``t``
+``proprio``         (4,)         float32   ``env.proprio()`` at ``t``
+``state``           (S,)         float32   ``env.get_state()`` at ``t``
+``action``          (5, 2)       float32   action block executed from ``t`` (zeros on the last row)
+``action_valid``    ()           bool      False on the last row of a trajectory
+``episode``         ()           int64     trajectory id (unique across both buffers)
+``step``            ()           int64     ``t``
+``layout``          ()           int64     index of the maze layout in the env's layout list
+==================  ===========  ========  ==================================================
+
+So ``SliceSampler(slice_len=K + 1, traj_key="episode")`` gives windows of ``K + 1`` frames that
+never cross trajectories. Trajectory ``i`` draws everything from ``numpy.random.default_rng((seed,
+i))``, and the held-out ids from ``default_rng(seed)``; an interrupted run restarted with the same
+arguments skips the completed trajectories and ends with exactly the buffer an uninterrupted run
+writes. Read a buffer back with :func:`sandwich_rl.data.load_buffer`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, ReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
+
+
+PROGRESS_FILE = "collect_progress.json"
+
+
+def maze_explorer(env, rng, num_blocks):
+    """PLDM-style maze exploration: a random start on a random layout, smooth random blocks."""
+    return env.sample_random_start(rng), random_exploration_actions(rng, num_blocks)
+
+
+# Task registry: how to build each task's env and its exploratory policy
+# ``explorer(env, rng, num_blocks) -> (start_state, actions (num_blocks, 5, 2))``.
+# The pushing tasks register theirs here.
+ENVS = {
+    "medium_maze": lambda image_size: PointMazeEnv("medium", image_size=image_size),
+    "diverse_maze": lambda image_size: PointMazeEnv("diverse_train", image_size=image_size),
+}
+EXPLORERS = {
+    "medium_maze": maze_explorer,
+    "diverse_maze": maze_explorer,
+}
+
+
+def _make_buffer(path: Path, capacity: int) -> ReplayBuffer:
+    # scratch_dir == <dumps path>/storage makes `dumps` refresh metadata in place instead of copying
+    storage = LazyMemmapStorage(capacity, scratch_dir=path / "storage", existsok=True)
+    return ReplayBuffer(storage=storage, sampler=RandomSampler())
+
+
+def collect_trajectory(env, explorer, rng, num_blocks: int, episode: int) -> TensorDict:
+    """Runs one exploratory trajectory with the raw env API and returns its ``T + 1`` rows."""
+    start, actions = explorer(env, rng, num_blocks)
+    env.set_state(start)
+    frames, proprios, states = [env.render_frame()], [env.proprio()], [env.get_state()]
+    for block in actions:
+        for action in block:
+            env.step_low_level(action)
+        frames.append(env.render_frame())
+        proprios.append(env.proprio())
+        states.append(env.get_state())
+    rows = num_blocks + 1
+    padded = np.concatenate([actions, np.zeros_like(actions[:1])])  # (T + 1, 5, 2)
+    return TensorDict(
+        pixels=torch.from_numpy(np.stack(frames)),  # (T + 1, H, W, 3)
+        proprio=torch.as_tensor(np.stack(proprios), dtype=torch.float32),
+        state=torch.as_tensor(np.stack(states), dtype=torch.float32),
+        action=torch.as_tensor(padded, dtype=torch.float32),
+        action_valid=torch.arange(rows) < num_blocks,
+        episode=torch.full((rows,), episode, dtype=torch.int64),
+        step=torch.arange(rows, dtype=torch.int64),
+        layout=torch.full((rows,), getattr(env, "layout_index", 0), dtype=torch.int64),
+        batch_size=[rows],
+    )
+
+
+if __name__ == "__main__":
+    # ---- config ----
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", choices=sorted(EXPLORERS), default="medium_maze")
+    parser.add_argument("--episodes", type=int, default=1600)
+    parser.add_argument("--blocks-per-episode", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--heldout-fraction", type=float, default=0.0)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--checkpoint-every", type=int, default=50, help="trajectories")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    log = logging.getLogger("collect")
+    # what must match for a restart to continue the same run
+    config = {k: v for k, v in vars(args).items() if k not in ("out", "checkpoint_every")}
+
+    # ---- build ----
+    n_heldout = int(round(args.episodes * args.heldout_fraction))
+    heldout_ids = set(np.random.default_rng(args.seed).permutation(args.episodes)[:n_heldout].tolist())
+    rows_per_traj = args.blocks_per_episode + 1
+    paths = {"train": args.out, "heldout": args.out / "heldout"}
+    sizes = {"train": args.episodes - n_heldout, "heldout": n_heldout}
+    args.out.mkdir(parents=True, exist_ok=True)
+    buffers = {split: _make_buffer(paths[split], sizes[split] * rows_per_traj)
+               for split in paths if sizes[split] > 0}
+    env = ENVS[args.task](args.image_size)
+    explorer = EXPLORERS[args.task]
+
+    progress_path = args.out / PROGRESS_FILE
+    completed = 0
+    if progress_path.exists():
+        progress = json.loads(progress_path.read_text())
+        if progress["config"] != config:
+            raise ValueError(f"{args.out} holds a run with another config: {progress['config']}")
+        completed = progress["completed"]
+        for split, rb in buffers.items():
+            done_here = sum((i in heldout_ids) == (split == "heldout") for i in range(completed))
+            if done_here:
+                rb.loads(paths[split])
+            if len(rb) != done_here * rows_per_traj:
+                raise RuntimeError(f"{paths[split]} has {len(rb)} rows, expected "
+                                   f"{done_here * rows_per_traj}: the last checkpoint is torn, "
+                                   f"delete {args.out} and start again")
+        log.info("resuming %s after %d/%d trajectories", args.out, completed, args.episodes)
+
+    def checkpoint(n_done: int) -> None:
+        for split, rb in buffers.items():
+            if len(rb):
+                rb.dumps(paths[split])
+        # progress is written last and atomically: it only ever names fully dumped trajectories
+        tmp = progress_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"config": config, "completed": n_done}))
+        tmp.replace(progress_path)
+
+    # ---- loop ----
+    start_time, blocks = time.perf_counter(), 0
+    for i in tqdm(range(completed, args.episodes), initial=completed, total=args.episodes,
+                  desc=f"collect {args.task}"):
+        rng = np.random.default_rng((args.seed, i))
+        rows = collect_trajectory(env, explorer, rng, args.blocks_per_episode, episode=i)
+        buffers["heldout" if i in heldout_ids else "train"].extend(rows)
+        blocks += args.blocks_per_episode
+        if (i + 1) % args.checkpoint_every == 0 or i + 1 == args.episodes:
+            checkpoint(i + 1)
+
+    # ---- log ----
+    elapsed = time.perf_counter() - start_time
+    log.info("%d new blocks in %.1f s: %.1f blocks/s (rendering included)",
+             blocks, elapsed, blocks / max(elapsed, 1e-9))
+    log.info("train rows %d, held-out rows %d -> %s",
+             len(buffers["train"]) if "train" in buffers else 0,
+             len(buffers["heldout"]) if "heldout" in buffers else 0, args.out)

@@ -1,0 +1,201 @@
+"""Pretrain a JEPA world model on an offline buffer written by recipes/collect.py.
+
+Usage::
+
+    python recipes/pretrain.py --data data/medium_maze --preset cpu-maze --steps 5000 \\
+        --run-dir runs/pretrain/medium_maze --out checkpoints/medium_maze
+
+Teacher-forced next-step latent prediction over windows of K + 1 = 4 frames (frameskip 5 is
+in the data: one frame per action block), MSE on the visual + proprio dims, plus VCReg on
+``z_v`` and ``z_p``. VCReg rather than SIGReg: it is two hinge/covariance terms with the
+weights (10, 1) that planned the Medium Maze on this machine (SPEC §8), and it needs no
+projections or extra hyper-parameters. Targets are not detached (end-to-end, as that run).
+
+The run directory holds ``args.json``, ``log.jsonl`` (one line per logged step), ``last.pt``
+(model, optimiser, RNG and step; written atomically every ``--ckpt-every`` steps) and
+``curves.png``. Started again with the same arguments, the run resumes from ``last.pt``;
+different arguments into the same directory are refused. At the end the model is saved with
+``JEPAWorldModel.save`` to ``--out`` with its training facts in the config's metadata.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torchrl.data.replay_buffers import SliceSampler
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
+from sandwich_rl.data import load_buffer, proprio_statistics  # noqa: E402
+from sandwich_rl.pretraining import pretraining_loss  # noqa: E402
+
+log = logging.getLogger("pretrain")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", type=Path, required=True, help="buffer dir of recipes/collect.py")
+    p.add_argument("--preset", default="cpu-maze")
+    p.add_argument("--config-override", default="{}", help="JSON dict of WorldModelConfig fields")
+    p.add_argument("--steps", type=int, default=5000)
+    p.add_argument("--batch-size", type=int, default=64, help="windows of K + 1 frames per step")
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=200)
+    p.add_argument("--variance-weight", type=float, default=10.0)
+    p.add_argument("--covariance-weight", type=float, default=1.0)
+    p.add_argument("--val-windows", type=int, default=512)
+    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--ckpt-every", type=int, default=250)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--run-dir", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="where the final checkpoint goes")
+    return p.parse_args(argv)
+
+
+def sample_windows(buffer, k):
+    batch = buffer.sample()
+    return batch.reshape(-1, k + 1).select("pixels", "proprio", "action")  # (B, K + 1)
+
+
+@torch.no_grad()
+def validation_error(model, windows, chunk=128):
+    model.eval()
+    errs = [pretraining_loss(model, windows[i : i + chunk])[1]["pred"] for i in range(0, windows.shape[0], chunk)]
+    model.train()
+    return sum(errs) / len(errs)
+
+
+def lr_at(step, args):
+    # Linear warmup, then cosine decay to 10% of the peak.
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    frac = (step - args.warmup) / max(1, args.steps - args.warmup)
+    return args.lr * (0.1 + 0.9 * 0.5 * (1 + torch.cos(torch.tensor(frac * torch.pi)).item()))
+
+
+def save_curves(run_dir: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    train = [(r["step"], r["pred"]) for r in rows if "pred" in r]
+    val = [(r["step"], r["val_pred"]) for r in rows if "val_pred" in r]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(*zip(*train), label="train prediction MSE", alpha=0.7)
+    if val:
+        ax.plot(*zip(*val), "o-", label="held-out prediction MSE")
+    ax.set(xlabel="step", ylabel="latent MSE (visual+proprio)", yscale="log", title=run_dir.name)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(run_dir / "curves.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    # ---- config ----
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    torch.set_num_threads(args.threads)
+    run_dir = args.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    arg_record = {k: str(v) for k, v in vars(args).items() if k not in ("threads",)}
+    args_file = run_dir / "args.json"
+    if args_file.exists() and json.loads(args_file.read_text()) != arg_record:
+        raise SystemExit(
+            f"{run_dir} holds a run with other arguments ({args_file}); use another --run-dir or the same arguments"
+        )
+    args_file.write_text(json.dumps(arg_record, indent=2))
+    config = WorldModelConfig.preset(args.preset, **json.loads(args.config_override))
+    k = config.history
+
+    # ---- build ----
+    torch.manual_seed(args.seed)
+    train_rb = load_buffer(args.data, SliceSampler(slice_len=k + 1, traj_key="episode"), args.batch_size * (k + 1))
+    val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=k + 1, traj_key="episode"), args.val_windows * (k + 1))
+    model = JEPAWorldModel(config)
+    if config.has_proprio:
+        mean, std = proprio_statistics(train_rb)
+        model.proprio_encoder.mean.copy_(mean)
+        model.proprio_encoder.std.copy_(std)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    g = torch.random.get_rng_state()
+    torch.manual_seed(args.seed + 1)
+    val_windows = sample_windows(val_rb, k)  # a fixed validation set
+    torch.random.set_rng_state(g)
+    start, elapsed = 0, 0.0
+    ckpt = run_dir / "last.pt"
+    if ckpt.exists():
+        state = torch.load(ckpt, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.random.set_rng_state(state["rng"])
+        start, elapsed = state["step"], state["elapsed"]
+        log.info("resumed from %s at step %d", ckpt, start)
+
+    # ---- loop ----
+    model.train()
+    t0 = time.time() - elapsed
+    logf = open(run_dir / "log.jsonl", "a")
+    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc=f"pretrain {args.data.name}")
+    for step in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, args)
+        windows = sample_windows(train_rb, k)
+        loss, parts = pretraining_loss(
+            model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight
+        )
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite pretraining loss at step {step}: {parts}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+        record = {"step": step + 1, "loss": float(loss.detach()), **parts, "time": time.time() - t0}
+        if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
+            record["val_pred"] = validation_error(model, val_windows)
+            bar.set_postfix(pred=f"{parts['pred']:.4f}", val=f"{record['val_pred']:.4f}")
+        if (step + 1) % 10 == 0 or "val_pred" in record:
+            logf.write(json.dumps(record) + "\n")
+            logf.flush()
+        if (step + 1) % args.ckpt_every == 0 or step + 1 == args.steps:
+            tmp = ckpt.with_suffix(".tmp")
+            torch.save(
+                {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": torch.random.get_rng_state(),
+                 "step": step + 1, "elapsed": time.time() - t0},
+                tmp,
+            )
+            tmp.replace(ckpt)
+    logf.close()
+
+    # ---- save ----
+    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    last_val = [r for r in rows if "val_pred" in r][-1]
+    last_train = [r["pred"] for r in rows if "pred" in r][-20:]
+    metadata = {
+        "data": str(args.data),
+        "train_rows": len(train_rb),
+        "heldout_rows": len(val_rb),
+        "steps": args.steps,
+        "batch_windows": args.batch_size,
+        "train_seconds": round(last_val["time"], 1),
+        "final_train_pred_mse": sum(last_train) / len(last_train),
+        "final_val_pred_mse": last_val["val_pred"],
+        "recipe": "recipes/pretrain.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    }
+    model.eval().save(args.out, metadata=metadata)
+    save_curves(run_dir)
+    log.info("saved %s (hash %s): %s", args.out, model.checkpoint_hash, metadata)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,28 @@
+"""sandwich-rl: TorchRL-native test-time adaptation of latent world models with Sandwich-Residuals."""
+from sandwich_rl.adapter import TestTimeAdapter, latent_prediction_errors
+from sandwich_rl.arms import ARMS, Arm, LoRALinear, make_arm
+from sandwich_rl.buffer import AdaptationBuffer
+from sandwich_rl.config import WorldModelConfig
+from sandwich_rl.planner import LatentCEMPlanner
+from sandwich_rl.policy import AdaptivePlanningPolicy
+from sandwich_rl.residuals import ResidualMLP, SandwichResiduals
+from sandwich_rl.world_model import CheckpointError, JEPAWorldModel
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ARMS",
+    "AdaptationBuffer",
+    "AdaptivePlanningPolicy",
+    "Arm",
+    "CheckpointError",
+    "JEPAWorldModel",
+    "LatentCEMPlanner",
+    "LoRALinear",
+    "ResidualMLP",
+    "SandwichResiduals",
+    "TestTimeAdapter",
+    "WorldModelConfig",
+    "latent_prediction_errors",
+    "make_arm",
+]

@@ -1,0 +1,154 @@
+"""Online test-time adaptation from the model's own latent prediction error (paper Eq. 5)."""
+from __future__ import annotations
+
+import logging
+import math
+
+import torch
+from tensordict import TensorDictBase
+
+from sandwich_rl.arms import Arm
+from sandwich_rl.buffer import AdaptationBuffer
+
+__all__ = ["TestTimeAdapter", "latent_prediction_errors"]
+
+log = logging.getLogger(__name__)
+
+
+def _sq_err(pred: torch.Tensor, target: torch.Tensor, lead: int) -> tuple[torch.Tensor, int]:
+    diff = (pred - target).pow(2).flatten(lead)
+    return diff.sum(-1), diff.shape[-1]
+
+
+def latent_prediction_errors(
+    model, frames: TensorDictBase, windows: TensorDictBase, *, detach_targets: bool = True, return_latents: bool = False
+):
+    """MSE over the visual + proprio features of every window position, ``(W, K)``.
+
+    Inputs go through the arm's corrected model; targets are the encoded next frames
+    (``r_v_in``-corrected for Sandwich arms), under stop-gradient unless ``detach_targets`` is
+    False (end-to-end pretraining). With ``return_latents``, also returns ``(z_v, z_p)`` of
+    all frames (for regularisers).
+    """
+    z_v, z_p = model.encode_obs(frames["pixels"], frames.get("proprio", None))  # (F, [P,] Dv), (F, Dp)
+    z_a_raw = model.encode_action_raw(frames["action"])  # (F, Da)
+    index = windows["index"]  # (W, K)
+    target = (index + 1).clamp(max=z_v.shape[0] - 1)
+    in_p = z_p[index] if z_p is not None else None
+    pred_v, pred_p = model.predict(z_v[index], in_p, model.correct_action(z_a_raw[index], in_p))
+    sg = (lambda x: x.detach()) if detach_targets else (lambda x: x)
+    sq, n = _sq_err(pred_v, sg(z_v[target]), 2)
+    if pred_p is not None:
+        sq_p, n_p = _sq_err(pred_p, sg(z_p[target]), 2)
+        sq, n = sq + sq_p, n + n_p
+    errors = sq / n
+    return (errors, (z_v, z_p)) if return_latents else errors
+
+
+class TestTimeAdapter:
+    """One Adam step on the latent prediction loss after every executed action block.
+
+    Args:
+        arm: the :class:`~sandwich_rl.Arm` whose parameters are adapted.
+        buffer: the :class:`~sandwich_rl.AdaptationBuffer` (a 5-transition one by default).
+        reset: ``"episode"`` restores the arm's initial parameters and a fresh optimiser at every
+            :meth:`reset` (the paper's protocol); ``"never"`` keeps them across episodes (the
+            buffer is still cleared, so windows never cross episodes).
+
+    A loss or gradient that is not finite skips the step: the parameters stay as they were,
+    :attr:`skipped_steps` counts it and a warning is logged.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+        >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+        >>> adapter = TestTimeAdapter(make_arm("sandwich", wm))
+        >>> obs = lambda: TensorDict({"pixels": torch.randint(0, 255, (16, 16, 3), dtype=torch.uint8),
+        ...                           "proprio": torch.randn(4)}, [])
+        >>> adapter.observe(obs(), torch.zeros(5, 2), obs())
+        >>> loss = adapter.step()
+        >>> loss > 0
+        True
+    """
+
+    __test__ = False  # not a pytest class, whatever its name says
+
+    def __init__(self, arm: Arm, buffer: AdaptationBuffer | None = None, reset: str = "episode"):
+        if reset not in ("episode", "never"):
+            raise ValueError(f"reset must be 'episode' or 'never', got {reset!r}")
+        self.arm = arm
+        self.buffer = buffer if buffer is not None else AdaptationBuffer(5, arm.model.config.history)
+        self.reset_mode = reset
+        self.optimizer: torch.optim.Optimizer | None = None
+        self.skipped_steps = 0
+        self.steps = 0
+        self.last_prediction_error = math.nan
+        self._episode = 0
+        self._step_in_episode = 0
+
+    def reset(self) -> None:
+        """Starts a new episode: clears the buffer; with ``reset="episode"`` also restores the
+        arm's parameters exactly and drops the optimiser state."""
+        self.buffer.empty()
+        if self.reset_mode == "episode":
+            self.arm.reset()
+            self.optimizer = None
+        self._episode += 1
+        self._step_in_episode = 0
+        self.last_prediction_error = math.nan
+
+    def observe(self, obs: TensorDictBase, action: torch.Tensor, next_obs: TensorDictBase) -> None:
+        """Pushes one executed transition into the buffer."""
+        self.buffer.add_transition(obs, action, next_obs, episode=self._episode, step=self._step_in_episode)
+        self._step_in_episode += 1
+
+    def _optimizer(self) -> torch.optim.Optimizer:
+        if self.optimizer is None or self.arm.fresh_optimizer:
+            groups = [{"params": g["params"], "lr": g["lr"]} for g in self.arm.param_groups]
+            self.optimizer = torch.optim.Adam(groups)
+        return self.optimizer
+
+    def step(self) -> float:
+        """One adaptation step on the buffer; returns the loss before the step (NaN if skipped).
+
+        Also sets :attr:`last_prediction_error`: the error of the prediction of the newest frame
+        from its full context, before this step.
+        """
+        if len(self.buffer) == 0:
+            raise RuntimeError("nothing to adapt on: observe() a transition first")
+        frames, windows = self.buffer.windows()
+        model = self.arm.model
+        with torch.enable_grad():
+            modes = [m.training for m in self.arm.train_modules]
+            for m in self.arm.train_modules:
+                m.train()
+            try:
+                errors = latent_prediction_errors(model, frames, windows)  # (W, K)
+            finally:
+                for m, mode in zip(self.arm.train_modules, modes):
+                    m.train(mode)
+            mask = windows["mask"]
+            newest = (windows["index"] + 1 == frames.shape[0] - 1) & mask
+            self.last_prediction_error = float(errors[newest][0].detach()) if newest.any() else math.nan
+            loss = errors[mask].mean()
+            if not self.arm.adapts:
+                return float(loss.detach())
+            if not torch.isfinite(loss):
+                return self._skip(f"non-finite loss {float(loss.detach())}")
+            optimizer = self._optimizer()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grads = [p.grad for p in self.arm.parameters() if p.grad is not None]
+            if not all(torch.isfinite(g).all() for g in grads):
+                optimizer.zero_grad(set_to_none=True)
+                return self._skip("non-finite gradient")
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+        self.steps += 1
+        return float(loss.detach())
+
+    def _skip(self, why: str) -> float:
+        self.skipped_steps += 1
+        log.warning("adaptation step skipped (%s); %d skipped so far", why, self.skipped_steps)
+        return math.nan

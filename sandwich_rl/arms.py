@@ -1,0 +1,199 @@
+"""Adaptation arms: which parameters test-time adaptation may change, and at what learning rate.
+
+=====================  ==========================================================  ===========
+arm                    trainable parameters                                         lr
+=====================  ==========================================================  ===========
+``frozen``             none                                                         —
+``predlast``           last predictor block + final LayerNorm; encoder proj. head   5e-4; 1e-5
+``predfirst``          first predictor block; encoder projection head               5e-4; 1e-5
+``lora``               rank-8 adapters on every ``nn.Linear`` of predictor and head 1e-3
+``sandwich``           Sandwich-Residuals (99,520 with proprio, 99,310 without)     1e-2 / 5e-4
+``sandwich-no-action`` Sandwich without ``r_a``                                     1e-2 / 5e-4
+``sandwich-no-out``    Sandwich without ``r_v_out``, ``r_p_out``                    1e-2 / 5e-4
+``sandwich-no-in``     Sandwich without ``r_a``, ``r_v_in``                         1e-2 / 5e-4
+=====================  ==========================================================  ===========
+
+AdaJEPA's arms (``predlast``, ``predfirst``, ``lora``) are, as in AdaJEPA's code, stepped with the
+predictor in train mode (dropout on) and a fresh Adam each call; they change pretrained weights,
+so :func:`make_arm` gives them a deep copy and the caller's model is never modified. Sandwich arms
+step with the frozen model in eval mode and keep their Adam state through an episode. LoRA's
+rank and learning rate are not given by the paper: rank 8 (alpha 16) and 1e-3 are our choice.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from sandwich_rl.residuals import SandwichResiduals
+from sandwich_rl.world_model import JEPAWorldModel
+
+__all__ = ["Arm", "make_arm", "ARMS", "LoRALinear"]
+
+ARMS = (
+    "frozen",
+    "predlast",
+    "predfirst",
+    "lora",
+    "sandwich",
+    "sandwich-no-action",
+    "sandwich-no-out",
+    "sandwich-no-in",
+)
+PRED_LR, HEAD_LR = 5e-4, 1e-5
+LINEAR_LR, MLP_LR = 1e-2, 5e-4
+LORA_LR, LORA_RANK, LORA_ALPHA = 1e-3, 8, 16.0
+
+
+@dataclass
+class Arm:
+    """A world model ready for adaptation and the parameters adaptation may change.
+
+    Attributes:
+        name: the arm's name (see :data:`ARMS`).
+        model: the model the planner and the adapter use (the caller's model for ``frozen`` and
+            Sandwich arms, with residuals attached for the latter; a private copy otherwise).
+        param_groups: Adam parameter groups ``{"params": [...], "lr": float}``.
+        fresh_optimizer: build a new Adam for every step (AdaJEPA) instead of once per episode.
+        train_modules: modules switched to train mode during an adaptation step.
+    """
+
+    name: str
+    model: JEPAWorldModel
+    param_groups: list[dict] = field(default_factory=list)
+    fresh_optimizer: bool = False
+    train_modules: tuple[nn.Module, ...] = ()
+
+    def __post_init__(self):
+        self._initial = [p.detach().clone() for p in self.parameters()]
+
+    def parameters(self) -> list[nn.Parameter]:
+        return [p for group in self.param_groups for p in group["params"]]
+
+    @property
+    def num_trainable(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    @property
+    def adapts(self) -> bool:
+        return bool(self.param_groups)
+
+    def reset(self) -> None:
+        """Restores every trainable parameter to its value when the arm was built (bitwise)."""
+        with torch.no_grad():
+            for p, init in zip(self.parameters(), self._initial):
+                p.copy_(init)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The arm's trainable parameters, keyed by their name inside ``model``."""
+        ids = {id(p) for p in self.parameters()}
+        return {n: p.detach().clone() for n, p in self.model.named_parameters() if id(p) in ids}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        own = dict(self.state_dict())
+        if set(own) != set(state):
+            raise ValueError(
+                f"arm {self.name!r} parameters do not match: missing {sorted(set(own) - set(state))}, "
+                f"unexpected {sorted(set(state) - set(own))}"
+            )
+        params = dict(self.model.named_parameters())
+        with torch.no_grad():
+            for name, value in state.items():
+                if params[name].shape != value.shape:
+                    raise ValueError(f"{name}: expected shape {tuple(params[name].shape)}, got {tuple(value.shape)}")
+                params[name].copy_(value)
+
+    def set_initial_state(self) -> None:
+        """Makes the current parameter values the ones :meth:`reset` restores."""
+        self._initial = [p.detach().clone() for p in self.parameters()]
+
+
+class LoRALinear(nn.Module):
+    """A frozen ``nn.Linear`` plus a trainable low-rank update ``(alpha / r) · B A x`` (B = 0 at init)."""
+
+    def __init__(self, base: nn.Linear, rank: int = LORA_RANK, alpha: float = LORA_ALPHA):
+        super().__init__()
+        self.base = base
+        self.scale = alpha / rank
+        self.lora_a = nn.Parameter(torch.empty(rank, base.in_features))
+        self.lora_b = nn.Parameter(torch.zeros(base.out_features, rank))
+        nn.init.kaiming_uniform_(self.lora_a, a=math.sqrt(5))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.base(x) + self.scale * ((x @ self.lora_a.t()) @ self.lora_b.t())
+
+
+def _inject_lora(module: nn.Module) -> list[nn.Parameter]:
+    params = []
+    for name, child in list(module.named_children()):
+        if isinstance(child, nn.Linear):
+            lora = LoRALinear(child)
+            setattr(module, name, lora)
+            params += [lora.lora_a, lora.lora_b]
+        else:
+            params += _inject_lora(child)
+    return params
+
+
+def make_arm(name: str, world_model: JEPAWorldModel, **residual_kwargs) -> Arm:
+    """Builds an adaptation arm around a pretrained world model.
+
+    The world model's own parameters are frozen (``requires_grad_(False)``).
+
+    Args:
+        name: one of :data:`ARMS`.
+        world_model: the pretrained model.
+        **residual_kwargs: extra :class:`SandwichResiduals` arguments for Sandwich arms.
+
+    Examples:
+        >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig
+        >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny"))
+        >>> make_arm("sandwich", wm).num_trainable
+        99520
+        >>> make_arm("frozen", wm).num_trainable
+        0
+    """
+    if name not in ARMS:
+        raise ValueError(f"unknown arm {name!r}; choose from {list(ARMS)}")
+    world_model.requires_grad_(False)
+    if name == "frozen":
+        return Arm(name, world_model)
+    if name.startswith("sandwich"):
+        cfg = world_model.config
+        ablation = {
+            "sandwich": {},
+            "sandwich-no-action": {"action": False},
+            "sandwich-no-out": {"outputs": False},
+            "sandwich-no-in": {"inputs": False},
+        }[name]
+        residuals = SandwichResiduals(
+            cfg.visual_dim, cfg.proprio_dim if cfg.has_proprio else 0, cfg.action_dim, **{**ablation, **residual_kwargs}
+        )
+        groups = [
+            {"params": residuals.linear_parameters(), "lr": LINEAR_LR},
+            {"params": residuals.mlp_parameters(), "lr": MLP_LR},
+        ]
+        return Arm(name, world_model.with_residuals(residuals), [g for g in groups if g["params"]])
+
+    model = copy.deepcopy(world_model)
+    model.checkpoint_hash = world_model.checkpoint_hash
+    predictor = model.predictor
+    head = getattr(model.image_encoder, "head", None)
+    if name == "lora":
+        params = _inject_lora(predictor) + (_inject_lora(head) if head is not None else [])
+        groups = [{"params": params, "lr": LORA_LR}]
+    else:
+        block = predictor.blocks[-1] if name == "predlast" else predictor.blocks[0]
+        pred_params = list(block.parameters())
+        if name == "predlast":
+            pred_params += list(predictor.norm.parameters())
+        groups = [{"params": pred_params, "lr": PRED_LR}]
+        if head is not None:
+            groups.append({"params": list(head.parameters()), "lr": HEAD_LR})
+    for group in groups:
+        for p in group["params"]:
+            p.requires_grad_(True)
+    return Arm(name, model, groups, fresh_optimizer=True, train_modules=(predictor,))

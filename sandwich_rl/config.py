@@ -1,0 +1,164 @@
+"""World-model configuration and its named presets."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["WorldModelConfig"]
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    """Sizes of a JEPA world model (SPEC §1) or a patch-token model (SPEC §2).
+
+    A token per frame is ``[z_v (visual_dim); z_p (proprio_dim); z_a (action_dim)]``.
+
+    Args:
+        image_size: side of the square input frames, in pixels.
+        encoder: ``"resnet"`` (AdaJEPA: 5 downsampling residual blocks with BatchNorm and
+            LeakyReLU) or ``"conv"`` (stride-2 convolutions with GroupNorm, the CPU default).
+        encoder_channels: output channels of each downsampling stage.
+        head_hidden: hidden width of the projection head ``Linear(flat, head_hidden) → GELU →
+            Linear(head_hidden, visual_dim) → LayerNorm``.
+        visual_dim: width of the visual latent ``z_v``.
+        proprio_in: proprio input size (0: no proprio, as in DINO-WM).
+        proprio_dim: width of ``z_p``.
+        action_in: low-level action size.
+        frameskip: low-level actions per action block; the action encoder sees
+            ``frameskip * action_in`` numbers.
+        action_dim: width of ``z_a``.
+        history: context length ``K`` of the predictor, in frames.
+        depth, heads, head_dim, mlp_dim, dropout: predictor transformer sizes.
+        num_patches: tokens per frame (1 for the JEPA model).
+
+    Examples:
+        >>> cfg = WorldModelConfig.preset("paper-maze")
+        >>> cfg.token_dim, cfg.image_size
+        (404, 224)
+        >>> WorldModelConfig.from_dict(cfg.to_dict()) == cfg
+        True
+    """
+
+    image_size: int = 64
+    encoder: str = "conv"
+    encoder_channels: tuple[int, ...] = (32, 64, 128, 128)
+    head_hidden: int = 512
+    visual_dim: int = 384
+    proprio_in: int = 4
+    proprio_dim: int = 10
+    action_in: int = 2
+    frameskip: int = 5
+    action_dim: int = 10
+    history: int = 3
+    depth: int = 3
+    heads: int = 4
+    head_dim: int = 32
+    mlp_dim: int = 512
+    dropout: float = 0.1
+    num_patches: int = 1
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "encoder_channels", tuple(self.encoder_channels))
+        if self.encoder not in ("resnet", "conv", "patch"):
+            raise ValueError(f"encoder must be 'resnet', 'conv' or 'patch', got {self.encoder!r}")
+        stages = len(self.encoder_channels)
+        if self.encoder != "patch" and self.image_size % (2**stages):
+            raise ValueError(
+                f"image_size {self.image_size} is not divisible by 2**{stages} "
+                f"(one halving per encoder stage)"
+            )
+        if self.history < 1 or self.depth < 1:
+            raise ValueError("history and depth must be at least 1")
+
+    @property
+    def has_proprio(self) -> bool:
+        return self.proprio_in > 0
+
+    @property
+    def token_dim(self) -> int:
+        return self.visual_dim + (self.proprio_dim if self.has_proprio else 0) + self.action_dim
+
+    @property
+    def observation_dim(self) -> int:
+        """Width of the part of a token that is predicted and compared (visual + proprio)."""
+        return self.token_dim - self.action_dim
+
+    @property
+    def encoder_grid(self) -> int:
+        return self.image_size // (2 ** len(self.encoder_channels))
+
+    def replace(self, **changes) -> WorldModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["encoder_channels"] = list(self.encoder_channels)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> WorldModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown WorldModelConfig fields {unknown}; known: {sorted(known)}")
+        return cls(**data)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> WorldModelConfig:
+        """A named configuration (see :data:`PRESETS`), with optional field overrides."""
+        if name not in PRESETS:
+            raise KeyError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+        return cls(**{**PRESETS[name], **overrides})
+
+
+_PAPER = dict(
+    image_size=224,
+    encoder="resnet",
+    encoder_channels=(16, 32, 64, 128, 256),
+    head_hidden=512,
+    depth=6,
+    heads=16,
+    head_dim=64,
+    mlp_dim=2048,
+    dropout=0.1,
+)
+# CPU defaults. A CEM cycle is 10 iterations x 5 rollout steps x 200 candidates x K=3 tokens
+# through the predictor (30k tokens), so its cost is ~2 FLOP per predictor parameter per token:
+# the 3.7M-parameter predictor that planned the maze in SPEC §8 costs ~2 s per cycle on 2 cores.
+# 3 blocks at MLP 512 with 4 x 32 heads (1.9M) keeps the depth that planned while cutting the
+# per-token cost in half; 64 px frames and a GroupNorm conv encoder are what that run used.
+_CPU = dict(
+    image_size=64,
+    encoder="conv",
+    encoder_channels=(32, 64, 128, 128),
+    head_hidden=512,
+    depth=3,
+    heads=4,
+    head_dim=32,
+    mlp_dim=512,
+    dropout=0.1,
+)
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper-maze": dict(_PAPER),
+    "paper-push": dict(_PAPER),
+    "cpu-maze": dict(_CPU),
+    "cpu-push": dict(_CPU),
+    # A few-thousand-parameter model for tests and smoke runs.
+    "tiny": dict(
+        image_size=16,
+        encoder="conv",
+        encoder_channels=(8, 8),
+        head_hidden=32,
+        depth=1,
+        heads=2,
+        head_dim=8,
+        mlp_dim=32,
+        dropout=0.0,
+    ),
+}

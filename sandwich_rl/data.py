@@ -1,0 +1,60 @@
+"""Offline trajectory buffers on disk (the collection recipe's format) and window sampling."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, ReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler, Sampler
+
+__all__ = ["load_buffer", "proprio_statistics", "window_frames"]
+
+
+def load_buffer(path: str | Path, sampler: Sampler | None = None, batch_size: int | None = None) -> ReplayBuffer:
+    """Opens a buffer written by ``recipes/collect.py`` (memory-mapped, nothing is read into RAM).
+
+    Args:
+        path: ``DIR`` or ``DIR/heldout``.
+        sampler: e.g. ``SliceSampler(slice_len=4, traj_key="episode")`` for 4-frame windows
+            that never cross trajectories. Defaults to a ``RandomSampler`` over rows.
+        batch_size: default batch size of :meth:`~torchrl.data.ReplayBuffer.sample`.
+
+    Examples:
+        >>> from torchrl.data.replay_buffers import SliceSampler
+        >>> rb = load_buffer("data/medium_maze", SliceSampler(slice_len=4, traj_key="episode"), 256)  # doctest: +SKIP
+        >>> rb.sample()["pixels"].shape  # doctest: +SKIP
+        torch.Size([256, 64, 64, 3])
+    """
+    path = Path(path)
+    meta = path / "storage" / "storage_metadata.json"
+    if not meta.is_file():
+        raise FileNotFoundError(f"{path} holds no buffer written by recipes/collect.py (no {meta})")
+    length = json.loads(meta.read_text())["len"]
+    storage = LazyMemmapStorage(length, scratch_dir=path / "storage", existsok=True)
+    storage.loads(path / "storage")
+    return ReplayBuffer(storage=storage, sampler=sampler or RandomSampler(), batch_size=batch_size)
+
+
+def proprio_statistics(buffer: ReplayBuffer, max_rows: int = 100_000) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std of ``proprio`` over (up to ``max_rows`` evenly spaced) rows of a buffer."""
+    n = len(buffer)
+    index = torch.linspace(0, n - 1, min(n, max_rows)).long()
+    proprio = buffer.storage.get(index)["proprio"].float()
+    return proprio.mean(0), proprio.std(0).clamp_min(1e-6)
+
+
+def window_frames(windows: TensorDictBase, history: int) -> tuple[TensorDictBase, TensorDictBase]:
+    """Dense windows ``(B, K + 1)`` → the ``(frames, windows)`` layout of the adaptation loss.
+
+    ``frames`` is the flattened ``(B * (K + 1),)`` tensordict; ``windows`` has ``index`` and
+    ``mask`` of shape ``(B, K)`` so that position ``j`` of window ``b`` predicts frame
+    ``index + 1`` from frames ``index - j .. index``.
+    """
+    b, length = windows.shape
+    if length != history + 1:
+        raise ValueError(f"windows must hold K + 1 = {history + 1} frames, got {length}")
+    frames = windows.reshape(-1)
+    index = torch.arange(b)[:, None] * length + torch.arange(history)[None, :]
+    return frames, TensorDict({"index": index, "mask": torch.ones(b, history, dtype=torch.bool)}, [b, history])

@@ -1,0 +1,210 @@
+"""Warm-started latent CEM (SPEC §5) as a TorchRL :class:`~torchrl.modules.planners.MPCPlannerBase`."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.modules.planners import MPCPlannerBase
+
+from sandwich_rl.world_model import JEPAWorldModel
+
+__all__ = ["LatentCEMPlanner", "COSTS"]
+
+COSTS = ("all", "terminal", "staged")
+
+
+class _TaskSpecs(EnvBase):
+    """The observation/action specs the planner reads and writes.
+
+    :class:`MPCPlannerBase` takes an environment to learn its keys and action bounds from.
+    Imagined rollouts here run in latent space (:meth:`JEPAWorldModel.rollout`), never through
+    ``env.rollout``, so this env has specs but no dynamics of its own.
+    """
+
+    batch_locked = False
+
+    def __init__(self, model: JEPAWorldModel, keys: dict[str, NestedKey]):
+        super().__init__(batch_size=torch.Size([]))
+        cfg = model.config
+        image = (cfg.image_size, cfg.image_size, 3)
+        obs = {keys["pixels"]: Unbounded(image, dtype=torch.uint8), keys["goal_pixels"]: Unbounded(image, dtype=torch.uint8)}
+        if cfg.has_proprio:
+            obs[keys["proprio"]] = Unbounded((cfg.proprio_in,))
+            obs[keys["goal_proprio"]] = Unbounded((cfg.proprio_in,))
+        self.observation_spec = Composite(obs)
+        self.action_spec = Bounded(-1.0, 1.0, (cfg.frameskip, cfg.action_in))
+        self.reward_spec = Unbounded((1,))
+
+    def _reset(self, tensordict):
+        raise NotImplementedError("the latent planner imagines rollouts with JEPAWorldModel.rollout")
+
+    _step = _reset
+
+    def _set_seed(self, seed):
+        return seed
+
+
+class LatentCEMPlanner(MPCPlannerBase):
+    """Cross-entropy-method planning through a latent world model, warm-started across cycles.
+
+    Every call samples ``num_candidates`` action sequences of ``horizon`` blocks around the
+    current mean (sample 0 *is* the mean), rolls all of them out in one batch, keeps the
+    ``top_k`` of lowest cost, refits mean and std, repeats ``optim_steps`` times, and returns
+    the first block of the final mean. The other blocks, shifted by one and padded with a zero
+    block, are the next call's initial mean (cleared by :meth:`reset`); the std restarts at 1.
+
+    The cost of a rollout is ``Σ_t w_t [MSE(ẑ_v,t, g_v) + α MSE(ẑ_p,t, g_p)]`` against the
+    encoded goal, with ``w_t ∝ 2^t`` (``"all"``), only the last step (``"terminal"``), or
+    ``"staged"``: terminal for the first ``terminal_cycles`` calls of an episode, then all.
+
+    Reads ``pixels``, ``proprio``, ``goal_pixels``, ``goal_proprio`` and, when present, a
+    ``context`` sub-tensordict with up to ``K - 1`` earlier frames (``pixels``, ``proprio``)
+    and the action blocks executed from them (``action``).
+
+    Args:
+        model: the (possibly residual-corrected) world model; :attr:`model` can be swapped.
+        num_candidates, top_k, optim_steps, horizon: CEM settings (200, 30, 10, 5).
+        cost: ``"all"``, ``"terminal"`` or ``"staged"``.
+        proprio_weight: α, the weight of the proprio term.
+        terminal_cycles: calls that use the terminal cost under ``"staged"``.
+        warm_start: reuse the previous plan as the initial mean.
+        seed: seed of the planner's own noise generator (see :meth:`reset`).
+        action_key, pixels_key, proprio_key, goal_pixels_key, goal_proprio_key, context_key:
+            tensordict keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig
+        >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+        >>> planner = LatentCEMPlanner(wm, num_candidates=16, top_k=4, optim_steps=2)
+        >>> frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
+        >>> td = TensorDict({"pixels": frame, "proprio": torch.zeros(4),
+        ...                  "goal_pixels": frame, "goal_proprio": torch.zeros(4)}, [])
+        >>> planner(td)["action"].shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(
+        self,
+        model: JEPAWorldModel,
+        *,
+        num_candidates: int = 200,
+        top_k: int = 30,
+        optim_steps: int = 10,
+        horizon: int = 5,
+        cost: str = "all",
+        proprio_weight: float = 0.0,
+        terminal_cycles: int = 5,
+        warm_start: bool = True,
+        seed: int = 0,
+        action_key: NestedKey = "action",
+        pixels_key: NestedKey = "pixels",
+        proprio_key: NestedKey = "proprio",
+        goal_pixels_key: NestedKey = "goal_pixels",
+        goal_proprio_key: NestedKey = "goal_proprio",
+        context_key: NestedKey = "context",
+    ):
+        if cost not in COSTS:
+            raise ValueError(f"cost must be one of {COSTS}, got {cost!r}")
+        if not 0 < top_k <= num_candidates:
+            raise ValueError(f"need 0 < top_k <= num_candidates, got top_k={top_k}, num_candidates={num_candidates}")
+        self.keys = dict(
+            pixels=pixels_key, proprio=proprio_key, goal_pixels=goal_pixels_key, goal_proprio=goal_proprio_key
+        )
+        super().__init__(_TaskSpecs(model, self.keys), action_key=action_key)
+        self.model = model
+        self.num_candidates, self.top_k, self.optim_steps, self.horizon = num_candidates, top_k, optim_steps, horizon
+        self.cost, self.proprio_weight, self.terminal_cycles = cost, proprio_weight, terminal_cycles
+        self.warm_start = warm_start
+        self.context_key = context_key
+        self.generator = torch.Generator().manual_seed(seed)
+        self._plan: torch.Tensor | None = None
+        self.cycle = 0
+
+    def reset(self, seed: int | None = None) -> None:
+        """Starts an episode: clears the warm start and the cycle count; reseeds if given."""
+        self._plan = None
+        self.cycle = 0
+        if seed is not None:
+            self.generator.manual_seed(seed)
+
+    @property
+    def plan(self) -> torch.Tensor | None:
+        """The last full plan, ``(horizon, frameskip, action_in)``."""
+        return self._plan
+
+    def step_weights(self) -> torch.Tensor:
+        """The per-step cost weights ``(horizon,)`` used by the current call."""
+        h = self.horizon
+        terminal = self.cost == "terminal" or (self.cost == "staged" and self.cycle < self.terminal_cycles)
+        if terminal:
+            w = torch.zeros(h)
+            w[-1] = 1.0
+            return w
+        w = 2.0 ** torch.arange(h, dtype=torch.float32)
+        return w / w.sum()
+
+    def rollout_cost(self, pred_v, pred_p, goal_v, goal_p) -> torch.Tensor:
+        """Cost ``(N,)`` of predicted latents ``(N, H, ...)`` against goal latents."""
+        c = (pred_v - goal_v.unsqueeze(1)).pow(2).flatten(2).mean(-1)  # (N, H)
+        if self.proprio_weight and pred_p is not None:
+            c = c + self.proprio_weight * (pred_p - goal_p.unsqueeze(1)).pow(2).mean(-1)
+        return (c * self.step_weights().to(c)).sum(-1)
+
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        if tensordict.batch_dims:
+            raise ValueError(f"LatentCEMPlanner plans one episode at a time, got batch size {tensordict.batch_size}")
+        keys = self.keys
+        has_p = self.model.config.has_proprio
+        pixels = tensordict.get(keys["pixels"]).unsqueeze(0)
+        proprio = tensordict.get(keys["proprio"]).unsqueeze(0) if has_p else None
+        context = tensordict.get(self.context_key, None)
+        actions = torch.zeros(0, *self.action_spec.shape)
+        if context is not None and context.batch_size[0] > 0:
+            pixels = torch.cat([context.get("pixels"), pixels])
+            proprio = torch.cat([context.get("proprio"), proprio]) if has_p else None
+            actions = context.get("action")
+        k = self.model.config.history
+        pixels, actions = pixels[-k:], actions[-(k - 1):] if k > 1 else actions[:0]
+        proprio = proprio[-k:] if proprio is not None else None
+        with torch.no_grad():
+            z_v, z_p = self.model.encode_obs(pixels, proprio)  # (T, ...)
+            goal_v, goal_p = self.model.encode_obs(
+                tensordict.get(keys["goal_pixels"]).unsqueeze(0),
+                tensordict.get(keys["goal_proprio"]).unsqueeze(0) if has_p else None,
+            )
+            plan = self.optimize(
+                z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p
+            )
+        return plan[0]
+
+    def optimize(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
+        """CEM over action sequences from encoded context ``(1, T, ...)`` and goal ``(1, ...)``.
+
+        ``past_actions`` are the ``T - 1`` blocks executed from the first context frames.
+        Returns the plan ``(horizon, frameskip, action_in)`` and stores it for the warm start.
+        """
+        n, h = self.num_candidates, self.horizon
+        shape = self.action_spec.shape  # (frameskip, action_in)
+        low, high = self.action_spec.space.low, self.action_spec.space.high
+        mean = torch.zeros(h, *shape)
+        if self.warm_start and self._plan is not None:
+            mean = torch.cat([self._plan[1:], torch.zeros(1, *shape)])
+        std = torch.ones(h, *shape)
+        past = self.model.encode_action_raw(past_actions).unsqueeze(0).expand(n, -1, -1)  # (N, T-1, Da)
+        for _ in range(self.optim_steps):
+            noise = torch.randn(n, h, *shape, generator=self.generator)
+            candidates = mean + std * noise
+            candidates[0] = mean
+            candidates = torch.maximum(torch.minimum(candidates, high), low)  # (N, H, fs, ad)
+            z_a = torch.cat([past, self.model.encode_action_raw(candidates)], dim=1)  # (N, T-1+H, Da)
+            pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h)
+            cost = self.rollout_cost(pred_v, pred_p, goal_v, goal_p)
+            elites = candidates[torch.topk(cost, self.top_k, largest=False).indices]
+            mean, std = elites.mean(0), elites.std(0)
+        self._plan = mean
+        self.cycle += 1
+        return mean

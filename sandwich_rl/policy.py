@@ -1,0 +1,116 @@
+"""The receding-horizon loop as one TensorDict policy: record, adapt, plan, act."""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from sandwich_rl.adapter import TestTimeAdapter
+from sandwich_rl.planner import LatentCEMPlanner
+
+__all__ = ["AdaptivePlanningPolicy"]
+
+
+class AdaptivePlanningPolicy(TensorDictModuleBase):
+    """Plan-execute-adapt policy for ``env.rollout`` and :class:`torchrl.collectors.Collector`.
+
+    On every call it (1) at an episode start (``is_init`` True) resets the adapter, the planner's
+    warm start and its own history, otherwise records the transition that the previous action
+    produced and takes one adaptation step (with gradients enabled even under a collector's
+    ``no_grad``); (2) plans from the last ``K`` frames with :class:`LatentCEMPlanner`; (3) writes
+    the first action block, the adaptation loss and the one-step prediction error.
+
+    The env must carry an ``is_init`` key: add :class:`torchrl.envs.InitTracker` to it.
+
+    Args:
+        planner: a :class:`LatentCEMPlanner` built on the arm's model.
+        adapter: a :class:`TestTimeAdapter` (``None``: plan without adaptation, the Frozen arm).
+        seed: base seed; episode ``e`` (counted from 0 by this policy) seeds the planner noise
+            with ``seed * 1_000_003 + e``, so two arms run in the same order share their noise.
+        action_key, pixels_key, proprio_key: tensordict keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from sandwich_rl import (JEPAWorldModel, WorldModelConfig, make_arm, LatentCEMPlanner,
+        ...                          TestTimeAdapter)
+        >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+        >>> arm = make_arm("sandwich", wm)
+        >>> policy = AdaptivePlanningPolicy(
+        ...     LatentCEMPlanner(arm.model, num_candidates=8, top_k=2, optim_steps=1),
+        ...     TestTimeAdapter(arm))
+        >>> frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
+        >>> td = TensorDict({"pixels": frame, "proprio": torch.zeros(4), "goal_pixels": frame,
+        ...                  "goal_proprio": torch.zeros(4), "is_init": torch.ones(1, dtype=torch.bool)}, [])
+        >>> policy(td)["action"].shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(
+        self,
+        planner: LatentCEMPlanner,
+        adapter: TestTimeAdapter | None = None,
+        *,
+        seed: int = 0,
+        action_key: NestedKey = "action",
+        pixels_key: NestedKey = "pixels",
+        proprio_key: NestedKey = "proprio",
+    ):
+        super().__init__()
+        self.planner = planner
+        self.adapter = adapter
+        self.seed = seed
+        self.action_key = action_key
+        self.obs_keys = [pixels_key] + ([proprio_key] if planner.model.config.has_proprio else [])
+        self.in_keys = list(planner.in_keys) + ["is_init"]
+        self.out_keys = [action_key, "adapt_loss", "prediction_error"]
+        self.episode = -1
+        self._history: deque = deque(maxlen=planner.model.config.history - 1)
+        self._last: tuple[TensorDictBase, torch.Tensor] | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        """Starts a new episode (called automatically when ``is_init`` is set)."""
+        self.episode += 1
+        if self.adapter is not None:
+            self.adapter.reset()
+        self.planner.reset(seed=self.seed * 1_000_003 + self.episode if seed is None else seed)
+        self._history.clear()
+        self._last = None
+
+    def _observation(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.select(*self.obs_keys).clone()
+        return TensorDict({k if isinstance(k, str) else k[-1]: obs.get(k) for k in self.obs_keys}, [])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        is_init = tensordict.get("is_init", None)
+        if is_init is None:
+            raise KeyError(
+                "AdaptivePlanningPolicy needs an 'is_init' entry to detect episode starts; "
+                "append torchrl.envs.InitTracker() to the environment's transforms"
+            )
+        obs = self._observation(tensordict)
+        loss = error = math.nan
+        if bool(is_init.any()) or self._last is None:
+            self.reset()
+        elif self.adapter is not None:
+            prev_obs, prev_action = self._last
+            self.adapter.observe(prev_obs, prev_action, obs)
+            loss = self.adapter.step()
+            error = self.adapter.last_prediction_error
+        plan_td = tensordict.select(*self.planner.in_keys).clone(False)
+        if self._history:
+            plan_td["context"] = torch.stack(
+                [h.clone().set("action", a) for h, a in self._history]
+            )
+        with torch.no_grad():
+            action = self.planner.action_spec.project(self.planner.planning(plan_td))
+        self._history.append((obs, action))
+        self._last = (obs, action)
+        tensordict.set(self.action_key, action)
+        tensordict.set("adapt_loss", torch.tensor([loss], dtype=torch.float32))
+        tensordict.set("prediction_error", torch.tensor([error], dtype=torch.float32))
+        return tensordict

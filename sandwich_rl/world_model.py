@@ -1,0 +1,493 @@
+"""The JEPA world model: image, proprio and action encoders feeding a frame-causal predictor.
+
+The model is a :class:`~tensordict.nn.TensorDictSequential` whose modules read and write these
+keys (leading dims are ``(*batch, time)``)::
+
+    pixels (H, W, 3) uint8 ─ image_encoder ─→ z_v (384)   ─┐
+    proprio (4)            ─ proprio_encoder → z_p (10)   ─┼─ predictor ─→ pred_z_v, pred_z_p
+    action (5, 2)          ─ action_encoder ─→ z_a (10)   ─┘
+
+``pred_*[t]`` is the teacher-forced prediction of frame ``t + 1``. When Sandwich-Residuals are
+attached (:meth:`JEPAWorldModel.with_residuals`), their modules sit between these stages and
+overwrite the same keys, so the data flow stays readable from the module list.
+
+The stage methods (:meth:`encode_obs`, :meth:`encode_action`, :meth:`predict`,
+:meth:`rollout`) are the one implementation used by pretraining, planning and adaptation.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from safetensors.torch import load_file, save_file
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+from sandwich_rl.config import WorldModelConfig
+
+__all__ = ["JEPAWorldModel", "ImageEncoder", "Predictor", "CheckpointError"]
+
+log = logging.getLogger(__name__)
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, malformed, or does not match the expected configuration."""
+
+
+def _check_trailing_shape(name: str, x: torch.Tensor, expected: tuple[int, ...]) -> None:
+    if x.dim() < len(expected) or tuple(x.shape[x.dim() - len(expected):]) != expected:
+        raise ValueError(
+            f"{name} must have trailing shape {expected}, got tensor of shape {tuple(x.shape)}"
+        )
+
+
+class _ResBlock(nn.Module):
+    """Downsampling residual block (AdaJEPA's ResNet stage): BatchNorm and LeakyReLU."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.shortcut = nn.Sequential(nn.Conv2d(cin, cout, 1, stride=2, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x):
+        h = F.leaky_relu(self.bn1(self.conv1(x)), 0.2)
+        return F.leaky_relu(self.bn2(self.conv2(h)) + self.shortcut(x), 0.2)
+
+
+def _conv_stage(cin: int, cout: int) -> nn.Module:
+    return nn.Sequential(nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.GroupNorm(min(8, cout), cout), nn.SiLU())
+
+
+class ImageEncoder(nn.Module):
+    """Frames ``(..., H, W, 3)`` (uint8, or float in [0, 1]) → one ``visual_dim`` token per frame.
+
+    A backbone of downsampling stages, then the projection head
+    ``Linear(flat, head_hidden) → GELU → Linear(head_hidden, visual_dim) → LayerNorm``
+    (the "enclast" part AdaJEPA adapts). Pixels are normalised with mean 0.5 and std 0.5.
+    """
+
+    def __init__(self, config: WorldModelConfig):
+        super().__init__()
+        self.image_size = config.image_size
+        chans = (3, *config.encoder_channels)
+        stage = _ResBlock if config.encoder == "resnet" else _conv_stage
+        self.backbone = nn.Sequential(*(stage(a, b) for a, b in zip(chans[:-1], chans[1:])))
+        flat = chans[-1] * config.encoder_grid**2
+        self.head = nn.Sequential(
+            nn.Linear(flat, config.head_hidden),
+            nn.GELU(),
+            nn.Linear(config.head_hidden, config.visual_dim),
+            nn.LayerNorm(config.visual_dim),
+        )
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        size = self.image_size
+        _check_trailing_shape("pixels", pixels, (size, size, 3))
+        lead = pixels.shape[:-3]
+        x = pixels.reshape(-1, size, size, 3)
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        x = rearrange((x - 0.5) / 0.5, "b h w c -> b c h w")
+        z = self.head(self.backbone(x).flatten(1))  # (B, visual_dim)
+        return z.reshape(*lead, -1)
+
+
+class _VectorEncoder(nn.Module):
+    """Per-frame linear map + LayerNorm (a Conv1d with kernel 1 in AdaJEPA).
+
+    ``mean``/``std`` buffers standardise the raw input; pretraining fits them from data.
+    """
+
+    def __init__(self, in_shape: tuple[int, ...], out_dim: int, name: str):
+        super().__init__()
+        self.in_shape = tuple(in_shape)
+        self.name = name
+        n = 1
+        for s in self.in_shape:
+            n *= s
+        self.register_buffer("mean", torch.zeros(n))
+        self.register_buffer("std", torch.ones(n))
+        self.proj = nn.Linear(n, out_dim)
+        self.norm = nn.LayerNorm(out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _check_trailing_shape(self.name, x, self.in_shape)
+        x = x.flatten(x.dim() - len(self.in_shape)).float()
+        return self.norm(self.proj((x - self.mean) / self.std))
+
+
+class _Attention(nn.Module):
+    def __init__(self, dim: int, heads: int, head_dim: int, dropout: float):
+        super().__init__()
+        self.heads = heads
+        self.dropout = dropout
+        self.norm = nn.LayerNorm(dim)
+        self.to_qkv = nn.Linear(dim, 3 * heads * head_dim, bias=False)
+        self.to_out = nn.Sequential(nn.Linear(heads * head_dim, dim), nn.Dropout(dropout))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None, num_queries: int | None) -> torch.Tensor:
+        q, k, v = self.to_qkv(self.norm(x)).chunk(3, dim=-1)
+        if num_queries is not None:
+            q = q[:, -num_queries:]
+        q, k, v = (rearrange(t, "b n (h d) -> b h n d", h=self.heads) for t in (q, k, v))
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.to_out(rearrange(out, "b h n d -> b n (h d)"))
+
+
+class _Block(nn.Module):
+    """Pre-LN transformer block: ``x + attn(LN x)``, then ``x + mlp(LN x)``."""
+
+    def __init__(self, dim: int, heads: int, head_dim: int, mlp_dim: int, dropout: float):
+        super().__init__()
+        self.attn = _Attention(dim, heads, head_dim, dropout)
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(dim),
+            nn.Linear(dim, mlp_dim),
+            nn.GELU(),
+            nn.Dropout(dropout),
+            nn.Linear(mlp_dim, dim),
+            nn.Dropout(dropout),
+        )
+
+    def forward(self, x, mask=None, num_queries=None):
+        skip = x if num_queries is None else x[:, -num_queries:]
+        x = skip + self.attn(x, mask, num_queries)
+        return x + self.mlp(x)
+
+
+class Predictor(nn.Module):
+    """Frame-causal transformer over up to ``K`` frames of ``P`` tokens each.
+
+    ``forward(z_v, z_p, z_a)`` builds tokens ``[z_v; z_p; z_a]`` (``z_p``/``z_a`` tiled over
+    patches), adds a learned position embedding, and returns the visual and proprio parts of
+    the prediction at every position: ``pred[t]`` predicts frame ``t + 1``. A frame's tokens see
+    the tokens of all frames up to its own. With ``last_only=True`` only the last frame's
+    prediction is computed (the final block evaluates queries for that frame alone).
+    """
+
+    def __init__(self, config: WorldModelConfig):
+        super().__init__()
+        self.config = config
+        dim = config.token_dim
+        self.pos_embedding = nn.Parameter(0.02 * torch.randn(1, config.history * config.num_patches, dim))
+        self.dropout = nn.Dropout(config.dropout)
+        self.blocks = nn.ModuleList(
+            _Block(dim, config.heads, config.head_dim, config.mlp_dim, config.dropout) for _ in range(config.depth)
+        )
+        self.norm = nn.LayerNorm(dim)
+
+    def tokens(self, z_v, z_p, z_a) -> torch.Tensor:
+        """``(B, T, [P,] ·)`` latents → tokens ``(B, T, P, D)``."""
+        cfg = self.config
+        if cfg.num_patches == 1:
+            z_v = z_v.unsqueeze(-2)  # (B, T, 1, Dv)
+        patches = z_v.shape[-2]
+        parts = [z_v]
+        if cfg.has_proprio:
+            parts.append(z_p.unsqueeze(-2).expand(*z_p.shape[:-1], patches, z_p.shape[-1]))
+        parts.append(z_a.unsqueeze(-2).expand(*z_a.shape[:-1], patches, z_a.shape[-1]))
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, z_v, z_p, z_a, last_only: bool = False):
+        cfg = self.config
+        tok = self.tokens(z_v, z_p, z_a)  # (B, T, P, D)
+        b, t, p, _ = tok.shape
+        if t > cfg.history:
+            raise ValueError(f"predictor context is at most {cfg.history} frames, got {t}")
+        x = self.dropout(rearrange(tok, "b t p d -> b (t p) d") + self.pos_embedding[:, : t * p])
+        mask = None
+        if p > 1:
+            frame = torch.arange(t, device=x.device).repeat_interleave(p)
+            mask = frame[None, :] <= frame[:, None]  # (T*P, T*P): query frame ≥ key frame
+        for i, block in enumerate(self.blocks):
+            if last_only and i == len(self.blocks) - 1:
+                # The last frame's queries see every key, so no mask is needed.
+                x = block(x, None, num_queries=p)
+            else:
+                x = block(x, mask if p > 1 else _causal(t * p, x.device))
+        x = self.norm(x)
+        x = rearrange(x, "b (t p) d -> b t p d", p=p)
+        pred_v = x[..., : cfg.visual_dim]
+        pred_p = x[..., cfg.visual_dim : cfg.observation_dim].mean(-2) if cfg.has_proprio else None
+        if cfg.num_patches == 1:
+            pred_v = pred_v.squeeze(-2)
+        return pred_v, pred_p
+
+
+def _causal(n: int, device) -> torch.Tensor:
+    return torch.ones(n, n, dtype=torch.bool, device=device).tril()
+
+
+class _TDPredictor(nn.Module):
+    """Gives the predictor a fixed arity so that a TensorDictModule can call it without proprio."""
+
+    def __init__(self, predictor: Predictor):
+        super().__init__()
+        self.predictor = predictor
+
+    def forward(self, z_v, z_a):
+        pred_v, _ = self.predictor(z_v, None, z_a)
+        return pred_v
+
+
+class JEPAWorldModel(TensorDictSequential):
+    """AdaJEPA-style latent world model (SPEC §1) as a TensorDictSequential.
+
+    Args:
+        config: a :class:`WorldModelConfig` (or a preset name).
+        residuals: optional :class:`~sandwich_rl.SandwichResiduals` to wrap around the
+            predictor. Prefer :meth:`with_residuals`, which shares the frozen modules.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny"))
+        >>> td = TensorDict({
+        ...     "pixels": torch.zeros(2, 3, 16, 16, 3, dtype=torch.uint8),
+        ...     "proprio": torch.zeros(2, 3, 4),
+        ...     "action": torch.zeros(2, 3, 5, 2)}, [2, 3])
+        >>> wm(td)["pred_z_v"].shape
+        torch.Size([2, 3, 384])
+    """
+
+    def __init__(self, config: WorldModelConfig | str, residuals: nn.Module | None = None, *, _parts=None):
+        if isinstance(config, str):
+            config = WorldModelConfig.preset(config)
+        parts = _parts if _parts is not None else self._build_parts(config)
+        has_p = config.has_proprio
+        modules = [TensorDictModule(parts["image_encoder"], ["pixels"], ["z_v"])]
+        names = ["image_encoder"]
+        if residuals is not None and residuals.r_v_in is not None:
+            modules.append(TensorDictModule(residuals.visual_in, ["z_v"], ["z_v"]))
+            names.append("r_v_in")
+        if has_p:
+            modules.append(TensorDictModule(parts["proprio_encoder"], ["proprio"], ["z_p"]))
+            names.append("proprio_encoder")
+        modules.append(TensorDictModule(parts["action_encoder"], ["action"], ["z_a"]))
+        names.append("action_encoder")
+        if residuals is not None and residuals.r_a is not None:
+            keys = ["z_a", "z_p"] if has_p else ["z_a"]
+            modules.append(TensorDictModule(residuals.action_in, keys, ["z_a"]))
+            names.append("r_a")
+        if has_p:
+            modules.append(TensorDictModule(parts["predictor"], ["z_v", "z_p", "z_a"], ["pred_z_v", "pred_z_p"]))
+        else:
+            modules.append(TensorDictModule(_TDPredictor(parts["predictor"]), ["z_v", "z_a"], ["pred_z_v"]))
+        names.append("predictor")
+        if residuals is not None and residuals.r_v_out is not None:
+            modules.append(TensorDictModule(residuals.visual_out, ["pred_z_v"], ["pred_z_v"]))
+            names.append("r_v_out")
+        if residuals is not None and residuals.r_p_out is not None and has_p:
+            modules.append(TensorDictModule(residuals.proprio_out, ["pred_z_p"], ["pred_z_p"]))
+            names.append("r_p_out")
+        super().__init__(*modules)
+        self.config = config
+        self.residuals = residuals
+        self.stage_names = tuple(names)
+        self._parts = dict(parts)  # plain dict: the modules are registered once, through self.module
+        self.checkpoint_hash: str | None = None
+
+    @staticmethod
+    def _build_parts(config: WorldModelConfig) -> dict[str, nn.Module]:
+        parts = {
+            "image_encoder": ImageEncoder(config),
+            "action_encoder": _VectorEncoder((config.frameskip, config.action_in), config.action_dim, "action"),
+            "predictor": Predictor(config),
+        }
+        if config.has_proprio:
+            parts["proprio_encoder"] = _VectorEncoder((config.proprio_in,), config.proprio_dim, "proprio")
+        return parts
+
+    # -- the frozen parts -------------------------------------------------------------------
+    @property
+    def image_encoder(self) -> ImageEncoder:
+        return self._parts["image_encoder"]
+
+    @property
+    def proprio_encoder(self) -> nn.Module | None:
+        return self._parts.get("proprio_encoder")
+
+    @property
+    def action_encoder(self) -> nn.Module:
+        return self._parts["action_encoder"]
+
+    @property
+    def predictor(self) -> Predictor:
+        return self._parts["predictor"]
+
+    def pretrained_modules(self) -> dict[str, nn.Module]:
+        """The modules a checkpoint holds (no residuals)."""
+        return dict(self._parts)
+
+    def with_residuals(self, residuals: nn.Module | None) -> JEPAWorldModel:
+        """A model that shares this one's frozen modules and applies ``residuals`` around them."""
+        model = type(self)(self.config, residuals, _parts=self._parts)
+        model.checkpoint_hash = self.checkpoint_hash
+        return model
+
+    # -- stages -----------------------------------------------------------------------------
+    def encode_obs(self, pixels: torch.Tensor, proprio: torch.Tensor | None = None):
+        """Encodes observations: ``z_v`` (``r_v_in``-corrected when attached) and ``z_p``."""
+        z_v = self.image_encoder(pixels)
+        if self.residuals is not None:
+            z_v = self.residuals.visual_in(z_v)
+        z_p = None
+        if self.config.has_proprio:
+            if proprio is None:
+                raise ValueError("this world model needs proprio observations")
+            z_p = self.proprio_encoder(proprio)
+        return z_v, z_p
+
+    def encode_action_raw(self, action: torch.Tensor) -> torch.Tensor:
+        """Encodes action blocks ``(..., frameskip, action_in)`` with the frozen action encoder."""
+        return self.action_encoder(action)
+
+    def correct_action(self, z_a: torch.Tensor, z_p: torch.Tensor | None) -> torch.Tensor:
+        """Applies ``r_a`` (Eq. 6) to encoded actions; identity without residuals."""
+        if self.residuals is None:
+            return z_a
+        return self.residuals.action_in(z_a, z_p)
+
+    def encode_action(self, action: torch.Tensor, z_p: torch.Tensor | None = None) -> torch.Tensor:
+        return self.correct_action(self.encode_action_raw(action), z_p)
+
+    def predict(self, z_v, z_p, z_a, last_only: bool = False):
+        """Predictor + output residuals on a context of ``T <= K`` frames, ``(B, T, ...)``.
+
+        Returns ``(pred_z_v, pred_z_p)`` for every position (or the last one, ``last_only``).
+        """
+        pred_v, pred_p = self.predictor(z_v, z_p, z_a, last_only=last_only)
+        if self.residuals is not None:
+            pred_v = self.residuals.visual_out(pred_v)
+            if pred_p is not None:
+                pred_p = self.residuals.proprio_out(pred_p)
+        return pred_v, pred_p
+
+    def rollout(self, z_v, z_p, z_a_raw, horizon: int):
+        """Autoregressive latent rollout over a sliding window of the last ``K`` frames.
+
+        Args:
+            z_v: encoded context frames ``(B, T, [P,] Dv)`` (``B`` may be 1 and broadcast).
+            z_p: encoded context proprio ``(B, T, Dp)`` or ``None``.
+            z_a_raw: raw action embeddings ``(B, T + horizon - 1, Da)``: the executed actions of
+                the first ``T - 1`` context frames, then the ``horizon`` actions to evaluate.
+            horizon: number of frames to predict.
+
+        Returns:
+            ``(pred_z_v, pred_z_p)`` of shapes ``(B, horizon, [P,] Dv)`` and ``(B, horizon, Dp)``.
+            Each predicted frame's action part is the encoded next action (corrected by ``r_a``
+            with the predicted proprio), as in AdaJEPA's rollout.
+        """
+        k = self.config.history
+        t = z_v.shape[1]
+        b = z_a_raw.shape[0]
+        if z_a_raw.shape[1] != t + horizon - 1:
+            raise ValueError(
+                f"z_a_raw must hold {t + horizon - 1} actions (T={t} context + horizon={horizon} - 1), "
+                f"got {z_a_raw.shape[1]}"
+            )
+        vs = list(z_v.expand(b, *z_v.shape[1:]).unbind(1))
+        ps = list(z_p.expand(b, *z_p.shape[1:]).unbind(1)) if z_p is not None else None
+        z_a = self.correct_action(z_a_raw[:, :t], z_p.expand(b, *z_p.shape[1:]) if z_p is not None else None)
+        acts = list(z_a.unbind(1))
+        out_v, out_p = [], []
+        for h in range(horizon):
+            win_v = torch.stack(vs[-k:], 1)
+            win_p = torch.stack(ps[-k:], 1) if ps is not None else None
+            pv, pp = self.predict(win_v, win_p, torch.stack(acts[-k:], 1), last_only=True)
+            pv, pp = pv[:, -1], (pp[:, -1] if pp is not None else None)
+            out_v.append(pv)
+            out_p.append(pp)
+            if h + 1 < horizon:
+                vs.append(pv)
+                if ps is not None:
+                    ps.append(pp)
+                acts.append(self.correct_action(z_a_raw[:, t + h], pp))
+        pred_p = torch.stack(out_p, 1) if ps is not None else None
+        return torch.stack(out_v, 1), pred_p
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def save(self, path: str | Path, metadata: dict | None = None) -> Path:
+        """Writes ``path/model.safetensors`` and ``path/config.json`` (config + ``metadata``)."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        state = {
+            f"{name}.{key}": value.detach().contiguous()
+            for name, module in self._parts.items()
+            for key, value in module.state_dict().items()
+        }
+        save_file(state, str(path / WEIGHTS_FILE))
+        payload = {"config": self.config.to_dict(), "metadata": metadata or {}}
+        (path / CONFIG_FILE).write_text(json.dumps(payload, indent=2, sort_keys=True))
+        self.checkpoint_hash = file_hash(path / WEIGHTS_FILE)
+        return path
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, config: WorldModelConfig | None = None) -> JEPAWorldModel:
+        """Loads a checkpoint written by :meth:`save`, in eval mode.
+
+        Args:
+            path: the checkpoint directory.
+            config: if given, the checkpoint must have been made with this configuration.
+        """
+        path = Path(path)
+        weights, cfg_file = path / WEIGHTS_FILE, path / CONFIG_FILE
+        if not weights.is_file() or not cfg_file.is_file():
+            raise CheckpointError(f"{path} is not a checkpoint: expected {WEIGHTS_FILE} and {CONFIG_FILE} in it")
+        try:
+            stored = WorldModelConfig.from_dict(json.loads(cfg_file.read_text())["config"])
+        except (KeyError, ValueError, TypeError) as err:
+            raise CheckpointError(f"{cfg_file} does not hold a valid world-model config: {err}") from err
+        if config is not None and config != stored:
+            diff = {k: (v, stored.to_dict()[k]) for k, v in config.to_dict().items() if stored.to_dict()[k] != v}
+            raise CheckpointError(f"checkpoint {path} was made with another config; (expected, stored): {diff}")
+        model = cls(stored)
+        model.load_weights(load_file(str(weights)), source=str(weights))
+        model.checkpoint_hash = file_hash(weights)
+        return model.eval()
+
+    def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
+        """Loads a flat state dict keyed ``<part>.<param>``, checking names and shapes."""
+        own = {
+            f"{name}.{key}": value
+            for name, module in self._parts.items()
+            for key, value in module.state_dict().items()
+        }
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        if missing or unexpected:
+            raise CheckpointError(
+                f"{source} does not match this world model: missing {missing[:5]}"
+                f"{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]}"
+                f"{'...' if len(unexpected) > 5 else ''}"
+            )
+        for key, value in state.items():
+            if own[key].shape != value.shape:
+                raise CheckpointError(
+                    f"{source}: parameter {key} has shape {tuple(value.shape)}, "
+                    f"this model expects {tuple(own[key].shape)}"
+                )
+        with torch.no_grad():
+            for key, value in state.items():
+                own[key].copy_(value)
+
+
+def file_hash(path: str | Path) -> str:
+    """Short SHA-256 of a file: the identity of a checkpoint in records and saved arm parameters."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()[:16]

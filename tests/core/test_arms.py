@@ -1,0 +1,138 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sandwich_rl import ARMS, JEPAWorldModel, TestTimeAdapter, make_arm
+
+
+def obs(cfg, g):
+    s = cfg.image_size
+    return TensorDict(
+        {"pixels": torch.randint(0, 256, (s, s, 3), dtype=torch.uint8, generator=g),
+         "proprio": torch.randn(4, generator=g)}, []
+    )
+
+
+def run_steps(adapter, cfg, n=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    o = obs(cfg, g)
+    losses = []
+    for _ in range(n):
+        nxt = obs(cfg, g)
+        adapter.observe(o, torch.rand(5, 2, generator=g) * 2 - 1, nxt)
+        losses.append(adapter.step())
+        o = nxt
+    return losses
+
+
+@pytest.fixture
+def wm():
+    return JEPAWorldModel("tiny").eval()
+
+
+def snapshot(module):
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def test_sandwich_at_init_predicts_what_the_frozen_model_predicts(wm):
+    cfg = wm.config
+    arm = make_arm("sandwich", wm)
+    td = TensorDict({
+        "pixels": torch.randint(0, 256, (4, 3, 16, 16, 3), dtype=torch.uint8),
+        "proprio": torch.randn(4, 3, 4), "action": torch.rand(4, 3, 5, 2)}, [4, 3])
+    ref, out = wm(td.clone()), arm.model(td.clone())
+    diff_v = ref["pred_z_v"] - out["pred_z_v"]
+    # Residual MLPs start at N(0, (1e-4)^2): ~4e-4 rms per feature, ~2e-3 at the worst of 4.6k.
+    assert diff_v.pow(2).mean().sqrt() < 1e-3 and diff_v.abs().max() < 3e-3
+    assert (ref["pred_z_p"] - out["pred_z_p"]).abs().max() < 1e-3
+    with torch.no_grad():
+        z_v, z_p = wm.encode_obs(td["pixels"], td["proprio"])
+        za = wm.encode_action_raw(torch.rand(4, 5, 5, 2))
+        rv, _ = wm.rollout(z_v, z_p, za, horizon=3)
+        z_v2, z_p2 = arm.model.encode_obs(td["pixels"], td["proprio"])
+        av, _ = arm.model.rollout(z_v2, z_p2, za, horizon=3)
+    assert (rv - av).pow(2).mean().sqrt() < 1e-3
+
+
+@pytest.mark.parametrize("name", [a for a in ARMS if a != "frozen"])
+def test_adaptation_moves_only_the_arms_parameters(wm, name):
+    before = snapshot(wm)
+    arm = make_arm(name, wm)
+    trainable = {id(p) for p in arm.parameters()}
+    others = {n: p.detach().clone() for n, p in arm.model.named_parameters() if id(p) not in trainable}
+    mine = [p.detach().clone() for p in arm.parameters()]
+    adapter = TestTimeAdapter(arm)
+    losses = run_steps(adapter, wm.config)
+    assert all(torch.isfinite(torch.tensor(losses)))
+    after = snapshot(wm)
+    assert all(torch.equal(before[k], after[k]) for k in before), "the caller's world model changed"
+    for n, p in arm.model.named_parameters():
+        if id(p) not in trainable:
+            assert torch.equal(p, others[n]), f"{n} is not the arm's but moved"
+    assert any(not torch.equal(p, m) for p, m in zip(arm.parameters(), mine)), "nothing was adapted"
+
+
+@pytest.mark.parametrize("name", ["sandwich", "predfirst", "lora"])
+def test_episode_reset_restores_exact_initial_parameters(wm, name):
+    arm = make_arm(name, wm)
+    initial = [p.detach().clone() for p in arm.parameters()]
+    adapter = TestTimeAdapter(arm)
+    run_steps(adapter, wm.config)
+    adapter.reset()
+    assert all(torch.equal(p, q) for p, q in zip(arm.parameters(), initial))
+    assert adapter.optimizer is None and len(adapter.buffer) == 0
+    # An episode after the reset is the same as the first one.
+    first = run_steps(adapter, wm.config)
+    adapter.reset()
+    second = run_steps(adapter, wm.config)
+    assert first == second
+
+
+def test_reset_never_keeps_parameters(wm):
+    arm = make_arm("sandwich", wm)
+    adapter = TestTimeAdapter(arm, reset="never")
+    run_steps(adapter, wm.config)
+    moved = [p.detach().clone() for p in arm.parameters()]
+    adapter.reset()
+    assert all(torch.equal(p, q) for p, q in zip(arm.parameters(), moved))
+    assert len(adapter.buffer) == 0
+
+
+def test_adaptation_lowers_the_loss_on_a_repeated_transition(wm):
+    arm = make_arm("sandwich", wm)
+    adapter = TestTimeAdapter(arm)
+    g = torch.Generator().manual_seed(1)
+    o, nxt, a = obs(wm.config, g), obs(wm.config, g), torch.zeros(5, 2)
+    adapter.observe(o, a, nxt)
+    losses = [adapter.step() for _ in range(30)]
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_non_finite_loss_skips_the_step_and_is_counted(wm, caplog):
+    arm = make_arm("sandwich", wm)
+    adapter = TestTimeAdapter(arm)
+    g = torch.Generator().manual_seed(0)
+    bad = obs(wm.config, g)
+    bad["proprio"][0] = float("nan")
+    adapter.observe(obs(wm.config, g), torch.zeros(5, 2), bad)
+    before = [p.detach().clone() for p in arm.parameters()]
+    loss = adapter.step()
+    assert loss != loss  # NaN
+    assert adapter.skipped_steps == 1 and adapter.steps == 0
+    assert all(torch.equal(p, q) for p, q in zip(arm.parameters(), before))
+    assert "skipped" in caplog.text
+
+
+def test_frozen_arm_reports_its_error_but_changes_nothing(wm):
+    arm = make_arm("frozen", wm)
+    assert arm.num_trainable == 0
+    adapter = TestTimeAdapter(arm)
+    before = snapshot(wm)
+    losses = run_steps(adapter, wm.config)
+    assert all(l > 0 for l in losses) and adapter.last_prediction_error > 0
+    assert all(torch.equal(before[k], v) for k, v in snapshot(wm).items())
+
+
+def test_unknown_arm_is_refused(wm):
+    with pytest.raises(ValueError, match="unknown arm 'predmiddle'"):
+        make_arm("predmiddle", wm)

@@ -1,0 +1,86 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torchrl.modules.planners import MPCPlannerBase
+
+from sandwich_rl import JEPAWorldModel, LatentCEMPlanner, WorldModelConfig
+
+GOAL = torch.tensor([0.5, -0.3])
+
+
+class ToyLatentModel:
+    """A latent model whose optimum is known: predicted frame t = mean low-level action of block t.
+
+    The goal latent is GOAL, so the best plan repeats GOAL in every low-level action.
+    """
+
+    config = WorldModelConfig.preset("tiny", proprio_in=0)
+
+    def __init__(self):
+        self.seen = []
+
+    def encode_obs(self, pixels, proprio=None):
+        return GOAL.expand(*pixels.shape[:-3], 2).clone(), None
+
+    def encode_action_raw(self, action):
+        return action.flatten(-2)
+
+    def rollout(self, z_v, z_p, z_a_raw, horizon):
+        self.seen.append(z_a_raw)
+        blocks = z_a_raw[:, -horizon:].unflatten(-1, (5, 2))
+        return blocks.mean(-2), None
+
+
+def task(k=1, size=16):
+    frame = torch.zeros(size, size, 3, dtype=torch.uint8)
+    return TensorDict({"pixels": frame, "goal_pixels": frame}, [])
+
+
+def test_cem_finds_the_known_optimum():
+    planner = LatentCEMPlanner(ToyLatentModel(), num_candidates=200, top_k=30, optim_steps=10, horizon=3)
+    action = planner(task())["action"]
+    assert action.shape == (5, 2)
+    torch.testing.assert_close(action.mean(0), GOAL, atol=0.05, rtol=0)
+    torch.testing.assert_close(planner.plan.mean(1), GOAL.expand(3, 2), atol=0.08, rtol=0)
+
+
+def test_warm_start_shifts_the_plan_and_reset_clears_it():
+    model = ToyLatentModel()
+    planner = LatentCEMPlanner(model, num_candidates=16, top_k=4, optim_steps=2, horizon=3)
+    planner(task())
+    plan = planner.plan.clone()
+    planner(task())
+    first_candidate = model.seen[2][0].unflatten(-1, (5, 2))  # sample 0 of the next call = mean
+    expected = torch.cat([plan[1:], torch.zeros(1, 5, 2)])
+    torch.testing.assert_close(first_candidate, expected.clamp(-1, 1))
+    planner.reset()
+    planner(task())
+    torch.testing.assert_close(model.seen[4][0], torch.zeros(3, 10))
+
+
+def test_cost_weights():
+    planner = LatentCEMPlanner(ToyLatentModel(), horizon=5, cost="all")
+    torch.testing.assert_close(planner.step_weights(), torch.tensor([1, 2, 4, 8, 16.0]) / 31)
+    staged = LatentCEMPlanner(ToyLatentModel(), horizon=5, cost="staged", terminal_cycles=2)
+    assert staged.step_weights().tolist() == [0, 0, 0, 0, 1]
+    staged.cycle = 2
+    torch.testing.assert_close(staged.step_weights(), planner.step_weights())
+    with pytest.raises(ValueError, match="cost"):
+        LatentCEMPlanner(ToyLatentModel(), cost="median")
+
+
+def test_is_an_mpc_planner_and_plans_with_a_world_model_and_context():
+    wm = JEPAWorldModel("tiny").eval()
+    planner = LatentCEMPlanner(wm, num_candidates=8, top_k=2, optim_steps=2, proprio_weight=1.0)
+    assert isinstance(planner, MPCPlannerBase) and isinstance(planner, TensorDictModuleBase)
+    td = task()
+    td["proprio"] = torch.zeros(4)
+    td["goal_proprio"] = torch.ones(4)
+    td["context"] = TensorDict(
+        {"pixels": torch.zeros(2, 16, 16, 3, dtype=torch.uint8), "proprio": torch.zeros(2, 4),
+         "action": torch.zeros(2, 5, 2)}, [2])
+    action = planner(td)["action"]
+    assert action.shape == (5, 2) and action.abs().max() <= 1
+    with pytest.raises(ValueError, match="one episode at a time"):
+        planner.planning(td.expand(2))

@@ -1,0 +1,65 @@
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.data.replay_buffers import SliceSampler
+
+from envs.maze import PointMazeEnv
+from sandwich_rl.data import load_buffer
+
+SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "collect.py"
+
+
+def _collect(out: Path, monkeypatch) -> None:
+    argv = ["collect.py", "--task", "medium_maze", "--episodes", "3", "--blocks-per-episode", "3",
+            "--seed", "0", "--image-size", "16", "--heldout-fraction", "0.34",
+            "--checkpoint-every", "1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+
+
+def _rows(path: Path):
+    rb = load_buffer(path)
+    return rb[: len(rb)]
+
+
+def test_resumed_collection_equals_uninterrupted(tmp_path, monkeypatch):
+    _collect(tmp_path / "full", monkeypatch)
+
+    # Crash in the middle of the third trajectory (two are checkpointed, the third half written).
+    original, calls = PointMazeEnv.step_low_level, {"n": 0}
+
+    def crashing(self, action):
+        calls["n"] += 1
+        if calls["n"] > 2 * 3 * 5 + 7:
+            raise KeyboardInterrupt
+        original(self, action)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(PointMazeEnv, "step_low_level", crashing)
+        with pytest.raises(KeyboardInterrupt):
+            _collect(tmp_path / "resumed", monkeypatch)
+    _collect(tmp_path / "resumed", monkeypatch)
+
+    for split in ("", "heldout"):
+        full, resumed = _rows(tmp_path / "full" / split), _rows(tmp_path / "resumed" / split)
+        assert full.batch_size == resumed.batch_size
+        assert (full == resumed).all()
+    train, heldout = _rows(tmp_path / "full"), _rows(tmp_path / "full" / "heldout")
+    assert len(train) == 2 * 4 and len(heldout) == 4
+    assert set(train["episode"].tolist()).isdisjoint(heldout["episode"].tolist())
+    assert train["pixels"].shape == (8, 16, 16, 3) and train["pixels"].dtype == torch.uint8
+    assert train["action"].shape == (8, 5, 2)
+    assert train["action_valid"].tolist() == [True, True, True, False] * 2
+    assert torch.all(train["action"][~train["action_valid"]] == 0)
+
+
+def test_slice_windows_never_cross_episodes(tmp_path, monkeypatch):
+    _collect(tmp_path, monkeypatch)
+    rb = load_buffer(tmp_path, SliceSampler(slice_len=4, traj_key="episode"), batch_size=8)
+    for _ in range(5):
+        windows = rb.sample().reshape(-1, 4)  # (windows, K + 1)
+        assert torch.all(windows["episode"] == windows["episode"][:, :1])
+        assert torch.all(windows["step"] == torch.arange(4))
