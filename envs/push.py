@@ -222,12 +222,15 @@ class PushEnv(EnvBase):
         terminate_on_success (bool, optional): if ``True``, ``terminated = success``; otherwise
             the env never terminates (truncation is left to ``StepCounter``). Defaults to False.
         goal_source (array or callable, optional): held-out trajectories of states, either an
-            array ``(N, T, 7)`` with ``T > 25`` (one row per low-level step) or a callable
+            array ``(N, T, 7)`` with ``T > goal_offset`` or a callable
             ``(env, rng) -> (N, T, 7)`` called at each reset. Defaults to
             :class:`ExploratoryGoalSource`, which rolls :class:`ExploratoryPusher` from a random
             state under the nominal gains.
         seed (int, optional): seed of the generator that draws start/goal pairs.
         device (torch.device, optional): device of the output tensors. Defaults to ``"cpu"``.
+        goal_offset (int, optional): rows between start and goal on a ``goal_source``
+            trajectory: 25 for one row per low-level step (the default); 5 for the block-level
+            trajectories of ``recipes/collect.py`` (25 low-level steps = 5 blocks of 5).
 
     Examples:
         >>> env = PushEnv(shape="T", image_size=64, seed=0)
@@ -254,8 +257,10 @@ class PushEnv(EnvBase):
         goal_source: Union[np.ndarray, Callable, None] = None,
         seed: int | None = None,
         device: torch.device | str = "cpu",
+        goal_offset: int = GOAL_OFFSET,
     ):
         super().__init__(device=device, batch_size=torch.Size([]))
+        self.goal_offset = int(goal_offset)
         self.block_shape = shape
         self.geometry = BlockGeometry.make(shape)
         self.image_size = int(image_size)
@@ -274,16 +279,15 @@ class PushEnv(EnvBase):
         self._make_specs()
 
     # ---------------------------------------------------------------- construction
-    @staticmethod
-    def _check_goal_source(goal_source):
+    def _check_goal_source(self, goal_source):
         if goal_source is None:
             return ExploratoryGoalSource()
         if callable(goal_source):
             return goal_source
         trajs = np.asarray(goal_source, dtype=np.float64)
-        if trajs.ndim != 3 or trajs.shape[-1] != STATE_DIM or trajs.shape[1] <= GOAL_OFFSET:
+        if trajs.ndim != 3 or trajs.shape[-1] != STATE_DIM or trajs.shape[1] <= self.goal_offset:
             raise ValueError(
-                f"goal_source must be (N, T, {STATE_DIM}) with T > {GOAL_OFFSET}, "
+                f"goal_source must be (N, T, {STATE_DIM}) with T > goal_offset={self.goal_offset}, "
                 f"got {trajs.shape}."
             )
         return trajs
@@ -489,8 +493,8 @@ class PushEnv(EnvBase):
             if trajs is None or (callable(self.goal_source) and attempt % 10 == 0):
                 trajs = self._trajectories(rng)
             n = rng.integers(trajs.shape[0])
-            t = rng.integers(trajs.shape[1] - GOAL_OFFSET)
-            start, goal = trajs[n, t], trajs[n, t + GOAL_OFFSET]
+            t = rng.integers(trajs.shape[1] - self.goal_offset)
+            start, goal = trajs[n, t], trajs[n, t + self.goal_offset]
             if not push_success(start, goal):
                 return start.copy(), goal.copy()
         logger.warning("No unsolved start/goal pair in %d draws; keeping a solved one.", max_tries)

@@ -25,7 +25,7 @@ key                 shape        dtype     meaning
 ``action_valid``    ()           bool      False on the last row of a trajectory
 ``episode``         ()           int64     trajectory id (unique across both buffers)
 ``step``            ()           int64     ``t``
-``layout``          ()           int64     index of the maze layout in the env's layout list
+``layout``          ()           int64     maze: layout index in the env's list; push: index in ``SHAPES``
 ==================  ===========  ========  ==================================================
 
 So ``SliceSampler(slice_len=K + 1, traj_key="episode")`` gives windows of ``K + 1`` frames that
@@ -52,27 +52,43 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
+from envs.push import SHAPES, ExploratoryPusher, PushEnv  # noqa: E402
 
 
 PROGRESS_FILE = "collect_progress.json"
 
 
-def maze_explorer(env, rng, num_blocks):
+def maze_explorer(envs, rng, num_blocks):
     """PLDM-style maze exploration: a random start on a random layout, smooth random blocks."""
-    return env.sample_random_start(rng), random_exploration_actions(rng, num_blocks)
+    env = envs[0]
+    blocks = iter(random_exploration_actions(rng, num_blocks))
+    return env, env.sample_random_start(rng), lambda env: next(blocks)
 
 
-# Task registry: how to build each task's env and its exploratory policy
-# ``explorer(env, rng, num_blocks) -> (start_state, actions (num_blocks, 5, 2))``.
-# The pushing tasks register theirs here.
+def push_explorer(envs, rng, num_blocks):
+    """A shape drawn uniformly from the task's shapes, a gym-pusht random start, and the
+    :class:`~envs.push.ExploratoryPusher` (purposeful pushes 80% of the time)."""
+    env = envs[int(rng.integers(len(envs)))]
+    pusher = ExploratoryPusher(env.block_shape)
+    return env, env.random_state(rng), lambda env: pusher.actions(env, rng)
+
+
+# Task registry: how to build each task's envs and its exploratory policy
+# ``explorer(envs, rng, num_blocks) -> (env, start_state, next_block)`` with
+# ``next_block(env) -> (5, 2)`` called once per block (closed loop: the pusher looks at the state).
 ENVS = {
-    "medium_maze": lambda image_size: PointMazeEnv("medium", image_size=image_size),
-    "diverse_maze": lambda image_size: PointMazeEnv("diverse_train", image_size=image_size),
+    "medium_maze": lambda size: [PointMazeEnv("medium", image_size=size)],
+    "diverse_maze": lambda size: [PointMazeEnv("diverse_train", image_size=size)],
+    "pusht": lambda size: [PushEnv("T", image_size=size)],
+    "pushobj": lambda size: [PushEnv(shape, image_size=size) for shape in PUSHOBJ_TRAIN_SHAPES],
 }
 EXPLORERS = {
     "medium_maze": maze_explorer,
     "diverse_maze": maze_explorer,
+    "pusht": push_explorer,
+    "pushobj": push_explorer,
 }
+PUSHOBJ_TRAIN_SHAPES = ("T", "L", "Z", "plus")
 
 
 def _make_buffer(path: Path, capacity: int) -> ReplayBuffer:
@@ -81,19 +97,22 @@ def _make_buffer(path: Path, capacity: int) -> ReplayBuffer:
     return ReplayBuffer(storage=storage, sampler=RandomSampler())
 
 
-def collect_trajectory(env, explorer, rng, num_blocks: int, episode: int) -> TensorDict:
+def collect_trajectory(envs, explorer, rng, num_blocks: int, episode: int) -> TensorDict:
     """Runs one exploratory trajectory with the raw env API and returns its ``T + 1`` rows."""
-    start, actions = explorer(env, rng, num_blocks)
+    env, start, next_block = explorer(envs, rng, num_blocks)
     env.set_state(start)
-    frames, proprios, states = [env.render_frame()], [env.proprio()], [env.get_state()]
-    for block in actions:
+    frames, proprios, states, actions = [env.render_frame()], [env.proprio()], [env.get_state()], []
+    for _ in range(num_blocks):
+        block = np.asarray(next_block(env), dtype=np.float64)
         for action in block:
             env.step_low_level(action)
+        actions.append(block)
         frames.append(env.render_frame())
         proprios.append(env.proprio())
         states.append(env.get_state())
     rows = num_blocks + 1
-    padded = np.concatenate([actions, np.zeros_like(actions[:1])])  # (T + 1, 5, 2)
+    padded = np.stack(actions + [np.zeros_like(actions[0])])  # (T + 1, 5, 2)
+    variant = SHAPES.index(env.block_shape) if isinstance(env, PushEnv) else env.layout_index
     return TensorDict(
         pixels=torch.from_numpy(np.stack(frames)),  # (T + 1, H, W, 3)
         proprio=torch.as_tensor(np.stack(proprios), dtype=torch.float32),
@@ -102,7 +121,7 @@ def collect_trajectory(env, explorer, rng, num_blocks: int, episode: int) -> Ten
         action_valid=torch.arange(rows) < num_blocks,
         episode=torch.full((rows,), episode, dtype=torch.int64),
         step=torch.arange(rows, dtype=torch.int64),
-        layout=torch.full((rows,), getattr(env, "layout_index", 0), dtype=torch.int64),
+        layout=torch.full((rows,), variant, dtype=torch.int64),
         batch_size=[rows],
     )
 
@@ -133,7 +152,7 @@ if __name__ == "__main__":
     args.out.mkdir(parents=True, exist_ok=True)
     buffers = {split: _make_buffer(paths[split], sizes[split] * rows_per_traj)
                for split in paths if sizes[split] > 0}
-    env = ENVS[args.task](args.image_size)
+    envs = ENVS[args.task](args.image_size)
     explorer = EXPLORERS[args.task]
 
     progress_path = args.out / PROGRESS_FILE
@@ -167,7 +186,7 @@ if __name__ == "__main__":
     for i in tqdm(range(completed, args.episodes), initial=completed, total=args.episodes,
                   desc=f"collect {args.task}"):
         rng = np.random.default_rng((args.seed, i))
-        rows = collect_trajectory(env, explorer, rng, args.blocks_per_episode, episode=i)
+        rows = collect_trajectory(envs, explorer, rng, args.blocks_per_episode, episode=i)
         buffers["heldout" if i in heldout_ids else "train"].extend(rows)
         blocks += args.blocks_per_episode
         if (i + 1) % args.checkpoint_every == 0 or i + 1 == args.episodes:

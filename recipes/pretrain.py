@@ -26,6 +26,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from torchrl.data.replay_buffers import SliceSampler
 from tqdm import tqdm
@@ -33,6 +34,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.data import load_buffer, proprio_statistics  # noqa: E402
+from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.pretraining import pretraining_loss  # noqa: E402
 
 log = logging.getLogger("pretrain")
@@ -79,6 +81,18 @@ def lr_at(step, args):
         return args.lr * (step + 1) / args.warmup
     frac = (step - args.warmup) / max(1, args.steps - args.warmup)
     return args.lr * (0.1 + 0.9 * 0.5 * (1 + torch.cos(torch.tensor(frac * torch.pi)).item()))
+
+
+def save_goal_trajectories(heldout, path: Path):
+    """Held-out trajectories beside the checkpoint: the push tasks draw start/goal pairs from them
+    (goal 5 rows = 25 low-level steps after the start), so evaluation needs no data set."""
+    rows = heldout.storage.get(torch.arange(len(heldout)))
+    order = torch.argsort(rows["episode"] * 10_000 + rows["step"])
+    rows = rows[order]
+    n_traj = int(rows["episode"].unique().numel())
+    states = rows["state"].reshape(n_traj, -1, rows["state"].shape[-1]).numpy()
+    shape = rows["layout"].reshape(n_traj, -1)[:, 0].numpy()
+    np.savez_compressed(path, states=states, shape=shape, goal_offset=np.int64(5))
 
 
 def save_curves(run_dir: Path):
@@ -193,6 +207,7 @@ def main(argv=None):
         "recipe": "recipes/pretrain.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     model.eval().save(args.out, metadata=metadata)
+    save_goal_trajectories(val_rb, args.out / GOAL_TRAJECTORIES)
     save_curves(run_dir)
     log.info("saved %s (hash %s): %s", args.out, model.checkpoint_hash, metadata)
 

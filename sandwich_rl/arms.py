@@ -138,7 +138,7 @@ def _inject_lora(module: nn.Module) -> list[nn.Parameter]:
     return params
 
 
-def make_arm(name: str, world_model: JEPAWorldModel, **residual_kwargs) -> Arm:
+def make_arm(name: str, world_model: JEPAWorldModel, *, init_seed: int = 0, **residual_kwargs) -> Arm:
     """Builds an adaptation arm around a pretrained world model.
 
     The world model's own parameters are frozen (``requires_grad_(False)``).
@@ -146,6 +146,8 @@ def make_arm(name: str, world_model: JEPAWorldModel, **residual_kwargs) -> Arm:
     Args:
         name: one of :data:`ARMS`.
         world_model: the pretrained model.
+        init_seed: seed of the new parameters' random init (residual MLPs, LoRA ``A``), drawn
+            without touching the global RNG, so an arm is the same whatever ran before it.
         **residual_kwargs: extra :class:`SandwichResiduals` arguments for Sandwich arms.
 
     Examples:
@@ -159,6 +161,12 @@ def make_arm(name: str, world_model: JEPAWorldModel, **residual_kwargs) -> Arm:
     if name not in ARMS:
         raise ValueError(f"unknown arm {name!r}; choose from {list(ARMS)}")
     world_model.requires_grad_(False)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(init_seed)
+        return _build_arm(name, world_model, residual_kwargs)
+
+
+def _build_arm(name: str, world_model: JEPAWorldModel, residual_kwargs: dict) -> Arm:
     if name == "frozen":
         return Arm(name, world_model)
     if name.startswith("sandwich"):

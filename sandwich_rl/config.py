@@ -148,7 +148,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper-maze": dict(_PAPER),
     "paper-push": dict(_PAPER),
     "cpu-maze": dict(_CPU),
-    "cpu-push": dict(_CPU),
+    # The T block is ~10 px wide at 64 px and the success tolerance (20 px of 512) is 2.5 px: at
+    # 64 px PushT did not plan in SPEC §8, so the pushing default sees 96 px frames.
+    "cpu-push": dict(_CPU, image_size=96),
     # A few-thousand-parameter model for tests and smoke runs.
     "tiny": dict(
         image_size=16,

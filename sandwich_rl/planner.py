@@ -1,8 +1,10 @@
 """Warm-started latent CEM (SPEC §5) as a TorchRL :class:`~torchrl.modules.planners.MPCPlannerBase`."""
 from __future__ import annotations
 
+import contextlib
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
@@ -70,6 +72,8 @@ class LatentCEMPlanner(MPCPlannerBase):
         proprio_weight: α, the weight of the proprio term.
         terminal_cycles: calls that use the terminal cost under ``"staged"``.
         warm_start: reuse the previous plan as the initial mean.
+        autocast_dtype: run the imagined rollouts under CPU autocast in this dtype (e.g.
+            ``torch.bfloat16``; ``None``: full precision). Costs are compared in fp32.
         seed: seed of the planner's own noise generator (see :meth:`reset`).
         action_key, pixels_key, proprio_key, goal_pixels_key, goal_proprio_key, context_key:
             tensordict keys.
@@ -99,6 +103,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         proprio_weight: float = 0.0,
         terminal_cycles: int = 5,
         warm_start: bool = True,
+        autocast_dtype: torch.dtype | None = None,
         seed: int = 0,
         action_key: NestedKey = "action",
         pixels_key: NestedKey = "pixels",
@@ -119,6 +124,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.num_candidates, self.top_k, self.optim_steps, self.horizon = num_candidates, top_k, optim_steps, horizon
         self.cost, self.proprio_weight, self.terminal_cycles = cost, proprio_weight, terminal_cycles
         self.warm_start = warm_start
+        self.autocast_dtype = autocast_dtype
         self.context_key = context_key
         self.generator = torch.Generator().manual_seed(seed)
         self._plan: torch.Tensor | None = None
@@ -170,15 +176,13 @@ class LatentCEMPlanner(MPCPlannerBase):
         k = self.model.config.history
         pixels, actions = pixels[-k:], actions[-(k - 1):] if k > 1 else actions[:0]
         proprio = proprio[-k:] if proprio is not None else None
-        with torch.no_grad():
+        with torch.inference_mode():
             z_v, z_p = self.model.encode_obs(pixels, proprio)  # (T, ...)
             goal_v, goal_p = self.model.encode_obs(
                 tensordict.get(keys["goal_pixels"]).unsqueeze(0),
                 tensordict.get(keys["goal_proprio"]).unsqueeze(0) if has_p else None,
             )
-            plan = self.optimize(
-                z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p
-            )
+        plan = self.optimize(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p)
         return plan[0]
 
     def optimize(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
@@ -186,7 +190,31 @@ class LatentCEMPlanner(MPCPlannerBase):
 
         ``past_actions`` are the ``T - 1`` blocks executed from the first context frames.
         Returns the plan ``(horizon, frameskip, action_in)`` and stores it for the warm start.
+
+        Runs under :func:`torch.inference_mode`; the plan it returns is an ordinary tensor, so it
+        can enter the adaptation buffer and a backward pass later.
         """
+        with torch.inference_mode(), self._low_precision_weights():
+            mean = self._cem(z_v, z_p, past_actions, goal_v, goal_p)
+        self._plan = mean.clone()
+        self.cycle += 1
+        return self._plan
+
+    def _low_precision_weights(self):
+        """Swaps in the predictor's matrices (``nn.Linear`` weights) cast once for this call.
+
+        Autocast casts frozen weights again at every matmul (it caches only leaves that require
+        grad), which is a fifth of a bf16 cycle; the arm's own weights may change between
+        calls, so they are cast afresh each call.
+        """
+        predictor = getattr(self.model, "predictor", None)
+        if self.autocast_dtype is None or not isinstance(predictor, torch.nn.Module):
+            return contextlib.nullcontext()
+        dtype = self.autocast_dtype
+        matrices = TensorDict.from_module(predictor).apply(lambda w: w.to(dtype) if w.dim() == 2 else w)
+        return matrices.to_module(predictor)
+
+    def _cem(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
         n, h = self.num_candidates, self.horizon
         shape = self.action_spec.shape  # (frameskip, action_in)
         low, high = self.action_spec.space.low, self.action_spec.space.high
@@ -194,6 +222,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         if self.warm_start and self._plan is not None:
             mean = torch.cat([self._plan[1:], torch.zeros(1, *shape)])
         std = torch.ones(h, *shape)
+        autocast = torch.autocast("cpu", self.autocast_dtype or torch.bfloat16, enabled=self.autocast_dtype is not None)
         past = self.model.encode_action_raw(past_actions).unsqueeze(0).expand(n, -1, -1)  # (N, T-1, Da)
         for _ in range(self.optim_steps):
             noise = torch.randn(n, h, *shape, generator=self.generator)
@@ -201,10 +230,9 @@ class LatentCEMPlanner(MPCPlannerBase):
             candidates[0] = mean
             candidates = torch.maximum(torch.minimum(candidates, high), low)  # (N, H, fs, ad)
             z_a = torch.cat([past, self.model.encode_action_raw(candidates)], dim=1)  # (N, T-1+H, Da)
-            pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h)
-            cost = self.rollout_cost(pred_v, pred_p, goal_v, goal_p)
+            with autocast:
+                pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h)
+            cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
             elites = candidates[torch.topk(cost, self.top_k, largest=False).indices]
             mean, std = elites.mean(0), elites.std(0)
-        self._plan = mean
-        self.cycle += 1
         return mean

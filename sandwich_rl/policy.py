@@ -71,9 +71,16 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         self.episode = -1
         self._history: deque = deque(maxlen=planner.model.config.history - 1)
         self._last: tuple[TensorDictBase, torch.Tensor] | None = None
+        self._fresh = False
 
     def reset(self, seed: int | None = None) -> None:
-        """Starts a new episode (called automatically when ``is_init`` is set)."""
+        """Starts a new episode; called by the policy itself when ``is_init`` is set.
+
+        Call it explicitly (e.g. with the episode's own ``seed``, so that a resumed evaluation
+        reproduces the noise of an uninterrupted one) right before the episode's first step:
+        the ``is_init`` that follows then does not reset again.
+        """
+        self._fresh = True
         self.episode += 1
         if self.adapter is not None:
             self.adapter.reset()
@@ -95,7 +102,8 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         obs = self._observation(tensordict)
         loss = error = math.nan
         if bool(is_init.any()) or self._last is None:
-            self.reset()
+            if not self._fresh:
+                self.reset()
         elif self.adapter is not None:
             prev_obs, prev_action = self._last
             self.adapter.observe(prev_obs, prev_action, obs)
@@ -110,6 +118,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
             action = self.planner.action_spec.project(self.planner.planning(plan_td))
         self._history.append((obs, action))
         self._last = (obs, action)
+        self._fresh = False
         tensordict.set(self.action_key, action)
         tensordict.set("adapt_loss", torch.tensor([loss], dtype=torch.float32))
         tensordict.set("prediction_error", torch.tensor([error], dtype=torch.float32))

@@ -135,15 +135,23 @@ class _Attention(nn.Module):
         self.to_qkv = nn.Linear(dim, 3 * heads * head_dim, bias=False)
         self.to_out = nn.Sequential(nn.Linear(heads * head_dim, dim), nn.Dropout(dropout))
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None, num_queries: int | None) -> torch.Tensor:
-        q, k, v = self.to_qkv(self.norm(x)).chunk(3, dim=-1)
+    def forward(self, x, mask, num_queries=None, past=None):
+        """Attention of ``x``'s tokens (the last ``num_queries`` of them) over ``past`` and ``x``.
+
+        ``past`` holds the keys and values ``(B or 1, H, n, d)`` of earlier tokens, broadcast
+        over the batch. Returns the output and the keys and values of all the tokens seen.
+        """
+        q, k, v = (rearrange(t, "b n (h d) -> b h n d", h=self.heads) for t in self.to_qkv(self.norm(x)).chunk(3, -1))
+        if past is not None:
+            b = x.shape[0]
+            k = torch.cat([past[0].expand(b, -1, -1, -1), k], dim=2)  # (B, H, n_past + n, d)
+            v = torch.cat([past[1].expand(b, -1, -1, -1), v], dim=2)
         if num_queries is not None:
-            q = q[:, -num_queries:]
-        q, k, v = (rearrange(t, "b n (h d) -> b h n d", h=self.heads) for t in (q, k, v))
+            q = q[:, :, -num_queries:]
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
         )
-        return self.to_out(rearrange(out, "b h n d -> b n (h d)"))
+        return self.to_out(rearrange(out, "b h n d -> b n (h d)")), (k, v)
 
 
 class _Block(nn.Module):
@@ -161,10 +169,11 @@ class _Block(nn.Module):
             nn.Dropout(dropout),
         )
 
-    def forward(self, x, mask=None, num_queries=None):
+    def forward(self, x, mask=None, num_queries=None, past=None):
         skip = x if num_queries is None else x[:, -num_queries:]
-        x = skip + self.attn(x, mask, num_queries)
-        return x + self.mlp(x)
+        h, kv = self.attn(x, mask, num_queries, past)
+        x = skip + h
+        return x + self.mlp(x), kv
 
 
 class Predictor(nn.Module):
@@ -201,33 +210,47 @@ class Predictor(nn.Module):
         return torch.cat(parts, dim=-1)
 
     def forward(self, z_v, z_p, z_a, last_only: bool = False):
-        cfg = self.config
         tok = self.tokens(z_v, z_p, z_a)  # (B, T, P, D)
-        b, t, p, _ = tok.shape
-        if t > cfg.history:
-            raise ValueError(f"predictor context is at most {cfg.history} frames, got {t}")
-        x = self.dropout(rearrange(tok, "b t p d -> b (t p) d") + self.pos_embedding[:, : t * p])
-        mask = None
-        if p > 1:
-            frame = torch.arange(t, device=x.device).repeat_interleave(p)
-            mask = frame[None, :] <= frame[:, None]  # (T*P, T*P): query frame ≥ key frame
+        if tok.shape[1] > self.config.history:
+            raise ValueError(f"predictor context is at most {self.config.history} frames, got {tok.shape[1]}")
+        x, _ = self.attend(tok, last_only=last_only)
+        return self.readout(x)
+
+    def attend(self, tok: torch.Tensor, past: list | None = None, last_only: bool = False):
+        """Runs the blocks on the tokens ``(B, n, P, D)`` of ``n`` frames that follow ``past``.
+
+        ``past`` is what an earlier call returned for the frames before these (per block, their
+        keys and values, batch ``B`` or 1); the new frames take the next positions. This is how
+        a rollout computes each token once: frames keep their hidden states while the window
+        grows, and frames shared by every candidate are computed with batch 1.
+
+        Returns the normalised outputs ``(B, n or 1, P, D)`` and the keys and values of all the
+        frames seen, for the next call.
+        """
+        b, n, p, _ = tok.shape
+        start = 0 if past is None else past[0][0].shape[2] // p  # frames before these
+        x = self.dropout(rearrange(tok, "b t p d -> b (t p) d") + self.pos_embedding[:, start * p : (start + n) * p])
+        key_frame = torch.arange(start + n, device=x.device).repeat_interleave(p)
+        mask = key_frame[None, :] <= key_frame[start * p :, None]  # (n*P, (start+n)*P): query frame ≥ key frame
+        mask = mask if n > 1 else None  # the last frame's queries see every key
+        caches = []
         for i, block in enumerate(self.blocks):
+            kv = None if past is None else past[i]
             if last_only and i == len(self.blocks) - 1:
-                # The last frame's queries see every key, so no mask is needed.
-                x = block(x, None, num_queries=p)
+                x, kv = block(x, None, num_queries=p, past=kv)
             else:
-                x = block(x, mask if p > 1 else _causal(t * p, x.device))
-        x = self.norm(x)
-        x = rearrange(x, "b (t p) d -> b t p d", p=p)
+                x, kv = block(x, mask, past=kv)
+            caches.append(kv)
+        return rearrange(self.norm(x), "b (t p) d -> b t p d", p=p), caches
+
+    def readout(self, x: torch.Tensor):
+        """Normalised outputs ``(B, T, P, D)`` → ``pred_z_v`` ``(B, T, [P,] Dv)``, ``pred_z_p`` ``(B, T, Dp)``."""
+        cfg = self.config
         pred_v = x[..., : cfg.visual_dim]
         pred_p = x[..., cfg.visual_dim : cfg.observation_dim].mean(-2) if cfg.has_proprio else None
         if cfg.num_patches == 1:
             pred_v = pred_v.squeeze(-2)
         return pred_v, pred_p
-
-
-def _causal(n: int, device) -> torch.Tensor:
-    return torch.ones(n, n, dtype=torch.bool, device=device).tril()
 
 
 class _TDPredictor(nn.Module):
@@ -368,12 +391,13 @@ class JEPAWorldModel(TensorDictSequential):
 
         Returns ``(pred_z_v, pred_z_p)`` for every position (or the last one, ``last_only``).
         """
-        pred_v, pred_p = self.predictor(z_v, z_p, z_a, last_only=last_only)
-        if self.residuals is not None:
-            pred_v = self.residuals.visual_out(pred_v)
-            if pred_p is not None:
-                pred_p = self.residuals.proprio_out(pred_p)
-        return pred_v, pred_p
+        return self._correct_prediction(*self.predictor(z_v, z_p, z_a, last_only=last_only))
+
+    def _correct_prediction(self, pred_v, pred_p):
+        """Applies ``r_v_out`` (Eq. 9) and ``r_p_out`` (Eq. 10); identity without residuals."""
+        if self.residuals is None:
+            return pred_v, pred_p
+        return self.residuals.visual_out(pred_v), (self.residuals.proprio_out(pred_p) if pred_p is not None else None)
 
     def rollout(self, z_v, z_p, z_a_raw, horizon: int):
         """Autoregressive latent rollout over a sliding window of the last ``K`` frames.
@@ -389,34 +413,53 @@ class JEPAWorldModel(TensorDictSequential):
             ``(pred_z_v, pred_z_p)`` of shapes ``(B, horizon, [P,] Dv)`` and ``(B, horizon, Dp)``.
             Each predicted frame's action part is the encoded next action (corrected by ``r_a``
             with the predicted proprio), as in AdaJEPA's rollout.
+
+        Step ``h`` is :meth:`predict` on the window of the last ``K`` frames, computed without
+        repeating work: while the window grows, earlier frames keep their positions and their
+        keys and values are reused; after it slides, the executed context frames still in it
+        (identical for every candidate) go through the predictor once, with batch 1. Dropout
+        masks of reused frames are therefore shared between steps in train mode.
         """
-        k = self.config.history
-        t = z_v.shape[1]
-        b = z_a_raw.shape[0]
+        cfg = self.config
+        k, t, b = cfg.history, z_v.shape[1], z_a_raw.shape[0]
         if z_a_raw.shape[1] != t + horizon - 1:
             raise ValueError(
                 f"z_a_raw must hold {t + horizon - 1} actions (T={t} context + horizon={horizon} - 1), "
                 f"got {z_a_raw.shape[1]}"
             )
-        vs = list(z_v.expand(b, *z_v.shape[1:]).unbind(1))
-        ps = list(z_p.expand(b, *z_p.shape[1:]).unbind(1)) if z_p is not None else None
-        z_a = self.correct_action(z_a_raw[:, :t], z_p.expand(b, *z_p.shape[1:]) if z_p is not None else None)
-        acts = list(z_a.unbind(1))
-        out_v, out_p = [], []
+        if t > k:
+            raise ValueError(f"predictor context is at most {k} frames, got {t}")
+        predictor = self.predictor
+        z_v = z_v.expand(b, *z_v.shape[1:])
+        z_p = z_p.expand(b, *z_p.shape[1:]) if z_p is not None else None
+        ctx = predictor.tokens(z_v, z_p, self.correct_action(z_a_raw[:, :t], z_p))  # (B, T, P, D)
+        tok = ctx.new_empty(b, t + horizon - 1, *ctx.shape[2:])  # every frame's tokens, filled as predicted
+        tok[:, :t] = ctx
+        # Frames whose action was executed are the same for every candidate (checked, not assumed).
+        shared = t - 1 if t > 1 and bool((ctx[:, : t - 1] == ctx[:1, : t - 1]).all()) else 0
+        out_v = z_v.new_empty(b, horizon, *z_v.shape[2:])
+        out_p = z_p.new_empty(b, horizon, z_p.shape[-1]) if z_p is not None else None
+        cache, first = None, -1  # keys/values of window frames [first, end) from the last step
         for h in range(horizon):
-            win_v = torch.stack(vs[-k:], 1)
-            win_p = torch.stack(ps[-k:], 1) if ps is not None else None
-            pv, pp = self.predict(win_v, win_p, torch.stack(acts[-k:], 1), last_only=True)
-            pv, pp = pv[:, -1], (pp[:, -1] if pp is not None else None)
-            out_v.append(pv)
-            out_p.append(pp)
+            start, end = max(0, t + h - k), t + h  # the window
+            if start == first:
+                new = end - 1  # the window grew by one frame
+            else:
+                cache, new = None, start
+                if shared > start:
+                    _, cache = predictor.attend(tok[:1, start:shared], last_only=True)
+                    new = shared
+            x, cache = predictor.attend(tok[:, new:end], cache, last_only=True)  # (B, 1, P, D)
+            first = start
+            pv, pp = predictor.readout(x)
+            pv, pp = self._correct_prediction(pv[:, -1], pp[:, -1] if pp is not None else None)
+            out_v[:, h] = pv
+            if out_p is not None:
+                out_p[:, h] = pp
             if h + 1 < horizon:
-                vs.append(pv)
-                if ps is not None:
-                    ps.append(pp)
-                acts.append(self.correct_action(z_a_raw[:, t + h], pp))
-        pred_p = torch.stack(out_p, 1) if ps is not None else None
-        return torch.stack(out_v, 1), pred_p
+                a = self.correct_action(z_a_raw[:, end : end + 1], pp.unsqueeze(1) if pp is not None else None)
+                tok[:, end : end + 1] = predictor.tokens(pv.unsqueeze(1), pp.unsqueeze(1) if pp is not None else None, a)
+        return out_v, out_p
 
     # -- checkpoints ------------------------------------------------------------------------
     def save(self, path: str | Path, metadata: dict | None = None) -> Path:

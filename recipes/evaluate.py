@@ -1,0 +1,144 @@
+"""Test-time adaptation benchmark: a grid of (condition, arm, seed) cells of planning episodes.
+
+Usage::
+
+    # the README's main job: PushT k_v x2, Frozen vs Sandwich, a handful of episodes
+    python recipes/evaluate.py --conditions pusht/kv2x --arms frozen sandwich --preset cpu \\
+        --episodes 4 --seeds 0 --out runs/quickstart
+
+    # the cpu grid over all 28 conditions, two worker processes
+    python recipes/evaluate.py --conditions all --arms frozen predlast predfirst sandwich \\
+        --preset cpu --backend process --workers 2 --out results/cpu
+
+Conditions are names or groups of ``envs.list_conditions`` (``pusht/*``, ``compound``,
+``primary``, ``all``); arms are those of ``sandwich_rl.make_arm``. Every finished episode is one
+JSON record under ``OUT/records`` (schema: ``sandwich_rl.evaluation.RECORD_FIELDS``); started
+again with the same arguments the run skips what is done. ``OUT/grid.json`` pins the arguments:
+a different grid into the same directory is refused. Backends: ``inprocess`` (default),
+``process`` (a local pool), ``ray`` (cells are Ray tasks; ``pip install ray``). Each cell runs with
+``--threads`` torch threads whatever the backend, so the records do not depend on it.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import logging
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from pathlib import Path
+
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402
+from sandwich_rl import ARMS  # noqa: E402
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell  # noqa: E402
+
+log = logging.getLogger("evaluate")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--conditions", nargs="+", default=["pusht/kv2x"])
+    p.add_argument("--arms", nargs="+", default=["frozen", "sandwich"], choices=ARMS)
+    p.add_argument("--preset", default="cpu", choices=sorted(EVAL_PRESETS))
+    p.add_argument("--seeds", nargs="+", type=int, help="override the preset's seeds")
+    p.add_argument("--episodes", type=int, help="override the preset's episodes per seed")
+    p.add_argument("--cycles", type=int, help="override the preset's cycle budget")
+    p.add_argument("--reset", choices=["episode", "never"], help="adapter reset mode (default: episode)")
+    p.add_argument("--no-early-stop", action="store_true", help="play every cycle even after success")
+    p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--backend", choices=["inprocess", "process", "ray"], default="inprocess")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads per cell")
+    return p.parse_args(argv)
+
+
+def expand_conditions(patterns):
+    names = []
+    for pattern in patterns:
+        for name in envs.list_conditions(pattern):
+            if name not in names:
+                names.append(name)
+    return names
+
+
+def _cell(args):
+    condition, arm, seed, settings, checkpoints, out = args
+    logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out)
+
+
+def main(argv=None):
+    # ---- config ----
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # one storage line per episode otherwise
+    settings = EVAL_PRESETS[args.preset]
+    overrides = {"seeds": tuple(args.seeds) if args.seeds else None, "episodes": args.episodes,
+                 "cycles": args.cycles, "reset": args.reset, "threads": args.threads}
+    settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None},
+                       early_stop=not args.no_early_stop)
+    conditions = expand_conditions(args.conditions)
+    grid = [(c, a, s) for c in conditions for a in args.arms for s in settings.seeds]
+    spec = {"conditions": conditions, "arms": list(args.arms), "settings": settings.to_dict(),
+            "checkpoints": str(args.checkpoints)}
+    args.out.mkdir(parents=True, exist_ok=True)
+    grid_file = args.out / "grid.json"
+    if grid_file.exists():
+        stored = json.loads(grid_file.read_text())
+        if stored != spec:
+            changed = sorted(k for k in spec if stored.get(k) != spec[k])
+            raise SystemExit(f"{args.out} holds another grid (differs in {changed}); see {grid_file}. "
+                             "Use another --out, or the same arguments to resume.")
+    grid_file.write_text(json.dumps(spec, indent=2))
+
+    # ---- run ----
+    store = RecordStore(args.out)
+    total = len(grid) * settings.episodes
+    done = sum(store.exists(c, a, s, e) for c, a, s in grid for e in range(settings.episodes))
+    bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")
+    log.info("%d cells x %d episodes, %d already done -> %s", len(grid), settings.episodes, done, args.out)
+    jobs = [(c, a, s, settings, args.checkpoints, args.out) for c, a, s in grid]
+    if args.backend == "inprocess":
+        for c, a, s, *_ in jobs:
+            bar.set_postfix_str(f"{c} {a} seed{s}")
+            run_cell(c, a, s, settings, args.checkpoints, args.out, on_episode=lambda r: bar.update(1))
+    elif args.backend == "process":
+        with ProcessPoolExecutor(args.workers) as pool:
+            futures = [pool.submit(_cell, job) for job in jobs]
+            for future in as_completed(futures):
+                c, a, s, n = future.result()
+                bar.update(n)
+                bar.set_postfix_str(f"done {c} {a} seed{s}")
+    else:
+        if importlib.util.find_spec("ray") is None:
+            raise SystemExit("the ray backend needs Ray: pip install 'sandwich-rl[ray]'")
+        import ray
+
+        ray.init(ignore_reinit_error=True, include_dashboard=False)
+        remote = ray.remote(num_cpus=settings.threads)(_cell)
+        pending = [remote.remote(job) for job in jobs]
+        while pending:
+            ready, pending = ray.wait(pending)
+            c, a, s, n = ray.get(ready[0])
+            bar.update(n)
+            bar.set_postfix_str(f"done {c} {a} seed{s}")
+    bar.close()
+
+    # ---- summary ----
+    records = [r for r in store.load() if r["condition"] in conditions and r["arm"] in args.arms]
+    table = {}
+    for r in records:
+        table.setdefault((r["condition"], r["arm"]), []).append(r["success"])
+    print(f"\n{'condition':34s} {'arm':20s} success")
+    for (c, a), xs in sorted(table.items()):
+        print(f"{c:34s} {a:20s} {100 * sum(xs) / len(xs):5.1f}%  ({sum(xs)}/{len(xs)})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,242 @@
+"""The evaluation protocol (paper §IV-A, SPEC §5-§6): cells of (condition, arm, seed) episodes.
+
+One *cell* loads the condition's checkpoint, builds the arm, the planner and the adapter once,
+and plays its episodes with :meth:`torchrl.envs.EnvBase.rollout`. Episode ``e`` of seed ``s``
+seeds the environment (start and goal) and the planner noise with ``s * 100_000 + e``, so every
+arm sees the same start/goal pairs and the same noise (the paired design).
+
+Each finished episode is one JSON record (see :data:`RECORD_FIELDS`) written atomically by
+:class:`RecordStore`; a cell skips the episodes whose record exists, so an interrupted run started
+again loses nothing and repeats nothing.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import subprocess
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sandwich_rl.adapter import TestTimeAdapter
+from sandwich_rl.arms import make_arm
+from sandwich_rl.planner import LatentCEMPlanner
+from sandwich_rl.policy import AdaptivePlanningPolicy
+from sandwich_rl.world_model import JEPAWorldModel
+
+__all__ = [
+    "EvalSettings",
+    "EVAL_PRESETS",
+    "TASK_PLANNING",
+    "RecordStore",
+    "episode_seed",
+    "run_cell",
+    "run_episode",
+    "code_version",
+]
+
+log = logging.getLogger(__name__)
+
+# Per-task cost (SPEC §5). The paper gives PushObj's; PushT uses the same pushing cost.
+TASK_PLANNING = {
+    "medium_maze": dict(cost="all", proprio_weight=0.0),
+    "diverse_maze": dict(cost="all", proprio_weight=1.0),
+    "pusht": dict(cost="staged", proprio_weight=1.0),
+    "pushobj": dict(cost="staged", proprio_weight=1.0),
+}
+GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push checkpoint
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """Protocol settings of a grid.
+
+    Args:
+        episodes: episodes per (condition, arm, seed) cell.
+        seeds: evaluation seeds.
+        cycles: plan-execute cycles per episode (the budget; 20 in the paper).
+        num_candidates, top_k, optim_steps, horizon: CEM settings.
+        early_stop: end an episode at its first success (success is sticky, so rates are the
+            same; it only saves the remaining cycles).
+        reset: the adapter's reset mode, ``"episode"`` (paper) or ``"never"``.
+        threads: torch threads per cell (fixed, so results do not depend on the backend).
+    """
+
+    episodes: int
+    seeds: tuple[int, ...]
+    cycles: int = 20
+    num_candidates: int = 200
+    top_k: int = 30
+    optim_steps: int = 10
+    horizon: int = 5
+    early_stop: bool = True
+    reset: str = "episode"
+    threads: int = 1
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["seeds"] = list(self.seeds)
+        return out
+
+
+EVAL_PRESETS = {
+    "smoke": EvalSettings(episodes=2, seeds=(0,), cycles=3, num_candidates=16, top_k=4, optim_steps=2, horizon=3),
+    "cpu": EvalSettings(episodes=10, seeds=(0, 1)),
+    "paper": EvalSettings(episodes=50, seeds=(0, 1, 2, 3, 4)),
+}
+
+RECORD_FIELDS = (
+    "condition", "arm", "seed", "episode", "success", "cycles_used", "final_distance",
+    "adapt_loss", "prediction_error", "wall_time", "num_trainable", "skipped_steps",
+    "checkpoint_hash", "code_version", "start_state", "goal_state", "states",
+)
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    return seed * 100_000 + episode
+
+
+def code_version() -> str:
+    """``<package version>+<git commit>`` (``+dirty`` when the work tree has changes)."""
+    from sandwich_rl import __version__
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True).stdout.strip()
+        return f"{__version__}+{commit}{'.dirty' if dirty else ''}"
+    except (OSError, subprocess.CalledProcessError):
+        return __version__
+
+
+class RecordStore:
+    """Episode records under ``root/records/<condition>/<arm>/seed<s>/ep<e>.json``, written atomically."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def path(self, condition: str, arm: str, seed: int, episode: int) -> Path:
+        return self.root / "records" / condition.replace("/", "__") / arm / f"seed{seed}" / f"ep{episode:04d}.json"
+
+    def exists(self, condition, arm, seed, episode) -> bool:
+        return self.path(condition, arm, seed, episode).is_file()
+
+    def write(self, record: dict) -> None:
+        path = self.path(record["condition"], record["arm"], record["seed"], record["episode"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(record))
+        os.replace(tmp, path)
+
+    def load(self) -> list[dict]:
+        return [json.loads(p.read_text()) for p in sorted((self.root / "records").glob("*/*/seed*/ep*.json"))]
+
+
+def _goal_source(condition, checkpoint: Path) -> dict:
+    """Push tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
+    if condition.task not in ("pusht", "pushobj"):
+        return {}
+    file = checkpoint / GOAL_TRAJECTORIES
+    if not file.is_file():
+        log.warning("%s not found: start/goal pairs come from the env's own exploratory generator", file)
+        return {}
+    data = np.load(file)
+    from envs.push import SHAPES
+
+    shape = condition.base_kwargs.get("shape", "T")
+    states = data["states"][data["shape"] == SHAPES.index(shape)]
+    if not len(states):
+        return {}  # a shape unseen in training: the env generates its own trajectories
+    return {"goal_source": states, "goal_offset": int(data["goal_offset"])}
+
+
+def build_policy(arm, task: str, settings: EvalSettings, seed: int) -> AdaptivePlanningPolicy:
+    planner = LatentCEMPlanner(
+        arm.model,
+        num_candidates=settings.num_candidates,
+        top_k=settings.top_k,
+        optim_steps=settings.optim_steps,
+        horizon=settings.horizon,
+        **TASK_PLANNING.get(task, {}),
+    )
+    return AdaptivePlanningPolicy(planner, TestTimeAdapter(arm, reset=settings.reset), seed=seed)
+
+
+def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSettings) -> dict:
+    """Plays one episode from ``env.set_seed(seed)``; returns the measured part of its record.
+
+    The global torch RNG is seeded too: AdaJEPA arms adapt with dropout on.
+    """
+    torch.manual_seed(seed)
+    env.set_seed(seed)
+    policy.reset(seed=seed)
+    skipped = policy.adapter.skipped_steps
+    t0 = time.perf_counter()
+    rollout = env.rollout(settings.cycles, policy, break_when_any_done=settings.early_stop)
+    wall = time.perf_counter() - t0
+    success = rollout["next", "success"].reshape(-1)
+    first = int(torch.nonzero(success)[0, 0]) + 1 if bool(success.any()) else len(success)
+    nan_to_none = lambda xs: [None if math.isnan(x) else x for x in xs]  # noqa: E731
+    return {
+        "success": bool(success.any()),
+        "cycles_used": first,
+        "final_distance": float(rollout["next", "distance"][-1]),
+        "adapt_loss": nan_to_none(rollout["adapt_loss"].reshape(-1).tolist()),
+        "prediction_error": nan_to_none(rollout["prediction_error"].reshape(-1).tolist()),
+        "wall_time": wall,
+        "skipped_steps": policy.adapter.skipped_steps - skipped,
+        "start_state": rollout["state"][0].tolist(),
+        "goal_state": rollout["goal_state"][0].tolist(),
+        "states": [rollout["state"][0].tolist()] + rollout["next", "state"].tolist(),
+    }
+
+
+def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
+             out: str | Path, on_episode=None) -> int:
+    """Plays the missing episodes of one cell; returns how many it played.
+
+    Args:
+        condition_name: a registered condition (``envs.list_conditions()``).
+        arm_name: an arm of :data:`sandwich_rl.ARMS`.
+        seed: evaluation seed.
+        settings: the protocol.
+        checkpoints: directory holding one checkpoint per model name (``medium_maze``, ...).
+        out: the run directory (records go under ``out/records``).
+        on_episode: optional callback ``(record) -> None`` after each episode (progress bars).
+    """
+    import envs
+    from torchrl.envs import InitTracker
+
+    torch.set_num_threads(settings.threads)
+    store = RecordStore(out)
+    todo = [e for e in range(settings.episodes) if not store.exists(condition_name, arm_name, seed, e)]
+    if not todo:
+        return 0
+    condition = envs.get_condition(condition_name)
+    ckpt = Path(checkpoints) / condition.model
+    wm = JEPAWorldModel.from_checkpoint(ckpt)
+    arm = make_arm(arm_name, wm)
+    policy = build_policy(arm, condition.task, settings, seed)
+    env = envs.make_env(
+        condition_name,
+        image_size=wm.config.image_size,
+        terminate_on_success=settings.early_stop,
+        **_goal_source(condition, ckpt),
+    )
+    env.append_transform(InitTracker())
+    version = code_version()
+    for episode in todo:
+        record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode}
+        record.update(run_episode(env, policy, episode_seed(seed, episode), settings))
+        record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version)
+        store.write(record)
+        if on_episode is not None:
+            on_episode(record)
+    env.close()
+    return len(todo)
+

@@ -1,0 +1,74 @@
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+from sandwich_rl import JEPAWorldModel
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
+
+SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "evaluate.py"
+VOLATILE = ("wall_time", "code_version")
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    for name in ("medium_maze", "pusht"):
+        JEPAWorldModel("tiny").save(root / name)
+    return root
+
+
+def evaluate(monkeypatch, *argv):
+    monkeypatch.setattr(sys, "argv", ["evaluate.py", *map(str, argv)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+
+
+def stable(records):
+    return [{k: v for k, v in r.items() if k not in VOLATILE} for r in records]
+
+
+def test_smoke_grid_runs_end_to_end_and_resumes_exactly(monkeypatch, tmp_path, checkpoints):
+    args = ["--conditions", "medium_maze/none", "pusht/kv2x", "--arms", "frozen", "sandwich",
+            "--preset", "smoke", "--checkpoints", checkpoints]
+    evaluate(monkeypatch, *args, "--out", tmp_path / "full")
+    full = RecordStore(tmp_path / "full").load()
+    assert len(full) == 2 * 2 * EVAL_PRESETS["smoke"].episodes
+    assert all(r["num_trainable"] == (99_520 if r["arm"] == "sandwich" else 0) for r in full)
+    # An interrupted run: only part of the records exist, then the same command is run again.
+    part = RecordStore(tmp_path / "part")
+    evaluate(monkeypatch, *args, "--out", tmp_path / "part")
+    victims = sorted((tmp_path / "part" / "records").rglob("ep0001.json"))[:3]
+    for path in victims:
+        path.unlink()
+    evaluate(monkeypatch, *args, "--out", tmp_path / "part")
+    assert stable(part.load()) == stable(full)
+
+
+def test_a_different_grid_into_the_same_directory_is_refused(monkeypatch, tmp_path, checkpoints):
+    base = ["--arms", "frozen", "--preset", "smoke", "--checkpoints", checkpoints, "--out", tmp_path]
+    evaluate(monkeypatch, "--conditions", "medium_maze/none", *base)
+    with pytest.raises(SystemExit, match="another grid"):
+        evaluate(monkeypatch, "--conditions", "medium_maze/damping50x", *base)
+
+
+def test_paired_design_same_starts_and_goals_across_arms(tmp_path, checkpoints):
+    settings = EVAL_PRESETS["smoke"]
+    for arm in ("frozen", "sandwich", "predfirst"):
+        run_cell("pusht/kv2x", arm, 0, settings, checkpoints, tmp_path)
+    by_arm = {}
+    for r in RecordStore(tmp_path).load():
+        by_arm.setdefault(r["arm"], {})[r["episode"]] = (r["start_state"], r["goal_state"])
+    assert by_arm["frozen"] == by_arm["sandwich"] == by_arm["predfirst"]
+    starts = [v[0] for v in by_arm["frozen"].values()]
+    assert starts[0] != starts[1]
+
+
+def test_process_backend_gives_the_same_records(monkeypatch, tmp_path, checkpoints):
+    args = ["--conditions", "medium_maze/none", "--arms", "frozen", "sandwich", "--preset", "smoke",
+            "--checkpoints", checkpoints]
+    evaluate(monkeypatch, *args, "--out", tmp_path / "a")
+    evaluate(monkeypatch, *args, "--backend", "process", "--workers", "2", "--out", tmp_path / "b")
+    assert stable(RecordStore(tmp_path / "a").load()) == stable(RecordStore(tmp_path / "b").load())
+    assert json.loads((tmp_path / "a" / "grid.json").read_text())["arms"] == ["frozen", "sandwich"]
