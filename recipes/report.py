@@ -1,0 +1,295 @@
+"""Tables and figures of an evaluation run, next to the paper's numbers.
+
+Usage::
+
+    python recipes/report.py --runs results/cpu --out results/cpu/report
+
+Reads the episode records of one or more run directories of ``recipes/evaluate.py`` and writes
+``report.md`` (Markdown tables), ``tables.tex`` (LaTeX), ``success.png`` (success per condition
+with error bars over seeds, per arm), ``prediction_error.png`` (one-step prediction error vs
+cycle, per arm) and ``trajectories.png`` (start, goal and executed path of every arm from the
+same start). Table I/II: mean ± std over seeds, group averages, Δ = Sandwich − Frozen, best in
+bold; Table III: paired differences, mean ± standard error over (condition, seed) pairs. The
+paper's figures (``docs/paper_tables.csv``) are shown beside ours.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402
+from sandwich_rl.evaluation import RecordStore  # noqa: E402
+from sandwich_rl.metrics import condition_stats, mean_std, paired_difference  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+ARM_ORDER = ["frozen", "predlast", "predfirst", "lora", "sandwich"]
+ABLATIONS = ["sandwich", "sandwich-no-action", "sandwich-no-out", "sandwich-no-in"]
+SHORT = {"frozen": "Frozen", "predlast": "pl", "predfirst": "pf", "lora": "LoRA", "sandwich": "Ours",
+         "sandwich-no-action": "−r_a", "sandwich-no-out": "−r_out", "sandwich-no-in": "−r_in"}
+GROUPS = ["medium_maze", "diverse_maze", "pushobj", "pusht"]
+BASELINES = ["frozen", "predlast", "predfirst"]
+
+
+def paper_numbers():
+    path = ROOT / "docs" / "paper_tables.csv"
+    return {r["condition"]: r for r in csv.DictReader(open(path))} if path.exists() else {}
+
+
+def fmt(stat, bold=False):
+    if stat is None:
+        return "–"
+    mean, std, _ = stat
+    text = f"{mean:.1f} ± {std:.1f}"
+    return f"**{text}**" if bold else text
+
+
+def success_rows(stats, conditions, arms, paper):
+    """Markdown rows ``condition | arm ... | Δ | paper`` with the best arm in bold."""
+    lines = []
+    for cond in conditions:
+        cells = {a: stats.get((cond, a)) for a in arms}
+        best = max((c[0] for c in cells.values() if c), default=None)
+        row = [cond] + [fmt(cells[a], bold=cells[a] is not None and cells[a][0] == best) for a in arms]
+        if cells.get("sandwich") and cells.get("frozen"):
+            row.append(f"{cells['sandwich'][0] - cells['frozen'][0]:+.1f}")
+        else:
+            row.append("–")
+        p = paper.get(cond)
+        row.append(" / ".join(p[a] for a in ("frozen", "predlast", "predfirst", "sandwich")) if p else "–")
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def group_average(stats, conditions, arm):
+    values = [stats[(c, arm)][0] for c in conditions if (c, arm) in stats]
+    return sum(values) / len(values) if values and len(values) == len(conditions) else None
+
+
+def table(stats, conditions_by_group, arms, paper, title):
+    header = ["Condition"] + [SHORT.get(a, a) for a in arms] + ["Δ", "paper F / pl / pf / Ours"]
+    lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    everything = []
+    for group, conds in conditions_by_group.items():
+        if not conds:
+            continue
+        everything += conds
+        if len(conditions_by_group) > 1:
+            lines.append(f"| **{group}** |" + " |" * (len(header) - 1))
+        lines += success_rows(stats, conds, arms, paper)
+        if len(conds) > 1:
+            avgs = {a: group_average(stats, conds, a) for a in arms}
+            lines.append("| *average* | " + " | ".join(f"*{v:.1f}*" if v is not None else "–" for v in avgs.values())
+                         + " | " + (f"*{avgs['sandwich'] - avgs['frozen']:+.1f}*" if avgs.get("sandwich") is not None
+                                    and avgs.get("frozen") is not None else "–") + " | |")
+    if len(conditions_by_group) > 1 and everything:
+        avgs = {a: group_average(stats, everything, a) for a in arms}
+        lines.append(f"| **All {len(everything)} conditions** | " + " | ".join(
+            f"**{v:.1f}**" if v is not None else "–" for v in avgs.values()) + " | " + (
+            f"**{avgs['sandwich'] - avgs['frozen']:+.1f}**" if avgs.get("sandwich") is not None
+            and avgs.get("frozen") is not None else "–") + " | |")
+    return lines
+
+
+def paired_table(records, subsets, arms):
+    baselines = [b for b in BASELINES if b in arms]
+    header = ["Subset"] + [f"Ours − {SHORT[b]}" for b in baselines] + ["pairs"]
+    lines = ["### Table III: paired differences (percentage points, mean ± s.e. over (condition, seed) pairs)", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, conds in subsets.items():
+        if not conds:
+            continue
+        cells, n = [], 0
+        for b in baselines:
+            mean, se, n = paired_difference(records, "sandwich", b, conds)
+            cells.append(f"{mean:+.1f} ± {se:.1f}" if n else "–")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {n} |")
+    return lines
+
+
+def latex_table(stats, conditions, arms, caption):
+    cols = "l" + "c" * len(arms) + "r"
+    out = [r"\begin{table}[t]", r"\centering\small", rf"\caption{{{caption}}}", rf"\begin{{tabular}}{{{cols}}}",
+           r"\toprule", "Condition & " + " & ".join(SHORT.get(a, a) for a in arms) + r" & $\Delta$ \\", r"\midrule"]
+    for cond in conditions:
+        cells = {a: stats.get((cond, a)) for a in arms}
+        best = max((c[0] for c in cells.values() if c), default=None)
+        row = []
+        for a in arms:
+            c = cells[a]
+            if c is None:
+                row.append("--")
+                continue
+            text = rf"{c[0]:.1f}\,{{\scriptsize$\pm${c[1]:.1f}}}"
+            row.append(rf"\textbf{{{c[0]:.1f}}}\,{{\scriptsize$\pm${c[1]:.1f}}}" if c[0] == best else text)
+        delta = f"{cells['sandwich'][0] - cells['frozen'][0]:+.1f}" if cells.get("sandwich") and cells.get("frozen") else "--"
+        out.append(cond.replace("_", r"\_") + " & " + " & ".join(row) + f" & {delta} " + r"\\")
+    out += [r"\bottomrule", r"\end{tabular}", r"\end{table}", ""]
+    return "\n".join(out)
+
+
+def plot_success(stats, conditions, arms, path):
+    import matplotlib.pyplot as plt
+
+    width = 0.8 / len(arms)
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(conditions) * len(arms) / 2), 4))
+    x = np.arange(len(conditions))
+    for i, arm in enumerate(arms):
+        means = [stats.get((c, arm), (np.nan, 0, 0))[0] for c in conditions]
+        stds = [stats.get((c, arm), (np.nan, 0, 0))[1] for c in conditions]
+        ax.bar(x + (i - (len(arms) - 1) / 2) * width, means, width, yerr=stds, capsize=2, label=SHORT.get(arm, arm))
+    ax.set_xticks(x, conditions, rotation=60, ha="right", fontsize=7)
+    ax.set(ylabel="success (%)", ylim=(0, 100), title="Success per condition (mean ± std over seeds)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_prediction_error(records, arms, path):
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({envs.get_condition(r["condition"]).task for r in records})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for arm in arms:
+            curves = defaultdict(list)
+            for r in records:
+                if r["arm"] == arm and envs.get_condition(r["condition"]).task == task:
+                    for t, e in enumerate(r["prediction_error"]):
+                        if e is not None:
+                            curves[t + 1].append(e)
+            if curves:
+                ts = sorted(curves)
+                ax.plot(ts, [np.mean(curves[t]) for t in ts], label=SHORT.get(arm, arm))
+        ax.set(title=task, xlabel="cycle", ylabel="one-step prediction error", yscale="log")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_trajectories(records, conditions, arms, path):
+    import matplotlib.pyplot as plt
+
+    conditions = conditions[:4]
+    fig, axes = plt.subplots(1, len(conditions), figsize=(4 * len(conditions), 4), squeeze=False)
+    for ax, cond in zip(axes[0], conditions):
+        task = envs.get_condition(cond).task
+        xy = slice(0, 2) if "maze" in task else slice(2, 4)  # maze: agent; push: block
+        episode = {r["arm"]: r for r in records if r["condition"] == cond and r["seed"] == min(
+            x["seed"] for x in records if x["condition"] == cond) and r["episode"] == 0}
+        for arm in arms:
+            if arm in episode:
+                s = np.asarray(episode[arm]["states"])[:, xy]
+                ok = "✓" if episode[arm]["success"] else "✗"
+                ax.plot(s[:, 0], s[:, 1], ".-", label=f"{SHORT.get(arm, arm)} {ok}", alpha=0.8)
+        if episode:
+            first = next(iter(episode.values()))
+            start, goal = np.asarray(first["start_state"])[xy], np.asarray(first["goal_state"])[xy]
+            ax.plot(*start, "ks", ms=8, label="start")
+            ax.plot(*goal, "g*", ms=14, label="goal")
+        ax.set_title(f"{cond}\n({'agent' if 'maze' in task else 'block'} position)", fontsize=9)
+        ax.set_aspect("equal")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None):
+    # ---- config ----
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--runs", nargs="+", type=Path, required=True)
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    out = args.out or args.runs[0] / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+    # ---- aggregate ----
+    records = [r for run in args.runs for r in RecordStore(run).load()]
+    if not records:
+        raise SystemExit(f"no episode records under {[str(r) for r in args.runs]}")
+    present = {r["condition"] for r in records}
+    arms_present = {r["arm"] for r in records}
+    arms = [a for a in ARM_ORDER if a in arms_present]
+    stats = condition_stats(records)
+    paper = paper_numbers()
+    primary = [c for c in envs.list_conditions("primary") if c in present]
+    compound = [c for c in envs.list_conditions("compound") if c in present]
+    others = sorted(present - set(primary) - set(compound))
+    by_group = {g: [c for c in primary if envs.get_condition(c).task == g] for g in GROUPS}
+
+    # ---- tables ----
+    seeds = sorted({r["seed"] for r in records})
+    lines = [f"# Evaluation report: {', '.join(str(r) for r in args.runs)}", "",
+             f"{len(records)} episodes; seeds {seeds}; arms {arms}. Success rate (%), mean ± std over seeds.", ""]
+    if primary:
+        lines += table(stats, by_group, arms, paper, "Table I: primary conditions") + [""]
+    if compound:
+        lines += table(stats, {"compound": compound}, arms, paper, "Table II: compound conditions") + [""]
+    if others:
+        lines += table(stats, {"other": others}, arms, paper, "Other conditions") + [""]
+    if "sandwich" in arms:
+        subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
+                   f"Compound ({len(compound)})": compound, "Other": others}
+        lines += paired_table(records, subsets, arms) + [""]
+    ablation_arms = [a for a in ABLATIONS if a in arms_present]
+    if len(ablation_arms) > 1:
+        conds = sorted({r["condition"] for r in records if r["arm"] in ABLATIONS[1:]})
+        lines += ["### Ablation (residual pathways)", "", "| Configuration | " + " | ".join(conds) + " |",
+                  "|" + "---|" * (len(conds) + 1)]
+        for a in ablation_arms:
+            cells = []
+            for c in conds:
+                s, full = stats.get((c, a)), stats.get((c, "sandwich"))
+                cells.append(f"{fmt(s)} ({s[0] - full[0]:+.1f})" if s and full and a != "sandwich" else fmt(s))
+            lines.append(f"| {SHORT[a]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    headline = []
+    for name, conds in (("primary", primary), ("compound", compound)):
+        avg = {a: group_average(stats, conds, a) for a in arms} if conds else {}
+        if avg.get("sandwich") is not None and avg.get("frozen"):
+            headline.append(f"- {name}: Sandwich ÷ Frozen = {avg['sandwich'] / avg['frozen']:.2f}")
+        best = max((avg[b] for b in ("predlast", "predfirst") if avg.get(b) is not None), default=None)
+        if avg.get("sandwich") is not None and best:
+            headline.append(f"- {name}: Sandwich ÷ best AdaJEPA arm = {avg['sandwich'] / best:.2f}")
+    params = {r["arm"]: r["num_trainable"] for r in records}
+    if "sandwich" in params and params.get("predfirst"):
+        headline.append(f"- adapted parameters: Sandwich {params['sandwich']:,} vs predfirst {params['predfirst']:,}"
+                        f" ({100 * params['sandwich'] / params['predfirst']:.1f}%)")
+    if headline:
+        lines += ["### Headline ratios", ""] + headline + [""]
+    cycles = [r["cycles_used"] for r in records]
+    lines += [f"Cycles used per episode: mean {mean_std(cycles)[0]:.1f}; "
+              f"adaptation steps skipped (non-finite): {sum(r['skipped_steps'] for r in records)}.", ""]
+    lines += ["![success](success.png)", "", "![prediction error](prediction_error.png)", "",
+              "![trajectories](trajectories.png)", ""]
+    text = "\n".join(lines)
+    (out / "report.md").write_text(text)
+    tex = ""
+    if primary:
+        tex += latex_table(stats, primary, arms, "Success rate (\\%), mean $\\pm$ std over seeds.")
+    if compound:
+        tex += latex_table(stats, compound, arms, "Compound shifts: success rate (\\%).")
+    (out / "tables.tex").write_text(tex)
+
+    # ---- figures ----
+    ordered = primary + compound + others
+    plot_success(stats, ordered, arms, out / "success.png")
+    plot_prediction_error(records, arms, out / "prediction_error.png")
+    plot_trajectories(records, compound + primary + others, arms, out / "trajectories.png")
+    print(text)
+    print(f"\nwritten to {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,73 @@
+"""Aggregates of episode records: success per seed, mean ± std over seeds, paired differences.
+
+Conventions (the paper's tables): a cell's success rate is the percentage of its episodes that
+succeeded; a condition's figure is the mean and the sample standard deviation (ddof 1) of the
+per-seed rates; a paired difference between two arms is computed per (condition, seed) pair on
+the same episodes and reported as mean ± standard error (sample std / √n) over pairs.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+
+__all__ = ["seed_rates", "condition_stats", "paired_difference", "mean_std"]
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for a single value)."""
+    n = len(values)
+    if n == 0:
+        return math.nan, math.nan
+    mean = sum(values) / n
+    if n == 1:
+        return mean, 0.0
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+
+
+def seed_rates(records: Iterable[dict]) -> dict[tuple[str, str, int], float]:
+    """Success rate (%) of every (condition, arm, seed) cell.
+
+    Examples:
+        >>> recs = [{"condition": "c", "arm": "a", "seed": 0, "success": s} for s in (True, False)]
+        >>> seed_rates(recs)
+        {('c', 'a', 0): 50.0}
+    """
+    cells = defaultdict(list)
+    for r in records:
+        cells[(r["condition"], r["arm"], r["seed"])].append(bool(r["success"]))
+    return {k: 100.0 * sum(v) / len(v) for k, v in cells.items()}
+
+
+def condition_stats(records: Iterable[dict]) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """``(condition, arm) -> (mean %, std % over seeds, number of seeds)``."""
+    per = defaultdict(list)
+    for (cond, arm, _), rate in seed_rates(records).items():
+        per[(cond, arm)].append(rate)
+    return {k: (*mean_std(v), len(v)) for k, v in per.items()}
+
+
+def paired_difference(
+    records: Iterable[dict], arm: str, baseline: str, conditions: Sequence[str] | None = None
+) -> tuple[float, float, int]:
+    """``arm − baseline`` in percentage points over the (condition, seed) pairs both have.
+
+    Returns ``(mean, standard error, number of pairs)``.
+
+    Examples:
+        >>> recs = [{"condition": "c", "arm": a, "seed": s, "success": ok}
+        ...         for a, s, ok in [("x", 0, True), ("y", 0, False), ("x", 1, True), ("y", 1, True)]]
+        >>> paired_difference(recs, "x", "y")
+        (50.0, 50.0, 2)
+    """
+    rates = seed_rates(records)
+    diffs = []
+    for (cond, a, seed), rate in sorted(rates.items()):
+        if a != arm or (conditions is not None and cond not in conditions):
+            continue
+        other = rates.get((cond, baseline, seed))
+        if other is not None:
+            diffs.append(rate - other)
+    mean, std = mean_std(diffs)
+    se = std / math.sqrt(len(diffs)) if diffs else math.nan
+    return mean, se, len(diffs)

@@ -1,0 +1,79 @@
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+
+
+def run(monkeypatch, script, *argv):
+    monkeypatch.setattr(sys, "argv", [script, *map(str, argv)])
+    runpy.run_path(str(RECIPES / script), run_name="__main__")
+
+
+TINY = json.dumps({"image_size": 16, "encoder_channels": [8, 8], "head_hidden": 32, "depth": 1,
+                   "heads": 2, "head_dim": 8, "mlp_dim": 32})
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "pusht"
+    mp = pytest.MonkeyPatch()
+    run(mp, "collect.py", "--task", "pusht", "--episodes", "6", "--blocks-per-episode", "6",
+        "--image-size", "16", "--heldout-fraction", "0.34", "--out", out)
+    mp.undo()
+    return out
+
+
+def pretrain(monkeypatch, data, run_dir, out, steps):
+    run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
+        "--steps", steps, "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--ckpt-every", "2",
+        "--warmup", "2", "--threads", "1", "--run-dir", run_dir, "--out", out)
+
+
+def test_collect_train_save_load_plan(monkeypatch, tmp_path, data):
+    pretrain(monkeypatch, data, tmp_path / "run", tmp_path / "ckpt", 4)
+    wm = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")
+    meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())["metadata"]
+    assert meta["steps"] == 4 and meta["train_rows"] == 4 * 7 and meta["final_val_pred_mse"] > 0
+    assert (tmp_path / "ckpt" / "goal_trajectories.npz").is_file()
+    assert (tmp_path / "run" / "curves.png").is_file()
+    assert not torch.equal(wm.proprio_encoder.std, torch.ones(4)), "proprio statistics were not fitted"
+    frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
+    td = TensorDict({"pixels": frame, "proprio": torch.zeros(4), "goal_pixels": frame,
+                     "goal_proprio": torch.zeros(4)}, [])
+    action = LatentCEMPlanner(wm, num_candidates=8, top_k=2, optim_steps=1)(td)["action"]
+    assert action.shape == (5, 2)
+
+
+def test_resumed_training_equals_an_uninterrupted_run(monkeypatch, tmp_path, data):
+    pretrain(monkeypatch, data, tmp_path / "a", tmp_path / "a_ckpt", 4)
+    # The same command, killed right after its first checkpoint (step 2), then started again.
+    real_replace = Path.replace
+
+    def replace_then_die(self, target):
+        real_replace(self, target)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Path, "replace", replace_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(monkeypatch, data, tmp_path / "b", tmp_path / "b_ckpt", 4)
+    monkeypatch.setattr(Path, "replace", real_replace)
+    assert torch.load(tmp_path / "b" / "last.pt", weights_only=False)["step"] == 2
+    assert not (tmp_path / "b_ckpt").exists()
+    pretrain(monkeypatch, data, tmp_path / "b", tmp_path / "b_ckpt", 4)
+    a = JEPAWorldModel.from_checkpoint(tmp_path / "a_ckpt").state_dict()
+    b = JEPAWorldModel.from_checkpoint(tmp_path / "b_ckpt").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_other_arguments_into_the_same_run_dir_are_refused(monkeypatch, tmp_path, data):
+    pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
+    with pytest.raises(SystemExit, match="other arguments"):
+        pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 3)

@@ -1,0 +1,37 @@
+import runpy
+import sys
+from pathlib import Path
+
+from sandwich_rl.evaluation import RecordStore
+
+SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "report.py"
+
+
+def fake_record(condition, arm, seed, episode, success):
+    states = [[0.0, 0.0, 1.0, 1.0, 0, 0, 0], [1.0, 1.0, 2.0, 2.0, 0, 0, 0]]
+    return {"condition": condition, "arm": arm, "seed": seed, "episode": episode, "success": success,
+            "cycles_used": 2, "final_distance": 0.1, "adapt_loss": [None, 0.5], "prediction_error": [None, 0.4],
+            "wall_time": 1.0, "num_trainable": {"frozen": 0, "sandwich": 99_520, "predfirst": 3_660_000}[arm],
+            "skipped_steps": 0, "checkpoint_hash": "x", "code_version": "y", "start_state": states[0],
+            "goal_state": states[1], "states": states}
+
+
+def test_report_writes_tables_and_figures_with_hand_computed_numbers(tmp_path, monkeypatch, capsys):
+    store = RecordStore(tmp_path)
+    outcomes = {"frozen": [[True, False], [True, True]], "sandwich": [[True, True], [True, True]],
+                "predfirst": [[False, False], [True, False]]}
+    for arm, seeds in outcomes.items():
+        for seed, eps in enumerate(seeds):
+            for e, ok in enumerate(eps):
+                store.write(fake_record("pusht/kv2x", arm, seed, e, ok))
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    # frozen: seeds 50, 100 -> 75.0 ± 35.4; sandwich 100 ± 0 (best, bold); predfirst 0, 50 -> 25.0 ± 35.4
+    assert "| pusht/kv2x | 75.0 ± 35.4 | 25.0 ± 35.4 | **100.0 ± 0.0** | +25.0 | 53.2 / 80.8 / 91.2 / 88.4 |" in report
+    # paired: sandwich - frozen per seed = 50, 0 -> 25.0 ± 25.0 over 2 pairs
+    assert "| All 1 primary | +25.0 ± 25.0 |" in report
+    assert "(2.7%)" in report
+    for fig in ("success.png", "prediction_error.png", "trajectories.png"):
+        assert (tmp_path / "report" / fig).stat().st_size > 1000
+    assert "tabular" in (tmp_path / "report" / "tables.tex").read_text()
