@@ -33,6 +33,20 @@ never cross trajectories. Trajectory ``i`` draws everything from ``numpy.random.
 i))``, and the held-out ids from ``default_rng(seed)``; an interrupted run restarted with the same
 arguments skips the completed trajectories and ends with exactly the buffer an uninterrupted run
 writes. Read a buffer back with :func:`sandwich_rl.data.load_buffer`.
+
+Under a shift (``--condition NAME``, a registered condition such as ``medium_maze/damping50x``;
+the task is the condition's): collection drives the simulator through its raw API
+(``set_state``, ``step_low_level``, ``render_frame``), which no TorchRL transform sees, so the
+condition's own transform objects from ``envs.make_env(NAME)`` are used in the two ways they
+support. Simulator settings (``DynamicsShift``, ``Recolor``) call the env's hooks before a reset
+and stay in effect for the env's lifetime: one ``reset()`` applies them. Appearance filters
+(blur, noise, brightness) are applied to each trajectory's rendered frames with
+``Transform.forward``, as a replay-buffer transform would be, after ``ShiftedEnv.set_seed(seed *
+100_000 + i)`` so that the noise of trajectory ``i`` is reproducible. The env keeps the
+condition's variant (a maze layout set, a push shape)::
+
+    python recipes/collect.py --condition medium_maze/damping50x --episodes 200 \\
+        --out data/shifted/medium_maze__damping50x
 """
 from __future__ import annotations
 
@@ -45,12 +59,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs as conditions  # noqa: E402
 from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
 from envs.push import SHAPES, ExploratoryPusher, PushEnv  # noqa: E402
 
@@ -97,8 +112,28 @@ def _make_buffer(path: Path, capacity: int) -> ReplayBuffer:
     return ReplayBuffer(storage=storage, sampler=RandomSampler())
 
 
-def collect_trajectory(envs, explorer, rng, num_blocks: int, episode: int) -> TensorDict:
-    """Runs one exploratory trajectory with the raw env API and returns its ``T + 1`` rows."""
+def condition_envs(name: str, image_size: int):
+    """The base env of condition ``name`` with its simulator shifts in effect, and its frame filter.
+
+    Returns ``([env], frame_filter)`` with ``frame_filter(pixels (N, H, W, 3), seed) -> pixels``
+    (see the module docstring).
+    """
+    env = conditions.make_env(name, image_size=image_size)
+    env.reset()  # runs the DynamicsShift / Recolor hooks
+    env.transform.set_missing_tolerance(True)  # filtering observed frames only: no goal_pixels here
+
+    def frame_filter(pixels: torch.Tensor, seed: int) -> torch.Tensor:
+        env.set_seed(seed)
+        return env.transform(TensorDict(pixels=pixels, batch_size=pixels.shape[:1]))["pixels"]
+
+    return [env.base_env], frame_filter
+
+
+def collect_trajectory(envs, explorer, rng, num_blocks: int, episode: int, frame_filter=None) -> TensorDictBase:
+    """Runs one exploratory trajectory with the raw env API and returns its ``T + 1`` rows.
+
+    ``frame_filter(pixels, episode)`` (e.g. from :func:`condition_envs`) is applied to its frames.
+    """
     env, start, next_block = explorer(envs, rng, num_blocks)
     env.set_state(start)
     frames, proprios, states, actions = [env.render_frame()], [env.proprio()], [env.get_state()], []
@@ -113,8 +148,9 @@ def collect_trajectory(envs, explorer, rng, num_blocks: int, episode: int) -> Te
     rows = num_blocks + 1
     padded = np.stack(actions + [np.zeros_like(actions[0])])  # (T + 1, 5, 2)
     variant = SHAPES.index(env.block_shape) if isinstance(env, PushEnv) else env.layout_index
+    pixels = torch.from_numpy(np.stack(frames))  # (T + 1, H, W, 3)
     return TensorDict(
-        pixels=torch.from_numpy(np.stack(frames)),  # (T + 1, H, W, 3)
+        pixels=pixels if frame_filter is None else frame_filter(pixels, episode),
         proprio=torch.as_tensor(np.stack(proprios), dtype=torch.float32),
         state=torch.as_tensor(np.stack(states), dtype=torch.float32),
         action=torch.as_tensor(padded, dtype=torch.float32),
@@ -129,7 +165,8 @@ def collect_trajectory(envs, explorer, rng, num_blocks: int, episode: int) -> Te
 if __name__ == "__main__":
     # ---- config ----
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--task", choices=sorted(EXPLORERS), default="medium_maze")
+    parser.add_argument("--task", choices=sorted(EXPLORERS), help="default: medium_maze, or the condition's")
+    parser.add_argument("--condition", help="collect under this registered condition's shifts")
     parser.add_argument("--episodes", type=int, default=1600)
     parser.add_argument("--blocks-per-episode", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
@@ -140,8 +177,15 @@ if __name__ == "__main__":
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     log = logging.getLogger("collect")
-    # what must match for a restart to continue the same run
-    config = {k: v for k, v in vars(args).items() if k not in ("out", "checkpoint_every")}
+    if args.condition is not None:
+        task = conditions.get_condition(args.condition).task
+        if args.task not in (None, task):
+            parser.error(f"--condition {args.condition} is a {task} condition, not {args.task}")
+        args.task = task
+    args.task = args.task or "medium_maze"
+    # what must match for a restart to continue the same run (no condition: as before it existed)
+    config = {k: v for k, v in vars(args).items()
+              if k not in ("out", "checkpoint_every") and not (k == "condition" and v is None)}
 
     # ---- build ----
     n_heldout = int(round(args.episodes * args.heldout_fraction))
@@ -152,7 +196,12 @@ if __name__ == "__main__":
     args.out.mkdir(parents=True, exist_ok=True)
     buffers = {split: _make_buffer(paths[split], sizes[split] * rows_per_traj)
                for split in paths if sizes[split] > 0}
-    envs = ENVS[args.task](args.image_size)
+    frame_filter = None
+    if args.condition is None:
+        envs = ENVS[args.task](args.image_size)
+    else:
+        envs, condition_filter = condition_envs(args.condition, args.image_size)
+        frame_filter = lambda pixels, i: condition_filter(pixels, args.seed * 100_000 + i)  # noqa: E731
     explorer = EXPLORERS[args.task]
 
     progress_path = args.out / PROGRESS_FILE
@@ -184,9 +233,9 @@ if __name__ == "__main__":
     # ---- loop ----
     start_time, blocks = time.perf_counter(), 0
     for i in tqdm(range(completed, args.episodes), initial=completed, total=args.episodes,
-                  desc=f"collect {args.task}"):
+                  desc=f"collect {args.condition or args.task}"):
         rng = np.random.default_rng((args.seed, i))
-        rows = collect_trajectory(envs, explorer, rng, args.blocks_per_episode, episode=i)
+        rows = collect_trajectory(envs, explorer, rng, args.blocks_per_episode, episode=i, frame_filter=frame_filter)
         buffers["heldout" if i in heldout_ids else "train"].extend(rows)
         blocks += args.blocks_per_episode
         if (i + 1) % args.checkpoint_every == 0 or i + 1 == args.episodes:

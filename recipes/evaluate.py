@@ -10,6 +10,10 @@ Usage::
     python recipes/evaluate.py --conditions all --arms frozen predlast predfirst sandwich \\
         --preset cpu --backend process --workers 2 --out results/cpu
 
+    # Sandwich fitted offline (recipes/offline_adapt.py), as a fixed correction or adapted further
+    python recipes/evaluate.py --conditions pusht/kv2x --arms sandwich --init-params runs/offline/pusht_kv2x \\
+        --no-online --out runs/offline_fixed
+
 Conditions are names or groups of ``envs.list_conditions`` (``pusht/*``, ``compound``,
 ``primary``, ``all``); arms are those of ``sandwich_rl.make_arm``. Every finished episode is one
 JSON record under ``OUT/records`` (schema: ``sandwich_rl.evaluation.RECORD_FIELDS``); started
@@ -35,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl import ARMS  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell  # noqa: E402
+from sandwich_rl.offline import read_provenance  # noqa: E402
 
 log = logging.getLogger("evaluate")
 
@@ -49,6 +54,10 @@ def parse_args(argv=None):
     p.add_argument("--cycles", type=int, help="override the preset's cycle budget")
     p.add_argument("--reset", choices=["episode", "never"], help="adapter reset mode (default: episode)")
     p.add_argument("--no-early-stop", action="store_true", help="play every cycle even after success")
+    p.add_argument("--init-params", type=Path,
+                   help="arm parameters saved by recipes/offline_adapt.py, loaded before every episode")
+    p.add_argument("--no-online", action="store_true",
+                   help="no adaptation steps: the arm is a fixed correction (e.g. with --init-params)")
     p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--backend", choices=["inprocess", "process", "ray"], default="inprocess")
@@ -80,9 +89,15 @@ def main(argv=None):
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # one storage line per episode otherwise
     settings = EVAL_PRESETS[args.preset]
     overrides = {"seeds": tuple(args.seeds) if args.seeds else None, "episodes": args.episodes,
-                 "cycles": args.cycles, "reset": args.reset, "threads": args.threads}
+                 "cycles": args.cycles, "reset": args.reset, "threads": args.threads,
+                 "init_params": str(args.init_params) if args.init_params else None}
     settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None},
-                       early_stop=not args.no_early_stop)
+                       early_stop=not args.no_early_stop, online=not args.no_online)
+    if args.init_params is not None:
+        saved = read_provenance(args.init_params)["arm"]  # fail now, not in the middle of the grid
+        if any(a not in ("frozen", saved) for a in args.arms):
+            raise SystemExit(f"--init-params {args.init_params} holds {saved!r} parameters: "
+                             f"it cannot initialise the arms {[a for a in args.arms if a not in ('frozen', saved)]}")
     conditions = expand_conditions(args.conditions)
     grid = [(c, a, s) for c in conditions for a in args.arms for s in settings.seeds]
     spec = {"conditions": conditions, "arms": list(args.arms), "settings": settings.to_dict(),
@@ -96,6 +111,8 @@ def main(argv=None):
             raise SystemExit(f"{args.out} holds another grid (differs in {changed}); see {grid_file}. "
                              "Use another --out, or the same arguments to resume.")
     grid_file.write_text(json.dumps(spec, indent=2))
+    command = "python recipes/evaluate.py " + " ".join(sys.argv[1:] if argv is None else map(str, argv))
+    (args.out / "command.txt").write_text(command + "\n")
 
     # ---- run ----
     store = RecordStore(args.out)

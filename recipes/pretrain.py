@@ -155,6 +155,10 @@ def main(argv=None):
         torch.random.set_rng_state(state["rng"])
         start, elapsed = state["step"], state["elapsed"]
         log.info("resumed from %s at step %d", ckpt, start)
+        # Steps logged after the checkpoint are played again: drop their log lines.
+        lines = (run_dir / "log.jsonl").read_text().splitlines() if (run_dir / "log.jsonl").exists() else []
+        kept = [line for line in lines if json.loads(line)["step"] <= start]
+        (run_dir / "log.jsonl").write_text("".join(line + "\n" for line in kept))
 
     # ---- loop ----
     model.train()

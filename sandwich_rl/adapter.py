@@ -54,6 +54,10 @@ class TestTimeAdapter:
         reset: ``"episode"`` restores the arm's initial parameters and a fresh optimiser at every
             :meth:`reset` (the paper's protocol); ``"never"`` keeps them across episodes (the
             buffer is still cleared, so windows never cross episodes).
+        update: False measures the prediction error (:meth:`step` still returns the loss and
+            sets :attr:`last_prediction_error`) without changing any parameter or switching
+            ``arm.train_modules`` to train mode: the arm is a fixed correction, e.g. parameters
+            fitted offline.
 
     A loss or gradient that is not finite skips the step: the parameters stay as they were,
     :attr:`skipped_steps` counts it and a warning is logged.
@@ -74,12 +78,13 @@ class TestTimeAdapter:
 
     __test__ = False  # not a pytest class, whatever its name says
 
-    def __init__(self, arm: Arm, buffer: AdaptationBuffer | None = None, reset: str = "episode"):
+    def __init__(self, arm: Arm, buffer: AdaptationBuffer | None = None, reset: str = "episode", update: bool = True):
         if reset not in ("episode", "never"):
             raise ValueError(f"reset must be 'episode' or 'never', got {reset!r}")
         self.arm = arm
         self.buffer = buffer if buffer is not None else AdaptationBuffer(5, arm.model.config.history)
         self.reset_mode = reset
+        self.update = update
         self.optimizer: torch.optim.Optimizer | None = None
         self.skipped_steps = 0
         self.steps = 0
@@ -112,6 +117,8 @@ class TestTimeAdapter:
     def step(self) -> float:
         """One adaptation step on the buffer; returns the loss before the step (NaN if skipped).
 
+        With ``update=False`` only the loss is computed: no step is taken.
+
         Also sets :attr:`last_prediction_error`: the error of the prediction of the newest frame
         from its full context, before this step.
         """
@@ -119,20 +126,21 @@ class TestTimeAdapter:
             raise RuntimeError("nothing to adapt on: observe() a transition first")
         frames, windows = self.buffer.windows()
         model = self.arm.model
-        with torch.enable_grad():
-            modes = [m.training for m in self.arm.train_modules]
-            for m in self.arm.train_modules:
+        train_modules = self.arm.train_modules if self.update else ()
+        with torch.enable_grad() if self.update else torch.no_grad():
+            modes = [m.training for m in train_modules]
+            for m in train_modules:
                 m.train()
             try:
                 errors = latent_prediction_errors(model, frames, windows)  # (W, K)
             finally:
-                for m, mode in zip(self.arm.train_modules, modes):
+                for m, mode in zip(train_modules, modes):
                     m.train(mode)
             mask = windows["mask"]
             newest = (windows["index"] + 1 == frames.shape[0] - 1) & mask
             self.last_prediction_error = float(errors[newest][0].detach()) if newest.any() else math.nan
             loss = errors[mask].mean()
-            if not self.arm.adapts:
+            if not self.arm.adapts or not self.update:
                 return float(loss.detach())
             if not torch.isfinite(loss):
                 return self._skip(f"non-finite loss {float(loss.detach())}")

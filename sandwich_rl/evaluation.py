@@ -25,6 +25,7 @@ import torch
 
 from sandwich_rl.adapter import TestTimeAdapter
 from sandwich_rl.arms import make_arm
+from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy
 from sandwich_rl.world_model import JEPAWorldModel
@@ -65,6 +66,12 @@ class EvalSettings:
             same; it only saves the remaining cycles).
         reset: the adapter's reset mode, ``"episode"`` (paper) or ``"never"``.
         threads: torch threads per cell (fixed, so results do not depend on the backend).
+        init_params: directory of arm parameters saved by
+            :func:`~sandwich_rl.offline.save_arm_parameters` (e.g. fitted offline), loaded into
+            the arm after it is built and made the state every episode starts from. Arms
+            without parameters (``frozen``) ignore it; any other arm must be the saved one.
+        online: False makes the arm a fixed correction: the adapter measures the prediction
+            error but takes no adaptation step.
     """
 
     episodes: int
@@ -77,10 +84,16 @@ class EvalSettings:
     early_stop: bool = True
     reset: str = "episode"
     threads: int = 1
+    init_params: str | None = None
+    online: bool = True
 
     def to_dict(self) -> dict:
         out = asdict(self)
         out["seeds"] = list(self.seeds)
+        # Left out at their defaults, so grids pinned before these options existed still resume.
+        for key, default in (("init_params", None), ("online", True)):
+            if out[key] == default:
+                del out[key]
         return out
 
 
@@ -164,7 +177,8 @@ def build_policy(arm, task: str, settings: EvalSettings, seed: int) -> AdaptiveP
         horizon=settings.horizon,
         **TASK_PLANNING.get(task, {}),
     )
-    return AdaptivePlanningPolicy(planner, TestTimeAdapter(arm, reset=settings.reset), seed=seed)
+    adapter = TestTimeAdapter(arm, reset=settings.reset, update=settings.online)
+    return AdaptivePlanningPolicy(planner, adapter, seed=seed)
 
 
 def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSettings) -> dict:
@@ -221,6 +235,9 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
     ckpt = Path(checkpoints) / condition.model
     wm = JEPAWorldModel.from_checkpoint(ckpt)
     arm = make_arm(arm_name, wm)
+    if settings.init_params is not None and arm.adapts:
+        load_arm_parameters(arm, settings.init_params)
+        arm.set_initial_state()  # the per-episode reset returns to the loaded values
     policy = build_policy(arm, condition.task, settings, seed)
     env = envs.make_env(
         condition_name,

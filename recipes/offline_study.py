@@ -1,0 +1,225 @@
+"""Offline adaptation study: how much shifted data each arm needs, and what planning gains from it.
+
+Usage::
+
+    python recipes/offline_study.py --checkpoints checkpoints --conditions pusht/kv2x medium_maze/damping50x \\
+        --out results/offline/main
+
+For each condition (default ``pusht/kv2x`` and ``medium_maze/damping50x``), with the
+condition's checkpoint ``CHECKPOINTS/<model>``:
+
+1. **data**: the buffer ``DATA/<condition>`` (``/`` written ``__``), recorded under the
+   condition's shifts with ``recipes/collect.py --condition`` at the checkpoint's image size
+   (collected first if absent; the collection resumes like any other).
+2. **fits**: every arm of ``--arms`` (default Sandwich and AdaJEPA's three) fitted with
+   ``sandwich_rl.offline.fit_arm`` on at most each of ``--sizes`` transitions, all scored on
+   the same held-out trajectories; parameters and provenance go to
+   ``OUT/fits/<condition>/<arm>/n<size>``.
+3. **planning**: evaluation cells (``sandwich_rl.evaluation.run_cell``) of four variants:
+   ``frozen``, ``online`` (Sandwich adapted online, the paper's protocol), ``offline``
+   (Sandwich fitted on ``--eval-size`` transitions, a fixed correction) and ``offline_online``
+   (the offline fit as the starting point of every episode's online adaptation), records under
+   ``OUT/eval/<condition>/<variant>``.
+
+Then ``OUT/study.md`` (tables) and ``OUT/study.png`` (validation error vs transitions per arm;
+success rate per variant). Started again with the same arguments the study skips finished
+fits and episodes; ``OUT/study.json`` pins the arguments, and other arguments into the same
+directory are refused.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402
+from sandwich_rl import JEPAWorldModel, make_arm  # noqa: E402
+from sandwich_rl.data import load_buffer  # noqa: E402
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell  # noqa: E402
+from sandwich_rl.offline import PROVENANCE_FILE, fit_arm, read_provenance, save_arm_parameters  # noqa: E402
+
+log = logging.getLogger("offline_study")
+COLLECT = Path(__file__).resolve().parent / "collect.py"
+VARIANTS = {  # name: (arm, loads the offline fit, adapts online)
+    "frozen": ("frozen", False, True),
+    "online": ("sandwich", False, True),
+    "offline": ("sandwich", True, False),
+    "offline_online": ("sandwich", True, True),
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--conditions", nargs="+", default=["pusht/kv2x", "medium_maze/damping50x"])
+    p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
+    p.add_argument("--data", type=Path, default=Path("data/shifted"), help="where the shifted buffers live")
+    p.add_argument("--collect-episodes", type=int, default=200, help="trajectories per shifted buffer")
+    p.add_argument("--blocks-per-episode", type=int, default=20)
+    p.add_argument("--arms", nargs="+", default=["sandwich", "predlast", "predfirst", "lora"])
+    p.add_argument("--sizes", nargs="+", type=int, default=[200, 400, 800, 1600, 3200],
+                   help="--max-transitions of the fits")
+    p.add_argument("--eval-size", type=int, help="transitions of the Sandwich fit planned with (default: the largest)")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--val-fraction", type=float, default=0.2)
+    p.add_argument("--patience", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0, help="collection, split and fit seed")
+    p.add_argument("--preset", default="cpu", choices=sorted(EVAL_PRESETS))
+    p.add_argument("--episodes", type=int, help="override the preset's episodes per seed")
+    p.add_argument("--seeds", nargs="+", type=int, help="override the preset's evaluation seeds")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path, default=Path("results/offline/main"))
+    return p.parse_args(argv)
+
+
+def slug(condition: str) -> str:
+    return condition.replace("/", "__")
+
+
+def collect(condition: str, buffer: Path, image_size: int, args) -> None:
+    if (buffer / "collect_progress.json").is_file():
+        progress = json.loads((buffer / "collect_progress.json").read_text())
+        if progress["completed"] == progress["config"]["episodes"]:
+            return
+    cmd = [sys.executable, str(COLLECT), "--condition", condition, "--episodes", str(args.collect_episodes),
+           "--blocks-per-episode", str(args.blocks_per_episode), "--seed", str(args.seed),
+           "--image-size", str(image_size), "--out", str(buffer)]
+    log.info("collecting %s", " ".join(cmd))
+    subprocess.run(cmd, check=True)
+
+
+def fit_dir(args, condition: str, arm: str, size: int) -> Path:
+    return args.out / "fits" / slug(condition) / arm / f"n{size}"
+
+
+def mean(xs):
+    xs = [x for x in xs if x is not None and not math.isnan(x)]
+    return sum(xs) / len(xs) if xs else math.nan
+
+
+def write_report(args, fits: dict, evals: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines = [f"# Offline adaptation study: {', '.join(args.conditions)}", "",
+             "Validation latent prediction error (held-out shifted trajectories, the same for every size); "
+             "`frozen` is the pretrained model's. Columns: the `--max-transitions` budget (transitions used).", ""]
+    for condition in args.conditions:
+        rows = fits[condition]
+        lines += [f"## {condition}", "", "| arm | " + " | ".join(f"n{s}" for s in args.sizes) + " |",
+                  "|---|" + "---|" * len(args.sizes)]
+        frozen = next(iter(rows.values()))[0]["frozen_val_error"]
+        lines.append("| frozen | " + " | ".join(f"{frozen:.5f}" for _ in args.sizes) + " |")
+        for arm, provs in rows.items():
+            lines.append(f"| {arm} | " + " | ".join(
+                f"{p['final_val_error']:.5f} ({p['transitions']})" for p in provs) + " |")
+        lines.append("")
+    lines += ["## Planning", "", f"Sandwich fitted on at most {args.eval_size} transitions; "
+              f"preset `{args.preset}`.", "",
+              "| condition | variant | success | episodes | mean prediction error |", "|---|---|---|---|---|"]
+    for (condition, variant), records in evals.items():
+        wins = sum(r["success"] for r in records)
+        err = mean([mean(r["prediction_error"]) for r in records])
+        rate = 100 * wins / max(1, len(records))
+        lines.append(f"| {condition} | {variant} | {rate:.1f}% | {len(records)} | {err:.5f} |")
+    (args.out / "study.md").write_text("\n".join(lines) + "\n")
+
+    fig, axes = plt.subplots(1, len(args.conditions) + 1, figsize=(4.5 * (len(args.conditions) + 1), 3.6))
+    for ax, condition in zip(axes, args.conditions):
+        for arm, provs in fits[condition].items():
+            ax.plot([p["transitions"] for p in provs], [p["final_val_error"] for p in provs], "o-", label=arm)
+        ax.axhline(next(iter(fits[condition].values()))[0]["frozen_val_error"], color="k", ls=":", label="frozen")
+        ax.set(xscale="log", xlabel="fitting transitions", ylabel="validation prediction MSE", title=condition)
+        ax.legend(fontsize=8)
+    ax = axes[-1]
+    width = 0.8 / len(args.variants)
+    for i, variant in enumerate(args.variants):
+        rates = [100 * mean([float(r["success"]) for r in evals.get((c, variant), [])]) for c in args.conditions]
+        ax.bar([j + i * width for j in range(len(args.conditions))], rates, width, label=variant)
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(args.conditions))], args.conditions, fontsize=8)
+    ax.set(ylabel="success rate (%)", title="planning", ylim=(0, 100))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out / "study.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    # ---- config ----
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    torch.set_num_threads(args.threads)
+    args.sizes = sorted(set(args.sizes))
+    args.eval_size = args.eval_size or args.sizes[-1]
+    if args.eval_size not in args.sizes:
+        raise SystemExit(f"--eval-size {args.eval_size} must be one of --sizes {args.sizes}")
+    if "sandwich" not in args.arms and set(args.variants) & {"offline", "offline_online"}:
+        raise SystemExit("the offline planning variants need the sandwich arm in --arms")
+    settings = EVAL_PRESETS[args.preset]
+    settings = replace(settings, threads=args.threads, **{k: v for k, v in {
+        "episodes": args.episodes, "seeds": tuple(args.seeds) if args.seeds else None}.items() if v is not None})
+    spec = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("threads", "out")}
+    spec["settings"] = settings.to_dict()
+    args.out.mkdir(parents=True, exist_ok=True)
+    spec_file = args.out / "study.json"
+    if spec_file.exists() and json.loads(spec_file.read_text()) != spec:
+        raise SystemExit(f"{args.out} holds a study with other arguments ({spec_file}); use another --out")
+    spec_file.write_text(json.dumps(spec, indent=2))
+
+    fits, evals = {}, {}
+    for condition in args.conditions:
+        ckpt = args.checkpoints / envs.get_condition(condition).model
+        wm = JEPAWorldModel.from_checkpoint(ckpt)
+        buffer_dir = args.data / slug(condition)
+
+        # ---- data ----
+        collect(condition, buffer_dir, wm.config.image_size, args)
+        buffer = load_buffer(buffer_dir)
+
+        # ---- fits ----
+        fits[condition] = {}
+        for arm_name in args.arms:
+            for size in args.sizes:
+                out = fit_dir(args, condition, arm_name, size)
+                if not (out / PROVENANCE_FILE).is_file():  # written last: a finished fit
+                    log.info("fit %s on %s, at most %d transitions", arm_name, condition, size)
+                    arm = make_arm(arm_name, wm, init_seed=args.seed)
+                    result = fit_arm(arm, buffer, epochs=args.epochs, batch_size=args.batch_size,
+                                     val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
+                                     max_transitions=size)
+                    save_arm_parameters(arm, out, {"buffer": str(buffer_dir), "checkpoint": str(ckpt),
+                                                   "condition": condition, **result.summary()})
+                fits[condition].setdefault(arm_name, []).append(read_provenance(out))
+
+        # ---- planning ----
+        for variant in args.variants:
+            arm_name, offline, online = VARIANTS[variant]
+            init = str(fit_dir(args, condition, "sandwich", args.eval_size)) if offline else None
+            cell_settings = replace(settings, init_params=init, online=online)
+            run_dir = args.out / "eval" / slug(condition) / variant
+            for seed in settings.seeds:
+                log.info("planning %s %s seed %d", condition, variant, seed)
+                run_cell(condition, arm_name, seed, cell_settings, args.checkpoints, run_dir)
+            evals[condition, variant] = [r for r in RecordStore(run_dir).load()
+                                         if r["condition"] == condition and r["seed"] in settings.seeds
+                                         and r["episode"] < settings.episodes]
+
+    # ---- report ----
+    write_report(args, fits, evals)
+    log.info("wrote %s and %s", args.out / "study.md", args.out / "study.png")
+
+
+if __name__ == "__main__":
+    main()

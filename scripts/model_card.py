@@ -1,0 +1,61 @@
+"""Writes ``<checkpoint>/README.md``: what the model is, how it was trained, and how it plans.
+
+    python -m scripts.model_card checkpoints/medium_maze --eval runs/frozen_medium_maze
+
+Training facts come from the checkpoint's ``config.json`` (written by ``recipes/pretrain.py``);
+success rates from the evaluation run's records (``recipes/evaluate.py``), with that run's command.
+"""
+import argparse
+import json
+from pathlib import Path
+
+from sandwich_rl import JEPAWorldModel
+from sandwich_rl.evaluation import RecordStore
+from sandwich_rl.metrics import condition_stats
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--eval", type=Path, nargs="*", default=[], help="evaluation run directories")
+    p.add_argument("--curves", type=Path, help="learning-curve PNG to copy beside the card")
+    args = p.parse_args()
+    wm = JEPAWorldModel.from_checkpoint(args.checkpoint)
+    meta = json.loads((args.checkpoint / "config.json").read_text())["metadata"]
+    n_params = sum(x.numel() for x in wm.parameters())
+    lines = [
+        f"# {args.checkpoint.name}", "",
+        f"JEPA world model (`{wm.config.encoder}` encoder, {wm.config.image_size} px, predictor depth "
+        f"{wm.config.depth}, {wm.config.heads}×{wm.config.head_dim} heads, MLP {wm.config.mlp_dim}); "
+        f"{n_params:,} parameters; checkpoint hash `{wm.checkpoint_hash}`.", "",
+        "## Training", "",
+        f"- data: `{meta.get('data')}`: {meta.get('train_rows'):,} training rows (frames), "
+        f"{meta.get('heldout_rows'):,} held-out rows",
+        f"- {meta.get('steps')} steps of {meta.get('batch_windows')} windows of 4 frames, "
+        f"{meta.get('train_seconds', 0) / 60:.0f} min on this project's 2-core CPU machine",
+        f"- final latent prediction MSE (visual + proprio): train {meta.get('final_train_pred_mse'):.3f}, "
+        f"held-out {meta.get('final_val_pred_mse'):.3f}",
+        f"- command: `python {meta.get('recipe')}`", "",
+    ]
+    if args.curves:
+        (args.checkpoint / "curves.png").write_bytes(args.curves.read_bytes())
+        lines += ["![learning curves](curves.png)", ""]
+    for run in args.eval:
+        records = RecordStore(run).load()
+        grid = json.loads((run / "grid.json").read_text())
+        lines += [f"## Planning success ({run})", "", "| condition | arm | success (%) | episodes |", "|---|---|---|---|"]
+        counts = {}
+        for r in records:
+            counts[(r["condition"], r["arm"])] = counts.get((r["condition"], r["arm"]), 0) + 1
+        for (cond, arm), (mean, std, seeds) in sorted(condition_stats(records).items()):
+            lines.append(f"| `{cond}` | {arm} | {mean:.1f}" + (f" ± {std:.1f}" if seeds > 1 else "") + f" | {counts[(cond, arm)]} |")
+        s = grid["settings"]
+        command = (run / "command.txt").read_text().strip() if (run / "command.txt").exists() else "?"
+        lines += ["", f"Measured with `{command}`.", "", f"Settings: {s['num_candidates']} candidates, {s['top_k']} elites, {s['optim_steps']} iterations, "
+                  f"horizon {s['horizon']}, {s['cycles']} cycles, seeds {s['seeds']}.", ""]
+    (args.checkpoint / "README.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

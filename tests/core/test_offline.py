@@ -1,0 +1,239 @@
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
+
+from sandwich_rl import JEPAWorldModel, TestTimeAdapter, make_arm
+from sandwich_rl.adapter import latent_prediction_errors
+from sandwich_rl.data import load_buffer, window_frames
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
+from sandwich_rl.offline import (
+    fit_arm,
+    load_arm_parameters,
+    read_provenance,
+    save_arm_parameters,
+    split_trajectories,
+)
+from sandwich_rl.pretraining import pretraining_loss
+
+ROOT = Path(__file__).resolve().parents[2]
+NOMINAL_GAIN = 1.5
+
+
+def trajectories(n_traj: int, rows: int, gain: float, seed: int) -> TensorDict:
+    """A blob on a 16 px frame moved by ``gain`` x the mean of each action block: the rows of
+    ``n_traj`` trajectories in the collection format, flattened ``(n_traj * rows,)``."""
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.rand(n_traj, 2, generator=g) * 8 + 4  # (N, 2) pixels
+    actions = torch.rand(n_traj, rows, 5, 2, generator=g) * 2 - 1  # (N, T, 5, 2)
+    pixels = torch.zeros(n_traj, rows, 16, 16, 3, dtype=torch.uint8)
+    proprio = torch.zeros(n_traj, rows, 4)
+    yy, xx = torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="ij")
+    for t in range(rows):
+        d2 = (yy - pos[:, None, None, 0]) ** 2 + (xx - pos[:, None, None, 1]) ** 2  # (N, 16, 16)
+        pixels[:, t] = (255 * torch.exp(-d2 / 4)).to(torch.uint8)[..., None].expand(-1, -1, -1, 3)
+        velocity = gain * actions[:, t].mean(1)
+        proprio[:, t] = torch.cat([pos / 16, velocity], -1)
+        pos = (pos + velocity).clamp(1, 14)
+    td = TensorDict(
+        pixels=pixels, proprio=proprio, action=actions,
+        episode=torch.arange(n_traj)[:, None].expand(-1, rows), step=torch.arange(rows).expand(n_traj, -1),
+        batch_size=[n_traj, rows],
+    )
+    return td.reshape(-1)
+
+
+def in_memory(rows: TensorDict) -> ReplayBuffer:
+    rb = ReplayBuffer(storage=LazyTensorStorage(len(rows)))
+    rb.extend(rows)
+    return rb
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    """The tiny model pretrained (seconds) on the nominal dynamics, saved as a checkpoint."""
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny")
+    data = trajectories(64, 8, NOMINAL_GAIN, seed=0).reshape(64, 8)
+    opt = torch.optim.AdamW(wm.parameters(), 3e-3)
+    for _ in range(200):
+        i, s = torch.randint(0, 64, (32,)), torch.randint(0, 8 - 3, (32,))
+        windows = data[i[:, None], s[:, None] + torch.arange(4)]  # (32, K + 1)
+        loss, _ = pretraining_loss(wm, windows.select("pixels", "proprio", "action"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    path = tmp_path_factory.mktemp("ckpt") / "medium_maze"
+    wm.eval().save(path)
+    return path
+
+
+def frozen_error(wm, rows: TensorDict) -> float:
+    """Mean error over every window of 4 frames of 8-row trajectories."""
+    traj = rows.reshape(-1, 8).select("pixels", "proprio", "action")
+    windows = torch.cat([traj[:, s : s + 4] for s in range(8 - 3)])  # (5 N, 4)
+    frames, index = window_frames(windows, 3)
+    with torch.no_grad():
+        return float(latent_prediction_errors(wm, frames, index).mean())
+
+
+def test_split_is_by_trajectory_deterministic_and_keeps_validation_fixed():
+    episodes = torch.arange(20).repeat_interleave(5)[torch.randperm(100)]  # rows in any order
+    a = split_trajectories(episodes, val_fraction=0.25, seed=3)
+    assert a == split_trajectories(episodes, val_fraction=0.25, seed=3)
+    assert a != split_trajectories(episodes, val_fraction=0.25, seed=4)
+    assert len(a.val_episodes) == 5 and set(a.fit_episodes).isdisjoint(a.val_episodes)
+    assert (a.fit_transitions, a.val_transitions) == (15 * 4, 5 * 4)
+    small = split_trajectories(episodes, val_fraction=0.25, seed=3, max_transitions=10)
+    assert small.val_episodes == a.val_episodes
+    assert small.fit_transitions == 8 and set(small.fit_episodes) < set(a.fit_episodes)
+
+
+def test_windows_never_cross_trajectories(pretrained):
+    rows = trajectories(6, 6, NOMINAL_GAIN, seed=5)
+    rows["step"][(rows["episode"] == 2) & (rows["step"] >= 3)] += 100  # a gap: two runs of 3 rows
+    rows = rows[torch.randperm(len(rows))]
+    result = fit_arm(make_arm("sandwich", JEPAWorldModel.from_checkpoint(pretrained)), in_memory(rows),
+                     epochs=1, batch_size=4, val_fraction=0.34, progress=False)
+    # A 6-row trajectory holds 3 windows of K + 1 = 4 frames; runs of 3 rows hold none.
+    assert result.num_fit_windows + result.num_val_windows == 5 * 3
+    assert len(result.val_errors) == 2 and len(result.train_losses) == 1
+
+
+def test_offline_fit_lowers_validation_error_on_a_shifted_buffer(pretrained):
+    torch.set_num_threads(1)
+    wm = JEPAWorldModel.from_checkpoint(pretrained)
+    shifted = trajectories(60, 8, 2 * NOMINAL_GAIN, seed=2)  # actions move the blob twice as far
+    # The shift is real: the pretrained model predicts shifted transitions much worse.
+    assert frozen_error(wm, shifted) > 1.5 * frozen_error(wm, trajectories(60, 8, NOMINAL_GAIN, seed=2))
+    arm = make_arm("sandwich", wm)
+    result = fit_arm(arm, in_memory(shifted), epochs=6, batch_size=32, val_fraction=0.25, patience=2, seed=0,
+                     progress=False)
+    assert result.frozen_val_error == pytest.approx(frozen_error(wm, shifted[torch.isin(
+        shifted["episode"], torch.tensor(result.split.val_episodes))]), rel=1e-3)
+    assert result.final_val_error < 0.96 * result.frozen_val_error  # 0.202 -> 0.190 on this data
+    assert result.final_val_error == min(result.val_errors)
+    # The arm holds the best epoch's parameters: measuring again gives that error.
+    again = fit_arm(arm, in_memory(shifted), epochs=0, val_fraction=0.25, seed=0, progress=False)
+    assert again.val_errors == [pytest.approx(result.final_val_error, rel=1e-5)]
+    assert wm.residuals is None  # the pretrained model itself is untouched
+
+
+SNIPPET = """
+import sys, torch
+torch.set_num_threads(1)
+from sandwich_rl import JEPAWorldModel, make_arm
+from sandwich_rl.data import load_buffer
+from sandwich_rl.offline import fit_arm, save_arm_parameters
+ckpt, buffer, out, arm_name = sys.argv[1:]
+arm = make_arm(arm_name, JEPAWorldModel.from_checkpoint(ckpt))
+result = fit_arm(arm, load_buffer(buffer), epochs=2, batch_size=8, val_fraction=0.25, seed=7, progress=False)
+save_arm_parameters(arm, out, {"buffer": buffer, **result.summary()})
+"""
+
+
+@pytest.mark.parametrize("arm_name", ["sandwich", "predlast"])
+def test_a_buffer_saved_and_refitted_in_a_fresh_process_gives_the_same_parameters(pretrained, tmp_path, arm_name):
+    torch.set_num_threads(1)
+    rows = trajectories(8, 6, 2 * NOMINAL_GAIN, seed=4)
+    rows = rows[torch.randperm(len(rows))]  # storage order must not matter
+    disk = ReplayBuffer(storage=LazyMemmapStorage(len(rows), scratch_dir=tmp_path / "buf" / "storage", existsok=True))
+    disk.extend(rows)
+    disk.dumps(tmp_path / "buf")  # the collection recipe's format
+    load_buffer(tmp_path / "buf")  # readable as a collected buffer
+    subprocess.run([sys.executable, "-c", SNIPPET, str(pretrained), str(tmp_path / "buf"), str(tmp_path / "fit"),
+                    arm_name], cwd=ROOT, check=True, capture_output=True)
+
+    arm = make_arm(arm_name, JEPAWorldModel.from_checkpoint(pretrained))
+    result = fit_arm(arm, in_memory(rows), epochs=2, batch_size=8, val_fraction=0.25, seed=7, progress=False)
+    fresh = make_arm(arm_name, JEPAWorldModel.from_checkpoint(pretrained))
+    provenance = load_arm_parameters(fresh, tmp_path / "fit")
+    mine, theirs = arm.state_dict(), fresh.state_dict()
+    assert mine.keys() == theirs.keys()
+    assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+    assert provenance["val_errors"] == result.val_errors
+    assert any(not torch.equal(v, make_arm(arm_name, JEPAWorldModel.from_checkpoint(pretrained)).state_dict()[k])
+               for k, v in mine.items())
+
+
+def test_saved_parameters_hold_only_the_arm_and_its_provenance(pretrained, tmp_path):
+    arm = make_arm("sandwich", JEPAWorldModel.from_checkpoint(pretrained))
+    save_arm_parameters(arm, tmp_path, {"buffer": "data/x", "transitions": 12})
+    from safetensors.torch import load_file
+
+    assert sum(v.numel() for v in load_file(str(tmp_path / "arm.safetensors")).values()) == arm.num_trainable
+    prov = read_provenance(tmp_path)
+    assert prov["arm"] == "sandwich" and prov["checkpoint_hash"] == arm.model.checkpoint_hash
+    assert prov["buffer"] == "data/x" and prov["transitions"] == 12 and "code_version" in prov
+    assert json.loads((tmp_path / "arm.json").read_text()) == prov
+
+
+def test_saved_parameters_refuse_another_checkpoint_or_arm(pretrained, tmp_path):
+    wm = JEPAWorldModel.from_checkpoint(pretrained)
+    save_arm_parameters(make_arm("sandwich", wm), tmp_path / "fit")
+    other = JEPAWorldModel("tiny").eval()
+    other.save(tmp_path / "other")
+    with pytest.raises(ValueError, match=f"{wm.checkpoint_hash}.*{other.checkpoint_hash}"):
+        load_arm_parameters(make_arm("sandwich", other), tmp_path / "fit")
+    with pytest.raises(ValueError, match="arm 'sandwich', not of arm 'predlast'"):
+        load_arm_parameters(make_arm("predlast", wm), tmp_path / "fit")
+    with pytest.raises(ValueError, match="no checkpoint_hash"):
+        save_arm_parameters(make_arm("sandwich", JEPAWorldModel("tiny")), tmp_path / "unsaved")
+
+
+def test_a_fixed_correction_measures_but_never_steps(pretrained):
+    arm = make_arm("predlast", JEPAWorldModel.from_checkpoint(pretrained))
+    before = arm.state_dict()
+    adapter = TestTimeAdapter(arm, update=False)
+    rows = trajectories(1, 4, NOMINAL_GAIN, seed=0)
+    obs = lambda i: rows[i].select("pixels", "proprio")  # noqa: E731
+    for i in range(3):
+        adapter.observe(obs(i), rows[i]["action"], obs(i + 1))
+        assert adapter.step() > 0
+    assert adapter.steps == 0 and adapter.optimizer is None
+    assert all(torch.equal(v, arm.state_dict()[k]) for k, v in before.items())
+
+
+def test_run_cell_starts_every_episode_from_the_loaded_parameters(pretrained, tmp_path, monkeypatch):
+    import sandwich_rl.evaluation as evaluation
+
+    wm = JEPAWorldModel.from_checkpoint(pretrained)
+    fitted = make_arm("sandwich", wm)
+    fit_arm(fitted, in_memory(trajectories(8, 6, 2 * NOMINAL_GAIN, seed=1)), epochs=1, batch_size=8, progress=False)
+    save_arm_parameters(fitted, tmp_path / "fit")
+    saved = fitted.state_dict()
+    built = []
+    monkeypatch.setattr(evaluation, "make_arm", lambda *a, **k: built.append(make_arm(*a, **k)) or built[-1])
+    smoke = EVAL_PRESETS["smoke"]
+    checkpoints = pretrained.parent
+
+    fixed = replace(smoke, init_params=str(tmp_path / "fit"), online=False)
+    with monkeypatch.context() as m:  # a fixed correction never builds an optimiser
+        m.setattr(TestTimeAdapter, "_optimizer", lambda self: pytest.fail("an adaptation step was taken"))
+        run_cell("medium_maze/damping50x", "sandwich", 0, fixed, checkpoints, tmp_path / "fixed")
+    assert all(torch.equal(saved[k], v) for k, v in built[-1].state_dict().items())
+
+    online = replace(smoke, init_params=str(tmp_path / "fit"))
+    run_cell("medium_maze/damping50x", "sandwich", 0, online, checkpoints, tmp_path / "online")
+    arm = built[-1]
+    assert any(not torch.equal(saved[k], v) for k, v in arm.state_dict().items())  # adapted...
+    arm.reset()
+    assert all(torch.equal(saved[k], v) for k, v in arm.state_dict().items())  # ...from the loaded values
+    records = RecordStore(tmp_path / "fixed").load()
+    assert len(records) == smoke.episodes and all(r["num_trainable"] == arm.num_trainable for r in records)
+    # The frozen arm ignores init_params (the baseline of the same grid).
+    run_cell("medium_maze/damping50x", "frozen", 0, fixed, checkpoints, tmp_path / "frozen")
+
+
+def test_default_settings_serialise_as_before():
+    keys = set(EVAL_PRESETS["cpu"].to_dict())
+    assert "init_params" not in keys and "online" not in keys
+    fixed = replace(EVAL_PRESETS["cpu"], init_params="runs/fit", online=False).to_dict()
+    assert fixed["init_params"] == "runs/fit" and fixed["online"] is False
