@@ -31,8 +31,10 @@ from torchrl.envs.transforms.utils import _set_missing_tolerance
 
 __all__ = [
     "Brightness",
+    "CameraShift",
     "DynamicsShift",
     "GaussianBlur",
+    "LightShift",
     "Recolor",
     "SaltAndPepper",
     "ShiftedEnv",
@@ -388,3 +390,64 @@ class ShiftedEnv(TransformedEnv):
             if callable(set_transform_seed):
                 set_transform_seed(seed)
         return next_seed
+
+
+class LightShift(Transform):
+    """Sets the scene light's diffuse intensity before every reset (a renderer setting).
+
+    Calls ``base_env.set_light(diffuse)``, which sets the value itself (not a multiple), so the
+    shift never compounds; reset and goal frames are rendered with it.
+
+    Args:
+        diffuse (float): the intensity (OGBench-Cube: nominal 0.7, shifted 0.3).
+
+    Examples:
+        >>> LightShift(0.3)
+        LightShift(diffuse=0.3)
+    """
+
+    def __init__(self, diffuse: float):
+        super().__init__(in_keys=[], out_keys=[])
+        if diffuse < 0:
+            raise ValueError(f"diffuse must be >= 0, got {diffuse}.")
+        self.diffuse = float(diffuse)
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        env = _base_env(self)
+        if not callable(getattr(env, "set_light", None)):
+            raise TypeError(f"{type(env).__name__} has no set_light(diffuse) hook.")
+        env.set_light(self.diffuse)
+        return super()._reset_env_preprocess(tensordict)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(diffuse={self.diffuse})"
+
+
+class CameraShift(Transform):
+    """Rotates the observation camera before every reset (a renderer setting).
+
+    Calls ``base_env.rotate_camera(yaw_deg, pitch_deg)``, which rotates from the nominal
+    orientation, so the shift never compounds; reset and goal frames see the rotated view.
+
+    Args:
+        yaw_deg (float): rotation about the world vertical, in degrees.
+        pitch_deg (float): rotation about the camera's horizontal axis, in degrees.
+
+    Examples:
+        >>> CameraShift(10.0, 10.0)
+        CameraShift(yaw_deg=10.0, pitch_deg=10.0)
+    """
+
+    def __init__(self, yaw_deg: float, pitch_deg: float):
+        super().__init__(in_keys=[], out_keys=[])
+        self.yaw_deg, self.pitch_deg = float(yaw_deg), float(pitch_deg)
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        env = _base_env(self)
+        if not callable(getattr(env, "rotate_camera", None)):
+            raise TypeError(f"{type(env).__name__} has no rotate_camera(yaw_deg, pitch_deg) hook.")
+        env.rotate_camera(self.yaw_deg, self.pitch_deg)
+        return super()._reset_env_preprocess(tensordict)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(yaw_deg={self.yaw_deg}, pitch_deg={self.pitch_deg})"

@@ -66,6 +66,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs as conditions  # noqa: E402
+from envs.cube import CubeEnv, cube_explorer  # noqa: E402
 from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
 from envs.push import SHAPES, ExploratoryPusher, PushEnv  # noqa: E402
 
@@ -96,12 +97,14 @@ ENVS = {
     "diverse_maze": lambda size: [PointMazeEnv("diverse_train", image_size=size)],
     "pusht": lambda size: [PushEnv("T", image_size=size)],
     "pushobj": lambda size: [PushEnv(shape, image_size=size) for shape in PUSHOBJ_TRAIN_SHAPES],
+    "cube": lambda size: [CubeEnv(image_size=size)],
 }
 EXPLORERS = {
     "medium_maze": maze_explorer,
     "diverse_maze": maze_explorer,
     "pusht": push_explorer,
     "pushobj": push_explorer,
+    "cube": cube_explorer,
 }
 PUSHOBJ_TRAIN_SHAPES = ("T", "L", "Z", "plus")
 

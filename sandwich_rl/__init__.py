@@ -3,6 +3,7 @@ from sandwich_rl.adapter import TestTimeAdapter, latent_prediction_errors
 from sandwich_rl.arms import ARMS, Arm, LoRALinear, make_arm
 from sandwich_rl.buffer import AdaptationBuffer
 from sandwich_rl.config import WorldModelConfig
+from sandwich_rl.patch_model import PatchWorldModel, load_dinov2
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy
 from sandwich_rl.residuals import ResidualMLP, SandwichResiduals
@@ -19,10 +20,12 @@ __all__ = [
     "JEPAWorldModel",
     "LatentCEMPlanner",
     "LoRALinear",
+    "PatchWorldModel",
     "ResidualMLP",
     "SandwichResiduals",
     "TestTimeAdapter",
     "WorldModelConfig",
     "latent_prediction_errors",
+    "load_dinov2",
     "make_arm",
 ]

@@ -8,6 +8,10 @@ from typing import Any
 
 __all__ = ["WorldModelConfig"]
 
+ENCODERS = ("resnet", "conv", "patch", "dinov2")
+PATCH_ENCODERS = ("patch", "dinov2")
+DINOV2_PATCH = 14
+
 
 @dataclass(frozen=True)
 class WorldModelConfig:
@@ -18,8 +22,11 @@ class WorldModelConfig:
     Args:
         image_size: side of the square input frames, in pixels.
         encoder: ``"resnet"`` (AdaJEPA: 5 downsampling residual blocks with BatchNorm and
-            LeakyReLU) or ``"conv"`` (stride-2 convolutions with GroupNorm, the CPU default).
-        encoder_channels: output channels of each downsampling stage.
+            LeakyReLU) or ``"conv"`` (stride-2 convolutions with GroupNorm, the CPU default) for
+            one token per frame; for patch tokens (:class:`~sandwich_rl.PatchWorldModel`),
+            ``"dinov2"`` (frozen DINOv2 ViT-S/14, one token per 14 px patch) or ``"patch"`` (the
+            ``"conv"`` stages, one token per cell of their output grid).
+        encoder_channels: output channels of each downsampling stage (``"dinov2"``: unused).
         head_hidden: hidden width of the projection head ``Linear(flat, head_hidden) → GELU →
             Linear(head_hidden, visual_dim) → LayerNorm``.
         visual_dim: width of the visual latent ``z_v``.
@@ -31,7 +38,8 @@ class WorldModelConfig:
         action_dim: width of ``z_a``.
         history: context length ``K`` of the predictor, in frames.
         depth, heads, head_dim, mlp_dim, dropout: predictor transformer sizes.
-        num_patches: tokens per frame (1 for the JEPA model).
+        num_patches: tokens per frame (1 for the JEPA model; ``encoder_grid ** 2`` for the
+            patch encoders).
 
     Examples:
         >>> cfg = WorldModelConfig.preset("paper-maze")
@@ -62,13 +70,21 @@ class WorldModelConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "encoder_channels", tuple(self.encoder_channels))
-        if self.encoder not in ("resnet", "conv", "patch"):
-            raise ValueError(f"encoder must be 'resnet', 'conv' or 'patch', got {self.encoder!r}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
         stages = len(self.encoder_channels)
-        if self.encoder != "patch" and self.image_size % (2**stages):
+        if self.encoder == "dinov2":
+            if self.image_size % DINOV2_PATCH:
+                raise ValueError(f"image_size {self.image_size} is not a multiple of the {DINOV2_PATCH} px ViT patch")
+        elif self.image_size % (2**stages):
             raise ValueError(
                 f"image_size {self.image_size} is not divisible by 2**{stages} "
                 f"(one halving per encoder stage)"
+            )
+        if self.encoder in PATCH_ENCODERS and self.num_patches != self.encoder_grid**2:
+            raise ValueError(
+                f"a {self.encoder!r} encoder at {self.image_size} px gives {self.encoder_grid**2} patches, "
+                f"but num_patches is {self.num_patches}"
             )
         if self.history < 1 or self.depth < 1:
             raise ValueError("history and depth must be at least 1")
@@ -88,6 +104,9 @@ class WorldModelConfig:
 
     @property
     def encoder_grid(self) -> int:
+        """Side of the encoder's output grid (patch encoders: ``sqrt(num_patches)``)."""
+        if self.encoder == "dinov2":
+            return self.image_size // DINOV2_PATCH
         return self.image_size // (2 ** len(self.encoder_channels))
 
     def replace(self, **changes) -> WorldModelConfig:
@@ -151,6 +170,40 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The T block is ~10 px wide at 64 px and the success tolerance (20 px of 512) is 2.5 px: at
     # 64 px PushT did not plan in SPEC §8, so the pushing default sees 96 px frames.
     "cpu-push": dict(_CPU, image_size=96),
+    # OGBench-Cube, DINO-WM style (SPEC §2): frozen DINOv2 ViT-S/14 at 224 px (16 x 16 = 256
+    # patch tokens of 384), no proprio, action blocks of 5 x 5-d, the paper's predictor.
+    "paper-cube": dict(
+        _PAPER, encoder="dinov2", encoder_channels=(), num_patches=256, proprio_in=0, action_in=5
+    ),
+    # CPU default for the cube. A CEM cycle runs 10 iterations x 5 rollout steps x 200
+    # candidates, and the cached rollout computes each new frame's P tokens once: 10k x P token
+    # passes through the predictor at ~2 FLOP per parameter each (attention over <= K x P keys
+    # adds ~4 K P x inner FLOP per token per block, small next to that at P = 16). The 3-block
+    # CPU predictor at width 394 has 1.8M parameters (0.6M per block), so P = 16 tokens is
+    # 160k x 3.7 MFLOP = 0.6 TFLOP per cycle; one 200-candidate rollout measured 1.7 s fp32 and
+    # 0.9 s bf16 on one thread of a loaded 2-core machine (17 s / 9 s per cycle there), i.e. a
+    # few seconds per cycle with both cores free; P = 64 would be four times that (the paper's
+    # 256 patches need a GPU). Hence 64 px frames, the four stride-2 GroupNorm conv
+    # stages of the maze model (64 px -> a 4 x 4 grid of 256 channels) and a per-cell Linear +
+    # LayerNorm to 384: 16 patch tokens of 16 x 16 px each, a 0.8M-parameter encoder trained
+    # here (no DINOv2 weights can be downloaded) and frozen before adaptation.
+    "cpu-cube": dict(
+        _CPU, encoder="patch", encoder_channels=(32, 64, 128, 256), num_patches=16, proprio_in=0, action_in=5
+    ),
+    "tiny-cube": dict(
+        image_size=16,
+        encoder="patch",
+        encoder_channels=(8, 8),
+        head_hidden=32,
+        depth=1,
+        heads=2,
+        head_dim=8,
+        mlp_dim=32,
+        dropout=0.0,
+        num_patches=16,
+        proprio_in=0,
+        action_in=5,
+    ),
     # A few-thousand-parameter model for tests and smoke runs.
     "tiny": dict(
         image_size=16,

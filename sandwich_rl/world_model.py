@@ -28,7 +28,7 @@ from safetensors.torch import load_file, save_file
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-from sandwich_rl.config import WorldModelConfig
+from sandwich_rl.config import PATCH_ENCODERS, WorldModelConfig
 
 __all__ = ["JEPAWorldModel", "ImageEncoder", "Predictor", "CheckpointError"]
 
@@ -79,6 +79,8 @@ class ImageEncoder(nn.Module):
 
     def __init__(self, config: WorldModelConfig):
         super().__init__()
+        if config.encoder not in ("resnet", "conv"):
+            raise ValueError(f"encoder {config.encoder!r} gives patch tokens: build a sandwich_rl.PatchWorldModel")
         self.image_size = config.image_size
         chans = (3, *config.encoder_channels)
         stage = _ResBlock if config.encoder == "resnet" else _conv_stage
@@ -481,6 +483,9 @@ class JEPAWorldModel(TensorDictSequential):
     def from_checkpoint(cls, path: str | Path, config: WorldModelConfig | None = None) -> JEPAWorldModel:
         """Loads a checkpoint written by :meth:`save`, in eval mode.
 
+        ``JEPAWorldModel.from_checkpoint`` of a patch-token checkpoint returns a
+        :class:`~sandwich_rl.PatchWorldModel`.
+
         Args:
             path: the checkpoint directory.
             config: if given, the checkpoint must have been made with this configuration.
@@ -496,6 +501,10 @@ class JEPAWorldModel(TensorDictSequential):
         if config is not None and config != stored:
             diff = {k: (v, stored.to_dict()[k]) for k, v in config.to_dict().items() if stored.to_dict()[k] != v}
             raise CheckpointError(f"checkpoint {path} was made with another config; (expected, stored): {diff}")
+        if cls is JEPAWorldModel and stored.encoder in PATCH_ENCODERS:
+            from sandwich_rl.patch_model import PatchWorldModel  # it subclasses this one
+
+            cls = PatchWorldModel
         model = cls(stored)
         model.load_weights(load_file(str(weights)), source=str(weights))
         model.checkpoint_hash = file_hash(weights)

@@ -1,0 +1,394 @@
+"""OGBench ``cube-single`` (UR5e + Robotiq gripper, one cube) as a TorchRL env, and its expert.
+
+The simulator is OGBench's own ``CubeEnv`` (package ``ogbench``, imported when an env is built):
+its MJCF scene, its 5-d relative end-effector action (x, y, z, yaw, gripper; normalised to
+[-1, 1], inverse kinematics to the arm's position servos), control step 0.05 s, and its
+64 px ``front_pixels`` camera. What this module adds is the env contract of
+``docs/environments.md`` without proprio: one ``step`` is an action block of 5 low-level
+actions, ``pixels``/``goal_pixels`` are rendered after the block, ``success`` is the cube within
+0.04 m of the goal cube position (OGBench's and LeWorldModel's criterion), and three shift hooks
+(SPEC §3): the arm's position gain, the global light and the camera orientation.
+
+``state`` is the full simulator state ``[qpos (21); qvel (20); ctrl (7)]``: the servos hold their
+``ctrl`` targets, so a state without them would not stand still. The cube position is
+``state[CUBE_POS]``.
+
+Episodes without given states: OGBench's data-collection reset (random arm pose, cube pose and
+target), then the noisy expert (:class:`NoisyCubeExpert`) for a random number of blocks gives the
+start, and ``goal_blocks`` more blocks the goal (25 steps later, the LeWorldModel protocol);
+pairs whose cube moved less than the success radius are redrawn (they would be won at step 0).
+
+The conditions of the paper's Table IV are registered by :func:`register_cube`, not at import:
+``import envs`` stays free of simulators and the Table I/II registry stays as it is.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+import torch
+from mujoco.rendering.classic import gl_context as _gl_context
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+if os.environ["MUJOCO_GL"] == "egl":
+    from mujoco.egl import GLContext as _EGLContext
+
+    # as in envs.maze: torchrl may have imported mujoco before MUJOCO_GL was set
+    if _gl_context.GLContext is not _EGLContext:
+        _gl_context.GLContext = _EGLContext
+
+__all__ = ["CubeEnv", "NoisyCubeExpert", "cube_explorer", "register_cube", "CUBE_CONDITIONS"]
+
+ACTION_DIM = 5
+NQ, NV, NU = 21, 20, 7
+CUBE_JOINT = "object_joint_0"
+
+
+def _quat_about(axis: np.ndarray, degrees: float) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, np.asarray(axis, dtype=np.float64), np.deg2rad(degrees))
+    return quat
+
+
+class NoisyCubeExpert:
+    """OGBench's scripted pick-and-place oracle (``CubeMarkovOracle``) plus Gaussian action noise.
+
+    The oracle picks the cube, carries it to OGBench's current target and releases it; when it
+    is done a new target is drawn, so a long trajectory keeps moving the cube (OGBench's "play"
+    data). Its own randomness (the final arm pose) is redrawn here from ``rng``, so a trajectory
+    depends on ``rng`` only.
+
+    Args:
+        env (CubeEnv): the env it acts in.
+        rng (np.random.Generator): source of the noise and of the oracle's choices.
+        noise (float): std of the Gaussian added to each normalised action. Defaults to 0.1.
+    """
+
+    def __init__(self, env: CubeEnv, rng: np.random.Generator, noise: float = 0.1):
+        from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
+
+        self.env, self.rng, self.noise = env, rng, noise
+        self.oracle = CubeMarkovOracle(env=env.ogbench_env, min_norm=0.4)
+        self._restart()
+
+    def _restart(self) -> None:
+        og = self.env.ogbench_env
+        self.oracle.reset(None, None)
+        # The oracle draws these from numpy's global generator; draw them from ours instead.
+        self.oracle._final_pos = self.rng.uniform(*og._arm_sampling_bounds)
+        self.oracle._final_yaw = self.rng.uniform(-np.pi, np.pi)
+
+    def act(self) -> np.ndarray:
+        """The next low-level action ``(5,)`` for the env's current state."""
+        og = self.env.ogbench_env
+        if self.oracle.done:
+            og.set_new_target(return_info=False)
+            self._restart()
+        action = self.oracle.select_action(None, og.compute_ob_info())
+        return np.clip(action + self.noise * self.rng.standard_normal(ACTION_DIM), -1.0, 1.0)
+
+    def actions(self, env: CubeEnv | None = None) -> np.ndarray:
+        """The next action block ``(5, 5)``, planned closed-loop and then undone.
+
+        The oracle reacts at every low-level step, but a block is chosen before it is executed:
+        the block is simulated here, recorded, and the simulator state restored bit for bit, so
+        executing the returned block reproduces exactly what the oracle did.
+        """
+        env = env or self.env
+        saved = env.save_sim()
+        block = np.empty((env.frameskip, ACTION_DIM))
+        for i in range(env.frameskip):
+            block[i] = self.act()
+            env.step_low_level(block[i])
+        env.restore_sim(saved)
+        return block.astype(np.float32)
+
+
+def cube_explorer(envs, rng, num_blocks):
+    """Collection explorer for ``recipes/collect.py``: a random OGBench start and the noisy expert."""
+    env = envs[0]
+    start = env.sample_random_start(rng)
+    expert = NoisyCubeExpert(env, rng)
+    return env, start, expert.actions
+
+
+class CubeEnv(EnvBase):
+    """OGBench ``cube-single`` whose step is one block of 5 low-level 5-d actions.
+
+    Keys after reset and under ``"next"`` after a step: ``pixels`` and ``goal_pixels``
+    ``(H, W, 3)`` uint8 from the fixed front camera, ``state``/``goal_state`` ``(48,)``, ``success``,
+    ``distance`` (cube to goal cube position, m), ``reward``, ``done``/``terminated``/``truncated``.
+    No ``proprio``: the DINO-WM model sees images only. The action is ``(5, 5)`` in [-1, 1].
+
+    Shift hooks: ``dynamics_params = ("arm_gain",)`` with :meth:`scale_dynamics` (the six arm
+    servos' ``actuator_gainprm[:, 0]`` and ``actuator_biasprm[:, 1]`` times a factor, from their
+    nominal values), :meth:`set_light` (diffuse of the global light, nominal 0.7) and
+    :meth:`rotate_camera` (yaw about the world z axis and pitch about the camera's x axis, from
+    the nominal orientation). None of them compounds.
+
+    Args:
+        image_size (int): side of the square frames. Defaults to 64 (the CPU default; the paper
+            renders 224).
+        terminate_on_success (bool): whether ``terminated`` follows ``success``. Defaults to False.
+        seed (int, optional): seed of the start/goal generator.
+        goal_blocks (int): expert blocks between start and goal. Defaults to 5 (25 steps).
+        max_warmup_blocks (int): the start is the state after 0..this many expert blocks from a
+            random OGBench reset. Defaults to 16.
+        expert_noise (float): action noise of the expert that draws start/goal pairs.
+        env_id (str): the OGBench task, ``"cube-single"``.
+
+    Examples:
+        >>> env = CubeEnv(image_size=32, seed=0)
+        >>> td = env.reset()
+        >>> td["pixels"].shape, td["state"].shape
+        (torch.Size([32, 32, 3]), torch.Size([48]))
+        >>> env.rand_step(td)["next", "success"].shape
+        torch.Size([1])
+    """
+
+    frameskip = 5
+    success_radius = 0.04
+    dynamics_params = ("arm_gain",)
+    layout_index = 0  # one scene (the collector records it as the variant)
+    camera = "front_pixels"
+
+    def __init__(
+        self,
+        image_size: int = 64,
+        terminate_on_success: bool = False,
+        seed: int | None = None,
+        goal_blocks: int = 5,
+        max_warmup_blocks: int = 16,
+        expert_noise: float = 0.1,
+        env_id: str = "cube-single",
+    ):
+        if env_id != "cube-single":
+            raise ValueError(f"only OGBench 'cube-single' is supported, got {env_id!r}")
+        from ogbench.manipspace.envs.cube_env import CubeEnv as OGBenchCubeEnv
+
+        super().__init__(batch_size=torch.Size([]))
+        self.image_size = image_size
+        self.terminate_on_success = terminate_on_success
+        self.goal_blocks, self.max_warmup_blocks, self.expert_noise = goal_blocks, max_warmup_blocks, expert_noise
+        # visualize_info=False hides the target cube: the goal is given by the goal image only.
+        self.ogbench_env = OGBenchCubeEnv(
+            env_type="single", ob_type="pixels", width=image_size, height=image_size,
+            mode="data_collection", visualize_info=False, terminate_at_goal=False,
+        )
+        self.ogbench_env.reset(seed=0)  # compiles the scene once; later episodes reuse it
+        og, model = self.ogbench_env, self.ogbench_env.model
+        if (model.nq, model.nv, model.nu) != (NQ, NV, NU):
+            raise RuntimeError(f"unexpected OGBench cube scene: nq, nv, nu = {model.nq, model.nv, model.nu}")
+        self.model, self.data = model, og.data
+        self._arm = np.asarray(og._arm_actuator_ids)
+        self._light = model.light("global").id
+        self._cam = model.camera(self.camera).id
+        adr = model.joint(CUBE_JOINT).qposadr[0]
+        self.cube_pos = slice(adr, adr + 3)  # of qpos, hence of state
+        self._nominal = {
+            "gain": model.actuator_gainprm[self._arm, 0].copy(),
+            "bias": model.actuator_biasprm[self._arm, 1].copy(),
+            "light_diffuse": model.light_diffuse[self._light].copy(),
+            "cam_quat": model.cam_quat[self._cam].copy(),
+        }
+        self._goal_state = self.get_state()
+        self._goal_pixels = torch.zeros(image_size, image_size, 3, dtype=torch.uint8)
+        self._make_specs()
+        self._set_seed(seed)
+
+    def _make_specs(self) -> None:
+        pixels = Bounded(0, 255, (self.image_size, self.image_size, 3), dtype=torch.uint8)
+        state = Unbounded((NQ + NV + NU,), dtype=torch.float32)
+        self.observation_spec = Composite(
+            pixels=pixels, goal_pixels=pixels.clone(), state=state, goal_state=state.clone(),
+            success=Categorical(2, (1,), dtype=torch.bool), distance=Unbounded((1,), dtype=torch.float32),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, (self.frameskip, ACTION_DIM), dtype=torch.float32)
+        self.reward_spec = Unbounded((1,), dtype=torch.float32)
+        flag = Categorical(2, (1,), dtype=torch.bool)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
+
+    # ---- hooks for the shift transforms -------------------------------------------------------
+    def scale_dynamics(self, name: str, factor: float) -> None:
+        """Sets the arm servos' position gain (``"arm_gain"``) to ``factor`` x nominal."""
+        if name not in self.dynamics_params:
+            raise ValueError(f"unknown dynamics parameter {name!r}; expected one of {self.dynamics_params}")
+        # A position servo is gain * ctrl + bias1 * qpos: scaling both keeps it a servo to ctrl.
+        self.model.actuator_gainprm[self._arm, 0] = self._nominal["gain"] * factor
+        self.model.actuator_biasprm[self._arm, 1] = self._nominal["bias"] * factor
+
+    def dynamics_value(self, name: str) -> np.ndarray:
+        """The arm servos' current position gains ``actuator_gainprm[arm, 0]`` ``(6,)``."""
+        if name not in self.dynamics_params:
+            raise ValueError(f"unknown dynamics parameter {name!r}; expected one of {self.dynamics_params}")
+        return self.model.actuator_gainprm[self._arm, 0].copy()
+
+    def set_light(self, diffuse: float) -> None:
+        """Sets the global light's diffuse intensity (all channels; nominal 0.7)."""
+        self.model.light_diffuse[self._light] = diffuse
+
+    def rotate_camera(self, yaw_deg: float = 0.0, pitch_deg: float = 0.0) -> None:
+        """Orients the front camera ``yaw_deg`` about world z and ``pitch_deg`` about its own x axis,
+        from its nominal orientation (``(0, 0)`` restores it)."""
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, _quat_about([0, 0, 1], yaw_deg), self._nominal["cam_quat"])
+        mujoco.mju_mulQuat(quat, quat, _quat_about([1, 0, 0], pitch_deg))
+        self.model.cam_quat[self._cam] = quat
+        mujoco.mj_camlight(self.model, self.data)
+
+    # ---- raw access ---------------------------------------------------------------------------
+    def step_low_level(self, action) -> None:
+        """One 5-d action (OGBench's ``step`` without its render): IK targets, 0.05 s of physics."""
+        og = self.ogbench_env
+        og.set_control(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
+        og.pre_step()
+        mujoco.mj_step(self.model, self.data, nstep=og._n_steps)
+        mujoco.mj_rnePostConstraint(self.model, self.data)  # contact forces, read by the expert
+        og.post_step()
+
+    def get_state(self) -> np.ndarray:
+        """``[qpos; qvel; ctrl]`` (48,) as float64."""
+        return np.concatenate([self.data.qpos, self.data.qvel, self.data.ctrl])
+
+    def set_state(self, state) -> None:
+        """Sets ``[qpos; qvel; ctrl]``; OGBench's target (a mocap body, invisible here) is kept."""
+        state = np.asarray(state, dtype=np.float64)
+        mocap = self.data.mocap_pos.copy(), self.data.mocap_quat.copy()
+        # A full reset clears the solver warm start, so what follows depends on `state` only.
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.mocap_pos[:], self.data.mocap_quat[:] = mocap
+        self.data.qpos[:] = state[:NQ]
+        self.data.qvel[:] = state[NQ : NQ + NV]
+        self.data.ctrl[:] = state[NQ + NV :]
+        mujoco.mj_forward(self.model, self.data)
+
+    def save_sim(self) -> np.ndarray:
+        """The complete integration state (warm start included), for :meth:`restore_sim`."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        out = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, out, spec)
+        return out
+
+    def restore_sim(self, saved: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, saved, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+
+    def render_frame(self) -> np.ndarray:
+        """Renders the current state from the front camera: ``(H, W, 3)`` uint8."""
+        return self.ogbench_env.render(camera=self.camera).copy()
+
+    def proprio(self) -> np.ndarray:
+        """Arm proprio ``(effector x, y, z, yaw, gripper opening)``: recorded, unused by the model."""
+        info = self.ogbench_env.compute_ob_info()
+        return np.concatenate(
+            [info["proprio/effector_pos"], info["proprio/effector_yaw"], info["proprio/gripper_opening"]]
+        )
+
+    def is_success(self, state, goal_state) -> bool:
+        """Whether the cube lies within 0.04 m of the goal state's cube position."""
+        return bool(self._cube_distance(state, goal_state) <= self.success_radius)
+
+    def _cube_distance(self, state, goal_state) -> float:
+        return float(np.linalg.norm(np.asarray(state)[self.cube_pos] - np.asarray(goal_state)[self.cube_pos]))
+
+    # ---- start/goal sampling ------------------------------------------------------------------
+    def sample_random_start(self, rng: np.random.Generator) -> np.ndarray:
+        """OGBench's data-collection reset drawn from ``rng``: random arm pose, cube pose, target."""
+        self.ogbench_env.reset(seed=int(rng.integers(2**31)))
+        return self.get_state()
+
+    def sample_start_goal(self, rng: np.random.Generator, max_tries: int = 20) -> tuple[np.ndarray, np.ndarray]:
+        """A start on an expert trajectory and the state ``goal_blocks`` blocks later."""
+        for _ in range(max_tries):
+            self.set_state(self.sample_random_start(rng))
+            expert = NoisyCubeExpert(self, rng, self.expert_noise)
+            warmup = int(rng.integers(self.max_warmup_blocks + 1))
+            for block in range(warmup + self.goal_blocks):
+                if block == warmup:
+                    start = self.get_state()
+                for _ in range(self.frameskip):
+                    self.step_low_level(expert.act())
+            goal = self.get_state()
+            if self._cube_distance(start, goal) > self.success_radius:
+                return start, goal
+        raise RuntimeError(f"no start/goal pair in {max_tries} tries moved the cube by {self.success_radius} m")
+
+    # ---- EnvBase ------------------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def _observation(self) -> dict[str, torch.Tensor]:
+        state = self.get_state()
+        distance = self._cube_distance(state, self._goal_state)
+        goal = torch.as_tensor(self._goal_state, dtype=torch.float32)
+        return {
+            "pixels": torch.from_numpy(self.render_frame()),
+            "state": torch.as_tensor(state, dtype=torch.float32),
+            "goal_pixels": self._goal_pixels,
+            "goal_state": goal,
+            "success": torch.tensor([distance <= self.success_radius]),
+            "distance": torch.tensor([distance], dtype=torch.float32),
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and "start_state" in tensordict.keys():
+            if "goal_state" not in tensordict.keys():
+                raise ValueError("a reset with 'start_state' also needs 'goal_state'")
+            start = tensordict["start_state"].detach().cpu().double().numpy()
+            goal = tensordict["goal_state"].detach().cpu().double().numpy()
+        else:
+            start, goal = self.sample_start_goal(self.rng)
+        self._goal_state = np.asarray(goal, dtype=np.float64).copy()
+        self.set_state(goal)
+        self._goal_pixels = torch.from_numpy(self.render_frame())
+        self.set_state(start)
+        not_done = torch.zeros(1, dtype=torch.bool)
+        return TensorDict({**self._observation(), "done": not_done, "terminated": not_done.clone(),
+                           "truncated": not_done.clone()}, batch_size=[])
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for action in tensordict["action"].detach().cpu().double().numpy():
+            self.step_low_level(action)
+        obs = self._observation()
+        success = obs["success"]
+        terminated = success.clone() if self.terminate_on_success else torch.zeros(1, dtype=torch.bool)
+        return TensorDict(
+            {**obs, "reward": success.float(), "done": terminated, "terminated": terminated.clone(),
+             "truncated": torch.zeros(1, dtype=torch.bool)},
+            batch_size=[],
+        )
+
+
+# Table IV of the paper (SPEC §3): name -> (kind, shift transform, its arguments)
+CUBE_CONDITIONS = {
+    "cube/none": ("none", None, ()),
+    "cube/light0.3": ("appearance", "LightShift", (0.3,)),
+    "cube/camera10": ("appearance", "CameraShift", (10.0, 10.0)),
+    "cube/armgain0.5": ("dynamics", "DynamicsShift", ("arm_gain", 0.5)),
+}
+
+
+def register_cube() -> list[str]:
+    """Registers the ``cube`` task and its Table IV conditions (idempotent); returns their names.
+
+    Examples:
+        >>> import envs
+        >>> register_cube()  # doctest: +SKIP
+        ['cube/none', 'cube/light0.3', 'cube/camera10', 'cube/armgain0.5']
+    """
+    from envs.registry import Condition, ShiftSpec, get_condition, register_condition, register_task
+
+    register_task("cube", "envs.cube:CubeEnv")
+    for name, (kind, transform, args) in CUBE_CONDITIONS.items():
+        spec_kind = "dynamics" if kind == "dynamics" else "appearance"
+        shifts = () if transform is None else (ShiftSpec(transform, args, spec_kind),)
+        try:
+            get_condition(name)
+        except KeyError:
+            register_condition(Condition(name, "cube", "cube", "IV", "cube", kind, {}, shifts))
+    return list(CUBE_CONDITIONS)

@@ -1,0 +1,140 @@
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+pytest.importorskip("ogbench")
+
+from envs import registry  # noqa: E402
+from envs.cube import CubeEnv, NoisyCubeExpert, cube_explorer, register_cube  # noqa: E402
+from envs.shifts import CameraShift, DynamicsShift, LightShift, ShiftedEnv  # noqa: E402
+
+SIZE = 32
+FIELDS = ("actuator_gainprm", "actuator_biasprm", "light_diffuse", "cam_quat")
+
+
+@pytest.fixture(scope="module")
+def env():
+    return CubeEnv(image_size=SIZE, seed=0)
+
+
+@pytest.fixture(scope="module")
+def pair(env):
+    return env.sample_start_goal(np.random.default_rng(0))
+
+
+@pytest.fixture
+def nominal(env):
+    yield {f: getattr(env.model, f).copy() for f in FIELDS}
+    env.scale_dynamics("arm_gain", 1.0)
+    env.set_light(0.7)
+    env.rotate_camera(0.0, 0.0)
+
+
+def test_keys_shapes_after_reset_and_step(env):
+    check_env_specs(env)
+    td = env.reset()
+    expected = {
+        "pixels": ((SIZE, SIZE, 3), torch.uint8),
+        "goal_pixels": ((SIZE, SIZE, 3), torch.uint8),
+        "state": ((48,), torch.float32),
+        "goal_state": ((48,), torch.float32),
+        "success": ((1,), torch.bool),
+        "distance": ((1,), torch.float32),
+        "done": ((1,), torch.bool),
+    }
+    for key, (shape, dtype) in expected.items():
+        assert td[key].shape == shape and td[key].dtype == dtype, key
+    assert "proprio" not in td.keys() and env.action_spec.shape == (5, 5)
+    # the drawn pair is not won at step 0 (the LeWorldModel-protocol pitfall)
+    assert not td["success"] and td["distance"] > env.success_radius
+    td["action"] = torch.zeros(5, 5)
+    out = env.step(td)["next"]
+    for key, (shape, dtype) in expected.items():
+        assert out[key].shape == shape and out[key].dtype == dtype, key
+    assert out["reward"].shape == (1,)
+
+
+def test_same_seed_same_pixels_and_given_states_are_used(env, pair):
+    frames = []
+    for _ in range(2):
+        env.set_seed(5)
+        td = env.reset()
+        frames.append((td["pixels"], td["goal_pixels"], td["state"]))
+    assert all(torch.equal(a, b) for a, b in zip(*frames))
+    start, goal = pair
+    td = env.reset(TensorDict(start_state=torch.as_tensor(start), goal_state=torch.as_tensor(goal)))
+    np.testing.assert_allclose(td["state"].numpy(), start, atol=1e-6)
+    assert torch.isclose(td["distance"], torch.tensor([np.linalg.norm(start[env.cube_pos] - goal[env.cube_pos])],
+                                                       dtype=torch.float32)).all()
+    assert env.is_success(goal, goal) and not env.is_success(start, goal)
+
+
+@pytest.mark.parametrize("shift, changed", [
+    (DynamicsShift("arm_gain", 0.5), ("actuator_gainprm", "actuator_biasprm")),
+    (LightShift(0.3), ("light_diffuse",)),
+    (CameraShift(10.0, 10.0), ("cam_quat",)),
+])
+def test_each_shift_changes_exactly_its_field_and_never_compounds(env, pair, nominal, shift, changed):
+    shifted = ShiftedEnv(env, shift)
+    start, goal = (torch.as_tensor(s) for s in pair)
+    plain = env.reset(TensorDict(start_state=start, goal_state=goal))["pixels"]
+    values = []
+    for _ in range(3):
+        td = shifted.reset(TensorDict(start_state=start, goal_state=goal))
+        values.append({f: getattr(env.model, f).copy() for f in FIELDS})
+    for f in FIELDS:
+        for v in values:
+            np.testing.assert_array_equal(v[f], values[0][f])  # the same after every reset
+        if f not in changed:
+            np.testing.assert_array_equal(values[0][f], nominal[f])
+    arm, light, cam = env._arm, env._light, env._cam
+    after = values[0]
+    if "actuator_gainprm" in changed:
+        np.testing.assert_allclose(after["actuator_gainprm"][arm, 0], 0.5 * nominal["actuator_gainprm"][arm, 0])
+        np.testing.assert_allclose(after["actuator_biasprm"][arm, 1], 0.5 * nominal["actuator_biasprm"][arm, 1])
+        other = np.ones_like(after["actuator_gainprm"], dtype=bool)
+        other[arm, 0] = False
+        np.testing.assert_array_equal(after["actuator_gainprm"][other], nominal["actuator_gainprm"][other])
+        np.testing.assert_array_equal(env.dynamics_value("arm_gain"), [2250, 2250, 2250, 1000, 1000, 250])
+    if "light_diffuse" in changed:
+        np.testing.assert_allclose(after["light_diffuse"][light], 0.3)
+        np.testing.assert_array_equal(np.delete(after["light_diffuse"], light, 0), np.delete(nominal["light_diffuse"], light, 0))
+        assert td["pixels"].float().mean() < plain.float().mean()  # darker frames
+    if "cam_quat" in changed:
+        q0, q1 = nominal["cam_quat"][cam], after["cam_quat"][cam]
+        angle = np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(q0, q1))))))
+        assert 10.0 < angle < 20.0  # 10 deg yaw then 10 deg pitch: ~14.1 deg in all
+        np.testing.assert_array_equal(np.delete(after["cam_quat"], cam, 0), np.delete(nominal["cam_quat"], cam, 0))
+        assert not torch.equal(td["pixels"], plain) and not torch.equal(td["goal_pixels"], plain)
+
+
+def test_expert_blocks_replay_exactly_and_feed_the_collector(env):
+    rng = np.random.default_rng(1)
+    _, start, next_block = cube_explorer([env], rng, 3)
+    env.set_state(start)
+    saved = env.save_sim()
+    block = next_block(env)
+    assert block.shape == (5, 5) and np.abs(block).max() <= 1
+    np.testing.assert_array_equal(env.save_sim(), saved)  # planning the block left no trace
+    expert = NoisyCubeExpert(env, np.random.default_rng(2))
+    env.set_state(start)
+    planned = expert.actions(env)
+    for action in planned:
+        env.step_low_level(action)
+    assert env.get_state().shape == (48,) and env.proprio().shape == (5,)
+
+
+def test_register_cube_adds_the_four_table_iv_conditions(monkeypatch):
+    monkeypatch.setattr(registry, "_CONDITIONS", dict(registry._CONDITIONS))
+    monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
+    names = register_cube()
+    assert register_cube() == names  # idempotent
+    assert registry.list_conditions("cube/*") == ["cube/none", "cube/light0.3", "cube/camera10", "cube/armgain0.5"]
+    kinds = {n: registry.get_condition(n).kind for n in names}
+    assert kinds == {"cube/none": "none", "cube/light0.3": "appearance", "cube/camera10": "appearance",
+                     "cube/armgain0.5": "dynamics"}
+    assert {registry.get_condition(n).table for n in names} == {"IV"}
+    assert registry.get_condition("cube/armgain0.5").shifts[0].build().factor == 0.5
+    assert "cube/none" not in registry.list_conditions("primary")
