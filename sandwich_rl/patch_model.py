@@ -32,9 +32,9 @@ from sandwich_rl.world_model import (
     CheckpointError,
     JEPAWorldModel,
     Predictor,
-    _check_trailing_shape,
     _conv_stage,
     _VectorEncoder,
+    image_batch,
 )
 
 __all__ = ["PatchWorldModel", "DINOv2ViT", "DINOv2Encoder", "ConvPatchEncoder", "load_dinov2"]
@@ -288,12 +288,8 @@ class DINOv2Encoder(nn.Module):
         self.requires_grad_(False)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        size = self.image_size
-        _check_trailing_shape("pixels", pixels, (size, size, 3))
-        lead = pixels.shape[:-3]
-        x = pixels.reshape(-1, size, size, 3)
-        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-        x = (rearrange(x, "b h w c -> b c h w") - self.mean) / self.std
+        x, lead = image_batch(pixels, self.image_size)
+        x = (x - self.mean) / self.std
         return self.vit(x).reshape(*lead, -1, self.vit.norm.normalized_shape[0])  # (..., P, 384)
 
 
@@ -314,13 +310,8 @@ class ConvPatchEncoder(nn.Module):
         self.norm = nn.LayerNorm(config.visual_dim)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        size = self.image_size
-        _check_trailing_shape("pixels", pixels, (size, size, 3))
-        lead = pixels.shape[:-3]
-        x = pixels.reshape(-1, size, size, 3)
-        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-        x = rearrange((x - 0.5) / 0.5, "b h w c -> b c h w")
-        cells = rearrange(self.backbone(x), "b c h w -> b (h w) c")  # (B, P, C)
+        x, lead = image_batch(pixels, self.image_size)
+        cells = rearrange(self.backbone((x - 0.5) / 0.5), "b c h w -> b (h w) c")  # (B, P, C)
         return self.norm(self.proj(cells)).reshape(*lead, *cells.shape[1:-1], -1)  # (..., P, Dv)
 
 

@@ -49,6 +49,16 @@ def _check_trailing_shape(name: str, x: torch.Tensor, expected: tuple[int, ...])
         )
 
 
+def image_batch(pixels: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Size]:
+    """Frames ``(..., size, size, 3)`` (uint8, or float in [0, 1]) → ``(B, 3, H, W)`` floats in
+    [0, 1] and the leading shape ``(...)``; a frame of another shape raises a ``ValueError``."""
+    _check_trailing_shape("pixels", pixels, (size, size, 3))
+    lead = pixels.shape[:-3]
+    x = pixels.reshape(-1, size, size, 3)
+    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+    return rearrange(x, "b h w c -> b c h w"), lead
+
+
 class _ResBlock(nn.Module):
     """Downsampling residual block (AdaJEPA's ResNet stage): BatchNorm and LeakyReLU."""
 
@@ -94,13 +104,8 @@ class ImageEncoder(nn.Module):
         )
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        size = self.image_size
-        _check_trailing_shape("pixels", pixels, (size, size, 3))
-        lead = pixels.shape[:-3]
-        x = pixels.reshape(-1, size, size, 3)
-        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-        x = rearrange((x - 0.5) / 0.5, "b h w c -> b c h w")
-        z = self.head(self.backbone(x).flatten(1))  # (B, visual_dim)
+        x, lead = image_batch(pixels, self.image_size)
+        z = self.head(self.backbone((x - 0.5) / 0.5).flatten(1))  # (B, visual_dim)
         return z.reshape(*lead, -1)
 
 

@@ -72,3 +72,22 @@ def test_process_backend_gives_the_same_records(monkeypatch, tmp_path, checkpoin
     evaluate(monkeypatch, *args, "--backend", "process", "--workers", "2", "--out", tmp_path / "b")
     assert stable(RecordStore(tmp_path / "a").load()) == stable(RecordStore(tmp_path / "b").load())
     assert json.loads((tmp_path / "a" / "grid.json").read_text())["arms"] == ["frozen", "sandwich"]
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints"
+
+
+@pytest.mark.skipif(not (SHIPPED / "medium_maze").is_dir(), reason="needs the shipped medium_maze checkpoint")
+def test_early_stop_does_not_change_success(tmp_path):
+    from dataclasses import replace
+
+    # The shipped model with a small CEM solves some episodes early and fails others.
+    settings = replace(EVAL_PRESETS["smoke"], episodes=4, cycles=10, num_candidates=32, top_k=6)
+    outcome = {}
+    for early in (True, False):
+        out = tmp_path / f"early{early}"
+        for arm in ("frozen", "sandwich"):
+            run_cell("medium_maze/none", arm, 0, replace(settings, early_stop=early), SHIPPED, out)
+        outcome[early] = {(r["arm"], r["episode"]): (r["success"], r["cycles_used"]) for r in RecordStore(out).load()}
+    assert outcome[True] == outcome[False]
+    assert any(ok and cycles < settings.cycles for ok, cycles in outcome[True].values()), "no episode stopped early"
