@@ -35,8 +35,14 @@ def main():
         f"{meta.get('train_seconds', 0) / 60:.0f} min on this project's 2-core CPU machine",
         f"- final latent prediction MSE (visual + proprio): train {meta.get('final_train_pred_mse'):.3f}, "
         f"held-out {meta.get('final_val_pred_mse'):.3f}",
-        f"- command: `python {meta.get('recipe')}`", "",
+        f"- command: `python {meta.get('recipe')}`",
     ]
+    progress = Path(meta.get("data", "")) / "collect_progress.json"
+    if progress.is_file():
+        cfg = json.loads(progress.read_text())["config"]
+        flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in cfg.items() if v is not None)
+        lines.append(f"- data collected with `python recipes/collect.py {flags} --out {meta['data']}`")
+    lines.append("")
     if args.curves:
         (args.checkpoint / "curves.png").write_bytes(args.curves.read_bytes())
         lines += ["![learning curves](curves.png)", ""]
