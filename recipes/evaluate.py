@@ -2,8 +2,8 @@
 
 Usage::
 
-    # the README's main job: PushT k_v x2, Frozen vs Sandwich, a handful of episodes
-    python recipes/evaluate.py --conditions pusht/kv2x --arms frozen sandwich --preset cpu \\
+    # the README's main job: Medium Maze damping x50, Frozen vs Sandwich, a handful of episodes
+    python recipes/evaluate.py --conditions medium_maze/damping50x --arms frozen sandwich \\
         --episodes 4 --seeds 0 --out runs/quickstart
 
     # the cpu grid over all 28 conditions, two worker processes
@@ -46,7 +46,7 @@ log = logging.getLogger("evaluate")
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--conditions", nargs="+", default=["pusht/kv2x"])
+    p.add_argument("--conditions", nargs="+", default=["medium_maze/damping50x"])
     p.add_argument("--arms", nargs="+", default=["frozen", "sandwich"], choices=ARMS)
     p.add_argument("--preset", default="cpu", choices=sorted(EVAL_PRESETS))
     p.add_argument("--seeds", nargs="+", type=int, help="override the preset's seeds")
