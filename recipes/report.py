@@ -44,8 +44,8 @@ def paper_numbers():
 def fmt(stat, bold=False):
     if stat is None:
         return "–"
-    mean, std, _ = stat
-    text = f"{mean:.1f} ± {std:.1f}"
+    mean, std, seeds = stat
+    text = f"{mean:.1f} ± {std:.1f}" if seeds > 1 else f"{mean:.1f}"
     return f"**{text}**" if bold else text
 
 
@@ -107,7 +107,7 @@ def paired_table(records, subsets, arms):
         cells, n = [], 0
         for b in baselines:
             mean, se, n = paired_difference(records, "sandwich", b, conds)
-            cells.append(f"{mean:+.1f} ± {se:.1f}" if n else "–")
+            cells.append((f"{mean:+.1f} ± {se:.1f}" if n > 1 else f"{mean:+.1f}") if n else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {n} |")
     return lines
 
@@ -125,7 +125,7 @@ def latex_table(stats, conditions, arms, caption):
             if c is None:
                 row.append("--")
                 continue
-            text = rf"{c[0]:.1f}\,{{\scriptsize$\pm${c[1]:.1f}}}"
+            text = rf"{c[0]:.1f}\,{{\scriptsize$\pm${c[1]:.1f}}}" if c[2] > 1 else f"{c[0]:.1f}"
             row.append(rf"\textbf{{{c[0]:.1f}}}\,{{\scriptsize$\pm${c[1]:.1f}}}" if c[0] == best else text)
         delta = f"{cells['sandwich'][0] - cells['frozen'][0]:+.1f}" if cells.get("sandwich") and cells.get("frozen") else "--"
         out.append(cond.replace("_", r"\_") + " & " + " & ".join(row) + f" & {delta} " + r"\\")

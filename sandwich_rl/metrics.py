@@ -69,5 +69,5 @@ def paired_difference(
         if other is not None:
             diffs.append(rate - other)
     mean, std = mean_std(diffs)
-    se = std / math.sqrt(len(diffs)) if diffs else math.nan
+    se = std / math.sqrt(len(diffs)) if len(diffs) > 1 else math.nan  # undefined for one pair
     return mean, se, len(diffs)
