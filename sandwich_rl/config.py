@@ -163,6 +163,17 @@ _CPU = dict(
     mlp_dim=512,
     dropout=0.1,
 )
+_TINY = dict(
+    image_size=16,
+    encoder="conv",
+    encoder_channels=(8, 8),
+    head_hidden=32,
+    depth=1,
+    heads=2,
+    head_dim=8,
+    mlp_dim=32,
+    dropout=0.0,
+)
 PRESETS: dict[str, dict[str, Any]] = {
     "paper-maze": dict(_PAPER),
     "paper-push": dict(_PAPER),
@@ -190,30 +201,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu-cube": dict(
         _CPU, encoder="patch", encoder_channels=(32, 64, 128, 256), num_patches=16, proprio_in=0, action_in=5
     ),
-    "tiny-cube": dict(
-        image_size=16,
-        encoder="patch",
-        encoder_channels=(8, 8),
-        head_hidden=32,
-        depth=1,
-        heads=2,
-        head_dim=8,
-        mlp_dim=32,
-        dropout=0.0,
-        num_patches=16,
-        proprio_in=0,
-        action_in=5,
-    ),
-    # A few-thousand-parameter model for tests and smoke runs.
-    "tiny": dict(
-        image_size=16,
-        encoder="conv",
-        encoder_channels=(8, 8),
-        head_hidden=32,
-        depth=1,
-        heads=2,
-        head_dim=8,
-        mlp_dim=32,
-        dropout=0.0,
-    ),
+    # A few-thousand-parameter model for tests and smoke runs, and its patch-token twin.
+    "tiny": dict(_TINY),
+    "tiny-cube": dict(_TINY, encoder="patch", num_patches=16, proprio_in=0, action_in=5),
 }
