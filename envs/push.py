@@ -604,6 +604,9 @@ class ExploratoryPusher:
         k_p (float, optional): controller gain assumed for a bare state. Defaults to 100.
         k_v (float, optional): controller gain assumed for a bare state. Defaults to 20.
         seed (int, optional): seed of the pusher's own generator (used when ``rng`` is None).
+        push_speed (tuple of float, optional): range of the push speed, in px per low-level step,
+            drawn uniformly per push. Defaults to ``(15.0, 40.0)``; slower pushes move the block
+            less between a start and the goal 25 steps later.
 
     Examples:
         >>> env = PushEnv(shape="T", seed=0)
@@ -628,7 +631,12 @@ class ExploratoryPusher:
         k_p: float = 100.0,
         k_v: float = 20.0,
         seed: int | None = None,
+        push_speed: tuple[float, float] = (15.0, 40.0),
     ):
+        lo, hi = push_speed
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"push_speed must be a range 0 < lo <= hi, got {push_speed}")
+        self.push_speed = (float(lo), float(hi))
         self.geometry = BlockGeometry.make(shape)
         self.p_push = p_push
         self.k_p, self.k_v = k_p, k_v
@@ -699,7 +707,7 @@ class ExploratoryPusher:
                     "u": u,
                     "perp": perp,
                     "lateral": rng.uniform(-0.4, 0.4) * side,
-                    "speed": rng.uniform(15.0, 40.0),
+                    "speed": rng.uniform(*self.push_speed),
                     "length": rng.uniform(80.0, 240.0),
                     "steps": 0,
                 }

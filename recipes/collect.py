@@ -51,6 +51,7 @@ condition's variant (a maze layout set, a push shape)::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import sys
@@ -81,11 +82,12 @@ def maze_explorer(envs, rng, num_blocks):
     return env, env.sample_random_start(rng), lambda env: next(blocks)
 
 
-def push_explorer(envs, rng, num_blocks):
+def push_explorer(envs, rng, num_blocks, push_speed=(15.0, 40.0)):
     """A shape drawn uniformly from the task's shapes, a gym-pusht random start, and the
-    :class:`~envs.push.ExploratoryPusher` (purposeful pushes 80% of the time)."""
+    :class:`~envs.push.ExploratoryPusher` (purposeful pushes 80% of the time, at ``push_speed``
+    px per low-level step)."""
     env = envs[int(rng.integers(len(envs)))]
-    pusher = ExploratoryPusher(env.block_shape)
+    pusher = ExploratoryPusher(env.block_shape, push_speed=push_speed)
     return env, env.random_state(rng), lambda env: pusher.actions(env, rng)
 
 
@@ -177,6 +179,8 @@ if __name__ == "__main__":
     parser.add_argument("--heldout-fraction", type=float, default=0.0)
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--checkpoint-every", type=int, default=50, help="trajectories")
+    parser.add_argument("--push-speed", type=float, nargs=2, metavar=("LO", "HI"),
+                        help="push tasks: the pusher's speed range in px per low-level step (default 15 40)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     log = logging.getLogger("collect")
@@ -188,7 +192,7 @@ if __name__ == "__main__":
     args.task = args.task or "medium_maze"
     # what must match for a restart to continue the same run (no condition: as before it existed)
     config = {k: v for k, v in vars(args).items()
-              if k not in ("out", "checkpoint_every") and not (k == "condition" and v is None)}
+              if k not in ("out", "checkpoint_every") and not (k in ("condition", "push_speed") and v is None)}
 
     # ---- build ----
     n_heldout = int(round(args.episodes * args.heldout_fraction))
@@ -206,6 +210,10 @@ if __name__ == "__main__":
         envs, condition_filter = condition_envs(args.condition, args.image_size)
         frame_filter = lambda pixels, i: condition_filter(pixels, args.seed * 100_000 + i)  # noqa: E731
     explorer = EXPLORERS[args.task]
+    if args.push_speed is not None:
+        if explorer is not push_explorer:
+            parser.error(f"--push-speed applies to the push tasks, not {args.task}")
+        explorer = functools.partial(push_explorer, push_speed=tuple(args.push_speed))
 
     progress_path = args.out / PROGRESS_FILE
     completed = 0

@@ -19,7 +19,9 @@ Conditions are names or groups of ``envs.list_conditions`` (``pusht/*``, ``compo
 JSON record under ``OUT/records`` (schema: ``sandwich_rl.evaluation.RECORD_FIELDS``); started
 again with the same arguments the run skips what is done. ``OUT/grid.json`` pins the arguments:
 a different grid into the same directory is refused. Backends: ``inprocess`` (default),
-``process`` (a local pool), ``ray`` (cells are Ray tasks; ``pip install ray``). Each cell runs with
+``process`` (a local pool), ``ray`` (cells are Ray tasks of ``--threads`` CPUs each, on the cluster
+at ``--ray-address`` or ``$RAY_ADDRESS``, else on a local instance; ``pip install ray``; records
+are written by the workers, so on a cluster ``--out`` must be a shared file system). Each cell runs with
 ``--threads`` torch threads whatever the backend, so the records do not depend on it.
 """
 from __future__ import annotations
@@ -62,6 +64,10 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--backend", choices=["inprocess", "process", "ray"], default="inprocess")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--batch-episodes", type=int, default=1,
+                   help="play this many episodes of a cell together (frozen and Sandwich arms): one predictor "
+                        "batch for all their candidates; records equal sequential ones to float tolerance")
+    p.add_argument("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local instance)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per cell")
     return p.parse_args(argv)
 
@@ -76,10 +82,10 @@ def expand_conditions(patterns):
 
 
 def _cell(args):
-    condition, arm, seed, settings, checkpoints, out = args
+    condition, arm, seed, settings, checkpoints, out, batch = args
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out)
+    return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out, batch_episodes=batch)
 
 
 def main(argv=None):
@@ -120,11 +126,12 @@ def main(argv=None):
     done = sum(store.exists(c, a, s, e) for c, a, s in grid for e in range(settings.episodes))
     bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")
     log.info("%d cells x %d episodes, %d already done -> %s", len(grid), settings.episodes, done, args.out)
-    jobs = [(c, a, s, settings, args.checkpoints, args.out) for c, a, s in grid]
+    jobs = [(c, a, s, settings, args.checkpoints, args.out, args.batch_episodes) for c, a, s in grid]
     if args.backend == "inprocess":
         for c, a, s, *_ in jobs:
             bar.set_postfix_str(f"{c} {a} seed{s}")
-            run_cell(c, a, s, settings, args.checkpoints, args.out, on_episode=lambda r: bar.update(1))
+            run_cell(c, a, s, settings, args.checkpoints, args.out, on_episode=lambda r: bar.update(1),
+                     batch_episodes=args.batch_episodes)
     elif args.backend == "process":
         with ProcessPoolExecutor(args.workers) as pool:
             futures = [pool.submit(_cell, job) for job in jobs]
@@ -137,7 +144,9 @@ def main(argv=None):
             raise SystemExit("the ray backend needs Ray: pip install 'sandwich-rl[ray]'")
         import ray
 
-        ray.init(ignore_reinit_error=True, include_dashboard=False)
+        started_here = not ray.is_initialized()
+        if started_here:
+            ray.init(address=args.ray_address, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(num_cpus=settings.threads)(_cell)
         pending = [remote.remote(job) for job in jobs]
         while pending:
@@ -145,6 +154,8 @@ def main(argv=None):
             c, a, s, n = ray.get(ready[0])
             bar.update(n)
             bar.set_postfix_str(f"done {c} {a} seed{s}")
+        if started_here:
+            ray.shutdown()
     bar.close()
 
     # ---- summary ----

@@ -28,14 +28,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 from torchrl.data.replay_buffers import SliceSampler
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
+from sandwich_rl import JEPAWorldModel, PatchWorldModel, WorldModelConfig  # noqa: E402
+from sandwich_rl.config import PATCH_ENCODERS  # noqa: E402
 from sandwich_rl.data import load_buffer, proprio_statistics  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
-from sandwich_rl.pretraining import pretraining_loss  # noqa: E402
+from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 
 log = logging.getLogger("pretrain")
 
@@ -52,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--variance-weight", type=float, default=10.0)
     p.add_argument("--covariance-weight", type=float, default=1.0)
+    p.add_argument("--reconstruction-weight", type=float, default=0.0,
+                   help="weight of an auxiliary pixel reconstruction term (a training-only decoder)")
     p.add_argument("--val-windows", type=int, default=512)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=250)
@@ -124,7 +128,10 @@ def main(argv=None):
     run_dir.mkdir(parents=True, exist_ok=True)
     arg_record = {k: str(v) for k, v in vars(args).items() if k not in ("threads",)}
     args_file = run_dir / "args.json"
-    if args_file.exists() and json.loads(args_file.read_text()) != arg_record:
+    defaults = {k: str(v) for k, v in vars(parse_args(["--data", "-", "--run-dir", "-", "--out", "-"])).items()}
+    # a run recorded before an option existed ran with that option's default
+    previous = {**{k: defaults[k] for k in arg_record}, **json.loads(args_file.read_text())} if args_file.exists() else None
+    if previous is not None and previous != arg_record:
         raise SystemExit(
             f"{run_dir} holds a run with other arguments ({args_file}); use another --run-dir or the same arguments"
         )
@@ -136,12 +143,16 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     train_rb = load_buffer(args.data, SliceSampler(slice_len=k + 1, traj_key="episode"), args.batch_size * (k + 1))
     val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=k + 1, traj_key="episode"), args.val_windows * (k + 1))
-    model = JEPAWorldModel(config)
+    model = (PatchWorldModel if config.encoder in PATCH_ENCODERS else JEPAWorldModel)(config)
+    if config.encoder == "dinov2":
+        model.image_encoder.requires_grad_(False)  # a pretrained ViT stays frozen (DINO-WM)
     if config.has_proprio:
         mean, std = proprio_statistics(train_rb)
         model.proprio_encoder.mean.copy_(mean)
         model.proprio_encoder.std.copy_(std)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    decoder = PixelDecoder(config.visual_dim, config.image_size) if args.reconstruction_weight > 0 else None
+    trained = nn.ModuleList([model] + ([decoder] if decoder is not None else []))
+    optimizer = torch.optim.AdamW(trained.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     g = torch.random.get_rng_state()
     torch.manual_seed(args.seed + 1)
     val_windows = sample_windows(val_rb, k)  # a fixed validation set
@@ -151,6 +162,8 @@ def main(argv=None):
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
         model.load_state_dict(state["model"])
+        if decoder is not None:
+            decoder.load_state_dict(state["decoder"])
         optimizer.load_state_dict(state["optimizer"])
         torch.random.set_rng_state(state["rng"])
         start, elapsed = state["step"], state["elapsed"]
@@ -170,13 +183,14 @@ def main(argv=None):
             group["lr"] = lr_at(step, args)
         windows = sample_windows(train_rb, k)
         loss, parts = pretraining_loss(
-            model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight
+            model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
+            decoder=decoder, reconstruction_weight=args.reconstruction_weight,
         )
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite pretraining loss at step {step}: {parts}")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(trained.parameters(), 1.0)
         optimizer.step()
         record = {"step": step + 1, "loss": float(loss.detach()), **parts, "time": time.time() - t0}
         if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
@@ -189,7 +203,8 @@ def main(argv=None):
             tmp = ckpt.with_suffix(".tmp")
             torch.save(
                 {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": torch.random.get_rng_state(),
-                 "step": step + 1, "elapsed": time.time() - t0},
+                 "step": step + 1, "elapsed": time.time() - t0,
+                 **({"decoder": decoder.state_dict()} if decoder is not None else {})},
                 tmp,
             )
             tmp.replace(ckpt)

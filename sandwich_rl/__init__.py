@@ -1,6 +1,7 @@
 """sandwich-rl: TorchRL-native test-time adaptation of latent world models with Sandwich-Residuals."""
 from sandwich_rl.adapter import TestTimeAdapter, latent_prediction_errors
 from sandwich_rl.arms import ARMS, Arm, LoRALinear, make_arm
+from sandwich_rl.batched import EpisodeAdam, StackedResiduals, play_episodes
 from sandwich_rl.buffer import AdaptationBuffer
 from sandwich_rl.config import WorldModelConfig
 from sandwich_rl.patch_model import PatchWorldModel, load_dinov2
@@ -17,15 +18,18 @@ __all__ = [
     "AdaptivePlanningPolicy",
     "Arm",
     "CheckpointError",
+    "EpisodeAdam",
     "JEPAWorldModel",
     "LatentCEMPlanner",
     "LoRALinear",
     "PatchWorldModel",
     "ResidualMLP",
     "SandwichResiduals",
+    "StackedResiduals",
     "TestTimeAdapter",
     "WorldModelConfig",
     "latent_prediction_errors",
     "load_dinov2",
     "make_arm",
+    "play_episodes",
 ]

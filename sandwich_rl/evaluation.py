@@ -25,6 +25,7 @@ import torch
 
 from sandwich_rl.adapter import TestTimeAdapter
 from sandwich_rl.arms import make_arm
+from sandwich_rl.batched import BATCHABLE_ARMS, play_episodes
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy
@@ -49,6 +50,7 @@ TASK_PLANNING = {
     "diverse_maze": dict(cost="all", proprio_weight=1.0),
     "pusht": dict(cost="staged", proprio_weight=1.0),
     "pushobj": dict(cost="staged", proprio_weight=1.0),
+    "cube": dict(cost="terminal", proprio_weight=0.0),  # DINO-WM's objective: the last predicted frame
 }
 GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push checkpoint
 
@@ -211,7 +213,7 @@ def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSe
 
 
 def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
-             out: str | Path, on_episode=None) -> int:
+             out: str | Path, on_episode=None, batch_episodes: int = 1) -> int:
     """Plays the missing episodes of one cell; returns how many it played.
 
     Args:
@@ -222,6 +224,10 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         checkpoints: directory holding one checkpoint per model name (``medium_maze``, ...).
         out: the run directory (records go under ``out/records``).
         on_episode: optional callback ``(record) -> None`` after each episode (progress bars).
+        batch_episodes: play this many episodes together (:func:`sandwich_rl.batched.play_episodes`:
+            one predictor batch for all their candidates, per-episode residuals and Adam states).
+            Only for ``frozen`` and the Sandwich arms with ``reset="episode"``; other arms play one
+            at a time. The records equal sequential ones to floating-point tolerance.
     """
     import envs
     from torchrl.envs import InitTracker
@@ -239,21 +245,40 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         load_arm_parameters(arm, settings.init_params)
         arm.set_initial_state()  # the per-episode reset returns to the loaded values
     policy = build_policy(arm, condition.task, settings, seed)
-    env = envs.make_env(
-        condition_name,
-        image_size=wm.config.image_size,
-        terminate_on_success=settings.early_stop,
-        **_goal_source(condition, ckpt),
-    )
-    env.append_transform(InitTracker())
+    goal_source = _goal_source(condition, ckpt)
+
+    def make_env():
+        env = envs.make_env(
+            condition_name, image_size=wm.config.image_size, terminate_on_success=settings.early_stop, **goal_source
+        )
+        env.append_transform(InitTracker())
+        return env
+
     version = code_version()
-    for episode in todo:
-        record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode}
-        record.update(run_episode(env, policy, episode_seed(seed, episode), settings))
+
+    def finish(episode: int, measured: dict) -> None:
+        record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
         record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version)
         store.write(record)
         if on_episode is not None:
             on_episode(record)
+
+    batched = batch_episodes > 1 and arm_name in BATCHABLE_ARMS and settings.reset == "episode"
+    if batched:
+        pool = [make_env() for _ in range(min(batch_episodes, len(todo)))]
+        for i in range(0, len(todo), batch_episodes):
+            chunk = todo[i : i + batch_episodes]
+            seeds = [episode_seed(seed, e) for e in chunk]
+            results = play_episodes(pool[: len(chunk)], arm, policy.planner, seeds, cycles=settings.cycles,
+                                    early_stop=settings.early_stop, online=settings.online)
+            for episode, measured in zip(chunk, results):
+                finish(episode, measured)
+        for env in pool:
+            env.close()
+        return len(todo)
+    env = make_env()
+    for episode in todo:
+        finish(episode, run_episode(env, policy, episode_seed(seed, episode), settings))
     env.close()
     return len(todo)
 

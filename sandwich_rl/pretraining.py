@@ -2,12 +2,56 @@
 from __future__ import annotations
 
 import torch
+from einops import rearrange
 from tensordict import TensorDictBase
+from torch import nn
 
 from sandwich_rl.adapter import latent_prediction_errors
 from sandwich_rl.data import window_frames
 
-__all__ = ["vcreg", "pretraining_loss"]
+__all__ = ["vcreg", "pretraining_loss", "PixelDecoder"]
+
+
+class PixelDecoder(nn.Module):
+    """Training-only decoder ``z_v (N, visual_dim)`` → frames ``(N, 3, size, size)`` in [0, 1].
+
+    An auxiliary reconstruction term for the end-to-end encoder: the prediction loss alone lets
+    the encoder keep what is easy to predict (the pusher, which moves with the action) and drop
+    what is small and moves only under contact (the block, whose pose is the task); pixels make
+    the block part of ``z_v``. It is not part of the world model and not in the checkpoint.
+
+    Args:
+        visual_dim (int): width of the visual latent.
+        image_size (int): side of the reconstructed frame, a multiple of 8.
+        channels (tuple of int, optional): widths at 1/8, 1/4 and 1/2 resolution.
+
+    Examples:
+        >>> dec = PixelDecoder(384, 64)
+        >>> dec(torch.zeros(2, 384)).shape
+        torch.Size([2, 3, 64, 64])
+    """
+
+    def __init__(self, visual_dim: int, image_size: int, channels: tuple[int, int, int] = (128, 64, 32)):
+        super().__init__()
+        if image_size % 8:
+            raise ValueError(f"image_size must be a multiple of 8, got {image_size}")
+        self.grid = image_size // 8
+        c0, c1, c2 = channels
+        self.inp = nn.Linear(visual_dim, c0 * self.grid**2)
+        up = lambda a, b: [nn.Upsample(scale_factor=2), nn.Conv2d(a, b, 3, padding=1)]  # noqa: E731
+        self.net = nn.Sequential(
+            nn.GELU(), *up(c0, c1), nn.GELU(), *up(c1, c2), nn.GELU(), *up(c2, 3), nn.Sigmoid()
+        )
+
+    def forward(self, z_v: torch.Tensor) -> torch.Tensor:
+        x = self.inp(z_v).reshape(z_v.shape[0], -1, self.grid, self.grid)
+        return self.net(x)
+
+
+def reconstruction_loss(decoder: PixelDecoder, z_v: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+    """Pixel MSE of ``decoder(z_v)`` against uint8 frames ``(N, H, W, 3)``."""
+    target = rearrange(pixels.float() / 255.0, "n h w c -> n c h w")
+    return (decoder(z_v) - target).pow(2).mean()
 
 
 def vcreg(z: torch.Tensor, eps: float = 1e-4) -> tuple[torch.Tensor, torch.Tensor]:
@@ -33,11 +77,15 @@ def pretraining_loss(
     variance_weight: float = 10.0,
     covariance_weight: float = 1.0,
     detach_targets: bool = False,
+    decoder: PixelDecoder | None = None,
+    reconstruction_weight: float = 0.0,
+    reconstruction_frames: int = 64,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss on dense windows ``(B, K + 1)`` of ``pixels``, ``proprio``, ``action``.
 
     Returns the total loss and its parts (``pred``: the latent prediction MSE over visual +
-    proprio features, ``var``, ``cov``).
+    proprio features, ``var``, ``cov``; with a ``decoder``, ``recon``: the pixel MSE of the
+    ``reconstruction_frames`` frames spread over the batch, added with ``reconstruction_weight``).
     """
     frames, index = window_frames(windows, model.config.history)
     errors, (z_v, z_p) = latent_prediction_errors(
@@ -49,4 +97,10 @@ def pretraining_loss(
         var_p, cov_p = vcreg(z_p)
         var, cov = var + var_p, cov + cov_p
     loss = pred + variance_weight * var + covariance_weight * cov
-    return loss, {"pred": float(pred.detach()), "var": float(var.detach()), "cov": float(cov.detach())}
+    parts = {"pred": float(pred.detach()), "var": float(var.detach()), "cov": float(cov.detach())}
+    if decoder is not None:
+        pick = torch.linspace(0, z_v.shape[0] - 1, min(reconstruction_frames, z_v.shape[0])).long()
+        recon = reconstruction_loss(decoder, z_v[pick], frames["pixels"][pick])
+        loss = loss + reconstruction_weight * recon
+        parts["recon"] = float(recon.detach())
+    return loss, parts

@@ -145,14 +145,15 @@ class _Attention(nn.Module):
     def forward(self, x, mask, num_queries=None, past=None):
         """Attention of ``x``'s tokens (the last ``num_queries`` of them) over ``past`` and ``x``.
 
-        ``past`` holds the keys and values ``(B or 1, H, n, d)`` of earlier tokens, broadcast
-        over the batch. Returns the output and the keys and values of all the tokens seen.
+        ``past`` holds the keys and values ``(B, H, n, d)`` of earlier tokens, or ``(G, H, n, d)``
+        shared by each of ``G`` contiguous row blocks of the batch (``G = 1``: by all of it). Returns the output and the keys and values of all the tokens seen.
         """
         q, k, v = (rearrange(t, "b n (h d) -> b h n d", h=self.heads) for t in self.to_qkv(self.norm(x)).chunk(3, -1))
         if past is not None:
-            b = x.shape[0]
-            k = torch.cat([past[0].expand(b, -1, -1, -1), k], dim=2)  # (B, H, n_past + n, d)
-            v = torch.cat([past[1].expand(b, -1, -1, -1), v], dim=2)
+            b, pb = x.shape[0], past[0].shape[0]
+            grow = (lambda t: t.expand(b, -1, -1, -1)) if pb == 1 else (lambda t: t.repeat_interleave(b // pb, 0))
+            k = torch.cat([grow(past[0]), k], dim=2)  # (B, H, n_past + n, d)
+            v = torch.cat([grow(past[1]), v], dim=2)
         if num_queries is not None:
             q = q[:, :, -num_queries:]
         out = F.scaled_dot_product_attention(
@@ -229,7 +230,8 @@ class Predictor(nn.Module):
         ``past`` is what an earlier call returned for the frames before these (per block, their
         keys and values, batch ``B`` or 1); the new frames take the next positions. This is how
         a rollout computes each token once: frames keep their hidden states while the window
-        grows, and frames shared by every candidate are computed with batch 1.
+        grows, and frames shared by every candidate are computed once (batch 1, or one row per
+        episode block).
 
         Returns the normalised outputs ``(B, n or 1, P, D)`` and the keys and values of all the
         frames seen, for the next call.
@@ -406,7 +408,7 @@ class JEPAWorldModel(TensorDictSequential):
             return pred_v, pred_p
         return self.residuals.visual_out(pred_v), (self.residuals.proprio_out(pred_p) if pred_p is not None else None)
 
-    def rollout(self, z_v, z_p, z_a_raw, horizon: int):
+    def rollout(self, z_v, z_p, z_a_raw, horizon: int, groups: int = 1):
         """Autoregressive latent rollout over a sliding window of the last ``K`` frames.
 
         Args:
@@ -415,6 +417,8 @@ class JEPAWorldModel(TensorDictSequential):
             z_a_raw: raw action embeddings ``(B, T + horizon - 1, Da)``: the executed actions of
                 the first ``T - 1`` context frames, then the ``horizon`` actions to evaluate.
             horizon: number of frames to predict.
+            groups: the batch is this many contiguous row blocks of equal size, one per episode
+                (episode-batched planning); executed context frames are shared within a block.
 
         Returns:
             ``(pred_z_v, pred_z_p)`` of shapes ``(B, horizon, [P,] Dv)`` and ``(B, horizon, Dp)``.
@@ -424,8 +428,8 @@ class JEPAWorldModel(TensorDictSequential):
         Step ``h`` is :meth:`predict` on the window of the last ``K`` frames, computed without
         repeating work: while the window grows, earlier frames keep their positions and their
         keys and values are reused; after it slides, the executed context frames still in it
-        (identical for every candidate) go through the predictor once, with batch 1. Dropout
-        masks of reused frames are therefore shared between steps in train mode.
+        (identical for every candidate of an episode) go through the predictor once per
+        episode. Dropout masks of reused frames are therefore shared between steps in train mode.
         """
         cfg = self.config
         k, t, b = cfg.history, z_v.shape[1], z_a_raw.shape[0]
@@ -439,11 +443,16 @@ class JEPAWorldModel(TensorDictSequential):
         predictor = self.predictor
         z_v = z_v.expand(b, *z_v.shape[1:])
         z_p = z_p.expand(b, *z_p.shape[1:]) if z_p is not None else None
+        if b % groups:
+            raise ValueError(f"batch {b} is not {groups} equal blocks")
+        per = b // groups  # rows per block
         ctx = predictor.tokens(z_v, z_p, self.correct_action(z_a_raw[:, :t], z_p))  # (B, T, P, D)
         tok = ctx.new_empty(b, t + horizon - 1, *ctx.shape[2:])  # every frame's tokens, filled as predicted
         tok[:, :t] = ctx
-        # Frames whose action was executed are the same for every candidate (checked, not assumed).
-        shared = t - 1 if t > 1 and bool((ctx[:, : t - 1] == ctx[:1, : t - 1]).all()) else 0
+        # Frames whose action was executed are the same for every candidate of a block (checked,
+        # not assumed).
+        ref = ctx[::per, : t - 1].repeat_interleave(per, 0) if groups > 1 else ctx[:1, : t - 1]
+        shared = t - 1 if t > 1 and bool((ctx[:, : t - 1] == ref).all()) else 0
         out_v = z_v.new_empty(b, horizon, *z_v.shape[2:])
         out_p = z_p.new_empty(b, horizon, z_p.shape[-1]) if z_p is not None else None
         cache, first = None, -1  # keys/values of window frames [first, end) from the last step
@@ -454,7 +463,7 @@ class JEPAWorldModel(TensorDictSequential):
             else:
                 cache, new = None, start
                 if shared > start:
-                    _, cache = predictor.attend(tok[:1, start:shared], last_only=True)
+                    _, cache = predictor.attend(tok[::per, start:shared], last_only=True)
                     new = shared
             x, cache = predictor.attend(tok[:, new:end], cache, last_only=True)  # (B, 1, P, D)
             first = start

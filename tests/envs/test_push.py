@@ -221,3 +221,28 @@ def test_exploratory_pusher_moves_the_block():
                 env.step_low_level(a)
             moved += np.linalg.norm(env.get_state()[2:4] - before[2:4]) > 1.0
     assert moved >= 12
+
+
+def _block_travel(push_speed, starts=6, blocks=10):
+    env = PushEnv(seed=0)
+    rng = np.random.default_rng(0)
+    pusher = ExploratoryPusher(seed=0, push_speed=push_speed)
+    travel = 0.0
+    for _ in range(starts):
+        env.set_state(env.random_state(rng))
+        pusher.reset()
+        start = env.get_state()[2:4]
+        for _ in range(blocks):
+            for a in pusher.actions(env, rng):
+                env.step_low_level(a)
+        travel += np.linalg.norm(env.get_state()[2:4] - start)
+    return travel / starts
+
+
+def test_slower_pushes_move_the_block_less():
+    assert _block_travel((3.0, 8.0)) < 0.7 * _block_travel((15.0, 40.0))
+
+
+def test_push_speed_must_be_a_positive_range():
+    with pytest.raises(ValueError, match="push_speed"):
+        ExploratoryPusher(push_speed=(10.0, 5.0))

@@ -1,3 +1,4 @@
+import importlib.util
 import json
 import runpy
 import sys
@@ -72,6 +73,18 @@ def test_process_backend_gives_the_same_records(monkeypatch, tmp_path, checkpoin
     evaluate(monkeypatch, *args, "--backend", "process", "--workers", "2", "--out", tmp_path / "b")
     assert stable(RecordStore(tmp_path / "a").load()) == stable(RecordStore(tmp_path / "b").load())
     assert json.loads((tmp_path / "a" / "grid.json").read_text())["arms"] == ["frozen", "sandwich"]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs ray (the test extra installs it)")
+def test_ray_backend_gives_the_same_records(monkeypatch, tmp_path, checkpoints):
+    args = ["--conditions", "medium_maze/none", "pusht/kv2x", "--arms", "frozen", "sandwich", "--preset", "smoke",
+            "--checkpoints", checkpoints]
+    evaluate(monkeypatch, *args, "--out", tmp_path / "a")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    evaluate(monkeypatch, *args, "--backend", "ray", "--out", tmp_path / "b")
+    a, b = RecordStore(tmp_path / "a").load(), RecordStore(tmp_path / "b").load()
+    assert len(a) == 2 * 2 * EVAL_PRESETS["smoke"].episodes
+    assert stable(a) == stable(b)
 
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints"

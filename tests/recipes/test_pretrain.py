@@ -77,3 +77,55 @@ def test_other_arguments_into_the_same_run_dir_are_refused(monkeypatch, tmp_path
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
     with pytest.raises(SystemExit, match="other arguments"):
         pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 3)
+
+
+def test_reconstruction_term_is_logged_and_resumes_exactly(monkeypatch, tmp_path, data):
+    extra = ("--reconstruction-weight", "10")
+
+    def train(name):
+        run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
+            "--steps", 4, "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--ckpt-every", "2",
+            "--warmup", "2", "--threads", "1", "--run-dir", tmp_path / name, "--out", tmp_path / f"{name}_ckpt",
+            *extra)
+
+    train("a")
+    rows = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert all(r["recon"] > 0 for r in rows)
+    assert "decoder" in torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    real_replace = Path.replace
+
+    def replace_then_die(self, target):
+        real_replace(self, target)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Path, "replace", replace_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train("b")
+    monkeypatch.setattr(Path, "replace", real_replace)
+    train("b")
+    a = JEPAWorldModel.from_checkpoint(tmp_path / "a_ckpt").state_dict()
+    b = JEPAWorldModel.from_checkpoint(tmp_path / "b_ckpt").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # the decoder is training-only: the checkpoint has the world model's weights alone
+    assert not any(k.startswith("decoder") for k in a)
+
+
+def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkeypatch, tmp_path, data):
+    pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
+    args_file = tmp_path / "r" / "args.json"
+    old = json.loads(args_file.read_text())
+    del old["reconstruction_weight"]
+    args_file.write_text(json.dumps(old))
+    pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)  # no refusal
+
+
+def test_patch_token_model_pretrains_from_a_cube_buffer(monkeypatch, tmp_path):
+    pytest.importorskip("ogbench")
+    data = tmp_path / "cube"
+    run(monkeypatch, "collect.py", "--task", "cube", "--episodes", "3", "--blocks-per-episode", "4",
+        "--image-size", "16", "--heldout-fraction", "0.34", "--out", data)
+    run(monkeypatch, "pretrain.py", "--data", data, "--preset", "tiny-cube", "--steps", 2, "--batch-size", "2",
+        "--val-windows", "2", "--val-every", "2", "--ckpt-every", "2", "--warmup", "1", "--threads", "1",
+        "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
+    wm = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")
+    assert type(wm).__name__ == "PatchWorldModel" and wm.config.num_patches == 16

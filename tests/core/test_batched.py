@@ -1,0 +1,110 @@
+"""Episode batching: E episodes together give what E sequential episodes give."""
+import math
+
+import pytest
+import torch
+
+from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+from sandwich_rl.batched import EpisodeAdam, StackedResiduals
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
+from sandwich_rl.residuals import SandwichResiduals
+
+
+def _randomised(res: SandwichResiduals, seed: int) -> SandwichResiduals:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in res.parameters():
+            p.copy_(0.1 * torch.randn(p.shape, generator=g))
+    return res
+
+
+def test_stacked_residuals_apply_each_episodes_own_weights():
+    copies = [_randomised(SandwichResiduals(32, 10, 10, hidden=8), s) for s in range(3)]
+    stacked = StackedResiduals(copies[0], 3)
+    with torch.no_grad():
+        for name, p in stacked.named_parameters():
+            for e, res in enumerate(copies):
+                p[e] = dict(res.named_parameters())[name]
+    z_v, z_a, z_p = torch.randn(3 * 4, 2, 32), torch.randn(3 * 4, 10), torch.randn(3 * 4, 10)
+    for e, res in enumerate(copies):
+        rows = slice(4 * e, 4 * e + 4)
+        torch.testing.assert_close(stacked.visual_in(z_v)[rows], res.visual_in(z_v[rows]))
+        torch.testing.assert_close(stacked.visual_out(z_v)[rows], res.visual_out(z_v[rows]))
+        torch.testing.assert_close(stacked.action_in(z_a, z_p)[rows], res.action_in(z_a[rows], z_p[rows]))
+        torch.testing.assert_close(stacked.proprio_out(z_p)[rows], res.proprio_out(z_p[rows]))
+    stacked.active = torch.tensor([2, 0])  # a subset of the episodes, in the order of the rows
+    torch.testing.assert_close(stacked.visual_in(z_v[:8])[:4], copies[2].visual_in(z_v[:4]))
+    torch.testing.assert_close(stacked.visual_in(z_v[:8])[4:], copies[0].visual_in(z_v[4:8]))
+
+
+def test_episode_adam_equals_one_torch_adam_per_episode():
+    torch.manual_seed(0)
+    init = [torch.randn(3, 5, 4), torch.randn(3, 5)]
+    stacked = [torch.nn.Parameter(t.clone()) for t in init]
+    opt = EpisodeAdam([([stacked[0]], 1e-2), ([stacked[1]], 5e-4)], copies=3)
+    singles = [[torch.nn.Parameter(t[e].clone()) for t in init] for e in range(3)]
+    adams = [torch.optim.Adam([{"params": [p0], "lr": 1e-2}, {"params": [p1], "lr": 5e-4}]) for p0, p1 in singles]
+    schedule = [[0, 1, 2], [0, 2], [0, 1, 2], [1], [0, 1, 2]]  # episode 1 skips a step, 2 another
+    for rows in schedule:
+        grads = [torch.randn_like(t) for t in init]
+        for p, g in zip(stacked, grads):
+            p.grad = g.clone()
+        opt.step(torch.tensor(rows))
+        for e in rows:
+            for p, g in zip(singles[e], grads):
+                p.grad = g[e].clone()
+            adams[e].step()
+    for e in range(3):
+        for p, single in zip(stacked, singles[e]):
+            torch.testing.assert_close(p[e], single, rtol=1e-5, atol=1e-6)
+
+
+def test_grouped_rollout_equals_one_rollout_per_episode():
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+    cfg = wm.config
+    e, n, t, h = 3, 4, cfg.history, 5
+    z_v, z_p = torch.randn(e, 1, t, cfg.visual_dim), torch.randn(e, 1, t, cfg.proprio_dim)
+    past = torch.randn(e, 1, t - 1, cfg.action_dim)
+    plans = torch.randn(e, n, h, cfg.action_dim)
+    z_a = torch.cat([past.expand(e, n, -1, -1), plans], 2)
+    with torch.inference_mode():
+        v, p = wm.rollout(z_v.expand(e, n, -1, -1).flatten(0, 1), z_p.expand(e, n, -1, -1).flatten(0, 1),
+                          z_a.flatten(0, 1), h, groups=e)
+        for i in range(e):
+            vi, pi = wm.rollout(z_v[i], z_p[i], z_a[i], h)
+            torch.testing.assert_close(v[i * n : (i + 1) * n], vi, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(p[i * n : (i + 1) * n], pi, rtol=1e-5, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    JEPAWorldModel("tiny").save(root / "medium_maze")
+    JEPAWorldModel("tiny").save(root / "pusht")
+    return root
+
+
+def _close(a: dict, b: dict) -> None:
+    assert a["success"] == b["success"] and a["cycles_used"] == b["cycles_used"]
+    assert a["start_state"] == b["start_state"] and a["goal_state"] == b["goal_state"]
+    assert len(a["states"]) == len(b["states"])
+    torch.testing.assert_close(torch.tensor(a["states"]), torch.tensor(b["states"]), rtol=1e-4, atol=1e-4)
+    for key in ("adapt_loss", "prediction_error"):
+        xs = [math.nan if x is None else x for x in a[key]]
+        ys = [math.nan if y is None else y for y in b[key]]
+        torch.testing.assert_close(torch.tensor(xs), torch.tensor(ys), rtol=1e-4, atol=1e-5, equal_nan=True)
+
+
+@pytest.mark.parametrize("arm", ["frozen", "sandwich", "sandwich-no-in"])
+@pytest.mark.parametrize("condition", ["medium_maze/damping50x", "pusht/kv2x"])
+def test_batched_episodes_give_the_records_of_sequential_ones(tmp_path, checkpoints, arm, condition):
+    settings = EVAL_PRESETS["smoke"]
+    settings = type(settings)(**{**settings.to_dict(), "seeds": (0,), "episodes": 3, "cycles": 4})
+    run_cell(condition, arm, 0, settings, checkpoints, tmp_path / "seq")
+    run_cell(condition, arm, 0, settings, checkpoints, tmp_path / "bat", batch_episodes=2)  # a batch of 2, then 1
+    seq, bat = RecordStore(tmp_path / "seq").load(), RecordStore(tmp_path / "bat").load()
+    assert len(seq) == len(bat) == 3
+    for a, b in zip(seq, bat):
+        _close(a, b)
+    if arm != "frozen":
+        assert all(x is not None for r in bat for x in r["adapt_loss"][1:])
