@@ -140,7 +140,16 @@ class CubeEnv(EnvBase):
         max_warmup_blocks (int): the start is the state after 0..this many expert blocks from a
             random OGBench reset. Defaults to 16.
         expert_noise (float): action noise of the expert that draws start/goal pairs.
+        context_blocks (int): expert blocks before the start given as context (LeWorldModel's
+            protocol plans from the two preceding frames and action blocks). Defaults to 2.
         env_id (str): the OGBench task, ``"cube-single"``.
+
+    Context: ``context_pixels`` ``(C, H, W, 3)`` and ``context_action`` ``(C, 5, 5)`` are the
+    ``C = context_blocks`` frames before the start and the blocks the expert executed from them
+    (the last one leads to the start); they stay the same for the whole episode, in every step's
+    output. :class:`~sandwich_rl.AdaptivePlanningPolicy` seeds its planning history with them.
+    A reset with a given ``start_state`` takes ``context_state`` ``(C, 48)`` and
+    ``context_action`` too, or, without them, repeats the start frame with zero actions.
 
     Examples:
         >>> env = CubeEnv(image_size=32, seed=0)
@@ -165,10 +174,14 @@ class CubeEnv(EnvBase):
         goal_blocks: int = 5,
         max_warmup_blocks: int = 16,
         expert_noise: float = 0.1,
+        context_blocks: int = 2,
         env_id: str = "cube-single",
     ):
         if env_id != "cube-single":
             raise ValueError(f"only OGBench 'cube-single' is supported, got {env_id!r}")
+        if not 0 <= context_blocks <= max_warmup_blocks:
+            raise ValueError(f"need 0 <= context_blocks <= max_warmup_blocks, got {context_blocks}, {max_warmup_blocks}")
+        self.context_blocks = context_blocks
         from ogbench.manipspace.envs.cube_env import CubeEnv as OGBenchCubeEnv
 
         super().__init__(batch_size=torch.Size([]))
@@ -198,6 +211,8 @@ class CubeEnv(EnvBase):
         }
         self._goal_state = self.get_state()
         self._goal_pixels = torch.zeros(image_size, image_size, 3, dtype=torch.uint8)
+        self._context_pixels = torch.zeros(context_blocks, image_size, image_size, 3, dtype=torch.uint8)
+        self._context_action = torch.zeros(context_blocks, self.frameskip, ACTION_DIM)
         self._make_specs()
         self._set_seed(seed)
 
@@ -207,6 +222,8 @@ class CubeEnv(EnvBase):
         self.observation_spec = Composite(
             pixels=pixels, goal_pixels=pixels.clone(), state=state, goal_state=state.clone(),
             success=Categorical(2, (1,), dtype=torch.bool), distance=Unbounded((1,), dtype=torch.float32),
+            context_pixels=Bounded(0, 255, (self.context_blocks, self.image_size, self.image_size, 3), dtype=torch.uint8),
+            context_action=Bounded(-1.0, 1.0, (self.context_blocks, self.frameskip, ACTION_DIM), dtype=torch.float32),
         )
         self.action_spec = Bounded(-1.0, 1.0, (self.frameskip, ACTION_DIM), dtype=torch.float32)
         self.reward_spec = Unbounded((1,), dtype=torch.float32)
@@ -302,20 +319,31 @@ class CubeEnv(EnvBase):
         self.ogbench_env.reset(seed=int(rng.integers(2**31)))
         return self.get_state()
 
-    def sample_start_goal(self, rng: np.random.Generator, max_tries: int = 20) -> tuple[np.ndarray, np.ndarray]:
-        """A start on an expert trajectory and the state ``goal_blocks`` blocks later."""
+    def sample_start_goal(self, rng: np.random.Generator, max_tries: int = 20):
+        """A start on an expert trajectory, the state ``goal_blocks`` blocks later, and the context.
+
+        Returns ``(start, goal, context_states (C, 48), context_actions (C, 5, 5))``: the
+        ``C = context_blocks`` states before the start and the blocks executed from them.
+        """
+        c = self.context_blocks
         for _ in range(max_tries):
             self.set_state(self.sample_random_start(rng))
             expert = NoisyCubeExpert(self, rng, self.expert_noise)
-            warmup = int(rng.integers(self.max_warmup_blocks + 1))
+            warmup = c + int(rng.integers(self.max_warmup_blocks - c + 1))
+            states, blocks = [], []
             for block in range(warmup + self.goal_blocks):
                 if block == warmup:
                     start = self.get_state()
+                states.append(self.get_state())
+                blocks.append([])
                 for _ in range(self.frameskip):
-                    self.step_low_level(expert.act())
+                    blocks[-1].append(expert.act())
+                    self.step_low_level(blocks[-1][-1])
             goal = self.get_state()
             if self._cube_distance(start, goal) > self.success_radius:
-                return start, goal
+                context = (np.stack(states[warmup - c : warmup]).reshape(c, -1),
+                           np.asarray(blocks[warmup - c : warmup], dtype=np.float64).reshape(c, self.frameskip, ACTION_DIM))
+                return start, goal, *context
         raise RuntimeError(f"no start/goal pair in {max_tries} tries moved the cube by {self.success_radius} m")
 
     # ---- EnvBase ------------------------------------------------------------------------------
@@ -333,6 +361,8 @@ class CubeEnv(EnvBase):
             "goal_state": goal,
             "success": torch.tensor([distance <= self.success_radius]),
             "distance": torch.tensor([distance], dtype=torch.float32),
+            "context_pixels": self._context_pixels,
+            "context_action": self._context_action,
         }
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -341,11 +371,24 @@ class CubeEnv(EnvBase):
                 raise ValueError("a reset with 'start_state' also needs 'goal_state'")
             start = tensordict["start_state"].detach().cpu().double().numpy()
             goal = tensordict["goal_state"].detach().cpu().double().numpy()
+            c = self.context_blocks
+            if "context_state" in tensordict.keys():
+                ctx_states = tensordict["context_state"].detach().cpu().double().numpy().reshape(c, -1)
+                ctx_actions = tensordict["context_action"].detach().cpu().double().numpy().reshape(c, self.frameskip, -1)
+            else:
+                ctx_states, ctx_actions = np.repeat(start[None], c, 0), np.zeros((c, self.frameskip, ACTION_DIM))
         else:
-            start, goal = self.sample_start_goal(self.rng)
+            start, goal, ctx_states, ctx_actions = self.sample_start_goal(self.rng)
         self._goal_state = np.asarray(goal, dtype=np.float64).copy()
         self.set_state(goal)
         self._goal_pixels = torch.from_numpy(self.render_frame())
+        frames = []
+        for state in ctx_states:
+            self.set_state(state)
+            frames.append(torch.from_numpy(self.render_frame()))
+        shape = (0, self.image_size, self.image_size, 3)
+        self._context_pixels = torch.stack(frames) if frames else torch.zeros(shape, dtype=torch.uint8)
+        self._context_action = torch.as_tensor(ctx_actions, dtype=torch.float32).reshape(-1, self.frameskip, ACTION_DIM)
         self.set_state(start)
         not_done = torch.zeros(1, dtype=torch.bool)
         return TensorDict({**self._observation(), "done": not_done, "terminated": not_done.clone(),

@@ -11,6 +11,14 @@ in the data: one frame per action block), MSE on the visual + proprio dims, plus
 weights (10, 1) that planned the Medium Maze on this machine (SPEC §8), and it needs no
 projections or extra hyper-parameters. Targets are not detached (end-to-end, as that run).
 
+``--reconstruction-weight W`` (default 0: off) adds ``W`` times the pixel MSE of a training-only
+decoder from ``z_v`` (``sandwich_rl.pretraining.PixelDecoder``; not in the checkpoint). On
+PushT the prediction loss alone kept the pusher in ``z_v`` and little of the block's pose
+(nearest-neighbour probes in ``z_v``: block position R² 0.26-0.42 against 0.75 for the
+agent); reconstructing pixels puts the block back (R² 0.54 at W = 100, 0.66 at W = 1000,
+same data and steps). Patch-token presets (``cpu-cube``, ``tiny-cube``) train a
+:class:`~sandwich_rl.PatchWorldModel`; a ``dinov2`` encoder stays frozen.
+
 The run directory holds ``args.json``, ``log.jsonl`` (one line per logged step), ``last.pt``
 (model, optimiser, RNG and step; written atomically every ``--ckpt-every`` steps) and
 ``curves.png``. Started again with the same arguments, the run resumes from ``last.pt``;

@@ -293,6 +293,12 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
             "start_state": tds[i]["state"].tolist(), "goal_state": tds[i]["goal_state"].tolist(),
             "states": [tds[i]["state"].tolist()]} for i in range(copies)]
     history: list[list] = [[] for _ in range(copies)]  # (obs, action) of the last K - 1 steps
+    for i, td in enumerate(tds):  # preceding frames given by the env (as AdaptivePlanningPolicy takes them)
+        if "context_pixels" in td.keys() and k > 1:
+            ctx = [(TensorDict({"pixels": td["context_pixels"][j].clone(),
+                                **({"proprio": td["context_proprio"][j].clone()} if has_p else {})}, []),
+                    td["context_action"][j].clone()) for j in range(td["context_pixels"].shape[0])]
+            history[i] = ctx[-(k - 1):]
     last: list = [None] * copies
     active = list(range(copies))
     for _ in range(cycles):

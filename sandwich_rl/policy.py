@@ -24,7 +24,10 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
     ``no_grad``); (2) plans from the last ``K`` frames with :class:`LatentCEMPlanner`; (3) writes
     the first action block, the adaptation loss and the one-step prediction error.
 
-    The env must carry an ``is_init`` key: add :class:`torchrl.envs.InitTracker` to it.
+    The env must carry an ``is_init`` key: add :class:`torchrl.envs.InitTracker` to it. An env
+    that gives the frames before the start (``context_pixels``/``context_action``) has them put in
+    the planning history at the episode start (the first adaptation step still waits for an
+    executed block).
 
     Args:
         planner: a :class:`LatentCEMPlanner` built on the arm's model.
@@ -92,6 +95,20 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         obs = tensordict.select(*self.obs_keys).clone()
         return TensorDict({k if isinstance(k, str) else k[-1]: obs.get(k) for k in self.obs_keys}, [])
 
+    def _seed_history(self, tensordict: TensorDictBase) -> None:
+        """An env that gives preceding frames (``context_pixels``, ``context_action`` and, with
+        proprio, ``context_proprio``; e.g. OGBench-Cube's LeWorldModel protocol) starts the
+        planning history with them, so the first plan sees a full window."""
+        if "context_pixels" not in tensordict.keys() or self._history:
+            return
+        pixels, actions = tensordict.get("context_pixels"), tensordict.get("context_action")
+        proprio = tensordict.get("context_proprio", None)
+        for j in range(pixels.shape[0]):
+            obs = TensorDict({"pixels": pixels[j].clone()}, [])
+            if self.planner.model.config.has_proprio:
+                obs["proprio"] = proprio[j].clone()
+            self._history.append((obs, actions[j].clone()))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         is_init = tensordict.get("is_init", None)
         if is_init is None:
@@ -104,6 +121,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         if bool(is_init.any()) or self._last is None:
             if not self._fresh:
                 self.reset()
+            self._seed_history(tensordict)
         elif self.adapter is not None:
             prev_obs, prev_action = self._last
             self.adapter.observe(prev_obs, prev_action, obs)

@@ -63,7 +63,7 @@ def test_same_seed_same_pixels_and_given_states_are_used(env, pair):
         td = env.reset()
         frames.append((td["pixels"], td["goal_pixels"], td["state"]))
     assert all(torch.equal(a, b) for a, b in zip(*frames))
-    start, goal = pair
+    start, goal, *_ = pair
     td = env.reset(TensorDict(start_state=torch.as_tensor(start), goal_state=torch.as_tensor(goal)))
     np.testing.assert_allclose(td["state"].numpy(), start, atol=1e-6)
     assert torch.isclose(td["distance"], torch.tensor([np.linalg.norm(start[env.cube_pos] - goal[env.cube_pos])],
@@ -78,7 +78,7 @@ def test_same_seed_same_pixels_and_given_states_are_used(env, pair):
 ])
 def test_each_shift_changes_exactly_its_field_and_never_compounds(env, pair, nominal, shift, changed):
     shifted = ShiftedEnv(env, shift)
-    start, goal = (torch.as_tensor(s) for s in pair)
+    start, goal = (torch.as_tensor(s) for s in pair[:2])
     plain = env.reset(TensorDict(start_state=start, goal_state=goal))["pixels"]
     values = []
     for _ in range(3):
@@ -138,3 +138,39 @@ def test_register_cube_adds_the_four_table_iv_conditions(monkeypatch):
     assert {registry.get_condition(n).table for n in names} == {"IV"}
     assert registry.get_condition("cube/armgain0.5").shifts[0].build().factor == 0.5
     assert "cube/none" not in registry.list_conditions("primary")
+
+
+def test_context_is_the_two_expert_blocks_before_the_start(env, pair):
+    start, goal, ctx_states, ctx_actions = pair
+    assert ctx_states.shape == (2, 48) and ctx_actions.shape == (2, 5, 5)
+    # replaying the context blocks from the first context state leads to the start (to ~1e-3:
+    # a state restores qpos, qvel and ctrl but not the contact solver's warm start)
+    env.set_state(ctx_states[0])
+    for block in ctx_actions:
+        for action in block:
+            env.step_low_level(action)
+    np.testing.assert_allclose(env.get_state(), start, atol=5e-3)
+    td = env.reset(TensorDict(start_state=torch.as_tensor(start), goal_state=torch.as_tensor(goal),
+                              context_state=torch.as_tensor(ctx_states), context_action=torch.as_tensor(ctx_actions)))
+    assert td["context_pixels"].shape == (2, SIZE, SIZE, 3) and td["context_action"].shape == (2, 5, 5)
+    env.set_state(ctx_states[1])
+    assert torch.equal(td["context_pixels"][1], torch.from_numpy(env.render_frame()))
+    td["action"] = torch.zeros(5, 5)
+    assert torch.equal(env.step(td)["next", "context_pixels"], td["context_pixels"])  # fixed for the episode
+
+
+def test_policy_plans_its_first_cycle_from_the_context():
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from sandwich_rl import AdaptivePlanningPolicy, LatentCEMPlanner, PatchWorldModel, TestTimeAdapter, make_arm
+
+    wm = PatchWorldModel("tiny-cube").eval()
+    arm = make_arm("sandwich", wm)
+    policy = AdaptivePlanningPolicy(LatentCEMPlanner(arm.model, num_candidates=8, top_k=2, optim_steps=1),
+                                    TestTimeAdapter(arm))
+    env = TransformedEnv(CubeEnv(image_size=16, seed=1), InitTracker())
+    seen = []
+    real = policy.planner.optimize
+    policy.planner.optimize = lambda z_v, *a: seen.append(z_v.shape[1]) or real(z_v, *a)
+    env.rollout(2, policy)
+    assert seen == [3, 3]  # a full K = 3 window from the first cycle
