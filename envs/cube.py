@@ -142,6 +142,11 @@ class CubeEnv(EnvBase):
         expert_noise (float): action noise of the expert that draws start/goal pairs.
         context_blocks (int): expert blocks before the start given as context (LeWorldModel's
             protocol plans from the two preceding frames and action blocks). Defaults to 2.
+        goal_source (tuple, optional): held-out dataset trajectories ``(states (N, T, 48),
+            actions (N, T, 5, 5))`` (row ``t``'s action block leads to row ``t + 1``). Given,
+            a start is a random row ``t >= context_blocks`` of a random trajectory, the goal the
+            row ``goal_blocks`` later, the context the rows before the start (LeWorldModel's
+            protocol); otherwise the noisy expert draws them from a random OGBench reset.
         env_id (str): the OGBench task, ``"cube-single"``.
 
     Context: ``context_pixels`` ``(C, H, W, 3)`` and ``context_action`` ``(C, 5, 5)`` are the
@@ -175,6 +180,7 @@ class CubeEnv(EnvBase):
         max_warmup_blocks: int = 16,
         expert_noise: float = 0.1,
         context_blocks: int = 2,
+        goal_source: tuple[np.ndarray, np.ndarray] | None = None,
         env_id: str = "cube-single",
     ):
         if env_id != "cube-single":
@@ -182,6 +188,15 @@ class CubeEnv(EnvBase):
         if not 0 <= context_blocks <= max_warmup_blocks:
             raise ValueError(f"need 0 <= context_blocks <= max_warmup_blocks, got {context_blocks}, {max_warmup_blocks}")
         self.context_blocks = context_blocks
+        if goal_source is not None:
+            states, actions = (np.asarray(x, dtype=np.float64) for x in goal_source)
+            if states.ndim != 3 or actions.shape[:2] != states.shape[:2] or states.shape[1] <= context_blocks + goal_blocks:
+                raise ValueError(f"goal_source must be states (N, T, 48) and actions (N, T, 5, 5) with "
+                                 f"T > context_blocks + goal_blocks = {context_blocks + goal_blocks}, got "
+                                 f"{states.shape} and {actions.shape}")
+            goal_source = (states, actions)
+        self.goal_source = goal_source
+        self.excluded_starts = 0  # drawn pairs already solved at the start, redrawn (counted per reset)
         from ogbench.manipspace.envs.cube_env import CubeEnv as OGBenchCubeEnv
 
         super().__init__(batch_size=torch.Size([]))
@@ -224,6 +239,7 @@ class CubeEnv(EnvBase):
             success=Categorical(2, (1,), dtype=torch.bool), distance=Unbounded((1,), dtype=torch.float32),
             context_pixels=Bounded(0, 255, (self.context_blocks, self.image_size, self.image_size, 3), dtype=torch.uint8),
             context_action=Bounded(-1.0, 1.0, (self.context_blocks, self.frameskip, ACTION_DIM), dtype=torch.float32),
+            excluded_starts=Unbounded((1,), dtype=torch.int64),
         )
         self.action_spec = Bounded(-1.0, 1.0, (self.frameskip, ACTION_DIM), dtype=torch.float32)
         self.reward_spec = Unbounded((1,), dtype=torch.float32)
@@ -323,9 +339,22 @@ class CubeEnv(EnvBase):
         """A start on an expert trajectory, the state ``goal_blocks`` blocks later, and the context.
 
         Returns ``(start, goal, context_states (C, 48), context_actions (C, 5, 5))``: the
-        ``C = context_blocks`` states before the start and the blocks executed from them.
+        ``C = context_blocks`` states before the start and the blocks executed from them. Pairs
+        whose start is already within the success radius are redrawn and counted in
+        :attr:`excluded_starts`.
         """
         c = self.context_blocks
+        self.excluded_starts = 0
+        if self.goal_source is not None:
+            states, actions = self.goal_source
+            for _ in range(max_tries * 50):
+                n = int(rng.integers(states.shape[0]))
+                t = c + int(rng.integers(states.shape[1] - c - self.goal_blocks))
+                start, goal = states[n, t], states[n, t + self.goal_blocks]
+                if self._cube_distance(start, goal) > self.success_radius:
+                    return start, goal, states[n, t - c : t], actions[n, t - c : t]
+                self.excluded_starts += 1
+            raise RuntimeError(f"no held-out pair in {max_tries * 50} draws moved the cube by {self.success_radius} m")
         for _ in range(max_tries):
             self.set_state(self.sample_random_start(rng))
             expert = NoisyCubeExpert(self, rng, self.expert_noise)
@@ -344,6 +373,7 @@ class CubeEnv(EnvBase):
                 context = (np.stack(states[warmup - c : warmup]).reshape(c, -1),
                            np.asarray(blocks[warmup - c : warmup], dtype=np.float64).reshape(c, self.frameskip, ACTION_DIM))
                 return start, goal, *context
+            self.excluded_starts += 1
         raise RuntimeError(f"no start/goal pair in {max_tries} tries moved the cube by {self.success_radius} m")
 
     # ---- EnvBase ------------------------------------------------------------------------------
@@ -363,6 +393,7 @@ class CubeEnv(EnvBase):
             "distance": torch.tensor([distance], dtype=torch.float32),
             "context_pixels": self._context_pixels,
             "context_action": self._context_action,
+            "excluded_starts": torch.tensor([self.excluded_starts]),
         }
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -377,6 +408,7 @@ class CubeEnv(EnvBase):
                 ctx_actions = tensordict["context_action"].detach().cpu().double().numpy().reshape(c, self.frameskip, -1)
             else:
                 ctx_states, ctx_actions = np.repeat(start[None], c, 0), np.zeros((c, self.frameskip, ACTION_DIM))
+            self.excluded_starts = 0
         else:
             start, goal, ctx_states, ctx_actions = self.sample_start_goal(self.rng)
         self._goal_state = np.asarray(goal, dtype=np.float64).copy()

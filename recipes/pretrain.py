@@ -96,15 +96,17 @@ def lr_at(step, args):
 
 
 def save_goal_trajectories(heldout, path: Path):
-    """Held-out trajectories beside the checkpoint: the push tasks draw start/goal pairs from them
-    (goal 5 rows = 25 low-level steps after the start), so evaluation needs no data set."""
+    """Held-out trajectories beside the checkpoint: the push and cube tasks draw start/goal pairs
+    from them (goal 5 rows = 25 low-level steps after the start; the cube's context, the rows and
+    action blocks before the start), so evaluation needs no data set."""
     rows = heldout.storage.get(torch.arange(len(heldout)))
     order = torch.argsort(rows["episode"] * 10_000 + rows["step"])
     rows = rows[order]
     n_traj = int(rows["episode"].unique().numel())
     states = rows["state"].reshape(n_traj, -1, rows["state"].shape[-1]).numpy()
+    actions = rows["action"].reshape(n_traj, -1, *rows["action"].shape[1:]).numpy()
     shape = rows["layout"].reshape(n_traj, -1)[:, 0].numpy()
-    np.savez_compressed(path, states=states, shape=shape, goal_offset=np.int64(5))
+    np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5))
 
 
 def save_curves(run_dir: Path):

@@ -291,7 +291,9 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
         tds.append(env.reset())
     out = [{"success": [], "distance": [], "adapt_loss": [], "prediction_error": [], "skipped_steps": 0,
             "start_state": tds[i]["state"].tolist(), "goal_state": tds[i]["goal_state"].tolist(),
-            "states": [tds[i]["state"].tolist()]} for i in range(copies)]
+            "states": [tds[i]["state"].tolist()],
+            **({"excluded_starts": int(tds[i]["excluded_starts"])} if "excluded_starts" in tds[i].keys() else {})}
+           for i in range(copies)]
     history: list[list] = [[] for _ in range(copies)]  # (obs, action) of the last K - 1 steps
     for i, td in enumerate(tds):  # preceding frames given by the env (as AdaptivePlanningPolicy takes them)
         if "context_pixels" in td.keys() and k > 1:
@@ -365,6 +367,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
             "start_state": rec["start_state"],
             "goal_state": rec["goal_state"],
             "states": rec["states"],
+            **({"excluded_starts": rec["excluded_starts"]} if "excluded_starts" in rec else {}),
         })
     return results
 

@@ -153,14 +153,16 @@ class RecordStore:
 
 
 def _goal_source(condition, checkpoint: Path) -> dict:
-    """Push tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
-    if condition.task not in ("pusht", "pushobj"):
+    """Push and cube tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
+    if condition.task not in ("pusht", "pushobj", "cube"):
         return {}
     file = checkpoint / GOAL_TRAJECTORIES
     if not file.is_file():
         log.warning("%s not found: start/goal pairs come from the env's own exploratory generator", file)
         return {}
     data = np.load(file)
+    if condition.task == "cube":
+        return {"goal_source": (data["states"], data["actions"])}
     from envs.push import SHAPES
 
     shape = condition.base_kwargs.get("shape", "T")
@@ -209,6 +211,7 @@ def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSe
         "start_state": rollout["state"][0].tolist(),
         "goal_state": rollout["goal_state"][0].tolist(),
         "states": [rollout["state"][0].tolist()] + rollout["next", "state"].tolist(),
+        **({"excluded_starts": int(rollout["excluded_starts"][0])} if "excluded_starts" in rollout.keys() else {}),
     }
 
 

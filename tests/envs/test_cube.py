@@ -174,3 +174,31 @@ def test_policy_plans_its_first_cycle_from_the_context():
     policy.planner.optimize = lambda z_v, *a: seen.append(z_v.shape[1]) or real(z_v, *a)
     env.rollout(2, policy)
     assert seen == [3, 3]  # a full K = 3 window from the first cycle
+
+
+def test_held_out_trajectories_give_starts_goals_and_context(env):
+    rng = np.random.default_rng(0)
+    states, actions = [], []
+    for _ in range(2):  # two short expert trajectories, as recipes/collect.py records them
+        env.set_state(env.sample_random_start(rng))
+        expert = NoisyCubeExpert(env, rng)
+        traj, acts = [env.get_state()], []
+        for _ in range(9):
+            block = expert.actions()
+            for a in block:
+                env.step_low_level(a)
+            traj.append(env.get_state())
+            acts.append(block)
+        states.append(traj)
+        acts.append(np.zeros((5, 5)))
+        actions.append(acts)
+    states, actions = np.asarray(states), np.asarray(actions)
+    held = CubeEnv(image_size=16, seed=3, goal_source=(states, actions))
+    start, goal, ctx_states, ctx_actions = held.sample_start_goal(np.random.default_rng(1))
+    n, t = next((n, t) for n in range(2) for t in range(2, 5) if np.array_equal(states[n, t], start))
+    np.testing.assert_array_equal(goal, states[n, t + 5])
+    np.testing.assert_array_equal(ctx_states, states[n, t - 2 : t])
+    np.testing.assert_array_equal(ctx_actions, actions[n, t - 2 : t])
+    assert held.reset()["excluded_starts"].item() == held.excluded_starts >= 0
+    with pytest.raises(ValueError, match="goal_source"):
+        CubeEnv(image_size=16, goal_source=(states[:, :6], actions[:, :6]))
