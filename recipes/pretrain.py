@@ -12,12 +12,12 @@ weights (10, 1) that planned the Medium Maze on this machine (SPEC §8), and it 
 projections or extra hyper-parameters. Targets are not detached (end-to-end, as that run).
 
 ``--reconstruction-weight W`` (default 0: off) adds ``W`` times the pixel MSE of a training-only
-decoder from ``z_v`` (``sandwich_rl.pretraining.PixelDecoder``; not in the checkpoint). On
-PushT the prediction loss alone kept the pusher in ``z_v`` and little of the block's pose
-(nearest-neighbour probes in ``z_v``: block position R² 0.26-0.42 against 0.75 for the
-agent); reconstructing pixels puts the block back (R² 0.54 at W = 100, 0.66 at W = 1000,
-same data and steps). Patch-token presets (``cpu-cube``, ``tiny-cube``) train a
-:class:`~sandwich_rl.PatchWorldModel`; a ``dinov2`` encoder stays frozen.
+decoder from ``z_v`` (``sandwich_rl.pretraining.PixelDecoder``; not in the checkpoint). The
+prediction loss alone favours what moves with the action (the PushT pusher) over what moves
+only under contact (the block, whose pose is the task); pixels keep the block in ``z_v``. How
+much of each a latent holds: ``python -m scripts.probe_latents CHECKPOINT --buffer HELDOUT``.
+Patch-token presets (``cpu-cube``, ``tiny-cube``) train a :class:`~sandwich_rl.PatchWorldModel`;
+a ``dinov2`` encoder stays frozen.
 
 The run directory holds ``args.json``, ``log.jsonl`` (one line per logged step), ``last.pt``
 (model, optimiser, RNG and step; written atomically every ``--ckpt-every`` steps) and
@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -233,7 +234,7 @@ def main(argv=None):
         "train_seconds": round(last_val["time"], 1),
         "final_train_pred_mse": sum(last_train) / len(last_train),
         "final_val_pred_mse": last_val["val_pred"],
-        "recipe": "recipes/pretrain.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "recipe": shlex.join(["recipes/pretrain.py", *map(str, sys.argv[1:] if argv is None else argv)]),
     }
     model.eval().save(args.out, metadata=metadata)
     save_goal_trajectories(val_rb, args.out / GOAL_TRAJECTORIES)

@@ -17,8 +17,8 @@ class PixelDecoder(nn.Module):
 
     An auxiliary reconstruction term for the end-to-end encoder: the prediction loss alone lets
     the encoder keep what is easy to predict (the pusher, which moves with the action) and drop
-    what is small and moves only under contact (the block, whose pose is the task); pixels make
-    the block part of ``z_v``. It is not part of the world model and not in the checkpoint.
+    what is small and moves only under contact (the block, whose pose is the task); pixels push
+    the block back into ``z_v``. It is not part of the world model and not in the checkpoint.
 
     Args:
         visual_dim (int): width of the visual latent.

@@ -7,6 +7,7 @@ success rates from the evaluation run's records (``recipes/evaluate.py``), with 
 """
 import argparse
 import json
+import shlex
 from pathlib import Path
 
 from sandwich_rl import JEPAWorldModel
@@ -19,6 +20,7 @@ def main():
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--eval", type=Path, nargs="*", default=[], help="evaluation run directories")
     p.add_argument("--curves", type=Path, help="learning-curve PNG to copy beside the card")
+    p.add_argument("--status", help="a sentence on what the model is fit for, shown under the title")
     args = p.parse_args()
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint)
     meta = json.loads((args.checkpoint / "config.json").read_text())["metadata"]
@@ -28,6 +30,7 @@ def main():
         f"JEPA world model (`{wm.config.encoder}` encoder, {wm.config.image_size} px, predictor depth "
         f"{wm.config.depth}, {wm.config.heads}×{wm.config.head_dim} heads, MLP {wm.config.mlp_dim}); "
         f"{n_params:,} parameters; checkpoint hash `{wm.checkpoint_hash}`.", "",
+        *([f"**Status:** {args.status}", ""] if args.status else []),
         "## Training", "",
         f"- data: `{meta.get('data')}`: {meta.get('train_rows'):,} training rows (frames), "
         f"{meta.get('heldout_rows'):,} held-out rows",
@@ -40,7 +43,11 @@ def main():
     progress = Path(meta.get("data", "")) / "collect_progress.json"
     if progress.is_file():
         cfg = json.loads(progress.read_text())["config"]
-        flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in cfg.items() if v is not None)
+        def value(v):
+            return " ".join(shlex.quote(f"{x:g}" if isinstance(x, float) else str(x)) for x in v) \
+                if isinstance(v, list) else shlex.quote(str(v))
+
+        flags = " ".join(f"--{k.replace('_', '-')} {value(v)}" for k, v in cfg.items() if v is not None)
         lines.append(f"- data collected with `python recipes/collect.py {flags} --out {meta['data']}`")
     lines.append("")
     if args.curves:

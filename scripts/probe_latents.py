@@ -7,7 +7,8 @@ position (whole trajectories on each side but the one cut), and predicts state v
 the 30% from the mean of their 5 nearest neighbours among the 70%, in ``z_v`` and, for
 reference, in raw pixels. Prints R² per variable (1: determined by the representation; 0: no
 better than the mean). For the push tasks: agent x, y, block x, y, cos θ, sin θ; for the mazes:
-agent x, y. A nearest-neighbour probe needs no training and measures what the planner's cost
+agent x, y (and, for push, how far the block moves between a start and its goal). A
+nearest-neighbour probe needs no training and measures what the planner's cost
 (a distance in ``z_v``) can see: a variable the neighbours do not share is one the cost ignores.
 Also prints the one-step copy baseline (mean squared change of ``z_v`` between consecutive
 frames), the scale against which a prediction error reads.
@@ -60,6 +61,11 @@ def main(argv=None):
     pixels = rows["pixels"].float().reshape(n, -1).numpy() / 255.0
     print(f"{args.checkpoint}: {n} held-out frames of {args.buffer}; copy baseline (mean squared change of z_v "
           f"between consecutive frames) {copy:.3f}")
+    if state.shape[-1] == 7:
+        ahead = (rows["episode"][5:] == rows["episode"][:-5]).numpy()
+        moved = np.linalg.norm(state[5:, 2:4] - state[:-5, 2:4], axis=1)[ahead]
+        print("  block displacement between a start and its goal (5 rows = 25 steps later), px: "
+              "10th/50th/90th percentile " + " / ".join(f"{x:.0f}" for x in np.percentile(moved, [10, 50, 90])))
     print(f"  {'5-NN R²':10s}" + "".join(f"{name:>9s}" for name in names))
     for label, x in (("z_v", z_v), ("pixels", pixels)):
         print(f"  {label:10s}" + "".join(f"{r:9.2f}" for r in knn_r2(x, y, train)))
