@@ -34,6 +34,7 @@ from sandwich_rl.arms import Arm
 from sandwich_rl.buffer import AdaptationBuffer
 from sandwich_rl.adapter import latent_prediction_errors
 from sandwich_rl.planner import LatentCEMPlanner
+from sandwich_rl.policy import context_history
 from sandwich_rl.residuals import SandwichResiduals
 
 __all__ = ["StackedResiduals", "EpisodeAdam", "EpisodeBatchPlanner", "play_episodes", "BATCHABLE_ARMS"]
@@ -154,7 +155,6 @@ class EpisodeAdam:
         b1, b2 = self.betas
         self.steps[rows] += 1
         t = self.steps[rows]
-        step_size = None
         for p, lr, m, v in self.params:
             if p.grad is None:
                 continue
@@ -295,12 +295,8 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
             **({"excluded_starts": int(tds[i]["excluded_starts"])} if "excluded_starts" in tds[i].keys() else {})}
            for i in range(copies)]
     history: list[list] = [[] for _ in range(copies)]  # (obs, action) of the last K - 1 steps
-    for i, td in enumerate(tds):  # preceding frames given by the env (as AdaptivePlanningPolicy takes them)
-        if "context_pixels" in td.keys() and k > 1:
-            ctx = [(TensorDict({"pixels": td["context_pixels"][j].clone(),
-                                **({"proprio": td["context_proprio"][j].clone()} if has_p else {})}, []),
-                    td["context_action"][j].clone()) for j in range(td["context_pixels"].shape[0])]
-            history[i] = ctx[-(k - 1):]
+    for i, td in enumerate(tds):  # preceding frames given by the env, as AdaptivePlanningPolicy takes them
+        history[i] = context_history(td, has_p)[-(k - 1):] if k > 1 else []
     last: list = [None] * copies
     active = list(range(copies))
     for _ in range(cycles):

@@ -15,6 +15,25 @@ from sandwich_rl.planner import LatentCEMPlanner
 __all__ = ["AdaptivePlanningPolicy"]
 
 
+def context_history(tensordict: TensorDictBase, has_proprio: bool) -> list[tuple[TensorDictBase, torch.Tensor]]:
+    """The ``(observation, action)`` pairs of the frames an env gives before the start.
+
+    An env may give them at reset (``context_pixels``, ``context_action`` and, with proprio,
+    ``context_proprio``; e.g. OGBench-Cube's LeWorldModel protocol), so that the first plan sees a
+    full window; without them the list is empty.
+    """
+    if "context_pixels" not in tensordict.keys():
+        return []
+    pixels, actions = tensordict.get("context_pixels"), tensordict.get("context_action")
+    pairs = []
+    for j in range(pixels.shape[0]):
+        obs = TensorDict({"pixels": pixels[j].clone()}, [])
+        if has_proprio:
+            obs["proprio"] = tensordict.get("context_proprio")[j].clone()
+        pairs.append((obs, actions[j].clone()))
+    return pairs
+
+
 class AdaptivePlanningPolicy(TensorDictModuleBase):
     """Plan-execute-adapt policy for ``env.rollout`` and :class:`torchrl.collectors.Collector`.
 
@@ -96,18 +115,8 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         return TensorDict({k if isinstance(k, str) else k[-1]: obs.get(k) for k in self.obs_keys}, [])
 
     def _seed_history(self, tensordict: TensorDictBase) -> None:
-        """An env that gives preceding frames (``context_pixels``, ``context_action`` and, with
-        proprio, ``context_proprio``; e.g. OGBench-Cube's LeWorldModel protocol) starts the
-        planning history with them, so the first plan sees a full window."""
-        if "context_pixels" not in tensordict.keys() or self._history:
-            return
-        pixels, actions = tensordict.get("context_pixels"), tensordict.get("context_action")
-        proprio = tensordict.get("context_proprio", None)
-        for j in range(pixels.shape[0]):
-            obs = TensorDict({"pixels": pixels[j].clone()}, [])
-            if self.planner.model.config.has_proprio:
-                obs["proprio"] = proprio[j].clone()
-            self._history.append((obs, actions[j].clone()))
+        if not self._history:
+            self._history.extend(context_history(tensordict, self.planner.model.config.has_proprio))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         is_init = tensordict.get("is_init", None)
