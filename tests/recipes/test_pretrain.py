@@ -37,6 +37,20 @@ def pretrain(monkeypatch, data, run_dir, out, steps):
         "--warmup", "2", "--threads", "1", "--run-dir", run_dir, "--out", out)
 
 
+def killed_after_first_checkpoint(monkeypatch, train):
+    """Runs ``train`` until its first atomic checkpoint lands, then kills it (KeyboardInterrupt)."""
+    real_replace = Path.replace
+
+    def replace_then_die(self, target):
+        real_replace(self, target)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Path, "replace", replace_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train()
+    monkeypatch.setattr(Path, "replace", real_replace)
+
+
 def test_collect_train_save_load_plan(monkeypatch, tmp_path, data):
     pretrain(monkeypatch, data, tmp_path / "run", tmp_path / "ckpt", 4)
     wm = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")
@@ -55,16 +69,7 @@ def test_collect_train_save_load_plan(monkeypatch, tmp_path, data):
 def test_resumed_training_equals_an_uninterrupted_run(monkeypatch, tmp_path, data):
     pretrain(monkeypatch, data, tmp_path / "a", tmp_path / "a_ckpt", 4)
     # The same command, killed right after its first checkpoint (step 2), then started again.
-    real_replace = Path.replace
-
-    def replace_then_die(self, target):
-        real_replace(self, target)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(Path, "replace", replace_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        pretrain(monkeypatch, data, tmp_path / "b", tmp_path / "b_ckpt", 4)
-    monkeypatch.setattr(Path, "replace", real_replace)
+    killed_after_first_checkpoint(monkeypatch, lambda: pretrain(monkeypatch, data, tmp_path / "b", tmp_path / "b_ckpt", 4))
     assert torch.load(tmp_path / "b" / "last.pt", weights_only=False)["step"] == 2
     assert not (tmp_path / "b_ckpt").exists()
     pretrain(monkeypatch, data, tmp_path / "b", tmp_path / "b_ckpt", 4)
@@ -92,16 +97,7 @@ def test_reconstruction_term_is_logged_and_resumes_exactly(monkeypatch, tmp_path
     rows = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
     assert all(r["recon"] > 0 for r in rows)
     assert "decoder" in torch.load(tmp_path / "a" / "last.pt", weights_only=False)
-    real_replace = Path.replace
-
-    def replace_then_die(self, target):
-        real_replace(self, target)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(Path, "replace", replace_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        train("b")
-    monkeypatch.setattr(Path, "replace", real_replace)
+    killed_after_first_checkpoint(monkeypatch, lambda: train("b"))
     train("b")
     a = JEPAWorldModel.from_checkpoint(tmp_path / "a_ckpt").state_dict()
     b = JEPAWorldModel.from_checkpoint(tmp_path / "b_ckpt").state_dict()
