@@ -14,7 +14,10 @@ projections or extra hyper-parameters. Targets are not detached (end-to-end, as 
 ``--reconstruction-weight W`` (default 0: off) adds ``W`` times the pixel MSE of a training-only
 decoder from ``z_v`` (``sandwich_rl.pretraining.PixelDecoder``; not in the checkpoint). The
 prediction loss alone favours what moves with the action (the PushT pusher) over what moves
-only under contact (the block, whose pose is the task); pixels keep the block in ``z_v``. How
+only under contact (the block, whose pose is the task); pixels keep the block in ``z_v``.
+``--visual-variance-weight`` / ``--visual-covariance-weight`` set the VCReg weights of ``z_v``
+apart from ``z_p``'s (for example covariance 0 on ``z_v``, so that reconstruction decides how
+``z_v`` spends its dimensions while ``z_p`` stays decorrelated). How
 much of each a latent holds: ``python -m scripts.probe_latents CHECKPOINT --buffer HELDOUT``.
 Patch-token presets (``cpu-cube``, ``tiny-cube``) train a :class:`~sandwich_rl.PatchWorldModel`;
 a ``dinov2`` encoder stays frozen.
@@ -63,6 +66,10 @@ def parse_args(argv=None):
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--variance-weight", type=float, default=10.0)
     p.add_argument("--covariance-weight", type=float, default=1.0)
+    p.add_argument("--visual-variance-weight", type=float, default=None,
+                   help="VCReg variance weight of z_v alone (default: --variance-weight)")
+    p.add_argument("--visual-covariance-weight", type=float, default=None,
+                   help="VCReg covariance weight of z_v alone (default: --covariance-weight)")
     p.add_argument("--reconstruction-weight", type=float, default=0.0,
                    help="weight of an auxiliary pixel reconstruction term (a training-only decoder)")
     p.add_argument("--val-windows", type=int, default=512)
@@ -195,6 +202,8 @@ def main(argv=None):
         windows = sample_windows(train_rb, k)
         loss, parts = pretraining_loss(
             model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
+            visual_variance_weight=args.visual_variance_weight,
+            visual_covariance_weight=args.visual_covariance_weight,
             decoder=decoder, reconstruction_weight=args.reconstruction_weight,
         )
         if not torch.isfinite(loss):

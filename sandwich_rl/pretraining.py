@@ -76,6 +76,8 @@ def pretraining_loss(
     *,
     variance_weight: float = 10.0,
     covariance_weight: float = 1.0,
+    visual_variance_weight: float | None = None,
+    visual_covariance_weight: float | None = None,
     detach_targets: bool = False,
     decoder: PixelDecoder | None = None,
     reconstruction_weight: float = 0.0,
@@ -86,17 +88,24 @@ def pretraining_loss(
     Returns the total loss and its parts (``pred``: the latent prediction MSE over visual +
     proprio features, ``var``, ``cov``; with a ``decoder``, ``recon``: the pixel MSE of the
     ``reconstruction_frames`` frames spread over the batch, added with ``reconstruction_weight``).
+    ``visual_variance_weight`` / ``visual_covariance_weight`` weigh the VCReg terms of ``z_v``
+    apart from those of ``z_p`` (``None``: the shared weights), so that reconstruction alone can
+    shape ``z_v`` while VCReg keeps ``z_p`` spread.
     """
     frames, index = window_frames(windows, model.config.history)
     errors, (z_v, z_p) = latent_prediction_errors(
         model, frames, index, detach_targets=detach_targets, return_latents=True
     )
     pred = errors.mean()
-    var, cov = vcreg(z_v.flatten(0, -2))
+    var_v, cov_v = vcreg(z_v.flatten(0, -2))
+    wv = variance_weight if visual_variance_weight is None else visual_variance_weight
+    wc = covariance_weight if visual_covariance_weight is None else visual_covariance_weight
+    loss = pred + wv * var_v + wc * cov_v
+    var, cov = var_v, cov_v
     if z_p is not None:
         var_p, cov_p = vcreg(z_p)
+        loss = loss + variance_weight * var_p + covariance_weight * cov_p
         var, cov = var + var_p, cov + cov_p
-    loss = pred + variance_weight * var + covariance_weight * cov
     parts = {"pred": float(pred.detach()), "var": float(var.detach()), "cov": float(cov.detach())}
     if decoder is not None:
         pick = torch.linspace(0, z_v.shape[0] - 1, min(reconstruction_frames, z_v.shape[0])).long()

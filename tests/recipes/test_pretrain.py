@@ -78,6 +78,20 @@ def test_resumed_training_equals_an_uninterrupted_run(monkeypatch, tmp_path, dat
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_snapshot_of_the_last_checkpoint_equals_the_final_model(monkeypatch, tmp_path, data):
+    from scripts.export_snapshot import export
+
+    pretrain(monkeypatch, data, tmp_path / "run", tmp_path / "ckpt", 4)
+    export(tmp_path / "run", tmp_path / "snap" / "pusht")  # last.pt is step 4, the final step
+    final = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt").state_dict()
+    snap = JEPAWorldModel.from_checkpoint(tmp_path / "snap" / "pusht")
+    assert all(torch.equal(final[k], v) for k, v in snap.state_dict().items())
+    assert json.loads((tmp_path / "snap" / "pusht" / "config.json").read_text())["metadata"]["steps"] == 4
+    assert (tmp_path / "snap" / "pusht" / "goal_trajectories.npz").is_file()
+    with pytest.raises(SystemExit, match="not a pretraining run"):
+        export(tmp_path / "ckpt", tmp_path / "nothing")
+
+
 def test_other_arguments_into_the_same_run_dir_are_refused(monkeypatch, tmp_path, data):
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
     with pytest.raises(SystemExit, match="other arguments"):

@@ -1,0 +1,68 @@
+"""Export the latest checkpoint of a pretraining run (``last.pt``) as a loadable world model.
+
+So a run can be judged by planning while it trains, or after it was stopped::
+
+    python -m scripts.export_snapshot runs/pretrain/pusht_vc0 checkpoints_candidates/vc0_2000/pusht
+    python recipes/evaluate.py --conditions pusht/none --arms frozen --episodes 10 --seeds 0 \\
+        --checkpoints checkpoints_candidates/vc0_2000 --out results/candidates/vc0_2000
+
+The export is the model of ``last.pt`` (the optimiser and decoder are dropped) saved with
+``JEPAWorldModel.save`` beside the held-out goal trajectories, like the end of
+``recipes/pretrain.py``; its metadata say which run and step it is a snapshot of.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from torchrl.data.replay_buffers import SliceSampler
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+import pretrain  # noqa: E402  (recipes/pretrain.py)
+
+from sandwich_rl import JEPAWorldModel, PatchWorldModel, WorldModelConfig  # noqa: E402
+from sandwich_rl.config import PATCH_ENCODERS  # noqa: E402
+from sandwich_rl.data import load_buffer  # noqa: E402
+from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
+
+
+def export(run_dir: Path, out: Path) -> JEPAWorldModel:
+    """Saves the model of ``run_dir/last.pt`` to ``out``; returns it."""
+    args_file, ckpt = run_dir / "args.json", run_dir / "last.pt"
+    if not (args_file.is_file() and ckpt.is_file()):
+        raise SystemExit(f"{run_dir} is not a pretraining run with a checkpoint (needs args.json and last.pt)")
+    args = json.loads(args_file.read_text())
+    config = WorldModelConfig.preset(args["preset"], **json.loads(args["config_override"]))
+    model = (PatchWorldModel if config.encoder in PATCH_ENCODERS else JEPAWorldModel)(config)
+    state = torch.load(ckpt, weights_only=False)
+    model.load_state_dict(state["model"])
+    data = Path(args["data"])
+    k = config.history
+    heldout = load_buffer(data / "heldout", SliceSampler(slice_len=k + 1, traj_key="episode"), k + 1)
+    metadata = {
+        "data": str(data),
+        "steps": state["step"],
+        "snapshot_of": str(run_dir),
+        "train_seconds": round(state["elapsed"], 1),
+        "recipe": f"python -m scripts.export_snapshot {run_dir} {out}",
+    }
+    model.eval().save(out, metadata=metadata)
+    pretrain.save_goal_trajectories(heldout, out / GOAL_TRAJECTORIES)
+    return model
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("out", type=Path, help="checkpoint directory, named after the task (e.g. .../pusht)")
+    args = p.parse_args(argv)
+    model = export(args.run_dir, args.out)
+    print(f"saved {args.out} (hash {model.checkpoint_hash})")
+
+
+if __name__ == "__main__":
+    main()

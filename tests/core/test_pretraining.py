@@ -1,0 +1,40 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sandwich_rl import JEPAWorldModel
+from sandwich_rl.pretraining import latent_prediction_errors, pretraining_loss, vcreg, window_frames
+
+
+@pytest.fixture
+def model_and_windows():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny")
+    c = wm.config
+    windows = TensorDict(
+        pixels=torch.randint(0, 256, (8, c.history + 1, c.image_size, c.image_size, 3), dtype=torch.uint8),
+        proprio=torch.randn(8, c.history + 1, c.proprio_in),
+        action=torch.rand(8, c.history + 1, c.frameskip, c.action_in) * 2 - 1,
+        batch_size=[8, c.history + 1],
+    )
+    return wm, windows
+
+
+def test_visual_vcreg_weights_default_to_the_shared_ones(model_and_windows):
+    wm, windows = model_and_windows
+    shared, _ = pretraining_loss(wm, windows, variance_weight=3.0, covariance_weight=0.5)
+    same, _ = pretraining_loss(
+        wm, windows, variance_weight=3.0, covariance_weight=0.5, visual_variance_weight=3.0, visual_covariance_weight=0.5
+    )
+    torch.testing.assert_close(same, shared)
+
+
+def test_visual_vcreg_weights_weigh_only_the_visual_terms(model_and_windows):
+    wm, windows = model_and_windows
+    frames, index = window_frames(windows, wm.config.history)
+    _, (z_v, _) = latent_prediction_errors(wm, frames, index, return_latents=True)
+    var_v, cov_v = vcreg(z_v.flatten(0, -2))
+    full, parts = pretraining_loss(wm, windows)
+    no_visual, parts_nv = pretraining_loss(wm, windows, visual_variance_weight=0.0, visual_covariance_weight=0.0)
+    torch.testing.assert_close(full - no_visual, 10.0 * var_v + 1.0 * cov_v)
+    assert parts == parts_nv  # the logged parts do not depend on the weights
