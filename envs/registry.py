@@ -233,6 +233,19 @@ def register_condition(
     return condition
 
 
+# Task families whose conditions are registered the first time one of them is named, so that
+# ``import envs`` stays cheap (MuJoCo is imported only then) and ``all`` stays the paper's Tables
+# I and II unless a session named such a condition.
+_ON_DEMAND = {"cube": "envs.cube:register_cube"}
+
+
+def _register_on_demand(name: str) -> None:
+    target = _ON_DEMAND.pop(name.partition("/")[0], None)
+    if target is not None:
+        module, _, function = target.partition(":")
+        getattr(importlib.import_module(module), function)()
+
+
 def _unknown(name: str) -> KeyError:
     close = difflib.get_close_matches(name, list(_CONDITIONS), n=5, cutoff=0.5)
     hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
@@ -246,6 +259,7 @@ def get_condition(name: str) -> Condition:
         >>> get_condition("pusht/kv2x").kind
         'dynamics'
     """
+    _register_on_demand(name)
     try:
         return _CONDITIONS[name]
     except KeyError:
@@ -272,6 +286,7 @@ def list_conditions(pattern: str | None = None) -> list[str]:
         return [n for n, c in _CONDITIONS.items() if c.table == "I"]
     if pattern == "compound":
         return [n for n, c in _CONDITIONS.items() if c.table == "II"]
+    _register_on_demand(pattern)
     names = [n for n in _CONDITIONS if fnmatch.fnmatchcase(n, pattern)]
     if not names:
         raise _unknown(pattern)

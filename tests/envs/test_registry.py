@@ -1,6 +1,7 @@
 import importlib.util
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -98,7 +99,19 @@ def test_list_conditions_patterns():
         "medium_maze/blur2", "medium_maze/blur2+damping50x", "medium_maze/blur2+density10x"
     ]  # fmt: skip
     with pytest.raises(KeyError):
-        envs.list_conditions("cube/*")
+        envs.list_conditions("nosuch/*")
+
+
+def test_cube_conditions_are_registered_when_first_named():
+    # a fresh interpreter: registration is process-wide
+    code = (
+        "import sys, envs\n"
+        "assert len(envs.list_conditions('all')) == 28 and 'mujoco' not in sys.modules\n"
+        "print(envs.list_conditions('cube/*'), envs.get_condition('cube/armgain0.5').kind)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(envs.__file__).parents[1]).stdout
+    assert out.strip() == "['cube/none', 'cube/light0.3', 'cube/camera10', 'cube/armgain0.5'] dynamics"
 
 
 def test_unknown_name_lists_close_matches():
@@ -109,6 +122,7 @@ def test_unknown_name_lists_close_matches():
 
 
 def test_register_condition(monkeypatch):
+    monkeypatch.setattr(registry, "_ON_DEMAND", {})
     monkeypatch.setattr(registry, "_CONDITIONS", dict(registry._CONDITIONS))
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
     envs.register_task("cube", "envs.cube:CubeEnv", env_id="cube-single")
