@@ -148,6 +148,11 @@ class CubeEnv(EnvBase):
             row ``goal_blocks`` later, the context the rows before the start (LeWorldModel's
             protocol); otherwise the noisy expert draws them from a random OGBench reset.
         env_id (str): the OGBench task, ``"cube-single"``.
+        render_quality (str): ``"fast"`` (default): no shadow map and no multisampling, ~5x
+            faster on this project's GPU-less machines (EGL falls back to a software
+            rasteriser: ~60 against ~300 ms per 64 px frame); ``"full"``: OGBench's own settings
+            (4096 px shadow map, 4x multisampling). A model must be evaluated at the quality
+            its data were collected at.
 
     Context: ``context_pixels`` ``(C, H, W, 3)`` and ``context_action`` ``(C, 5, 5)`` are the
     ``C = context_blocks`` frames before the start and the blocks the expert executed from them
@@ -182,9 +187,13 @@ class CubeEnv(EnvBase):
         context_blocks: int = 2,
         goal_source: tuple[np.ndarray, np.ndarray] | None = None,
         env_id: str = "cube-single",
+        render_quality: str = "fast",
     ):
         if env_id != "cube-single":
             raise ValueError(f"only OGBench 'cube-single' is supported, got {env_id!r}")
+        if render_quality not in RENDER_QUALITY:
+            raise ValueError(f"render_quality must be one of {sorted(RENDER_QUALITY)}, got {render_quality!r}")
+        self.render_quality = render_quality
         if not 0 <= context_blocks <= max_warmup_blocks:
             raise ValueError(f"need 0 <= context_blocks <= max_warmup_blocks, got {context_blocks}, {max_warmup_blocks}")
         self.context_blocks = context_blocks
@@ -210,6 +219,12 @@ class CubeEnv(EnvBase):
         )
         self.ogbench_env.reset(seed=0)  # compiles the scene once; later episodes reuse it
         og, model = self.ogbench_env, self.ogbench_env.model
+        if RENDER_QUALITY[render_quality]:
+            for field, value in RENDER_QUALITY[render_quality].items():
+                setattr(model.vis.quality, field, value)
+            # the reset above made OGBench's renderer, which reads these fields when it is made
+            og._renderer.close()
+            og._initialize_renderer()
         if (model.nq, model.nv, model.nu) != (NQ, NV, NU):
             raise RuntimeError(f"unexpected OGBench cube scene: nq, nv, nu = {model.nq, model.nv, model.nu}")
         self.model, self.data = model, og.data
@@ -440,6 +455,9 @@ class CubeEnv(EnvBase):
 
 
 # Table IV of the paper (SPEC §3): name -> (kind, shift transform, its arguments)
+# model.vis.quality fields per render quality ({}: the scene's own values)
+RENDER_QUALITY = {"fast": {"shadowsize": 0, "offsamples": 0}, "full": {}}
+
 CUBE_CONDITIONS = {
     "cube/none": ("none", None, ()),
     "cube/light0.3": ("appearance", "LightShift", (0.3,)),

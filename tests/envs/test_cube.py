@@ -202,3 +202,16 @@ def test_held_out_trajectories_give_starts_goals_and_context(env):
     assert held.reset()["excluded_starts"].item() == held.excluded_starts >= 0
     with pytest.raises(ValueError, match="goal_source"):
         CubeEnv(image_size=16, goal_source=(states[:, :6], actions[:, :6]))
+
+
+def test_render_quality_sets_the_scene_fields_and_is_checked(env):
+    assert (env.model.vis.quality.shadowsize, env.model.vis.quality.offsamples) == (0, 0)  # "fast"
+    full = CubeEnv(image_size=SIZE, seed=0, render_quality="full")
+    assert full.model.vis.quality.shadowsize > 0 and full.model.vis.quality.offsamples > 0
+    state = env.get_state()
+    full.set_state(state)
+    frames = env.render_frame(), full.render_frame()
+    assert frames[0].shape == frames[1].shape == (SIZE, SIZE, 3)
+    assert not np.array_equal(*frames)  # shadows and antialiasing change the picture
+    with pytest.raises(ValueError, match="render_quality"):
+        CubeEnv(image_size=SIZE, render_quality="ultra")
