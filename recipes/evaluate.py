@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
-from sandwich_rl import ARMS  # noqa: E402
+from sandwich_rl import ARMS, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
 
@@ -60,6 +60,8 @@ def parse_args(argv=None):
                    help="arm parameters saved by recipes/offline_adapt.py, loaded before every episode")
     p.add_argument("--no-online", action="store_true",
                    help="no adaptation steps: the arm is a fixed correction (e.g. with --init-params)")
+    p.add_argument("--planning", type=json.loads, default={},
+                   help='JSON planner arguments over the task\'s own, e.g. \'{"proprio_weight": 10}\'')
     p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--backend", choices=["inprocess", "process", "ray"], default="inprocess")
@@ -98,7 +100,12 @@ def main(argv=None):
                  "cycles": args.cycles, "reset": args.reset, "threads": args.threads,
                  "init_params": str(args.init_params) if args.init_params else None}
     settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None},
-                       early_stop=not args.no_early_stop, online=not args.no_online)
+                       early_stop=not args.no_early_stop, online=not args.no_online,
+                       planning=tuple(sorted(args.planning.items())))
+    try:
+        LatentCEMPlanner(JEPAWorldModel("tiny"), **dict(settings.planning))  # refuse a typo now
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"--planning {json.dumps(args.planning)}: {e}") from None
     if args.init_params is not None:
         saved = read_provenance(args.init_params)["arm"]  # fail now, not in the middle of the grid
         if any(a not in ("frozen", saved) for a in args.arms):

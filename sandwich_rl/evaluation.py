@@ -18,6 +18,7 @@ import os
 import subprocess
 import time
 from dataclasses import asdict, dataclass
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,9 @@ class EvalSettings:
             without parameters (``frozen``) ignore it; any other arm must be the saved one.
         online: False makes the arm a fixed correction: the adapter measures the prediction
             error but takes no adaptation step.
+        planning: planner keyword arguments over the task's :data:`TASK_PLANNING` (for example
+            ``{"proprio_weight": 10.0}``), for studies of the planning cost; as a tuple of
+            ``(key, value)`` pairs, so the settings stay hashable.
     """
 
     episodes: int
@@ -88,12 +92,14 @@ class EvalSettings:
     threads: int = 1
     init_params: str | None = None
     online: bool = True
+    planning: tuple[tuple[str, Any], ...] = ()
 
     def to_dict(self) -> dict:
         out = asdict(self)
         out["seeds"] = list(self.seeds)
+        out["planning"] = dict(self.planning)
         # Left out at their defaults, so grids pinned before these options existed still resume.
-        for key, default in (("init_params", None), ("online", True)):
+        for key, default in (("init_params", None), ("online", True), ("planning", {})):
             if out[key] == default:
                 del out[key]
         return out
@@ -179,7 +185,7 @@ def build_policy(arm, task: str, settings: EvalSettings, seed: int) -> AdaptiveP
         top_k=settings.top_k,
         optim_steps=settings.optim_steps,
         horizon=settings.horizon,
-        **TASK_PLANNING.get(task, {}),
+        **{**TASK_PLANNING.get(task, {}), **dict(settings.planning)},
     )
     adapter = TestTimeAdapter(arm, reset=settings.reset, update=settings.online)
     return AdaptivePlanningPolicy(planner, adapter, seed=seed)

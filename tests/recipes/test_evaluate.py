@@ -54,6 +54,25 @@ def test_a_different_grid_into_the_same_directory_is_refused(monkeypatch, tmp_pa
         evaluate(monkeypatch, "--conditions", "medium_maze/damping50x", *base)
 
 
+def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_path, checkpoints):
+    from dataclasses import replace
+
+    from sandwich_rl.arms import make_arm
+    from sandwich_rl.evaluation import build_policy
+
+    settings = replace(EVAL_PRESETS["smoke"], planning=(("proprio_weight", 7.0),))
+    planner = build_policy(make_arm("frozen", JEPAWorldModel("tiny")), "pusht", settings, seed=0).planner
+    assert planner.proprio_weight == 7.0 and planner.cost == "staged"  # the task's own cost stays
+    base = ["--conditions", "pusht/none", "--arms", "frozen", "--preset", "smoke", "--checkpoints", checkpoints,
+            "--out", tmp_path]
+    evaluate(monkeypatch, *base, "--planning", '{"proprio_weight": 7.0}')
+    assert json.loads((tmp_path / "grid.json").read_text())["settings"]["planning"] == {"proprio_weight": 7.0}
+    with pytest.raises(SystemExit, match="another grid"):
+        evaluate(monkeypatch, *base)
+    with pytest.raises(SystemExit, match="--planning"):
+        evaluate(monkeypatch, *base[:-1], tmp_path / "typo", "--planning", '{"proprio_wieght": 7.0}')
+
+
 def test_paired_design_same_starts_and_goals_across_arms(tmp_path, checkpoints):
     settings = EVAL_PRESETS["smoke"]
     for arm in ("frozen", "sandwich", "predfirst"):
