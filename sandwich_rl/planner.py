@@ -161,6 +161,35 @@ class LatentCEMPlanner(MPCPlannerBase):
         return (c * self.step_weights().to(c)).sum(-1)
 
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        z_v, z_p, actions, goal_v, goal_p = self._encode(tensordict)
+        plan = self.optimize(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p)
+        return plan[0]
+
+    def sequence_cost(self, tensordict: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """The cost ``(M,)`` this planner gives action sequences ``(M, horizon, frameskip, action_in)``
+        from the observation, context and goal in ``tensordict`` (with the current call's step
+        weights), e.g. to compare its own plan with an expert's.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from sandwich_rl import JEPAWorldModel
+            >>> planner = LatentCEMPlanner(JEPAWorldModel("tiny").eval(), num_candidates=8, top_k=2, optim_steps=1)
+            >>> frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
+            >>> td = TensorDict(pixels=frame, proprio=torch.zeros(4), goal_pixels=frame, goal_proprio=torch.zeros(4))
+            >>> planner.sequence_cost(td, torch.zeros(3, 5, 5, 2)).shape
+            torch.Size([3])
+        """
+        z_v, z_p, past, goal_v, goal_p = self._encode(tensordict)
+        m, h = actions.shape[0], actions.shape[1]
+        with torch.inference_mode():
+            expand = lambda x: None if x is None else x.unsqueeze(0).expand(m, *x.shape)  # noqa: E731
+            z_a = torch.cat([expand(self.model.encode_action_raw(past)), self.model.encode_action_raw(actions)], 1)
+            pred_v, pred_p = self.model.rollout(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, z_a, h)
+            return self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
+
+    def _encode(self, tensordict: TensorDictBase):
+        """Latents of the last ``K`` frames ``(T, ...)``, the ``T - 1`` executed blocks and the goal ``(1, ...)``."""
         if tensordict.batch_dims:
             raise ValueError(f"LatentCEMPlanner plans one episode at a time, got batch size {tensordict.batch_size}")
         keys = self.keys
@@ -182,8 +211,7 @@ class LatentCEMPlanner(MPCPlannerBase):
                 tensordict.get(keys["goal_pixels"]).unsqueeze(0),
                 tensordict.get(keys["goal_proprio"]).unsqueeze(0) if has_p else None,
             )
-        plan = self.optimize(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p)
-        return plan[0]
+        return z_v, z_p, actions, goal_v, goal_p
 
     def optimize(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
         """CEM over action sequences from encoded context ``(1, T, ...)`` and goal ``(1, ...)``.

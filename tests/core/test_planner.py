@@ -45,6 +45,17 @@ def test_cem_finds_the_known_optimum():
     torch.testing.assert_close(planner.plan.mean(1), GOAL.expand(3, 2), atol=0.08, rtol=0)
 
 
+def test_sequence_cost_scores_given_plans_with_the_planners_cost():
+    planner = LatentCEMPlanner(ToyLatentModel(), num_candidates=200, top_k=30, optim_steps=10, horizon=3)
+    best = GOAL.expand(1, 3, 5, 2)
+    zero = torch.zeros(1, 3, 5, 2)
+    costs = planner.sequence_cost(task(), torch.cat([best, zero]))
+    torch.testing.assert_close(costs, torch.tensor([0.0, GOAL.pow(2).mean().item()]))  # weights sum to 1
+    planner(task())
+    random = torch.rand(64, 3, 5, 2) * 2 - 1
+    assert planner.sequence_cost(task(), planner.plan[None]) < planner.sequence_cost(task(), random).min()
+
+
 def test_warm_start_shifts_the_plan_and_reset_clears_it():
     model = ToyLatentModel()
     planner = LatentCEMPlanner(model, num_candidates=16, top_k=4, optim_steps=2, horizon=3)

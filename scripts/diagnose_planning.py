@@ -1,0 +1,110 @@
+"""Is a planning failure the search's or the model's? CEM's plan against the expert's actions.
+
+    python -m scripts.diagnose_planning checkpoints/pusht --buffer data/pusht_slow/heldout --task pusht
+
+For ``--pairs`` held-out windows of 8 rows (2 context rows, the start, and the goal 5 blocks
+later, as the push protocol draws them), plans once with the task's CEM planner (horizon 5:
+the plan ends where the goal is), then compares under the planner's own cost:
+
+- the expert's recorded 5 blocks, which reach the goal in the simulator by construction;
+- CEM's plan, which is also executed open-loop in the simulator from the start state;
+- 64 uniformly random sequences (scale).
+
+If CEM's plan costs less than the expert's but misses the goal in the simulator, the cost or
+the model is wrong (the latent distance does not rank outcomes, or the predictions are
+exploited); if the expert's costs less, the search did not find it. Prints both fractions,
+median costs and the simulated outcome of CEM's plans (push tasks: block position and angle
+errors, success).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data.replay_buffers import SliceSampler
+
+from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
+from sandwich_rl.data import load_buffer
+from sandwich_rl.evaluation import TASK_PLANNING
+
+
+def window_td(w: TensorDict, has_proprio: bool) -> TensorDict:
+    """Planner input from an 8-row window: rows 0-1 context, row 2 start, row 7 goal."""
+    td = TensorDict(pixels=w["pixels"][2], goal_pixels=w["pixels"][7],
+                    context=TensorDict(pixels=w["pixels"][:2], action=w["action"][:2], batch_size=[2]))
+    if has_proprio:
+        td["proprio"], td["goal_proprio"] = w["proprio"][2], w["proprio"][7]
+        td["context", "proprio"] = w["proprio"][:2]
+    return td
+
+
+def push_outcome(env, start, goal, plan) -> dict:
+    from envs.push import push_success
+
+    env.set_state(start)
+    for block in plan:
+        for action in block:
+            env.step_low_level(action)
+    final = env.get_state()
+    angle = abs((final[4] - goal[4] + math.pi) % (2 * math.pi) - math.pi)
+    return {"block_err_px": float(np.linalg.norm(final[2:4] - goal[2:4])), "angle_err": float(angle),
+            "success": bool(push_success(final, goal))}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--buffer", required=True, help="held-out buffer of recipes/collect.py")
+    p.add_argument("--task", default="pusht", choices=sorted(TASK_PLANNING))
+    p.add_argument("--pairs", type=int, default=20)
+    p.add_argument("--planning", type=json.loads, default={}, help="JSON planner arguments over the task's")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    wm = JEPAWorldModel.from_checkpoint(args.checkpoint)
+    rb = load_buffer(args.buffer, SliceSampler(slice_len=8, traj_key="episode"), 8 * args.pairs)
+    torch.manual_seed(args.seed)
+    windows = rb.sample().reshape(args.pairs, 8)
+    push = args.task in ("pusht", "pushobj")
+    envs_by_shape = {}
+    rows = []
+    gen = torch.Generator().manual_seed(args.seed)
+    for i in range(args.pairs):
+        w = windows[i]
+        td = window_td(w, wm.config.has_proprio)
+        planner = LatentCEMPlanner(wm, seed=args.seed + i, **{**TASK_PLANNING[args.task], **args.planning})
+        planner(td.clone())
+        full_plan = planner.plan  # (horizon, frameskip, action_in): the whole plan, not only its first block
+        planner.cycle = 0  # score with the weights of the call that planned
+        expert = w["action"][2:7]
+        random = torch.rand(64, *expert.shape, generator=gen) * 2 - 1
+        costs = planner.sequence_cost(td, torch.cat([full_plan[None], expert[None], random]))
+        row = {"cem": float(costs[0]), "expert": float(costs[1]), "random": float(costs[2:].median())}
+        if push:
+            from envs.push import SHAPES, PushEnv
+
+            shape = SHAPES[int(w["layout"][2])]  # the collector records the block shape as the variant
+            env = envs_by_shape.setdefault(shape, PushEnv(shape, image_size=wm.config.image_size))
+            row.update(push_outcome(env, w["state"][2].numpy(), w["state"][7].numpy(), full_plan.numpy()))
+        rows.append(row)
+    cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
+    med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
+    print(f"{args.checkpoint} on {args.pairs} held-out pairs of {args.buffer} ({args.task}, "
+          f"planning {json.dumps({**TASK_PLANNING[args.task], **args.planning})})")
+    print(f"  median cost: CEM plan {med('cem'):.4f}   expert {med('expert'):.4f}   random {med('random'):.4f}")
+    print(f"  CEM's plan costs less than the expert's in {100 * cem_lower:.0f}% of pairs")
+    if push:
+        ok = [r for r in rows if r["cem"] < r["expert"]]
+        print(f"  CEM's plan executed open-loop: success {100 * np.mean([r['success'] for r in rows]):.0f}%, "
+              f"median block error {med('block_err_px'):.0f} px, angle {med('angle_err'):.2f} rad")
+        if ok:
+            print(f"  of the pairs where CEM beat the expert's cost, {100 * np.mean([r['success'] for r in ok]):.0f}% "
+                  f"succeed in the simulator (the rest: the cost ranks a miss above the expert)")
+
+
+if __name__ == "__main__":
+    main()
