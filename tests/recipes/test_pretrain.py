@@ -139,3 +139,16 @@ def test_patch_token_model_pretrains_from_a_cube_buffer(monkeypatch, tmp_path):
         "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
     wm = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")
     assert type(wm).__name__ == "PatchWorldModel" and wm.config.num_patches == 16
+
+
+def test_diagnose_planning_compares_cem_with_the_expert(monkeypatch, tmp_path, capsys):
+    from scripts.diagnose_planning import main as diagnose
+
+    data = tmp_path / "pusht"
+    run(monkeypatch, "collect.py", "--task", "pusht", "--episodes", "3", "--blocks-per-episode", "8",
+        "--image-size", "16", "--heldout-fraction", "0.34", "--out", data)
+    pretrain(monkeypatch, data, tmp_path / "run", tmp_path / "ckpt", 2)
+    diagnose([str(tmp_path / "ckpt"), "--buffer", str(data / "heldout"), "--pairs", "2",
+              "--planning", '{"num_candidates": 8, "top_k": 2, "optim_steps": 1}'])
+    out = capsys.readouterr().out
+    assert "CEM's plan costs less than the expert's in" in out and "executed open-loop: success" in out
