@@ -180,13 +180,21 @@ class LatentCEMPlanner(MPCPlannerBase):
             >>> planner.sequence_cost(td, torch.zeros(3, 5, 5, 2)).shape
             torch.Size([3])
         """
-        z_v, z_p, past, goal_v, goal_p = self._encode(tensordict)
+        _, _, _, goal_v, goal_p = self._encode(tensordict)
+        pred_v, pred_p = self.predict_sequences(tensordict, actions)
+        return self.rollout_cost(pred_v, pred_p, goal_v, goal_p)
+
+    def predict_sequences(self, tensordict: TensorDictBase, actions: torch.Tensor):
+        """The latents ``(M, horizon, ...)`` (visual, proprio or ``None``) the model predicts for
+        action sequences ``(M, horizon, frameskip, action_in)`` from the observation and context
+        in ``tensordict``: what :meth:`sequence_cost` scores."""
+        z_v, z_p, past, _, _ = self._encode(tensordict)
         m, h = actions.shape[0], actions.shape[1]
         with torch.inference_mode():
-            expand = lambda x: None if x is None else x.unsqueeze(0).expand(m, *x.shape)  # noqa: E731
+            expand = lambda x: x.unsqueeze(0).expand(m, *x.shape)  # noqa: E731
             z_a = torch.cat([expand(self.model.encode_action_raw(past)), self.model.encode_action_raw(actions)], 1)
             pred_v, pred_p = self.model.rollout(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, z_a, h)
-            return self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
+        return pred_v.float(), pred_p.float() if pred_p is not None else None
 
     def _encode(self, tensordict: TensorDictBase):
         """Latents of the last ``K`` frames ``(T, ...)``, the ``T - 1`` executed blocks and the goal ``(1, ...)``."""

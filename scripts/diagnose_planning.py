@@ -12,9 +12,12 @@ the plan ends where the goal is), then compares under the planner's own cost:
 
 If CEM's plan costs less than the expert's but misses the goal in the simulator, the cost or
 the model is wrong (the latent distance does not rank outcomes, or the predictions are
-exploited); if the expert's costs less, the search did not find it. Prints both fractions,
+exploited); if the expert's costs less, the search did not find it. For the push tasks every
+plan is also executed in the simulator and the model's last predicted latent compared with the
+encoding of the frame actually reached: an error much larger on CEM's (or random) plans than on
+the expert's means CEM goes where the model is wrong (actions unlike the training data's). Prints both fractions,
 median costs and the simulated outcome of CEM's plans (push tasks: block position and angle
-errors, success).
+and agent position errors, success).
 """
 from __future__ import annotations
 
@@ -42,16 +45,38 @@ def window_td(w: TensorDict, has_proprio: bool) -> TensorDict:
     return td
 
 
-def push_outcome(env, start, goal, plan) -> dict:
-    from envs.push import push_success
-
+def simulate(env, start, plan) -> np.ndarray:
+    """Executes ``plan`` (blocks of low-level actions) open-loop from ``start``; the final state."""
     env.set_state(start)
     for block in plan:
         for action in block:
             env.step_low_level(action)
-    final = env.get_state()
+    return env.get_state()
+
+
+def final_latent_errors(planner, td, env, start, plans) -> list[tuple[float, float]]:
+    """Per plan, the (visual, proprio) MSE between the model's last predicted latent and the
+    encoding of the frame the simulator reaches: how wrong the model is where the plan goes."""
+    pred_v, pred_p = planner.predict_sequences(td, plans)
+    model, out = planner.model, []
+    for i, plan in enumerate(plans.numpy()):
+        simulate(env, start, plan)
+        pixels = torch.from_numpy(env.render_frame())[None]
+        proprio = torch.as_tensor(env.proprio(), dtype=torch.float32)[None]
+        with torch.inference_mode():
+            z_v, z_p = model.encode_obs(pixels, proprio if model.config.has_proprio else None)
+        err_p = float((pred_p[i, -1] - z_p[0]).pow(2).mean()) if z_p is not None else float("nan")
+        out.append((float((pred_v[i, -1] - z_v[0]).pow(2).mean()), err_p))
+    return out
+
+
+def push_outcome(env, start, goal, plan) -> dict:
+    from envs.push import push_success
+
+    final = simulate(env, start, plan)
     angle = abs((final[4] - goal[4] + math.pi) % (2 * math.pi) - math.pi)
     return {"block_err_px": float(np.linalg.norm(final[2:4] - goal[2:4])), "angle_err": float(angle),
+            "agent_err_px": float(np.linalg.norm(final[0:2] - goal[0:2])),
             "success": bool(push_success(final, goal))}
 
 
@@ -89,7 +114,11 @@ def main(argv=None):
 
             shape = SHAPES[int(w["layout"][2])]  # the collector records the block shape as the variant
             env = envs_by_shape.setdefault(shape, PushEnv(shape, image_size=wm.config.image_size))
-            row.update(push_outcome(env, w["state"][2].numpy(), w["state"][7].numpy(), full_plan.numpy()))
+            start = w["state"][2].numpy()
+            (row["err_cem"], row["err_expert"], *rnd) = final_latent_errors(
+                planner, td, env, start, torch.cat([full_plan[None], expert[None], random[:8]]))
+            row["err_random"] = tuple(np.median(rnd, axis=0))
+            row.update(push_outcome(env, start, w["state"][7].numpy(), full_plan.numpy()))
         rows.append(row)
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
     med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
@@ -100,7 +129,13 @@ def main(argv=None):
     if push:
         ok = [r for r in rows if r["cem"] < r["expert"]]
         print(f"  CEM's plan executed open-loop: success {100 * np.mean([r['success'] for r in rows]):.0f}%, "
-              f"median block error {med('block_err_px'):.0f} px, angle {med('angle_err'):.2f} rad")
+              f"median block error {med('block_err_px'):.0f} px, angle {med('angle_err'):.2f} rad, "
+              f"agent {med('agent_err_px'):.0f} px from its goal position")
+        err = lambda k, j: float(np.median([r[k][j] for r in rows]))  # noqa: E731
+        print("  model error at the plan's end (MSE of the last predicted latent against the encoded frame the "
+              "simulator reaches), visual / proprio:")
+        for k in ("expert", "cem", "random"):
+            print(f"    {k:7s} {err('err_' + k, 0):.4f} / {err('err_' + k, 1):.4f}")
         if ok:
             print(f"  of the pairs where CEM beat the expert's cost, {100 * np.mean([r['success'] for r in ok]):.0f}% "
                   f"succeed in the simulator (the rest: the cost ranks a miss above the expert)")
