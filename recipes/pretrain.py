@@ -17,7 +17,9 @@ prediction loss alone favours what moves with the action (the PushT pusher) over
 only under contact (the block, whose pose is the task); pixels keep the block in ``z_v``.
 ``--visual-variance-weight`` / ``--visual-covariance-weight`` set the VCReg weights of ``z_v``
 apart from ``z_p``'s (for example covariance 0 on ``z_v``, so that reconstruction decides how
-``z_v`` spends its dimensions while ``z_p`` stays decorrelated). How
+``z_v`` spends its dimensions while ``z_p`` stays decorrelated). ``--vcreg-groups layout``
+measures the VCReg spread within each maze layout (Diverse Maze: across 20 layouts, features
+that only tell the layouts apart satisfy the variance term and the encoder drops the agent). How
 much of each a latent holds: ``python -m scripts.probe_latents CHECKPOINT --buffer HELDOUT``.
 Patch-token presets (``cpu-cube``, ``tiny-cube``) train a :class:`~sandwich_rl.PatchWorldModel`;
 a ``dinov2`` encoder stays frozen.
@@ -70,6 +72,8 @@ def parse_args(argv=None):
                    help="VCReg variance weight of z_v alone (default: --variance-weight)")
     p.add_argument("--visual-covariance-weight", type=float, default=None,
                    help="VCReg covariance weight of z_v alone (default: --covariance-weight)")
+    p.add_argument("--vcreg-groups", default=None, metavar="KEY",
+                   help="measure VCReg spread within the scenes named by this buffer key (e.g. layout)")
     p.add_argument("--reconstruction-weight", type=float, default=0.0,
                    help="weight of an auxiliary pixel reconstruction term (a training-only decoder)")
     p.add_argument("--val-windows", type=int, default=512)
@@ -82,9 +86,9 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def sample_windows(buffer, k):
+def sample_windows(buffer, k, extra=()):
     batch = buffer.sample()
-    return batch.reshape(-1, k + 1).select("pixels", "proprio", "action")  # (B, K + 1)
+    return batch.reshape(-1, k + 1).select("pixels", "proprio", "action", *extra)  # (B, K + 1)
 
 
 @torch.no_grad()
@@ -161,6 +165,9 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     train_rb = load_buffer(args.data, SliceSampler(slice_len=k + 1, traj_key="episode"), args.batch_size * (k + 1))
     val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=k + 1, traj_key="episode"), args.val_windows * (k + 1))
+    if args.vcreg_groups is not None and args.vcreg_groups not in train_rb.storage[0].keys():
+        raise SystemExit(f"--vcreg-groups {args.vcreg_groups!r}: {args.data} has no such key "
+                         f"(it has {sorted(train_rb.storage[0].keys())})")
     model = (PatchWorldModel if config.encoder in PATCH_ENCODERS else JEPAWorldModel)(config)
     if config.encoder == "dinov2":
         model.image_encoder.requires_grad_(False)  # a pretrained ViT stays frozen (DINO-WM)
@@ -199,11 +206,11 @@ def main(argv=None):
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, args)
-        windows = sample_windows(train_rb, k)
+        windows = sample_windows(train_rb, k, extra=[args.vcreg_groups] if args.vcreg_groups else [])
         loss, parts = pretraining_loss(
             model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
             visual_variance_weight=args.visual_variance_weight,
-            visual_covariance_weight=args.visual_covariance_weight,
+            visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
             decoder=decoder, reconstruction_weight=args.reconstruction_weight,
         )
         if not torch.isfinite(loss):

@@ -54,18 +54,37 @@ def reconstruction_loss(decoder: PixelDecoder, z_v: torch.Tensor, pixels: torch.
     return (decoder(z_v) - target).pow(2).mean()
 
 
-def vcreg(z: torch.Tensor, eps: float = 1e-4) -> tuple[torch.Tensor, torch.Tensor]:
+def vcreg(z: torch.Tensor, eps: float = 1e-4, groups: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Variance and covariance terms of VICReg on embeddings ``(N, D)``.
 
     Variance: mean hinge ``relu(1 - std)`` per dimension; covariance: sum of squared
     off-diagonal covariances divided by ``D``. Together they keep an end-to-end encoder from
     collapsing to a constant, which would make the prediction loss trivially zero.
+
+    ``groups`` ``(N,)`` (integer scene ids, e.g. maze layouts) centres each group on its own
+    mean first, so that the spread is measured *within* scenes: with many scenes, features that
+    only tell the scenes apart would otherwise satisfy the variance term while the encoder
+    drops what moves inside a scene (the agent).
+
+    Examples:
+        >>> z = torch.cat([torch.zeros(8, 4), torch.full((8, 4), 5.0)])  # two constant scenes
+        >>> round(vcreg(z)[0].item(), 2), round(vcreg(z, groups=torch.arange(16) // 8)[0].item(), 2)
+        (0.0, 0.99)
     """
-    z = z - z.mean(0)
-    std = torch.sqrt(z.var(0) + eps)
+    if groups is None:
+        z = z - z.mean(0)
+        dof = z.shape[0] - 1
+        std = torch.sqrt(z.var(0) + eps)
+    else:
+        ids, inverse = torch.unique(groups, return_inverse=True)
+        sums = torch.zeros(len(ids), z.shape[1], dtype=z.dtype).index_add_(0, inverse, z)
+        counts = torch.bincount(inverse, minlength=len(ids)).to(z.dtype)
+        z = z - (sums / counts[:, None])[inverse]  # (N, D), each row minus its group's mean
+        dof = max(z.shape[0] - len(ids), 1)  # pooled within-group variance
+        std = torch.sqrt(z.pow(2).sum(0) / dof + eps)
     variance = torch.relu(1.0 - std).mean()
-    n, d = z.shape
-    cov = (z.T @ z) / (n - 1)
+    d = z.shape[1]
+    cov = (z.T @ z) / dof
     off = cov - torch.diag(torch.diagonal(cov))
     return variance, off.pow(2).sum() / d
 
@@ -78,6 +97,7 @@ def pretraining_loss(
     covariance_weight: float = 1.0,
     visual_variance_weight: float | None = None,
     visual_covariance_weight: float | None = None,
+    group_key: str | None = None,
     detach_targets: bool = False,
     decoder: PixelDecoder | None = None,
     reconstruction_weight: float = 0.0,
@@ -90,20 +110,26 @@ def pretraining_loss(
     ``reconstruction_frames`` frames spread over the batch, added with ``reconstruction_weight``).
     ``visual_variance_weight`` / ``visual_covariance_weight`` weigh the VCReg terms of ``z_v``
     apart from those of ``z_p`` (``None``: the shared weights), so that reconstruction alone can
-    shape ``z_v`` while VCReg keeps ``z_p`` spread.
+    shape ``z_v`` while VCReg keeps ``z_p`` spread. ``group_key`` (e.g. ``"layout"``) names a
+    per-frame scene id in ``windows``: VCReg then measures spread within scenes (:func:`vcreg`).
     """
     frames, index = window_frames(windows, model.config.history)
     errors, (z_v, z_p) = latent_prediction_errors(
         model, frames, index, detach_targets=detach_targets, return_latents=True
     )
     pred = errors.mean()
-    var_v, cov_v = vcreg(z_v.flatten(0, -2))
+    groups = None
+    if group_key is not None:
+        groups = frames[group_key]  # (F,)
+        if z_v.dim() == 3:  # patch tokens (F, P, Dv): every token of a frame is in its scene
+            groups = groups.repeat_interleave(z_v.shape[1])
+    var_v, cov_v = vcreg(z_v.flatten(0, -2), groups=groups)
     wv = variance_weight if visual_variance_weight is None else visual_variance_weight
     wc = covariance_weight if visual_covariance_weight is None else visual_covariance_weight
     loss = pred + wv * var_v + wc * cov_v
     var, cov = var_v, cov_v
     if z_p is not None:
-        var_p, cov_p = vcreg(z_p)
+        var_p, cov_p = vcreg(z_p, groups=frames[group_key] if group_key is not None else None)
         loss = loss + variance_weight * var_p + covariance_weight * cov_p
         var, cov = var + var_p, cov + cov_p
     parts = {"pred": float(pred.detach()), "var": float(var.detach()), "cov": float(cov.detach())}

@@ -38,3 +38,17 @@ def test_visual_vcreg_weights_weigh_only_the_visual_terms(model_and_windows):
     no_visual, parts_nv = pretraining_loss(wm, windows, visual_variance_weight=0.0, visual_covariance_weight=0.0)
     torch.testing.assert_close(full - no_visual, 10.0 * var_v + 1.0 * cov_v)
     assert parts == parts_nv  # the logged parts do not depend on the weights
+
+
+def test_vcreg_with_one_group_is_plain_vcreg():
+    z = torch.randn(32, 6)
+    plain = vcreg(z)
+    grouped = vcreg(z, groups=torch.zeros(32, dtype=torch.long))
+    torch.testing.assert_close(grouped, plain)
+
+
+def test_vcreg_groups_measure_spread_within_scenes():
+    torch.manual_seed(0)
+    scenes = torch.arange(64) // 16  # 4 scenes of 16 frames
+    z = torch.randn(64, 8) * 0.1 + 10.0 * scenes[:, None].float()  # spread between scenes only
+    assert vcreg(z)[0] < 0.01 < 0.8 < vcreg(z, groups=scenes)[0]

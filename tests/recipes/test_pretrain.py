@@ -92,6 +92,15 @@ def test_a_snapshot_of_the_last_checkpoint_equals_the_final_model(monkeypatch, t
         export(tmp_path / "ckpt", tmp_path / "nothing")
 
 
+def test_vcreg_groups_train_and_a_missing_key_is_refused(monkeypatch, tmp_path, data):
+    base = ["--data", data, "--preset", "cpu-push", "--config-override", TINY, "--steps", 2, "--batch-size", "4",
+            "--val-windows", "4", "--val-every", "2", "--ckpt-every", "2", "--warmup", "2", "--threads", "1"]
+    run(monkeypatch, "pretrain.py", *base, "--vcreg-groups", "layout", "--run-dir", tmp_path / "a", "--out", tmp_path / "c")
+    assert JEPAWorldModel.from_checkpoint(tmp_path / "c") is not None
+    with pytest.raises(SystemExit, match="no such key"):
+        run(monkeypatch, "pretrain.py", *base, "--vcreg-groups", "room", "--run-dir", tmp_path / "b", "--out", tmp_path / "d")
+
+
 def test_other_arguments_into_the_same_run_dir_are_refused(monkeypatch, tmp_path, data):
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
     with pytest.raises(SystemExit, match="other arguments"):
