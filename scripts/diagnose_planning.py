@@ -61,7 +61,7 @@ def final_latent_errors(planner, td, env, start, plans) -> list[tuple[float, flo
     model, out = planner.model, []
     for i, plan in enumerate(plans.numpy()):
         simulate(env, start, plan)
-        pixels = torch.from_numpy(env.render_frame())[None]
+        pixels = torch.from_numpy(np.ascontiguousarray(env.render_frame()).copy())[None]  # (1, H, W, 3)
         proprio = torch.as_tensor(env.proprio(), dtype=torch.float32)[None]
         with torch.inference_mode():
             z_v, z_p = model.encode_obs(pixels, proprio if model.config.has_proprio else None)
