@@ -180,15 +180,18 @@ class LatentCEMPlanner(MPCPlannerBase):
             >>> planner.sequence_cost(td, torch.zeros(3, 5, 5, 2)).shape
             torch.Size([3])
         """
-        _, _, _, goal_v, goal_p = self._encode(tensordict)
-        pred_v, pred_p = self.predict_sequences(tensordict, actions)
-        return self.rollout_cost(pred_v, pred_p, goal_v, goal_p)
+        encoded = self._encode(tensordict)
+        pred_v, pred_p = self._predict(encoded, actions)
+        return self.rollout_cost(pred_v, pred_p, *encoded[3:])
 
     def predict_sequences(self, tensordict: TensorDictBase, actions: torch.Tensor):
         """The latents ``(M, horizon, ...)`` (visual, proprio or ``None``) the model predicts for
         action sequences ``(M, horizon, frameskip, action_in)`` from the observation and context
         in ``tensordict``: what :meth:`sequence_cost` scores."""
-        z_v, z_p, past, _, _ = self._encode(tensordict)
+        return self._predict(self._encode(tensordict), actions)
+
+    def _predict(self, encoded, actions: torch.Tensor):
+        z_v, z_p, past, _, _ = encoded
         m, h = actions.shape[0], actions.shape[1]
         with torch.inference_mode():
             expand = lambda x: x.unsqueeze(0).expand(m, *x.shape)  # noqa: E731
