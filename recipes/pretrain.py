@@ -47,8 +47,7 @@ from torchrl.data.replay_buffers import SliceSampler
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sandwich_rl import JEPAWorldModel, PatchWorldModel, WorldModelConfig  # noqa: E402
-from sandwich_rl.config import PATCH_ENCODERS  # noqa: E402
+from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.data import load_buffer, proprio_statistics  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
@@ -168,7 +167,7 @@ def main(argv=None):
     if args.vcreg_groups is not None and args.vcreg_groups not in train_rb.storage[0].keys():
         raise SystemExit(f"--vcreg-groups {args.vcreg_groups!r}: {args.data} has no such key "
                          f"(it has {sorted(train_rb.storage[0].keys())})")
-    model = (PatchWorldModel if config.encoder in PATCH_ENCODERS else JEPAWorldModel)(config)
+    model = JEPAWorldModel.for_config(config)
     if config.encoder == "dinov2":
         model.image_encoder.requires_grad_(False)  # a pretrained ViT stays frozen (DINO-WM)
     if config.has_proprio:

@@ -494,6 +494,21 @@ class JEPAWorldModel(TensorDictSequential):
         return path
 
     @classmethod
+    def for_config(cls, config: WorldModelConfig) -> JEPAWorldModel:
+        """A new model for ``config``: from ``JEPAWorldModel``, a :class:`~sandwich_rl.PatchWorldModel`
+        when the config's encoder is a patch-token one.
+
+        Examples:
+            >>> type(JEPAWorldModel.for_config(WorldModelConfig.preset("tiny-cube"))).__name__
+            'PatchWorldModel'
+        """
+        if cls is JEPAWorldModel and config.encoder in PATCH_ENCODERS:
+            from sandwich_rl.patch_model import PatchWorldModel  # it subclasses this one
+
+            cls = PatchWorldModel
+        return cls(config)
+
+    @classmethod
     def from_checkpoint(cls, path: str | Path, config: WorldModelConfig | None = None) -> JEPAWorldModel:
         """Loads a checkpoint written by :meth:`save`, in eval mode.
 
@@ -515,11 +530,7 @@ class JEPAWorldModel(TensorDictSequential):
         if config is not None and config != stored:
             diff = {k: (v, stored.to_dict()[k]) for k, v in config.to_dict().items() if stored.to_dict()[k] != v}
             raise CheckpointError(f"checkpoint {path} was made with another config; (expected, stored): {diff}")
-        if cls is JEPAWorldModel and stored.encoder in PATCH_ENCODERS:
-            from sandwich_rl.patch_model import PatchWorldModel  # it subclasses this one
-
-            cls = PatchWorldModel
-        model = cls(stored)
+        model = cls.for_config(stored)
         model.load_weights(load_file(str(weights)), source=str(weights))
         model.checkpoint_hash = file_hash(weights)
         return model.eval()

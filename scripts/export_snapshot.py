@@ -24,8 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 import pretrain  # noqa: E402  (recipes/pretrain.py)
 
-from sandwich_rl import JEPAWorldModel, PatchWorldModel, WorldModelConfig  # noqa: E402
-from sandwich_rl.config import PATCH_ENCODERS  # noqa: E402
+from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 
@@ -37,7 +36,7 @@ def export(run_dir: Path, out: Path) -> JEPAWorldModel:
         raise SystemExit(f"{run_dir} is not a pretraining run with a checkpoint (needs args.json and last.pt)")
     args = json.loads(args_file.read_text())
     config = WorldModelConfig.preset(args["preset"], **json.loads(args["config_override"]))
-    model = (PatchWorldModel if config.encoder in PATCH_ENCODERS else JEPAWorldModel)(config)
+    model = JEPAWorldModel.for_config(config)
     state = torch.load(ckpt, weights_only=False)
     model.load_state_dict(state["model"])
     data = Path(args["data"])
