@@ -118,18 +118,17 @@ def pretraining_loss(
         model, frames, index, detach_targets=detach_targets, return_latents=True
     )
     pred = errors.mean()
-    groups = None
-    if group_key is not None:
-        groups = frames[group_key]  # (F,)
-        if z_v.dim() == 3:  # patch tokens (F, P, Dv): every token of a frame is in its scene
-            groups = groups.repeat_interleave(z_v.shape[1])
-    var_v, cov_v = vcreg(z_v.flatten(0, -2), groups=groups)
+    groups = frames[group_key] if group_key is not None else None  # (F,)
+    token_groups = groups
+    if groups is not None and z_v.dim() == 3:  # patch tokens (F, P, Dv): every token of a frame is in its scene
+        token_groups = groups.repeat_interleave(z_v.shape[1])
+    var_v, cov_v = vcreg(z_v.flatten(0, -2), groups=token_groups)
     wv = variance_weight if visual_variance_weight is None else visual_variance_weight
     wc = covariance_weight if visual_covariance_weight is None else visual_covariance_weight
     loss = pred + wv * var_v + wc * cov_v
     var, cov = var_v, cov_v
     if z_p is not None:
-        var_p, cov_p = vcreg(z_p, groups=frames[group_key] if group_key is not None else None)
+        var_p, cov_p = vcreg(z_p, groups=groups)
         loss = loss + variance_weight * var_p + covariance_weight * cov_p
         var, cov = var + var_p, cov + cov_p
     parts = {"pred": float(pred.detach()), "var": float(var.detach()), "cov": float(cov.detach())}

@@ -15,9 +15,9 @@ the model is wrong (the latent distance does not rank outcomes, or the predictio
 exploited); if the expert's costs less, the search did not find it. For the push tasks every
 plan is also executed in the simulator and the model's last predicted latent compared with the
 encoding of the frame actually reached: an error much larger on CEM's (or random) plans than on
-the expert's means CEM goes where the model is wrong (actions unlike the training data's). Prints both fractions,
-median costs and the simulated outcome of CEM's plans (push tasks: block position and angle
-and agent position errors, success).
+the expert's means CEM goes where the model is wrong (actions unlike the training data's).
+Prints both fractions, median costs and the simulated outcome of CEM's plans (push tasks:
+block position and angle and agent position errors, success).
 """
 from __future__ import annotations
 
@@ -54,26 +54,26 @@ def simulate(env, start, plan) -> np.ndarray:
     return env.get_state()
 
 
-def final_latent_errors(planner, td, env, start, plans) -> list[tuple[float, float]]:
+def final_latent_errors(planner, td, env, start, plans) -> tuple[list[tuple[float, float]], list[np.ndarray]]:
     """Per plan, the (visual, proprio) MSE between the model's last predicted latent and the
-    encoding of the frame the simulator reaches: how wrong the model is where the plan goes."""
+    encoding of the frame the simulator reaches (how wrong the model is where the plan goes),
+    and the final simulated states."""
     pred_v, pred_p = planner.predict_sequences(td, plans)
-    model, out = planner.model, []
+    model, errors, finals = planner.model, [], []
     for i, plan in enumerate(plans.numpy()):
-        simulate(env, start, plan)
+        finals.append(simulate(env, start, plan))
         pixels = torch.from_numpy(np.ascontiguousarray(env.render_frame()).copy())[None]  # (1, H, W, 3)
         proprio = torch.as_tensor(env.proprio(), dtype=torch.float32)[None]
         with torch.inference_mode():
             z_v, z_p = model.encode_obs(pixels, proprio if model.config.has_proprio else None)
         err_p = float((pred_p[i, -1] - z_p[0]).pow(2).mean()) if z_p is not None else float("nan")
-        out.append((float((pred_v[i, -1] - z_v[0]).pow(2).mean()), err_p))
-    return out
+        errors.append((float((pred_v[i, -1] - z_v[0]).pow(2).mean()), err_p))
+    return errors, finals
 
 
-def push_outcome(env, start, goal, plan) -> dict:
+def push_outcome(final, goal) -> dict:
     from envs.push import push_success
 
-    final = simulate(env, start, plan)
     angle = abs((final[4] - goal[4] + math.pi) % (2 * math.pi) - math.pi)
     return {"block_err_px": float(np.linalg.norm(final[2:4] - goal[2:4])), "angle_err": float(angle),
             "agent_err_px": float(np.linalg.norm(final[0:2] - goal[0:2])),
@@ -114,11 +114,11 @@ def main(argv=None):
 
             shape = SHAPES[int(w["layout"][2])]  # the collector records the block shape as the variant
             env = envs_by_shape.setdefault(shape, PushEnv(shape, image_size=wm.config.image_size))
-            start = w["state"][2].numpy()
-            (row["err_cem"], row["err_expert"], *rnd) = final_latent_errors(
-                planner, td, env, start, torch.cat([full_plan[None], expert[None], random[:8]]))
+            errors, finals = final_latent_errors(
+                planner, td, env, w["state"][2].numpy(), torch.cat([full_plan[None], expert[None], random[:8]]))
+            row["err_cem"], row["err_expert"], *rnd = errors
             row["err_random"] = tuple(np.median(rnd, axis=0))
-            row.update(push_outcome(env, start, w["state"][7].numpy(), full_plan.numpy()))
+            row.update(push_outcome(finals[0], w["state"][7].numpy()))  # CEM's plan, executed
         rows.append(row)
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
     med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
