@@ -607,6 +607,10 @@ class ExploratoryPusher:
         push_speed (tuple of float, optional): range of the push speed, in px per low-level step,
             drawn uniformly per push. Defaults to ``(15.0, 40.0)``; slower pushes move the block
             less between a start and the goal 25 steps later.
+        action_noise (float, optional): standard deviation of Gaussian noise added to every
+            low-level action (then clipped to [-1, 1]); the plan follows the agent, so a noisy
+            push is corrected on the next step rather than abandoned. Defaults to 0. Noise puts
+            in the data the jittery, fast action blocks that CEM's candidates are made of.
 
     Examples:
         >>> env = PushEnv(shape="T", seed=0)
@@ -632,11 +636,15 @@ class ExploratoryPusher:
         k_v: float = 20.0,
         seed: int | None = None,
         push_speed: tuple[float, float] = (15.0, 40.0),
+        action_noise: float = 0.0,
     ):
         lo, hi = push_speed
         if not 0.0 < lo <= hi:
             raise ValueError(f"push_speed must be a range 0 < lo <= hi, got {push_speed}")
+        if not action_noise >= 0.0:
+            raise ValueError(f"action_noise must be >= 0, got {action_noise}")
         self.push_speed = (float(lo), float(hi))
+        self.action_noise = float(action_noise)
         self.geometry = BlockGeometry.make(shape)
         self.p_push = p_push
         self.k_p, self.k_v = k_p, k_v
@@ -678,6 +686,8 @@ class ExploratoryPusher:
             else:
                 free = _pd_low_level_step(pos, vel, np.zeros(2), k_p, k_v)[0]
                 block[k] = np.clip((waypoint - free) / (ACTION_SCALE * gain), -1.0, 1.0)
+            if self.action_noise > 0.0:
+                block[k] = np.clip(block[k] + self.action_noise * rng.normal(size=2), -1.0, 1.0)
             self._advance_plan()
             pos, vel = _pd_low_level_step(pos, vel, block[k], k_p, k_v)
         self._expected_pos = pos

@@ -82,12 +82,14 @@ def maze_explorer(envs, rng, num_blocks):
     return env, env.sample_random_start(rng), lambda env: next(blocks)
 
 
-def push_explorer(envs, rng, num_blocks, push_speed=(15.0, 40.0)):
+def push_explorer(envs, rng, num_blocks, push_speed=(15.0, 40.0), action_noise=None):
     """A shape drawn uniformly from the task's shapes, a gym-pusht random start, and the
     :class:`~envs.push.ExploratoryPusher` (purposeful pushes 80% of the time, at ``push_speed``
-    px per low-level step)."""
+    px per low-level step; with ``action_noise=(lo, hi)``, Gaussian action noise of a standard
+    deviation drawn uniformly from that range per trajectory)."""
     env = envs[int(rng.integers(len(envs)))]
-    pusher = ExploratoryPusher(env.block_shape, push_speed=push_speed)
+    sigma = 0.0 if action_noise is None else float(rng.uniform(*action_noise))
+    pusher = ExploratoryPusher(env.block_shape, push_speed=push_speed, action_noise=sigma)
     return env, env.random_state(rng), lambda env: pusher.actions(env, rng)
 
 
@@ -181,6 +183,8 @@ if __name__ == "__main__":
     parser.add_argument("--checkpoint-every", type=int, default=50, help="trajectories")
     parser.add_argument("--push-speed", type=float, nargs=2, metavar=("LO", "HI"),
                         help="push tasks: the pusher's speed range in px per low-level step (default 15 40)")
+    parser.add_argument("--action-noise", type=float, nargs=2, metavar=("LO", "HI"),
+                        help="push tasks: per-trajectory std range of Gaussian noise on the pusher's actions")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     log = logging.getLogger("collect")
@@ -192,7 +196,7 @@ if __name__ == "__main__":
     args.task = args.task or "medium_maze"
     # what must match for a restart to continue the same run (no condition: as before it existed)
     config = {k: v for k, v in vars(args).items()
-              if k not in ("out", "checkpoint_every") and not (k in ("condition", "push_speed") and v is None)}
+              if k not in ("out", "checkpoint_every") and not (k in ("condition", "push_speed", "action_noise") and v is None)}
 
     # ---- build ----
     n_heldout = int(round(args.episodes * args.heldout_fraction))
@@ -210,10 +214,14 @@ if __name__ == "__main__":
         envs, condition_filter = condition_envs(args.condition, args.image_size)
         frame_filter = lambda pixels, i: condition_filter(pixels, args.seed * 100_000 + i)  # noqa: E731
     explorer = EXPLORERS[args.task]
-    if args.push_speed is not None:
+    if args.push_speed is not None or args.action_noise is not None:
         if explorer is not push_explorer:
-            parser.error(f"--push-speed applies to the push tasks, not {args.task}")
-        explorer = functools.partial(push_explorer, push_speed=tuple(args.push_speed))
+            parser.error(f"--push-speed and --action-noise apply to the push tasks, not {args.task}")
+        if args.action_noise is not None and not 0.0 <= args.action_noise[0] <= args.action_noise[1]:
+            parser.error(f"--action-noise must be a range 0 <= LO <= HI, got {args.action_noise}")
+        explorer = functools.partial(
+            push_explorer, push_speed=tuple(args.push_speed or (15.0, 40.0)),
+            action_noise=None if args.action_noise is None else tuple(args.action_noise))
 
     progress_path = args.out / PROGRESS_FILE
     completed = 0

@@ -27,7 +27,9 @@ a ``dinov2`` encoder stays frozen.
 The run directory holds ``args.json``, ``log.jsonl`` (one line per logged step), ``last.pt``
 (model, optimiser, RNG and step; written atomically every ``--ckpt-every`` steps) and
 ``curves.png``. Started again with the same arguments, the run resumes from ``last.pt``;
-different arguments into the same directory are refused. At the end the model is saved with
+different arguments into the same directory are refused. ``--init-from RUN/last.pt`` starts a new
+run from another run's weights with a fresh optimiser and schedule (to train a finished run
+longer; the checkpoint's metadata records it). At the end the model is saved with
 ``JEPAWorldModel.save`` to ``--out`` with its training facts in the config's metadata.
 """
 from __future__ import annotations
@@ -75,6 +77,9 @@ def parse_args(argv=None):
                    help="measure VCReg spread within the scenes named by this buffer key (e.g. layout)")
     p.add_argument("--reconstruction-weight", type=float, default=0.0,
                    help="weight of an auxiliary pixel reconstruction term (a training-only decoder)")
+    p.add_argument("--init-from", type=Path, default=None, metavar="LAST_PT",
+                   help="start from the weights (and decoder) of another run's last.pt, with a fresh "
+                        "optimiser and schedule (to train a finished run longer)")
     p.add_argument("--val-windows", type=int, default=512)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=250)
@@ -96,6 +101,31 @@ def validation_error(model, windows, chunk=128):
     errs = [pretraining_loss(model, windows[i : i + chunk])[1]["pred"] for i in range(0, windows.shape[0], chunk)]
     model.train()
     return sum(errs) / len(errs)
+
+
+def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:
+    """Loads a run's ``last.pt`` into ``model`` (and ``decoder``); returns the steps it had trained.
+
+    Refuses a file that is not a run checkpoint, or one whose model or decoder does not match this
+    run's configuration, before any step is taken.
+    """
+    if not path.is_file():
+        raise SystemExit(f"--init-from {path}: no such file (give a run directory's last.pt)")
+    state = torch.load(path, weights_only=False, map_location="cpu")
+    if not isinstance(state, dict) or "model" not in state:
+        raise SystemExit(f"--init-from {path}: not a checkpoint of recipes/pretrain.py (no 'model' entry)")
+    try:
+        model.load_state_dict(state["model"])
+        if decoder is not None:
+            if "decoder" not in state:
+                raise SystemExit(f"--init-from {path}: that run had no reconstruction decoder; "
+                                 "use --reconstruction-weight 0 or another run")
+            decoder.load_state_dict(state["decoder"])
+    except RuntimeError as err:
+        raise SystemExit(f"--init-from {path}: its weights do not fit this configuration "
+                         f"(--preset/--config-override must match the run it came from): {err}") from None
+    log.info("initialised from %s (%d steps)", path, state.get("step", 0))
+    return int(state.get("step", 0))
 
 
 def lr_at(step, args):
@@ -183,6 +213,7 @@ def main(argv=None):
     torch.random.set_rng_state(g)
     start, elapsed = 0, 0.0
     ckpt = run_dir / "last.pt"
+    init_steps = load_initial_weights(args.init_from, model, decoder) if args.init_from is not None else 0
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
         model.load_state_dict(state["model"])
@@ -245,6 +276,7 @@ def main(argv=None):
         "train_rows": len(train_rb),
         "heldout_rows": len(val_rb),
         "steps": args.steps,
+        **({"init_from": str(args.init_from), "init_steps": init_steps} if args.init_from is not None else {}),
         "batch_windows": args.batch_size,
         "train_seconds": round(last_val["time"], 1),
         "final_train_pred_mse": sum(last_train) / len(last_train),

@@ -246,3 +246,28 @@ def test_slower_pushes_move_the_block_less():
 def test_push_speed_must_be_a_positive_range():
     with pytest.raises(ValueError, match="push_speed"):
         ExploratoryPusher(push_speed=(10.0, 5.0))
+
+
+def test_action_noise_jitters_the_blocks_and_the_pusher_still_pushes():
+    def run(noise):
+        env, rng = PushEnv(seed=0), np.random.default_rng(0)
+        pusher = ExploratoryPusher(seed=0, action_noise=noise)
+        moved, jerk = 0, []
+        for _ in range(6):
+            env.set_state(env.random_state(rng))
+            pusher.reset()
+            for _ in range(10):
+                before, block = env.get_state(), pusher.actions(env, rng)
+                assert np.abs(block).max() <= 1.0
+                for a in block:
+                    env.step_low_level(a)
+                jerk.append(np.abs(np.diff(block, axis=0)).mean())
+                moved += np.linalg.norm(env.get_state()[2:4] - before[2:4]) > 1.0
+        return moved / 60, float(np.mean(jerk))
+
+    (moved0, jerk0), (moved1, jerk1) = run(0.0), run(1.0)
+    assert jerk1 > 1.5 * jerk0
+    # the plan follows the agent: noisy pushes are corrected, not abandoned
+    assert moved1 > 0.6 * moved0
+    with pytest.raises(ValueError, match="action_noise"):
+        ExploratoryPusher(action_noise=-0.1)

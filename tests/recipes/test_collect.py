@@ -63,3 +63,22 @@ def test_slice_windows_never_cross_episodes(tmp_path, monkeypatch):
         windows = rb.sample().reshape(-1, 4)  # (windows, K + 1)
         assert torch.all(windows["episode"] == windows["episode"][:, :1])
         assert torch.all(windows["step"] == torch.arange(4))
+
+
+def test_action_noise_is_pinned_for_push_tasks_and_refused_elsewhere(tmp_path, monkeypatch):
+    import json
+
+    def collect(task, out, *extra):
+        monkeypatch.setattr(sys, "argv", ["collect.py", "--task", task, "--episodes", "2", "--blocks-per-episode", "2",
+                                          "--image-size", "16", "--out", str(out), *extra])
+        runpy.run_path(str(SCRIPT), run_name="__main__")
+
+    collect("pusht", tmp_path / "noisy", "--action-noise", "0.5", "1.0")
+    progress = json.loads((tmp_path / "noisy" / "collect_progress.json").read_text())
+    assert progress["config"]["action_noise"] == [0.5, 1.0] and progress["completed"] == 2
+    with pytest.raises(ValueError, match="another config"):
+        collect("pusht", tmp_path / "noisy", "--action-noise", "0.0", "1.0")
+    with pytest.raises(SystemExit):
+        collect("medium_maze", tmp_path / "maze", "--action-noise", "0.5", "1.0")
+    with pytest.raises(SystemExit):
+        collect("pusht", tmp_path / "bad", "--action-noise", "1.0", "0.5")

@@ -161,3 +161,28 @@ def test_diagnose_planning_compares_cem_with_the_expert(monkeypatch, tmp_path, c
               "--planning", '{"num_candidates": 8, "top_k": 2, "optim_steps": 1}'])
     out = capsys.readouterr().out
     assert "CEM's plan costs less than the expert's in" in out and "executed open-loop: success" in out
+
+
+def test_init_from_starts_a_new_run_from_another_runs_weights(monkeypatch, tmp_path, data):
+    pretrain(monkeypatch, data, tmp_path / "a", tmp_path / "a_ckpt", 2)
+    base = ["--data", data, "--preset", "cpu-push", "--steps", 2, "--batch-size", "4", "--val-windows", "4",
+            "--val-every", "2", "--ckpt-every", "2", "--warmup", "2", "--threads", "1"]
+    # lr 0: the new run's steps leave the loaded weights as they were
+    run(monkeypatch, "pretrain.py", *base, "--config-override", TINY, "--lr", 0, "--init-from",
+        tmp_path / "a" / "last.pt", "--run-dir", tmp_path / "b", "--out", tmp_path / "b_ckpt")
+    a = JEPAWorldModel.from_checkpoint(tmp_path / "a_ckpt").state_dict()
+    b = JEPAWorldModel.from_checkpoint(tmp_path / "b_ckpt").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    meta = json.loads((tmp_path / "b_ckpt" / "config.json").read_text())["metadata"]
+    assert meta["init_steps"] == 2 and meta["init_from"].endswith("last.pt")
+
+    wider = json.dumps({**json.loads(TINY), "mlp_dim": 64})
+    with pytest.raises(SystemExit, match="do not fit this configuration"):
+        run(monkeypatch, "pretrain.py", *base, "--config-override", wider, "--init-from",
+            tmp_path / "a" / "last.pt", "--run-dir", tmp_path / "c", "--out", tmp_path / "c_ckpt")
+    with pytest.raises(SystemExit, match="no such file"):
+        run(monkeypatch, "pretrain.py", *base, "--config-override", TINY, "--init-from",
+            tmp_path / "a" / "missing.pt", "--run-dir", tmp_path / "d", "--out", tmp_path / "d_ckpt")
+    with pytest.raises(SystemExit, match="no reconstruction decoder"):
+        run(monkeypatch, "pretrain.py", *base, "--config-override", TINY, "--reconstruction-weight", 1,
+            "--init-from", tmp_path / "a" / "last.pt", "--run-dir", tmp_path / "e", "--out", tmp_path / "e_ckpt")

@@ -1,0 +1,71 @@
+"""The diagnostic scripts of scripts/: what a planning failure is made of."""
+import json
+
+import numpy as np
+import pytest
+
+from envs.push import ExploratoryPusher, PushEnv
+from sandwich_rl import JEPAWorldModel, WorldModelConfig
+
+
+def expert_pair(seed=0):
+    """A start, the pusher's 5 blocks from it and the state they reach (the protocol's goal)."""
+    env, rng = PushEnv(seed=seed), np.random.default_rng(seed)
+    start = env.random_state(rng)
+    env.set_state(start)
+    pusher, plan = ExploratoryPusher(seed=seed), []
+    for _ in range(5):
+        plan.append(pusher.actions(env, rng))
+        for a in plan[-1]:
+            env.step_low_level(a)
+    return start, np.stack(plan), env.get_state()
+
+
+def test_state_cost_ranks_the_experts_plan_above_standing_still():
+    from scripts.oracle_planning import state_costs
+
+    start, plan, goal = expert_pair()
+    assert np.linalg.norm(goal[2:4] - start[2:4]) > 5, "the pusher moved the block"
+    costs = state_costs(PushEnv(), start, goal, np.stack([plan, np.zeros_like(plan)]))
+    assert costs[0] < 0.5 * costs[1]
+
+
+def test_latent_cost_is_zero_where_a_plan_ends_on_the_goal():
+    from scripts.oracle_planning import LatentCost
+
+    start, plan, goal = expert_pair(1)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", image_size=16)).eval()
+    sim = PushEnv(image_size=16)
+    costs = LatentCost(wm, goal, sim)(sim, start, goal, np.stack([plan, np.zeros_like(plan)]))
+    assert costs[0] == pytest.approx(0.0, abs=1e-10) and costs[1] > 1e-6
+
+
+def test_oracle_replays_recorded_pairs(tmp_path, capsys):
+    from scripts.oracle_planning import main
+
+    start, _, _ = expert_pair(2)
+    goal = start.copy()
+    goal[2] += 15.0  # within 20 px already: solved whatever the first block does to the pusher
+    (tmp_path / "ep0000.json").write_text(json.dumps(
+        {"episode": 0, "success": False, "start_state": start.tolist(), "goal_state": goal.tolist()}))
+    main(["--pairs", str(tmp_path), "--cost", "state", "--episodes", "1"])
+    assert "1/1 solved; the recorded episodes: 0/1" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no per-episode records"):
+        main(["--pairs", str(tmp_path / "none"), "--cost", "state"])
+    with pytest.raises(SystemExit, match="needs --checkpoint"):
+        main(["--pairs", str(tmp_path), "--cost", "latent"])
+
+
+def test_probe_cost_reports_both_cost_terms_per_perturbation():
+    from scripts.probe_cost import PERTURBATIONS, cost_sensitivity
+
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", image_size=16)).eval()
+    costs = cost_sensitivity(wm, goals=3)
+    assert set(costs) == set(PERTURBATIONS)
+    # z_p encodes the pusher alone: moving or turning the block leaves the proprio term at 0
+    assert all(costs[name][1] == 0.0 for name in PERTURBATIONS if name.startswith("block"))
+    assert costs["pusher moved 80 px"][1] > costs["pusher moved 30 px"][1] > 0
+    assert all(visual > 0 for visual, _ in costs.values())
+    cube = JEPAWorldModel.for_config(WorldModelConfig.preset("tiny-cube", image_size=16))
+    with pytest.raises(ValueError, match="push tasks"):
+        cost_sensitivity(cube, goals=1)
