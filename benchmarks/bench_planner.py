@@ -112,7 +112,28 @@ def predictor_flops(cfg, n, tokens):
     return n * ((cfg.depth - 1) * tokens * (qkv + rest) + tokens * qkv + rest)
 
 
-def section(name, wm, iters, n):
+OP_GROUPS = {  # profiler op name -> what it is, for the time breakdown of a predictor call
+    "matrix products": ("aten::addmm", "aten::mm", "aten::bmm"),
+    "attention kernel": ("aten::_scaled_dot_product_flash_attention_for_cpu",),
+    "layer norm, GELU, adds": ("aten::native_layer_norm", "aten::gelu", "aten::add"),
+    "copies (layout changes)": ("aten::copy_", "aten::cat"),
+}
+
+
+def time_breakdown(fn) -> dict:
+    """Share of ``fn``'s own CPU time per :data:`OP_GROUPS` entry (and ``other``), from torch.profiler."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    own = {e.key: e.self_cpu_time_total for e in prof.key_averages()}
+    total = sum(own.values())
+    shares = {group: sum(own.get(op, 0.0) for op in ops) / total for group, ops in OP_GROUPS.items()}
+    shares["other"] = 1.0 - sum(shares.values())
+    return shares
+
+
+def section(name, wm, iters, n, peak):
     z_v, z_p, past, goal_v = inputs(wm)
     cfg = wm.config
     env = LatentWindowEnv(wm, goal_v)
@@ -131,8 +152,15 @@ def section(name, wm, iters, n):
     x = torch.randn(n, cfg.history, cfg.visual_dim), torch.randn(n, cfg.history, cfg.proprio_dim), torch.randn(n, cfg.history, cfg.action_dim)
     with torch.inference_mode():
         t = timed(lambda: [wm.predictor(*x, last_only=True) for _ in range(5)]) / 5
+    rate = predictor_flops(cfg, n, cfg.history) / t / 1e9
     print(f"  predictor, full {cfg.history}-frame window: {t * 1e3:.1f} ms/call, "
-          f"{predictor_flops(cfg, n, cfg.history) / t / 1e9:.0f} GFLOP/s achieved")
+          f"{rate:.0f} GFLOP/s achieved ({100 * rate / peak:.0f}% of the fp32 matmul peak)")
+    with torch.inference_mode():
+        shares = time_breakdown(lambda: [wm.predictor(*x, last_only=True) for _ in range(5)])
+    print("  where a predictor call's time goes: " + ", ".join(f"{g} {100 * f:.0f}%" for g, f in shares.items()))
+    print(f"  the matrix products alone run at ~{rate / shares['matrix products']:.0f} GFLOP/s "
+          f"({100 * rate / shares['matrix products'] / peak:.0f}% of peak); with every other op free the call "
+          f"would reach that")
 
 
 def main():
@@ -145,8 +173,8 @@ def main():
     peak = 2 * 2048**3 / timed(lambda: a @ a, 3) / 1e9
     print(f"threads: {torch.get_num_threads()}; fp32 matmul peak (2048^2 square): {peak:.0f} GFLOP/s")
     maze = JEPAWorldModel.from_checkpoint(CKPT) if CKPT.is_dir() else JEPAWorldModel("cpu-maze").eval()
-    section(f"cpu-maze ({'checkpoint' if CKPT.is_dir() else 'random weights'})", maze, 10, 200)
-    section("paper-push (random weights)", JEPAWorldModel("paper-push").eval(), args.paper_iters, args.paper_candidates)
+    section(f"cpu-maze ({'checkpoint' if CKPT.is_dir() else 'random weights'})", maze, 10, 200, peak)
+    section("paper-push (random weights)", JEPAWorldModel("paper-push").eval(), args.paper_iters, args.paper_candidates, peak)
 
     print("\n== how one cycle (ours, fp32 / bf16, 10 iterations) grows, cpu-maze unless named")
     print(f"  {'setting':28s} {'fp32 ms':>9s} {'bf16 ms':>9s}")

@@ -29,7 +29,9 @@ The run directory holds ``args.json``, ``log.jsonl`` (one line per logged step),
 ``curves.png``. Started again with the same arguments, the run resumes from ``last.pt``;
 different arguments into the same directory are refused. ``--init-from RUN/last.pt`` starts a new
 run from another run's weights with a fresh optimiser and schedule (to train a finished run
-longer; the checkpoint's metadata records it). At the end the model is saved with
+longer; the checkpoint's metadata records it). The held-out trajectories saved beside the
+checkpoint (the push and cube tasks' start/goal pairs) come from ``--data``'s ``heldout`` split,
+or from ``--goal-data`` (a fixed goal set for models trained on different data). At the end the model is saved with
 ``JEPAWorldModel.save`` to ``--out`` with its training facts in the config's metadata.
 """
 from __future__ import annotations
@@ -80,6 +82,9 @@ def parse_args(argv=None):
     p.add_argument("--init-from", type=Path, default=None, metavar="LAST_PT",
                    help="start from the weights (and decoder) of another run's last.pt, with a fresh "
                         "optimiser and schedule (to train a finished run longer)")
+    p.add_argument("--goal-data", type=Path, default=None, metavar="HELDOUT_BUFFER",
+                   help="held-out buffer whose trajectories evaluation draws start/goal pairs from "
+                        "(default: --data/heldout); e.g. a fixed goal set shared by models trained on other data")
     p.add_argument("--val-windows", type=int, default=512)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=250)
@@ -194,6 +199,12 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     train_rb = load_buffer(args.data, SliceSampler(slice_len=k + 1, traj_key="episode"), args.batch_size * (k + 1))
     val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=k + 1, traj_key="episode"), args.val_windows * (k + 1))
+    goal_rb = val_rb
+    if args.goal_data is not None:
+        goal_rb = load_buffer(args.goal_data)
+        if goal_rb.storage[0]["state"].shape != val_rb.storage[0]["state"].shape:
+            raise SystemExit(f"--goal-data {args.goal_data}: its states are {tuple(goal_rb.storage[0]['state'].shape)}, "
+                             f"{args.data}'s {tuple(val_rb.storage[0]['state'].shape)}: another task's buffer?")
     if args.vcreg_groups is not None and args.vcreg_groups not in train_rb.storage[0].keys():
         raise SystemExit(f"--vcreg-groups {args.vcreg_groups!r}: {args.data} has no such key "
                          f"(it has {sorted(train_rb.storage[0].keys())})")
@@ -284,7 +295,7 @@ def main(argv=None):
         "recipe": shlex.join(["recipes/pretrain.py", *map(str, sys.argv[1:] if argv is None else argv)]),
     }
     model.eval().save(args.out, metadata=metadata)
-    save_goal_trajectories(val_rb, args.out / GOAL_TRAJECTORIES)
+    save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES)
     save_curves(run_dir)
     log.info("saved %s (hash %s): %s", args.out, model.checkpoint_hash, metadata)
 

@@ -186,3 +186,33 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(monkeypatch, tmp_p
     with pytest.raises(SystemExit, match="no reconstruction decoder"):
         run(monkeypatch, "pretrain.py", *base, "--config-override", TINY, "--reconstruction-weight", 1,
             "--init-from", tmp_path / "a" / "last.pt", "--run-dir", tmp_path / "e", "--out", tmp_path / "e_ckpt")
+
+
+def test_goal_data_sets_the_goal_trajectories_saved_beside_the_checkpoint(monkeypatch, tmp_path, data):
+    import numpy as np
+
+    base = ["--data", data, "--preset", "cpu-push", "--config-override", TINY, "--steps", 2, "--batch-size", "4",
+            "--val-windows", "4", "--val-every", "2", "--ckpt-every", "2", "--warmup", "2", "--threads", "1"]
+    run(monkeypatch, "pretrain.py", *base, "--goal-data", data, "--run-dir", tmp_path / "a", "--out", tmp_path / "c")
+    saved = np.load(tmp_path / "c" / "goal_trajectories.npz")
+    assert saved["states"].shape[0] == 4, "the 4 training trajectories, not the 2 held-out ones"
+    maze = tmp_path / "maze"
+    run(monkeypatch, "collect.py", "--task", "medium_maze", "--episodes", "1", "--blocks-per-episode", "2",
+        "--image-size", "16", "--out", maze)
+    with pytest.raises(SystemExit, match="another task"):
+        run(monkeypatch, "pretrain.py", *base, "--goal-data", maze, "--run-dir", tmp_path / "b", "--out", tmp_path / "d")
+
+
+def test_plot_curves_joins_a_continued_run_after_its_parent(monkeypatch, tmp_path, data):
+    from scripts.plot_curves import main, val_curve
+
+    pretrain(monkeypatch, data, tmp_path / "a", tmp_path / "a_ckpt", 4)
+    run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY, "--steps", 2,
+        "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--ckpt-every", "2", "--warmup", "2",
+        "--threads", "1", "--init-from", tmp_path / "a" / "last.pt", "--run-dir", tmp_path / "b", "--out", tmp_path / "b_ckpt")
+    assert val_curve(tmp_path / "a")[0] == [2, 4]
+    assert val_curve(tmp_path / "b")[0] == [6]
+    main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "curves.png")])
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="not a recipes/pretrain.py run"):
+        main([str(tmp_path), "--out", str(tmp_path / "x.png")])

@@ -1,0 +1,57 @@
+"""Held-out prediction error of several pretraining runs on one plot, continued runs joined on.
+
+    python -m scripts.plot_curves runs/pretrain/pusht_slow runs/pretrain/pusht_mix_vc0_8k --out curves.png
+
+Each run directory's ``log.jsonl`` gives its held-out latent prediction MSE against steps. A run
+started with ``--init-from OTHER/last.pt`` is drawn after the run it came from (its steps offset
+by the steps that run had trained), so a continued run reads as one curve. The errors of runs
+on different data are each on their own held-out split: compare shapes, not levels, across data.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def val_curve(run_dir: Path) -> tuple[list[int], list[float]]:
+    """(steps, held-out prediction MSE) of a run, steps counted from the first run it continues."""
+    if not (run_dir / "log.jsonl").is_file():
+        raise SystemExit(f"{run_dir}: no log.jsonl (not a recipes/pretrain.py run directory)")
+    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in rows if "val_pred" in r]
+    errors = [r["val_pred"] for r in rows if "val_pred" in r]
+    args = json.loads((run_dir / "args.json").read_text()) if (run_dir / "args.json").is_file() else {}
+    parent = args.get("init_from", "None")
+    if parent != "None":
+        parent_steps, _ = val_curve(Path(parent).parent)
+        offset = parent_steps[-1] if parent_steps else 0
+        steps = [s + offset for s in steps]
+    return steps, errors
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for run in args.runs:
+        steps, errors = val_curve(run)
+        ax.plot(steps, errors, "o-", ms=3, label=run.name)
+    ax.set(xlabel="training step (continued runs after their parent)", ylabel="held-out latent prediction MSE",
+           yscale="log", title="pretraining runs")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=120)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
