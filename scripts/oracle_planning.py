@@ -59,19 +59,21 @@ def state_costs(sim: PushEnv, start: np.ndarray, goal: np.ndarray, plans: np.nda
     return costs
 
 
+def encode_states(wm, env: PushEnv, states) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(z_v, z_p)``, flattened per state, of the frames ``env`` renders for push ``states``."""
+    pixels = torch.from_numpy(np.stack([env.render_frame(s) for s in states]))
+    proprio = torch.from_numpy(np.stack([s[[0, 1, 5, 6]] for s in states])).float()
+    with torch.inference_mode():
+        z_v, z_p = wm.encode_obs(pixels, proprio)
+    return z_v.reshape(len(states), -1), z_p.reshape(len(states), -1)
+
+
 class LatentCost:
     """``latent`` cost: the world model's distance between rendered end frames and the goal."""
 
     def __init__(self, wm, goal: np.ndarray, sim: PushEnv, proprio_weight: float = 1.0):
         self.wm, self.sim, self.proprio_weight = wm, sim, proprio_weight
-        self.goal_v, self.goal_p = self._encode([goal])
-
-    def _encode(self, states):
-        pixels = torch.from_numpy(np.stack([self.sim.render_frame(s) for s in states]))
-        proprio = torch.from_numpy(np.stack([s[[0, 1, 5, 6]] for s in states])).float()
-        with torch.inference_mode():
-            z_v, z_p = self.wm.encode_obs(pixels, proprio)
-        return z_v.reshape(len(states), -1), z_p.reshape(len(states), -1)
+        self.goal_v, self.goal_p = encode_states(wm, sim, [goal])
 
     def __call__(self, sim: PushEnv, start, goal, plans) -> np.ndarray:
         ends = []
@@ -80,7 +82,7 @@ class LatentCost:
             for action in plan.reshape(-1, 2):
                 sim.step_low_level(action)
             ends.append(sim.get_state())
-        z_v, z_p = self._encode(ends)
+        z_v, z_p = encode_states(self.wm, self.sim, ends)
         cost = ((z_v - self.goal_v) ** 2).mean(-1) + self.proprio_weight * ((z_p - self.goal_p) ** 2).mean(-1)
         return cost.numpy()
 

@@ -21,6 +21,7 @@ import torch
 
 from envs.push import PushEnv
 from sandwich_rl import JEPAWorldModel
+from scripts.oracle_planning import encode_states
 
 PERTURBATIONS = {
     "pusher moved 30 px": ("agent", 30.0),
@@ -66,18 +67,11 @@ def cost_sensitivity(wm: JEPAWorldModel, shape: str = "T", goals: int = 40, seed
     env = PushEnv(shape=shape, image_size=wm.config.image_size)
     rng = np.random.default_rng(seed)
 
-    def encode(states):
-        pixels = torch.from_numpy(np.stack([env.render_frame(s) for s in states]))
-        proprio = torch.from_numpy(np.stack([s[[0, 1, 5, 6]] for s in states])).float()
-        with torch.inference_mode():
-            z_v, z_p = wm.encode_obs(pixels, proprio)
-        return z_v.reshape(len(states), -1), z_p.reshape(len(states), -1)
-
     goal_states = [env.random_state(rng) for _ in range(goals)]
-    goal_v, goal_p = encode(goal_states)
+    goal_v, goal_p = encode_states(wm, env, goal_states)
     out = {}
     for name, (kind, size) in PERTURBATIONS.items():
-        z_v, z_p = encode([_perturb(env, g, kind, size, rng) for g in goal_states])
+        z_v, z_p = encode_states(wm, env, [_perturb(env, g, kind, size, rng) for g in goal_states])
         out[name] = (float(((z_v - goal_v) ** 2).mean(-1).median()), float(((z_p - goal_p) ** 2).mean(-1).median()))
     return out
 
