@@ -150,13 +150,14 @@ def section(name, wm, iters, n, peak):
     for label, t in rows:
         print(f"  {label:26s} {t * 1e3:9.1f} ms   x{base / t:6.1f} vs (a)")
     x = torch.randn(n, cfg.history, cfg.visual_dim), torch.randn(n, cfg.history, cfg.proprio_dim), torch.randn(n, cfg.history, cfg.action_dim)
+    calls = lambda: [wm.predictor(*x, last_only=True) for _ in range(5)]  # noqa: E731
     with torch.inference_mode():
-        t = timed(lambda: [wm.predictor(*x, last_only=True) for _ in range(5)]) / 5
+        t = timed(calls) / 5
     rate = predictor_flops(cfg, n, cfg.history) / t / 1e9
     print(f"  predictor, full {cfg.history}-frame window: {t * 1e3:.1f} ms/call, "
           f"{rate:.0f} GFLOP/s achieved ({100 * rate / peak:.0f}% of the fp32 matmul peak)")
     with torch.inference_mode():
-        shares = time_breakdown(lambda: [wm.predictor(*x, last_only=True) for _ in range(5)])
+        shares = time_breakdown(calls)
     print("  where a predictor call's time goes: " + ", ".join(f"{g} {100 * f:.0f}%" for g, f in shares.items()))
     print(f"  the matrix products alone run at ~{rate / shares['matrix products']:.0f} GFLOP/s "
           f"({100 * rate / shares['matrix products'] / peak:.0f}% of peak); with every other op free the call "

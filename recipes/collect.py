@@ -219,9 +219,8 @@ if __name__ == "__main__":
             parser.error(f"--push-speed and --action-noise apply to the push tasks, not {args.task}")
         if args.action_noise is not None and not 0.0 <= args.action_noise[0] <= args.action_noise[1]:
             parser.error(f"--action-noise must be a range 0 <= LO <= HI, got {args.action_noise}")
-        explorer = functools.partial(
-            push_explorer, push_speed=tuple(args.push_speed or (15.0, 40.0)),
-            action_noise=None if args.action_noise is None else tuple(args.action_noise))
+        given = {"push_speed": args.push_speed, "action_noise": args.action_noise}
+        explorer = functools.partial(push_explorer, **{k: tuple(v) for k, v in given.items() if v is not None})
 
     progress_path = args.out / PROGRESS_FILE
     completed = 0
