@@ -32,6 +32,7 @@ import argparse
 import json
 import logging
 import math
+import shlex
 import subprocess
 import sys
 from dataclasses import replace
@@ -44,7 +45,9 @@ import envs  # noqa: E402
 from sandwich_rl import JEPAWorldModel, make_arm  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell  # noqa: E402
-from sandwich_rl.offline import PROVENANCE_FILE, fit_arm, read_provenance, save_arm_parameters  # noqa: E402
+from sandwich_rl.offline import (  # noqa: E402
+    PROVENANCE_FILE, fit_arm, load_arm_parameters, read_provenance, save_arm_parameters, score_arm,
+)
 
 log = logging.getLogger("offline_study")
 COLLECT = Path(__file__).resolve().parent / "collect.py"
@@ -63,6 +66,9 @@ def parse_args(argv=None):
     p.add_argument("--data", type=Path, default=Path("data/shifted"), help="where the shifted buffers live")
     p.add_argument("--collect-episodes", type=int, default=200, help="trajectories per shifted buffer")
     p.add_argument("--blocks-per-episode", type=int, default=20)
+    p.add_argument("--collect-args", default="",
+                   help="more recipes/collect.py options for the shifted buffers, e.g. '--push-speed 3 8' to "
+                        "record pushes like the checkpoint's training data")
     p.add_argument("--arms", nargs="+", default=["sandwich", "predlast", "predfirst", "lora"])
     p.add_argument("--sizes", nargs="+", type=int, default=[200, 400, 800, 1600, 3200],
                    help="--max-transitions of the fits")
@@ -92,13 +98,33 @@ def collect(condition: str, buffer: Path, image_size: int, args) -> None:
             return
     cmd = [sys.executable, str(COLLECT), "--condition", condition, "--episodes", str(args.collect_episodes),
            "--blocks-per-episode", str(args.blocks_per_episode), "--seed", str(args.seed),
-           "--image-size", str(image_size), "--out", str(buffer)]
+           "--image-size", str(image_size), "--out", str(buffer), *shlex.split(args.collect_args)]
     log.info("collecting %s", " ".join(cmd))
     subprocess.run(cmd, check=True)
 
 
 def fit_dir(args, condition: str, arm: str, size: int) -> Path:
     return args.out / "fits" / slug(condition) / arm / f"n{size}"
+
+
+_FROZEN_SCORES: dict = {}
+
+
+def with_relative_error(prov: dict, fit: Path, wm, buffer) -> dict:
+    """The provenance with ``final_relative_error`` and ``final_target_variance`` (measured
+    again on its validation trajectories for fits saved before :func:`fit_arm` recorded them)."""
+    if "final_relative_error" in prov:
+        return prov
+    arm = make_arm(prov["arm"], wm)
+    load_arm_parameters(arm, fit)
+    score = score_arm(arm, buffer, prov["val_episodes"], history=prov["settings"]["history"])
+    key = (id(wm), tuple(prov["val_episodes"]))
+    if key not in _FROZEN_SCORES:
+        _FROZEN_SCORES[key] = score_arm(make_arm("frozen", wm), buffer, prov["val_episodes"],
+                                        history=prov["settings"]["history"])
+    frozen = _FROZEN_SCORES[key]
+    return {**prov, "final_relative_error": score["relative_error"], "final_target_variance": score["target_variance"],
+            "frozen_relative_error": frozen["relative_error"], "frozen_target_variance": frozen["target_variance"]}
 
 
 def mean(xs):
@@ -124,6 +150,17 @@ def write_report(args, fits: dict, evals: dict) -> None:
         for arm, provs in rows.items():
             lines.append(f"| {arm} | " + " | ".join(
                 f"{p['final_val_error']:.5f} ({p['transitions']})" for p in provs) + " |")
+        lines += ["", "Relative error: the same error divided by the variance of its targets (the arm's own "
+                  "encoding of the validation frames; 1 = no better than the mean frame), with that variance "
+                  "over the frozen model's in brackets. Arms that adapt the encoder (`lora`, the heads of "
+                  "`predlast` / `predfirst`) change their targets, so only this figure compares them.", "",
+                  "| arm | " + " | ".join(f"n{s}" for s in args.sizes) + " |", "|---|" + "---|" * len(args.sizes)]
+        first = next(iter(rows.values()))[0]
+        lines.append("| frozen | " + " | ".join(f"{first['frozen_relative_error']:.4f}" for _ in args.sizes) + " |")
+        for arm, provs in rows.items():
+            lines.append(f"| {arm} | " + " | ".join(
+                f"{p['final_relative_error']:.4f} (×{p['final_target_variance'] / p['frozen_target_variance']:.3g})"
+                for p in provs) + " |")
         lines.append("")
     lines += ["## Planning", "", f"Sandwich fitted on at most {args.eval_size} transitions; "
               f"preset `{args.preset}`.", "",
@@ -135,18 +172,24 @@ def write_report(args, fits: dict, evals: dict) -> None:
         lines.append(f"| {condition} | {variant} | {rate:.1f}% | {len(records)} | {err:.5f} |")
     (args.out / "study.md").write_text("\n".join(lines) + "\n")
 
-    fig, axes = plt.subplots(1, len(args.conditions) + 1, figsize=(4.5 * (len(args.conditions) + 1), 3.6))
-    for ax, condition in zip(axes, args.conditions):
-        for arm, provs in fits[condition].items():
-            ax.plot([p["transitions"] for p in provs], [p["final_val_error"] for p in provs], "o-", label=arm)
-        ax.axhline(next(iter(fits[condition].values()))[0]["frozen_val_error"], color="k", ls=":", label="frozen")
-        ax.set(xscale="log", xlabel="fitting transitions", ylabel="validation prediction MSE", title=condition)
-        ax.legend(fontsize=8)
+    panels = 2 * len(args.conditions) + 1
+    fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 3.6))
+    for i, condition in enumerate(args.conditions):
+        for ax, key, label in ((axes[2 * i], "val_error", "validation prediction MSE"),
+                               (axes[2 * i + 1], "relative_error", "MSE / target variance")):
+            for arm, provs in fits[condition].items():
+                ax.plot([p["transitions"] for p in provs], [p[f"final_{key}"] for p in provs], "o-", label=arm)
+            ax.axhline(next(iter(fits[condition].values()))[0][f"frozen_{key}"], color="k", ls=":", label="frozen")
+            ax.set(xscale="log", xlabel="fitting transitions", ylabel=label, title=condition)
+            ax.set_xticks(args.sizes, [str(s) for s in args.sizes], fontsize=8)
+            ax.minorticks_off()
+            ax.legend(fontsize=8)
     ax = axes[-1]
     width = 0.8 / len(args.variants)
     for i, variant in enumerate(args.variants):
         rates = [100 * mean([float(r["success"]) for r in evals.get((c, variant), [])]) for c in args.conditions]
-        ax.bar([j + i * width for j in range(len(args.conditions))], rates, width, label=variant)
+        bars = ax.bar([j + i * width for j in range(len(args.conditions))], rates, width, label=variant)
+        ax.bar_label(bars, fmt="%.0f%%", fontsize=7)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(args.conditions))], args.conditions, fontsize=8)
     ax.set(ylabel="success rate (%)", title="planning", ylim=(0, 100))
     ax.legend(fontsize=8)
@@ -171,10 +214,14 @@ def main(argv=None):
     settings = replace(settings, threads=args.threads, **{k: v for k, v in {
         "episodes": args.episodes, "seeds": tuple(args.seeds) if args.seeds else None}.items() if v is not None})
     spec = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("threads", "out")}
+    defaults = vars(parse_args([]))
     spec["settings"] = settings.to_dict()
     args.out.mkdir(parents=True, exist_ok=True)
     spec_file = args.out / "study.json"
-    if spec_file.exists() and json.loads(spec_file.read_text()) != spec:
+    # Options added since a study was started hold their defaults in it.
+    saved = {**{k: v for k, v in spec.items() if v == defaults.get(k, object())},
+             **json.loads(spec_file.read_text())} if spec_file.exists() else spec
+    if saved != spec:
         raise SystemExit(f"{args.out} holds a study with other arguments ({spec_file}); use another --out")
     spec_file.write_text(json.dumps(spec, indent=2))
 
@@ -201,7 +248,7 @@ def main(argv=None):
                                      max_transitions=size)
                     save_arm_parameters(arm, out, {"buffer": str(buffer_dir), "checkpoint": str(ckpt),
                                                    "condition": condition, **result.summary()})
-                fits[condition].setdefault(arm_name, []).append(read_provenance(out))
+                fits[condition].setdefault(arm_name, []).append(with_relative_error(read_provenance(out), out, wm, buffer))
 
         # ---- planning ----
         for variant in args.variants:

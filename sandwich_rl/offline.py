@@ -53,6 +53,7 @@ __all__ = [
     "load_arm_parameters",
     "read_provenance",
     "save_arm_parameters",
+    "score_arm",
     "split_trajectories",
 ]
 
@@ -86,6 +87,11 @@ class FitResult:
         split: the trajectories used.
         num_fit_windows, num_val_windows: windows of ``K + 1`` frames in each set.
         skipped_steps: steps skipped for a non-finite loss or gradient.
+        frozen_target_variance, final_target_variance: spread of the validation targets (see
+            :func:`score_arm`) before the first step and with the final parameters. Arms that
+            change the encoder change their own targets: a shrinking latent lowers the MSE
+            without better predictions, which the relative errors (error / target variance)
+            expose.
     """
 
     val_errors: list[float]
@@ -96,6 +102,8 @@ class FitResult:
     num_val_windows: int
     skipped_steps: int = 0
     settings: dict = field(default_factory=dict)
+    frozen_target_variance: float = math.nan
+    final_target_variance: float = math.nan
 
     @property
     def frozen_val_error(self) -> float:
@@ -119,6 +127,10 @@ class FitResult:
             "best_epoch": self.best_epoch,
             "frozen_val_error": self.frozen_val_error,
             "final_val_error": self.final_val_error,
+            "frozen_target_variance": self.frozen_target_variance,
+            "final_target_variance": self.final_target_variance,
+            "frozen_relative_error": self.frozen_val_error / self.frozen_target_variance,
+            "final_relative_error": self.final_val_error / self.final_target_variance,
             "val_errors": list(self.val_errors),
             "train_losses": list(self.train_losses),
             "num_fit_windows": self.num_fit_windows,
@@ -231,6 +243,67 @@ def _validation_error(arm: Arm, frames, starts, history: int, batch_size: int) -
     return total / count
 
 
+@torch.no_grad()
+def _target_variance(arm: Arm, frames: TensorDictBase, batch_size: int) -> float:
+    """Mean over the target features (visual, per token for patch models, and proprio) of their
+    variance across ``frames``, through the arm's encoders."""
+    feats = []
+    for i in range(0, frames.shape[0], batch_size):
+        chunk = frames[i : i + batch_size]
+        z_v, z_p = arm.model.encode_obs(chunk["pixels"], chunk.get("proprio", None))
+        feats.append(torch.cat([z_v.flatten(1)] + ([z_p] if z_p is not None else []), -1).double())
+    return float(torch.cat(feats).var(0, unbiased=False).mean())
+
+
+@torch.no_grad()
+def score_arm(
+    arm: Arm, buffer: ReplayBuffer, episodes, *, history: int | None = None, batch_size: int = 64
+) -> dict:
+    """Held-out prediction error of an arm on some trajectories of a buffer, and how to read it.
+
+    Returns ``error`` (the mean latent prediction error over all windows of ``K + 1`` frames in
+    the trajectories ``episodes``, as :func:`fit_arm` validates), ``target_variance`` (the mean
+    variance across those frames of each target feature, through the arm's own encoders) and
+    ``relative_error`` (their ratio: 1 is no better than predicting the mean frame). The ratio
+    does not change when the latent is scaled, so it tells a better predictor from a shrunken
+    latent, which the raw error does not for arms that adapt the encoder (``lora``, and the
+    encoder heads of ``predlast`` / ``predfirst``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> from sandwich_rl import JEPAWorldModel, make_arm
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(12))
+        >>> _ = rb.extend(TensorDict(
+        ...     pixels=torch.randint(0, 256, (12, 16, 16, 3), dtype=torch.uint8),
+        ...     proprio=torch.randn(12, 4), action=torch.rand(12, 5, 2),
+        ...     episode=torch.arange(2).repeat_interleave(6), step=torch.arange(6).repeat(2),
+        ...     batch_size=[12]))
+        >>> score = score_arm(make_arm("frozen", JEPAWorldModel("tiny").eval()), rb, [0, 1])
+        >>> sorted(score), abs(score["relative_error"] - score["error"] / score["target_variance"]) < 1e-12
+        (['error', 'relative_error', 'target_variance'], True)
+    """
+    model = arm.model
+    history = model.config.history if history is None else history
+    keys = ["pixels", "action"] + (["proprio"] if model.config.has_proprio else [])
+    _check_keys(buffer, keys + ["episode", "step"])
+    meta = _read(buffer, ["episode", "step"])
+    rows = torch.nonzero(torch.isin(meta["episode"], torch.as_tensor(list(episodes)))).squeeze(-1)
+    frames, starts = _windows_of(buffer, rows, meta, keys, history)
+    if len(starts) == 0:
+        raise ValueError(f"no window of {history + 1} consecutive frames in episodes {list(episodes)}")
+    modes = {m: m.training for m in model.modules()}
+    model.eval()
+    try:
+        error = _validation_error(arm, frames, starts, history, batch_size)
+        variance = _target_variance(arm, frames, batch_size)
+    finally:
+        for m, mode in modes.items():
+            m.train(mode)
+    return {"error": error, "target_variance": variance, "relative_error": error / variance}
+
+
 def fit_arm(
     arm: Arm,
     buffer: ReplayBuffer,
@@ -310,6 +383,7 @@ def fit_arm(
     generator = torch.Generator().manual_seed(seed)
     optimizer = torch.optim.Adam([{"params": g["params"], "lr": g["lr"]} for g in arm.param_groups])
     val_errors = [_validation_error(arm, val_frames, val_starts, history, batch_size)]
+    frozen_variance = _target_variance(arm, val_frames, batch_size)
     train_losses = []
     best, best_epoch, best_state, waited, skipped = val_errors[0], 0, arm.state_dict(), 0, 0
     log.info("fit %s on %d windows (%d transitions), validate on %d; frozen val error %.5f",
@@ -353,11 +427,16 @@ def fit_arm(
         for m, mode in modes.items():
             m.train(mode)
     arm.load_state_dict(best_state)
+    model.eval()
+    final_variance = _target_variance(arm, val_frames, batch_size)
+    for m, mode in modes.items():
+        m.train(mode)
     if skipped:
         log.warning("%d offline steps skipped for a non-finite loss or gradient", skipped)
     settings = dict(history=history, epochs=epochs, batch_size=batch_size, val_fraction=val_fraction,
                     patience=patience, seed=seed, max_transitions=max_transitions)
-    return FitResult(val_errors, train_losses, best_epoch, split, len(fit_starts), len(val_starts), skipped, settings)
+    return FitResult(val_errors, train_losses, best_epoch, split, len(fit_starts), len(val_starts), skipped, settings,
+                     frozen_variance, final_variance)
 
 
 def save_arm_parameters(arm: Arm, path: str | Path, provenance: dict | None = None) -> Path:

@@ -11,6 +11,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
 from sandwich_rl import JEPAWorldModel, TestTimeAdapter, make_arm
 from sandwich_rl.adapter import latent_prediction_errors
+from sandwich_rl.arms import Arm
 from sandwich_rl.data import load_buffer, window_frames
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
 from sandwich_rl.offline import (
@@ -18,6 +19,7 @@ from sandwich_rl.offline import (
     load_arm_parameters,
     read_provenance,
     save_arm_parameters,
+    score_arm,
     split_trajectories,
 )
 from sandwich_rl.pretraining import pretraining_loss
@@ -124,6 +126,45 @@ def test_offline_fit_lowers_validation_error_on_a_shifted_buffer(pretrained):
     again = fit_arm(arm, in_memory(shifted), epochs=0, val_fraction=0.25, seed=0, progress=False)
     assert again.val_errors == [pytest.approx(result.final_val_error, rel=1e-5)]
     assert wm.residuals is None  # the pretrained model itself is untouched
+
+
+class Shrunk(torch.nn.Module):
+    """A world model whose latent is ``scale`` x another's: encoders scaled, predictor fed the
+    unscaled latent and its output scaled, so its predictions are exactly as good."""
+
+    def __init__(self, wm, scale: float):
+        super().__init__()
+        self.wm, self.scale, self.config, self.checkpoint_hash = wm, scale, wm.config, wm.checkpoint_hash
+
+    def encode_obs(self, pixels, proprio=None):
+        z_v, z_p = self.wm.encode_obs(pixels, proprio)
+        return self.scale * z_v, self.scale * z_p
+
+    def encode_action_raw(self, action):
+        return self.wm.encode_action_raw(action)
+
+    def correct_action(self, z_a, z_p):
+        return z_a
+
+    def predict(self, z_v, z_p, z_a, last_only=False):
+        pred_v, pred_p = self.wm.predict(z_v / self.scale, z_p / self.scale, z_a, last_only=last_only)
+        return self.scale * pred_v, self.scale * pred_p
+
+
+def test_relative_error_sees_through_a_shrunken_latent(pretrained):
+    wm = JEPAWorldModel.from_checkpoint(pretrained)
+    rb = in_memory(trajectories(6, 8, 2 * NOMINAL_GAIN, seed=4))
+    base = score_arm(make_arm("frozen", wm), rb, range(6))
+    shrunk = score_arm(Arm("frozen", Shrunk(wm, 0.25)), rb, range(6))
+    assert shrunk["error"] == pytest.approx(base["error"] / 16, rel=1e-4)  # the raw MSE is fooled
+    assert shrunk["relative_error"] == pytest.approx(base["relative_error"], rel=1e-4)  # the ratio is not
+    assert base["error"] == pytest.approx(frozen_error(wm, trajectories(6, 8, 2 * NOMINAL_GAIN, seed=4)), rel=1e-4)
+    # fit_arm records the same measures for its validation trajectories.
+    result = fit_arm(make_arm("sandwich", wm), rb, epochs=1, batch_size=8, val_fraction=0.34, progress=False)
+    at_start = score_arm(make_arm("frozen", wm), rb, result.split.val_episodes)
+    assert result.frozen_target_variance == pytest.approx(at_start["target_variance"], rel=1e-3)
+    summary = result.summary()
+    assert summary["final_relative_error"] == pytest.approx(result.final_val_error / result.final_target_variance)
 
 
 SNIPPET = """

@@ -118,9 +118,16 @@ def test_offline_study_runs_on_tiny_inputs_and_resumes(tmp_path, monkeypatch, ch
         assert len(RecordStore(out / "eval" / "medium_maze__damping50x" / variant).load()) == 1
     report = (out / "study.md").read_text()
     assert "| sandwich |" in report and "offline_online" in report and (out / "study.png").stat().st_size > 0
+    assert "Relative error" in report
 
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.json") if p.name != "study.json"}
     run(monkeypatch, "offline_study.py", *args)  # resumed: nothing fitted or played again
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    # A study started before an option existed resumes with the option at its default.
+    spec = json.loads((out / "study.json").read_text())
+    del spec["collect_args"]
+    (out / "study.json").write_text(json.dumps(spec))
+    run(monkeypatch, "offline_study.py", *args)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     with pytest.raises(SystemExit, match="other arguments"):
         run(monkeypatch, "offline_study.py", *args[:-1], out, "--epochs", 2)
