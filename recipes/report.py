@@ -194,6 +194,16 @@ def plot_trajectories(records, conditions, arms, path):
             start, goal = np.asarray(first["start_state"])[xy], np.asarray(first["goal_state"])[xy]
             ax.plot(*start, "ks", ms=8, label="start")
             ax.plot(*goal, "g*", ms=14, label="goal")
+        if task == "medium_maze":  # the walls: a unit box at (x, y) = (row, column) of every "#" cell
+            from matplotlib.patches import Rectangle
+
+            from envs.maze import MEDIUM_LAYOUT, WALL
+
+            for r, row in enumerate(MEDIUM_LAYOUT):
+                for c, ch in enumerate(row):
+                    if ch == WALL:
+                        ax.add_patch(Rectangle((r - 0.5, c - 0.5), 1, 1, color="0.8", zorder=0))
+            ax.set(xlim=(-0.5, len(MEDIUM_LAYOUT) - 0.5), ylim=(-0.5, len(MEDIUM_LAYOUT[0]) - 0.5))
         ax.set_title(f"{cond}\n({'agent' if 'maze' in task else 'block'} position)", fontsize=9)
         ax.set_aspect("equal")
         ax.legend(fontsize=7)
