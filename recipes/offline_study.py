@@ -107,24 +107,25 @@ def fit_dir(args, condition: str, arm: str, size: int) -> Path:
     return args.out / "fits" / slug(condition) / arm / f"n{size}"
 
 
-_FROZEN_SCORES: dict = {}
+SCORE_FILE = "score.json"
 
 
-def with_relative_error(prov: dict, fit: Path, wm, buffer) -> dict:
-    """The provenance with ``final_relative_error`` and ``final_target_variance`` (measured
-    again on its validation trajectories for fits saved before :func:`fit_arm` recorded them)."""
-    if "final_relative_error" in prov:
-        return prov
+def scored(prov: dict, fit: Path, wm, buffer, frozen_scores: dict) -> dict:
+    """The provenance with ``score``: :func:`~sandwich_rl.offline.score_arm` of the fitted arm and
+    of the frozen model on the fit's validation trajectories (cached in ``fit/score.json``)."""
+    file = fit / SCORE_FILE
+    if file.is_file():
+        return {**prov, "score": json.loads(file.read_text())}
+    history, episodes = prov["settings"]["history"], tuple(prov["val_episodes"])
+    if episodes not in frozen_scores:
+        frozen_scores[episodes] = score_arm(make_arm("frozen", wm), buffer, episodes, history=history)
     arm = make_arm(prov["arm"], wm)
     load_arm_parameters(arm, fit)
-    score = score_arm(arm, buffer, prov["val_episodes"], history=prov["settings"]["history"])
-    key = (id(wm), tuple(prov["val_episodes"]))
-    if key not in _FROZEN_SCORES:
-        _FROZEN_SCORES[key] = score_arm(make_arm("frozen", wm), buffer, prov["val_episodes"],
-                                        history=prov["settings"]["history"])
-    frozen = _FROZEN_SCORES[key]
-    return {**prov, "final_relative_error": score["relative_error"], "final_target_variance": score["target_variance"],
-            "frozen_relative_error": frozen["relative_error"], "frozen_target_variance": frozen["target_variance"]}
+    score = {"arm": score_arm(arm, buffer, episodes, history=history), "frozen": frozen_scores[episodes]}
+    tmp = file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(score, indent=2))
+    tmp.replace(file)
+    return {**prov, "score": score}
 
 
 def mean(xs):
@@ -151,16 +152,19 @@ def write_report(args, fits: dict, evals: dict) -> None:
             lines.append(f"| {arm} | " + " | ".join(
                 f"{p['final_val_error']:.5f} ({p['transitions']})" for p in provs) + " |")
         lines += ["", "Relative error: the same error divided by the variance of its targets (the arm's own "
-                  "encoding of the validation frames; 1 = no better than the mean frame), with that variance "
-                  "over the frozen model's in brackets. Arms that adapt the encoder (`lora`, the heads of "
-                  "`predlast` / `predfirst`) change their targets, so only this figure compares them.", "",
+                  "encoding of the validation frames; 1 = no better than the mean frame), then in brackets that "
+                  "variance over the frozen model's and the targets' effective dimensions (participation ratio). "
+                  "Arms that adapt the encoder (`lora`, the heads of `predlast` / `predfirst`) change their "
+                  "targets: where the variance or the dimensions moved, their errors do not compare with the "
+                  "others'.", "",
                   "| arm | " + " | ".join(f"n{s}" for s in args.sizes) + " |", "|---|" + "---|" * len(args.sizes)]
-        first = next(iter(rows.values()))[0]
-        lines.append("| frozen | " + " | ".join(f"{first['frozen_relative_error']:.4f}" for _ in args.sizes) + " |")
+        frozen_score = next(iter(rows.values()))[0]["score"]["frozen"]
+        lines.append("| frozen | " + " | ".join(
+            f"{frozen_score['relative_error']:.4f} ({frozen_score['effective_dims']:.1f} dims)" for _ in args.sizes) + " |")
         for arm, provs in rows.items():
             lines.append(f"| {arm} | " + " | ".join(
-                f"{p['final_relative_error']:.4f} (×{p['final_target_variance'] / p['frozen_target_variance']:.3g})"
-                for p in provs) + " |")
+                f"{p['score']['arm']['relative_error']:.4f} (×{p['score']['arm']['target_variance'] / p['score']['frozen']['target_variance']:.3g}, "
+                f"{p['score']['arm']['effective_dims']:.1f} dims)" for p in provs) + " |")
         lines.append("")
     lines += ["## Planning", "", f"Sandwich fitted on at most {args.eval_size} transitions; "
               f"preset `{args.preset}`.", "",
@@ -175,11 +179,15 @@ def write_report(args, fits: dict, evals: dict) -> None:
     panels = 2 * len(args.conditions) + 1
     fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 3.6))
     for i, condition in enumerate(args.conditions):
-        for ax, key, label in ((axes[2 * i], "val_error", "validation prediction MSE"),
-                               (axes[2 * i + 1], "relative_error", "MSE / target variance")):
+        curves = (
+            (axes[2 * i], "validation prediction MSE", lambda p: p["final_val_error"], lambda p: p["frozen_val_error"]),
+            (axes[2 * i + 1], "MSE / target variance", lambda p: p["score"]["arm"]["relative_error"],
+             lambda p: p["score"]["frozen"]["relative_error"]),
+        )
+        for ax, label, value, frozen in curves:
             for arm, provs in fits[condition].items():
-                ax.plot([p["transitions"] for p in provs], [p[f"final_{key}"] for p in provs], "o-", label=arm)
-            ax.axhline(next(iter(fits[condition].values()))[0][f"frozen_{key}"], color="k", ls=":", label="frozen")
+                ax.plot([p["transitions"] for p in provs], [value(p) for p in provs], "o-", label=arm)
+            ax.axhline(frozen(next(iter(fits[condition].values()))[0]), color="k", ls=":", label="frozen")
             ax.set(xscale="log", xlabel="fitting transitions", ylabel=label, title=condition)
             ax.set_xticks(args.sizes, [str(s) for s in args.sizes], fontsize=8)
             ax.minorticks_off()
@@ -236,7 +244,7 @@ def main(argv=None):
         buffer = load_buffer(buffer_dir)
 
         # ---- fits ----
-        fits[condition] = {}
+        fits[condition], frozen_scores = {}, {}
         for arm_name in args.arms:
             for size in args.sizes:
                 out = fit_dir(args, condition, arm_name, size)
@@ -248,7 +256,7 @@ def main(argv=None):
                                      max_transitions=size)
                     save_arm_parameters(arm, out, {"buffer": str(buffer_dir), "checkpoint": str(ckpt),
                                                    "condition": condition, **result.summary()})
-                fits[condition].setdefault(arm_name, []).append(with_relative_error(read_provenance(out), out, wm, buffer))
+                fits[condition].setdefault(arm_name, []).append(scored(read_provenance(out), out, wm, buffer, frozen_scores))
 
         # ---- planning ----
         for variant in args.variants:

@@ -244,15 +244,30 @@ def _validation_error(arm: Arm, frames, starts, history: int, batch_size: int) -
 
 
 @torch.no_grad()
-def _target_variance(arm: Arm, frames: TensorDictBase, batch_size: int) -> float:
-    """Mean over the target features (visual, per token for patch models, and proprio) of their
-    variance across ``frames``, through the arm's encoders."""
+def _target_features(arm: Arm, frames: TensorDictBase, batch_size: int) -> torch.Tensor:
+    """The target features of ``frames`` through the arm's encoders, ``(F, D)`` in float64:
+    visual (every token's, for patch models) and proprio."""
     feats = []
     for i in range(0, frames.shape[0], batch_size):
         chunk = frames[i : i + batch_size]
         z_v, z_p = arm.model.encode_obs(chunk["pixels"], chunk.get("proprio", None))
         feats.append(torch.cat([z_v.flatten(1)] + ([z_p] if z_p is not None else []), -1).double())
-    return float(torch.cat(feats).var(0, unbiased=False).mean())
+    return torch.cat(feats)
+
+
+def _target_variance(arm: Arm, frames: TensorDictBase, batch_size: int) -> float:
+    """Mean over the target features of their variance across ``frames``."""
+    return float(_target_features(arm, frames, batch_size).var(0, unbiased=False).mean())
+
+
+def _effective_dims(features: torch.Tensor) -> float:
+    """Participation ratio ``(sum l)^2 / sum l^2`` of the covariance eigenvalues ``l`` of
+    ``(F, D)`` features: D for an isotropic spread, 1 when all variance lies on one direction.
+    Computed from the smaller of the ``F x F`` Gram and ``D x D`` covariance matrices."""
+    x = features - features.mean(0)
+    gram = x @ x.T if x.shape[0] <= x.shape[1] else x.T @ x
+    eig = torch.linalg.eigvalsh(gram).clamp(min=0)
+    return float(eig.sum() ** 2 / (eig.pow(2).sum() + 1e-300))
 
 
 @torch.no_grad()
@@ -263,11 +278,17 @@ def score_arm(
 
     Returns ``error`` (the mean latent prediction error over all windows of ``K + 1`` frames in
     the trajectories ``episodes``, as :func:`fit_arm` validates), ``target_variance`` (the mean
-    variance across those frames of each target feature, through the arm's own encoders) and
-    ``relative_error`` (their ratio: 1 is no better than predicting the mean frame). The ratio
-    does not change when the latent is scaled, so it tells a better predictor from a shrunken
-    latent, which the raw error does not for arms that adapt the encoder (``lora``, and the
-    encoder heads of ``predlast`` / ``predfirst``).
+    variance across those frames of each target feature, through the arm's own encoders),
+    ``relative_error`` (their ratio: 1 is no better than predicting the mean frame) and
+    ``effective_dims`` (the participation ratio of the targets' covariance: how many directions
+    their variance is spread over).
+
+    Arms that adapt the encoder (``lora``, and the encoder heads of ``predlast`` /
+    ``predfirst``) change their own targets, and the raw error cannot tell a better predictor
+    from a latent that shrank. The relative error does not change when the latent is scaled, but
+    it can still fall when the variance collapses onto a few easily predicted directions; a drop
+    in ``effective_dims`` against the frozen model's shows that. Errors of arms whose targets
+    kept the frozen model's spread compare directly.
 
     Examples:
         >>> import torch
@@ -282,7 +303,7 @@ def score_arm(
         ...     batch_size=[12]))
         >>> score = score_arm(make_arm("frozen", JEPAWorldModel("tiny").eval()), rb, [0, 1])
         >>> sorted(score), abs(score["relative_error"] - score["error"] / score["target_variance"]) < 1e-12
-        (['error', 'relative_error', 'target_variance'], True)
+        (['effective_dims', 'error', 'relative_error', 'target_variance'], True)
     """
     model = arm.model
     history = model.config.history if history is None else history
@@ -297,11 +318,13 @@ def score_arm(
     model.eval()
     try:
         error = _validation_error(arm, frames, starts, history, batch_size)
-        variance = _target_variance(arm, frames, batch_size)
+        features = _target_features(arm, frames, batch_size)
     finally:
         for m, mode in modes.items():
             m.train(mode)
-    return {"error": error, "target_variance": variance, "relative_error": error / variance}
+    variance = float(features.var(0, unbiased=False).mean())
+    return {"error": error, "target_variance": variance, "relative_error": error / variance,
+            "effective_dims": _effective_dims(features)}
 
 
 def fit_arm(

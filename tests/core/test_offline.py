@@ -158,6 +158,7 @@ def test_relative_error_sees_through_a_shrunken_latent(pretrained):
     shrunk = score_arm(Arm("frozen", Shrunk(wm, 0.25)), rb, range(6))
     assert shrunk["error"] == pytest.approx(base["error"] / 16, rel=1e-4)  # the raw MSE is fooled
     assert shrunk["relative_error"] == pytest.approx(base["relative_error"], rel=1e-4)  # the ratio is not
+    assert shrunk["effective_dims"] == pytest.approx(base["effective_dims"], rel=1e-4)
     assert base["error"] == pytest.approx(frozen_error(wm, trajectories(6, 8, 2 * NOMINAL_GAIN, seed=4)), rel=1e-4)
     # fit_arm records the same measures for its validation trajectories.
     result = fit_arm(make_arm("sandwich", wm), rb, epochs=1, batch_size=8, val_fraction=0.34, progress=False)
@@ -165,6 +166,20 @@ def test_relative_error_sees_through_a_shrunken_latent(pretrained):
     assert result.frozen_target_variance == pytest.approx(at_start["target_variance"], rel=1e-3)
     summary = result.summary()
     assert summary["final_relative_error"] == pytest.approx(result.final_val_error / result.final_target_variance)
+
+
+def test_effective_dims_count_the_directions_the_variance_spreads_over():
+    from sandwich_rl.offline import _effective_dims
+
+    g = torch.Generator().manual_seed(0)
+    iso = torch.randn(4000, 8, generator=g, dtype=torch.float64)
+    assert _effective_dims(iso) == pytest.approx(8, rel=0.05)
+    assert _effective_dims(iso[:, :1] * torch.arange(1.0, 9, dtype=torch.float64)) == pytest.approx(1)
+    two = torch.cat([iso[:, :2], torch.zeros(4000, 30, dtype=torch.float64)], 1)
+    assert _effective_dims(two) == pytest.approx(2, rel=0.05)
+    few = two[:10] - two[:10].mean(0)  # F < D: the Gram path gives the covariance's ratio
+    eig = torch.linalg.eigvalsh(few.T @ few).clamp(min=0)
+    assert _effective_dims(two[:10]) == pytest.approx(float(eig.sum() ** 2 / eig.pow(2).sum()), rel=1e-9)
 
 
 SNIPPET = """
