@@ -46,6 +46,7 @@ __all__ = ["CubeEnv", "NoisyCubeExpert", "cube_explorer", "register_cube", "CUBE
 
 ACTION_DIM = 5
 NQ, NV, NU = 21, 20, 7
+CUBE_QPOS = slice(14, 17)  # the cube's position in qpos, hence in the state [qpos; qvel; ctrl]
 CUBE_JOINT = "object_joint_0"
 
 
@@ -231,8 +232,9 @@ class CubeEnv(EnvBase):
         self._arm = np.asarray(og._arm_actuator_ids)
         self._light = model.light("global").id
         self._cam = model.camera(self.camera).id
-        adr = model.joint(CUBE_JOINT).qposadr[0]
-        self.cube_pos = slice(adr, adr + 3)  # of qpos, hence of state
+        if model.joint(CUBE_JOINT).qposadr[0] != CUBE_QPOS.start:
+            raise RuntimeError(f"unexpected OGBench cube scene: the cube joint is at qpos {model.joint(CUBE_JOINT).qposadr[0]}")
+        self.cube_pos = CUBE_QPOS
         self._nominal = {
             "gain": model.actuator_gainprm[self._arm, 0].copy(),
             "bias": model.actuator_biasprm[self._arm, 1].copy(),

@@ -22,7 +22,11 @@ condition's checkpoint ``CHECKPOINTS/<model>``:
    ``OUT/eval/<condition>/<variant>``.
 
 Then ``OUT/study.md`` (tables) and ``OUT/study.png`` (validation error vs transitions per arm;
-success rate per variant). Started again with the same arguments the study skips finished
+success rate per variant). Beside the raw error the report gives each fit's
+``sandwich_rl.offline.score_arm`` (error over target variance, and the targets' spread:
+variance against the frozen model's and effective dimensions), cached in ``score.json`` next to
+the fit: arms that adapt the encoder change their own targets, and only these tell a better
+predictor from a collapsed latent. Started again with the same arguments the study skips finished
 fits and episodes; ``OUT/study.json`` pins the arguments, and other arguments into the same
 directory are refused.
 """
@@ -162,9 +166,12 @@ def write_report(args, fits: dict, evals: dict) -> None:
         lines.append("| frozen | " + " | ".join(
             f"{frozen_score['relative_error']:.4f} ({frozen_score['effective_dims']:.1f} dims)" for _ in args.sizes) + " |")
         for arm, provs in rows.items():
-            lines.append(f"| {arm} | " + " | ".join(
-                f"{p['score']['arm']['relative_error']:.4f} (×{p['score']['arm']['target_variance'] / p['score']['frozen']['target_variance']:.3g}, "
-                f"{p['score']['arm']['effective_dims']:.1f} dims)" for p in provs) + " |")
+            cells = []
+            for p in provs:
+                fit, frozen = p["score"]["arm"], p["score"]["frozen"]
+                ratio = fit["target_variance"] / frozen["target_variance"]
+                cells.append(f"{fit['relative_error']:.4f} (×{ratio:.3g}, {fit['effective_dims']:.1f} dims)")
+            lines.append(f"| {arm} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["## Planning", "", f"Sandwich fitted on at most {args.eval_size} transitions; "
               f"preset `{args.preset}`.", "",

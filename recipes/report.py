@@ -181,7 +181,12 @@ def plot_trajectories(records, conditions, arms, path):
     fig, axes = plt.subplots(1, len(conditions), figsize=(4 * len(conditions), 4), squeeze=False)
     for ax, cond in zip(axes[0], conditions):
         task = envs.get_condition(cond).task
-        xy = slice(0, 2) if "maze" in task else slice(2, 4)  # maze: agent; push: block
+        if task == "cube":
+            from envs.cube import CUBE_QPOS
+
+            xy = slice(CUBE_QPOS.start, CUBE_QPOS.start + 2)
+        else:
+            xy = slice(0, 2) if "maze" in task else slice(2, 4)  # maze: agent; push: block
         episode = {r["arm"]: r for r in records if r["condition"] == cond and r["seed"] == min(
             x["seed"] for x in records if x["condition"] == cond) and r["episode"] == 0}
         for arm in arms:
@@ -204,7 +209,8 @@ def plot_trajectories(records, conditions, arms, path):
                     if ch == WALL:
                         ax.add_patch(Rectangle((r - 0.5, c - 0.5), 1, 1, color="0.8", zorder=0))
             ax.set(xlim=(-0.5, len(MEDIUM_LAYOUT) - 0.5), ylim=(-0.5, len(MEDIUM_LAYOUT[0]) - 0.5))
-        ax.set_title(f"{cond}\n({'agent' if 'maze' in task else 'block'} position)", fontsize=9)
+        thing = "agent" if "maze" in task else "cube" if task == "cube" else "block"
+        ax.set_title(f"{cond}\n({thing} position)", fontsize=9)
         ax.set_aspect("equal")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -235,7 +241,9 @@ def main(argv=None):
     paper = paper_numbers()
     primary = [c for c in envs.list_conditions("primary") if c in present]
     compound = [c for c in envs.list_conditions("compound") if c in present]
-    others = sorted(present - set(primary) - set(compound))
+    cube = [c for c in sorted(present - set(primary) - set(compound)) if envs.get_condition(c).task == "cube"]
+    cube.sort(key=lambda c: (c != "cube/none", c))
+    others = sorted(present - set(primary) - set(compound) - set(cube))
     by_group = {g: [c for c in primary if envs.get_condition(c).task == g] for g in GROUPS}
 
     # ---- tables ----
@@ -246,11 +254,17 @@ def main(argv=None):
         lines += table(stats, by_group, arms, paper, "Table I: primary conditions") + [""]
     if compound:
         lines += table(stats, {"compound": compound}, arms, paper, "Table II: compound conditions") + [""]
+    if cube:
+        lines += table(stats, {"cube": cube}, arms, paper, "Table IV: OGBench-Cube") + [""]
+        cube_records = [r for r in records if r["condition"] in cube]
+        redrawn = sum(r.get("excluded_starts", 0) for r in cube_records)
+        lines += [f"Cube starts already within the success radius of their goal, redrawn before the episode "
+                  f"(LeWorldModel protocol): {redrawn} over {len(cube_records)} episodes.", ""]
     if others:
         lines += table(stats, {"other": others}, arms, paper, "Other conditions") + [""]
     if "sandwich" in arms:
         subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
-                   f"Compound ({len(compound)})": compound, "Other": others}
+                   f"Compound ({len(compound)})": compound, f"Cube ({len(cube)})": cube, "Other": others}
         lines += paired_table(records, subsets, arms) + [""]
     ablation_arms = [a for a in ABLATIONS if a in arms_present]
     if len(ablation_arms) > 1:
@@ -265,7 +279,7 @@ def main(argv=None):
             lines.append(f"| {SHORT[a]} | " + " | ".join(cells) + " |")
         lines.append("")
     headline = []
-    for name, conds in (("primary", primary), ("compound", compound)):
+    for name, conds in (("primary", primary), ("compound", compound), ("cube", cube)):
         avg = {a: group_average(stats, conds, a) for a in arms} if conds else {}
         if avg.get("sandwich") is not None and avg.get("frozen"):
             headline.append(f"- {name}: Sandwich ÷ Frozen = {avg['sandwich'] / avg['frozen']:.2f}")
@@ -290,13 +304,15 @@ def main(argv=None):
         tex += latex_table(stats, primary, arms, "Success rate (\\%), mean $\\pm$ std over seeds.")
     if compound:
         tex += latex_table(stats, compound, arms, "Compound shifts: success rate (\\%).")
+    if cube:
+        tex += latex_table(stats, cube, arms, "OGBench-Cube: success rate (\\%), mean $\\pm$ std over seeds.")
     (out / "tables.tex").write_text(tex)
 
     # ---- figures ----
-    ordered = primary + compound + others
+    ordered = primary + compound + cube + others
     plot_success(stats, ordered, arms, out / "success.png")
     plot_prediction_error(records, arms, out / "prediction_error.png")
-    plot_trajectories(records, compound + primary + others, arms, out / "trajectories.png")
+    plot_trajectories(records, compound + primary + cube + others, arms, out / "trajectories.png")
     print(text)
     print(f"\nwritten to {out}")
 

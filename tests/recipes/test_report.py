@@ -35,3 +35,23 @@ def test_report_writes_tables_and_figures_with_hand_computed_numbers(tmp_path, m
     for fig in ("success.png", "prediction_error.png", "trajectories.png"):
         assert (tmp_path / "report" / fig).stat().st_size > 1000
     assert "tabular" in (tmp_path / "report" / "tables.tex").read_text()
+
+
+def test_cube_records_make_table_iv_with_the_redrawn_starts_counted(tmp_path, monkeypatch):
+    store = RecordStore(tmp_path)
+    for arm, wins in {"frozen": [True, False], "sandwich": [True, True]}.items():
+        for e, ok in enumerate(wins):
+            for condition in ("cube/camera10", "cube/none"):
+                record = fake_record(condition, arm, 0, e, ok)
+                record["states"] = [[0.0] * 48, [0.1] * 48]
+                store.write({**record, "start_state": record["states"][0], "goal_state": record["states"][1],
+                             "excluded_starts": e})  # 0 and 1 per pair of episodes
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    table = report[report.index("Table IV: OGBench-Cube"):]
+    assert table.index("| cube/none |") < table.index("| cube/camera10 |")  # no shift first
+    assert "| cube/none | 50.0 | **100.0** | +50.0 | 62.7 / 60.7 / 64.0 / 60.7 |" in table
+    assert "redrawn before the episode (LeWorldModel protocol): 4 over 8 episodes" in report
+    assert "| Cube (2) | +50.0 ± 0.0 | 2 |" in report
+    assert "OGBench-Cube" in (tmp_path / "report" / "tables.tex").read_text()
