@@ -129,6 +129,17 @@ def main(argv=None):
 
     # ---- run ----
     store = RecordStore(args.out)
+    hashes = {}  # refuse now, not in the middle of the grid, to mix two models' records
+    for c in conditions:
+        recorded = store.checkpoint_hash(c)
+        model = envs.get_condition(c).model
+        if recorded is not None:
+            if model not in hashes:
+                hashes[model] = JEPAWorldModel.from_checkpoint(args.checkpoints / model).checkpoint_hash
+            if recorded != hashes[model]:
+                raise SystemExit(f"{args.out} holds {c} episodes of checkpoint {recorded}, but "
+                                 f"{args.checkpoints / model} is now {hashes[model]}: finishing the grid would mix "
+                                 "two models' records; evaluate into another --out")
     total = len(grid) * settings.episodes
     done = sum(store.exists(c, a, s, e) for c, a, s in grid for e in range(settings.episodes))
     bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")

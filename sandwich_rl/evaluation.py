@@ -157,6 +157,12 @@ class RecordStore:
     def load(self) -> list[dict]:
         return [json.loads(p.read_text()) for p in sorted((self.root / "records").glob("*/*/seed*/ep*.json"))]
 
+    def checkpoint_hash(self, condition: str) -> str | None:
+        """The checkpoint hash of the condition's records so far (any arm and seed), or None."""
+        for path in (self.root / "records" / condition.replace("/", "__")).glob("*/seed*/ep*.json"):
+            return json.loads(path.read_text())["checkpoint_hash"]
+        return None
+
 
 def _goal_source(condition, checkpoint: Path) -> dict:
     """Push and cube tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
@@ -249,6 +255,12 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
     condition = envs.get_condition(condition_name)
     ckpt = Path(checkpoints) / condition.model
     wm = JEPAWorldModel.from_checkpoint(ckpt)
+    recorded = store.checkpoint_hash(condition_name)
+    if recorded is not None and recorded != wm.checkpoint_hash:
+        raise ValueError(
+            f"{out} holds {condition_name} episodes of checkpoint {recorded}, but {ckpt} is now {wm.checkpoint_hash}: "
+            "finishing the grid would mix two models' records; evaluate into another directory"
+        )
     arm = make_arm(arm_name, wm)
     if settings.init_params is not None and arm.adapts:
         load_arm_parameters(arm, settings.init_params)

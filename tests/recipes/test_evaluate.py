@@ -54,6 +54,38 @@ def test_a_different_grid_into_the_same_directory_is_refused(monkeypatch, tmp_pa
         evaluate(monkeypatch, "--conditions", "medium_maze/damping50x", *base)
 
 
+def test_resuming_after_the_checkpoint_changed_is_refused(tmp_path):
+    import torch
+
+    settings = EVAL_PRESETS["smoke"]
+    ckpt = tmp_path / "ckpt" / "medium_maze"
+    wm = JEPAWorldModel("tiny")
+    wm.save(ckpt)
+    run_cell("medium_maze/none", "frozen", 0, settings, ckpt.parent, tmp_path / "run")
+    with torch.no_grad():
+        next(wm.parameters()).add_(1.0)  # the checkpoint is trained further and saved again
+    wm.save(ckpt)
+    with pytest.raises(ValueError, match="mix two models' records"):
+        run_cell("medium_maze/none", "sandwich", 0, settings, ckpt.parent, tmp_path / "run")
+    assert run_cell("medium_maze/none", "sandwich", 0, settings, ckpt.parent, tmp_path / "other") == settings.episodes
+
+
+def test_the_recipe_refuses_a_changed_checkpoint_before_playing(monkeypatch, tmp_path):
+    import torch
+
+    ckpt = tmp_path / "ckpt"
+    wm = JEPAWorldModel("tiny")
+    wm.save(ckpt / "medium_maze")
+    args = ["--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke", "--checkpoints", ckpt,
+            "--out", tmp_path / "run"]
+    evaluate(monkeypatch, *args)
+    with torch.no_grad():
+        next(wm.parameters()).add_(1.0)
+    wm.save(ckpt / "medium_maze")
+    with pytest.raises(SystemExit, match="is now"):
+        evaluate(monkeypatch, *args)
+
+
 def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_path, checkpoints):
     from dataclasses import replace
 
