@@ -240,10 +240,16 @@ _ON_DEMAND = {"cube": "envs.cube:register_cube"}
 
 
 def _register_on_demand(name: str) -> None:
-    target = _ON_DEMAND.pop(name.partition("/")[0], None)
+    family = name.partition("/")[0]
+    target = _ON_DEMAND.get(family)
     if target is not None:
-        module, _, function = target.partition(":")
-        getattr(importlib.import_module(module), function)()
+        del _ON_DEMAND[family]  # first, since the registering function names its own conditions
+        try:
+            module, _, function = target.partition(":")
+            getattr(importlib.import_module(module), function)()
+        except BaseException:
+            _ON_DEMAND[family] = target  # not registered: the next call tries again
+            raise
 
 
 def _unknown(name: str) -> KeyError:

@@ -128,6 +128,7 @@ def test_expert_blocks_replay_exactly_and_feed_the_collector(env):
 
 def test_register_cube_adds_the_four_table_iv_conditions(monkeypatch):
     monkeypatch.setattr(registry, "_CONDITIONS", dict(registry._CONDITIONS))
+    monkeypatch.setattr(registry, "_ON_DEMAND", dict(registry._ON_DEMAND))  # the real registry stays on demand
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
     names = register_cube()
     assert register_cube() == names  # idempotent

@@ -224,3 +224,11 @@ def test_reset_to_given_states_through_the_shifts(name):
     start, goal = env.reset()["state"], env.reset()["goal_state"]
     td = env.reset(TensorDict(start_state=start, goal_state=goal))
     assert torch.allclose(td["state"], start) and torch.allclose(td["goal_state"], goal)
+
+
+def test_a_family_that_fails_to_register_is_tried_again(monkeypatch):
+    monkeypatch.setattr(registry, "_ON_DEMAND", {"fake": "envs.no_such_module:register"})
+    for _ in range(2):  # the same clear error every time, not "unknown condition" the second time
+        with pytest.raises(ModuleNotFoundError, match="no_such_module"):
+            registry.get_condition("fake/none")
+    assert registry._ON_DEMAND == {"fake": "envs.no_such_module:register"}
