@@ -90,8 +90,8 @@ class FitResult:
         frozen_target_variance, final_target_variance: spread of the validation targets (see
             :func:`score_arm`) before the first step and with the final parameters. Arms that
             change the encoder change their own targets: a shrinking latent lowers the MSE
-            without better predictions, which the relative errors (error / target variance)
-            expose.
+            without better predictions. The relative errors (error / target variance) expose a
+            uniform shrink; :func:`score_arm` also measures a collapse onto few directions.
     """
 
     val_errors: list[float]
