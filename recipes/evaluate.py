@@ -131,15 +131,14 @@ def main(argv=None):
     store = RecordStore(args.out)
     hashes = {}  # refuse now, not in the middle of the grid, to mix two models' records
     for c in conditions:
-        recorded = store.checkpoint_hash(c)
         model = envs.get_condition(c).model
-        if recorded is not None:
+        if store.checkpoint_hash(c) is not None:
             if model not in hashes:
                 hashes[model] = JEPAWorldModel.from_checkpoint(args.checkpoints / model).checkpoint_hash
-            if recorded != hashes[model]:
-                raise SystemExit(f"{args.out} holds {c} episodes of checkpoint {recorded}, but "
-                                 f"{args.checkpoints / model} is now {hashes[model]}: finishing the grid would mix "
-                                 "two models' records; evaluate into another --out")
+            try:
+                store.require_checkpoint(c, hashes[model], args.checkpoints / model)
+            except ValueError as e:
+                raise SystemExit(str(e)) from None
     total = len(grid) * settings.episodes
     done = sum(store.exists(c, a, s, e) for c, a, s in grid for e in range(settings.episodes))
     bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")

@@ -163,6 +163,16 @@ class RecordStore:
             return json.loads(path.read_text())["checkpoint_hash"]
         return None
 
+    def require_checkpoint(self, condition: str, checkpoint_hash: str, source) -> None:
+        """Refuses (``ValueError``) to add episodes of ``checkpoint_hash`` (loaded from ``source``)
+        to a condition whose records so far come from another checkpoint."""
+        recorded = self.checkpoint_hash(condition)
+        if recorded is not None and recorded != checkpoint_hash:
+            raise ValueError(
+                f"{self.root} holds {condition} episodes of checkpoint {recorded}, but {source} is now "
+                f"{checkpoint_hash}: finishing the grid would mix two models' records; evaluate into another directory"
+            )
+
 
 def _goal_source(condition, checkpoint: Path) -> dict:
     """Push and cube tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
@@ -255,12 +265,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
     condition = envs.get_condition(condition_name)
     ckpt = Path(checkpoints) / condition.model
     wm = JEPAWorldModel.from_checkpoint(ckpt)
-    recorded = store.checkpoint_hash(condition_name)
-    if recorded is not None and recorded != wm.checkpoint_hash:
-        raise ValueError(
-            f"{out} holds {condition_name} episodes of checkpoint {recorded}, but {ckpt} is now {wm.checkpoint_hash}: "
-            "finishing the grid would mix two models' records; evaluate into another directory"
-        )
+    store.require_checkpoint(condition_name, wm.checkpoint_hash, ckpt)
     arm = make_arm(arm_name, wm)
     if settings.init_params is not None and arm.adapts:
         load_arm_parameters(arm, settings.init_params)

@@ -255,9 +255,9 @@ def _target_features(arm: Arm, frames: TensorDictBase, batch_size: int) -> torch
     return torch.cat(feats)
 
 
-def _target_variance(arm: Arm, frames: TensorDictBase, batch_size: int) -> float:
-    """Mean over the target features of their variance across ``frames``."""
-    return float(_target_features(arm, frames, batch_size).var(0, unbiased=False).mean())
+def _mean_variance(features: torch.Tensor) -> float:
+    """Mean over the ``D`` features of ``(F, D)`` of their variance across the ``F`` frames."""
+    return float(features.var(0, unbiased=False).mean())
 
 
 def _effective_dims(features: torch.Tensor) -> float:
@@ -322,7 +322,7 @@ def score_arm(
     finally:
         for m, mode in modes.items():
             m.train(mode)
-    variance = float(features.var(0, unbiased=False).mean())
+    variance = _mean_variance(features)
     return {"error": error, "target_variance": variance, "relative_error": error / variance,
             "effective_dims": _effective_dims(features)}
 
@@ -406,7 +406,7 @@ def fit_arm(
     generator = torch.Generator().manual_seed(seed)
     optimizer = torch.optim.Adam([{"params": g["params"], "lr": g["lr"]} for g in arm.param_groups])
     val_errors = [_validation_error(arm, val_frames, val_starts, history, batch_size)]
-    frozen_variance = _target_variance(arm, val_frames, batch_size)
+    frozen_variance = _mean_variance(_target_features(arm, val_frames, batch_size))
     train_losses = []
     best, best_epoch, best_state, waited, skipped = val_errors[0], 0, arm.state_dict(), 0, 0
     log.info("fit %s on %d windows (%d transitions), validate on %d; frozen val error %.5f",
@@ -444,16 +444,14 @@ def fit_arm(
                     waited += 1
                     if waited >= patience:
                         break
+        arm.load_state_dict(best_state)
+        model.eval()
+        final_variance = _mean_variance(_target_features(arm, val_frames, batch_size))
     finally:
         bar.close()
         optimizer.zero_grad(set_to_none=True)
         for m, mode in modes.items():
             m.train(mode)
-    arm.load_state_dict(best_state)
-    model.eval()
-    final_variance = _target_variance(arm, val_frames, batch_size)
-    for m, mode in modes.items():
-        m.train(mode)
     if skipped:
         log.warning("%d offline steps skipped for a non-finite loss or gradient", skipped)
     settings = dict(history=history, epochs=epochs, batch_size=batch_size, val_fraction=val_fraction,
