@@ -241,9 +241,9 @@ def main(argv=None):
     paper = paper_numbers()
     primary = [c for c in envs.list_conditions("primary") if c in present]
     compound = [c for c in envs.list_conditions("compound") if c in present]
-    cube = [c for c in sorted(present - set(primary) - set(compound)) if envs.get_condition(c).task == "cube"]
-    cube.sort(key=lambda c: (c != "cube/none", c))
-    others = sorted(present - set(primary) - set(compound) - set(cube))
+    rest = present - set(primary) - set(compound)
+    cube = sorted((c for c in rest if envs.get_condition(c).task == "cube"), key=lambda c: (c != "cube/none", c))
+    others = sorted(rest - set(cube))
     by_group = {g: [c for c in primary if envs.get_condition(c).task == g] for g in GROUPS}
 
     # ---- tables ----
