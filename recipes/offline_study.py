@@ -175,12 +175,25 @@ def write_report(args, fits: dict, evals: dict) -> None:
         lines.append("")
     lines += ["## Planning", "", f"Sandwich fitted on at most {args.eval_size} transitions; "
               f"preset `{args.preset}`.", "",
-              "| condition | variant | success | episodes | mean prediction error |", "|---|---|---|---|---|"]
+              "| condition | variant | success | episodes | mean prediction error | mean final distance |",
+              "|---|---|---|---|---|---|"]
     for (condition, variant), records in evals.items():
         wins = sum(r["success"] for r in records)
         err = mean([mean(r["prediction_error"]) for r in records])
         rate = 100 * wins / max(1, len(records))
-        lines.append(f"| {condition} | {variant} | {rate:.1f}% | {len(records)} | {err:.5f} |")
+        dist = mean([r["final_distance"] for r in records])
+        lines.append(f"| {condition} | {variant} | {rate:.1f}% | {len(records)} | {err:.5f} | {dist:.3f} |")
+    lines += ["", "Paired episodes (same start, goal and planner noise): episodes the first variant solved "
+              "and the second did not, and the reverse.", "", "| condition | variants | won | lost |", "|---|---|---|---|"]
+    for condition in args.conditions:
+        for a, b in (("online", "frozen"), ("offline", "frozen"), ("offline_online", "online")):
+            if (condition, a) not in evals or (condition, b) not in evals:
+                continue
+            other = {(r["seed"], r["episode"]): r["success"] for r in evals[condition, b]}
+            pairs = [(r["success"], other[r["seed"], r["episode"]]) for r in evals[condition, a]
+                     if (r["seed"], r["episode"]) in other]
+            won, lost = sum(x and not y for x, y in pairs), sum(y and not x for x, y in pairs)
+            lines.append(f"| {condition} | {a} vs {b} | {won} | {lost} |")
     (args.out / "study.md").write_text("\n".join(lines) + "\n")
 
     panels = 2 * len(args.conditions) + 1
