@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -41,21 +42,47 @@ def paper_numbers():
     return {r["condition"]: r for r in csv.DictReader(open(path))} if path.exists() else {}
 
 
-def fmt(stat, bold=False):
+def fmt(stat, bold=False, partial=None):
+    """``mean ± std`` (bold for the best arm), ``(k/N)`` after it while a cell has k of its N episodes."""
     if stat is None:
         return "–"
     mean, std, seeds = stat
     text = f"{mean:.1f} ± {std:.1f}" if seeds > 1 else f"{mean:.1f}"
-    return f"**{text}**" if bold else text
+    text = f"**{text}**" if bold else text
+    return f"{text} ({partial[0]}/{partial[1]})" if partial else text
 
 
-def success_rows(stats, conditions, arms, paper):
+def planned_episodes(runs):
+    """``(condition, arm) -> episodes`` that the runs' ``grid.json`` files plan (empty without them)."""
+    planned = defaultdict(int)
+    for run in runs:
+        grid = Path(run) / "grid.json"
+        if grid.is_file():
+            spec = json.loads(grid.read_text())
+            per_cell = spec["settings"]["episodes"] * len(spec["settings"]["seeds"])
+            for cond in spec["conditions"]:
+                for arm in spec["arms"]:
+                    planned[(cond, arm)] += per_cell
+    return dict(planned)
+
+
+def partial_cells(records, planned):
+    """``(condition, arm) -> (episodes done, planned)`` for the cells that are not finished yet."""
+    done = defaultdict(int)
+    for r in records:
+        done[(r["condition"], r["arm"])] += 1
+    return {k: (done[k], n) for k, n in planned.items() if 0 < done[k] < n}
+
+
+def success_rows(stats, conditions, arms, paper, partial=None):
     """Markdown rows ``condition | arm ... | Δ | paper`` with the best arm in bold."""
+    partial = partial or {}
     lines = []
     for cond in conditions:
         cells = {a: stats.get((cond, a)) for a in arms}
         best = max((c[0] for c in cells.values() if c), default=None)
-        row = [cond] + [fmt(cells[a], bold=cells[a] is not None and cells[a][0] == best) for a in arms]
+        row = [cond] + [fmt(cells[a], bold=cells[a] is not None and cells[a][0] == best, partial=partial.get((cond, a)))
+                        for a in arms]
         if cells.get("sandwich") and cells.get("frozen"):
             row.append(f"{cells['sandwich'][0] - cells['frozen'][0]:+.1f}")
         else:
@@ -71,7 +98,7 @@ def group_average(stats, conditions, arm):
     return sum(values) / len(values) if values and len(values) == len(conditions) else None
 
 
-def table(stats, conditions_by_group, arms, paper, title):
+def table(stats, conditions_by_group, arms, paper, title, partial=None):
     header = ["Condition"] + [SHORT.get(a, a) for a in arms] + ["Δ", "paper F / pl / pf / Ours"]
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     everything = []
@@ -81,7 +108,7 @@ def table(stats, conditions_by_group, arms, paper, title):
         everything += conds
         if len(conditions_by_group) > 1:
             lines.append(f"| **{group}** |" + " |" * (len(header) - 1))
-        lines += success_rows(stats, conds, arms, paper)
+        lines += success_rows(stats, conds, arms, paper, partial)
         if len(conds) > 1:
             avgs = {a: group_average(stats, conds, a) for a in arms}
             lines.append("| *average* | " + " | ".join(f"*{v:.1f}*" if v is not None else "–" for v in avgs.values())
@@ -248,20 +275,25 @@ def main(argv=None):
 
     # ---- tables ----
     seeds = sorted({r["seed"] for r in records})
+    planned = planned_episodes(args.runs)
+    partial = partial_cells(records, planned)
     lines = [f"# Evaluation report: {', '.join(str(r) for r in args.runs)}", "",
              f"{len(records)} episodes; seeds {seeds}; arms {arms}. Success rate (%), mean ± std over seeds.", ""]
+    if planned and len(records) < sum(planned.values()):
+        lines += [f"**Interim:** {len(records)} of the {sum(planned.values())} episodes the grids plan. A cell "
+                  f"still running shows its episodes so far as (done/planned); a cell not started shows –.", ""]
     if primary:
-        lines += table(stats, by_group, arms, paper, "Table I: primary conditions") + [""]
+        lines += table(stats, by_group, arms, paper, "Table I: primary conditions", partial) + [""]
     if compound:
-        lines += table(stats, {"compound": compound}, arms, paper, "Table II: compound conditions") + [""]
+        lines += table(stats, {"compound": compound}, arms, paper, "Table II: compound conditions", partial) + [""]
     if cube:
-        lines += table(stats, {"cube": cube}, arms, paper, "Table IV: OGBench-Cube") + [""]
+        lines += table(stats, {"cube": cube}, arms, paper, "Table IV: OGBench-Cube", partial) + [""]
         cube_records = [r for r in records if r["condition"] in cube]
         redrawn = sum(r.get("excluded_starts", 0) for r in cube_records)
         lines += [f"Cube starts already within the success radius of their goal, redrawn before the episode "
                   f"(LeWorldModel protocol): {redrawn} over {len(cube_records)} episodes.", ""]
     if others:
-        lines += table(stats, {"other": others}, arms, paper, "Other conditions") + [""]
+        lines += table(stats, {"other": others}, arms, paper, "Other conditions", partial) + [""]
     if "sandwich" in arms:
         subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
                    f"Compound ({len(compound)})": compound, f"Cube ({len(cube)})": cube, "Other": others}
@@ -275,7 +307,8 @@ def main(argv=None):
             cells = []
             for c in conds:
                 s, full = stats.get((c, a)), stats.get((c, "sandwich"))
-                cells.append(f"{fmt(s)} ({s[0] - full[0]:+.1f})" if s and full and a != "sandwich" else fmt(s))
+                text = fmt(s, partial=partial.get((c, a)))
+                cells.append(f"{text} [{s[0] - full[0]:+.1f}]" if s and full and a != "sandwich" else text)
             lines.append(f"| {SHORT[a]} | " + " | ".join(cells) + " |")
         lines.append("")
     headline = []

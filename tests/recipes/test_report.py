@@ -1,3 +1,4 @@
+import json
 import runpy
 import sys
 from pathlib import Path
@@ -55,3 +56,18 @@ def test_cube_records_make_table_iv_with_the_redrawn_starts_counted(tmp_path, mo
     assert "redrawn before the episode (LeWorldModel protocol): 4 over 8 episodes" in report
     assert "| Cube (2) | +50.0 ± 0.0 | 2 |" in report
     assert "OGBench-Cube" in (tmp_path / "report" / "tables.tex").read_text()
+
+
+def test_an_interim_report_marks_the_cells_still_running(tmp_path, monkeypatch):
+    store = RecordStore(tmp_path)
+    (tmp_path / "grid.json").write_text(json.dumps({
+        "conditions": ["pusht/kv2x"], "arms": ["frozen", "sandwich"], "settings": {"episodes": 2, "seeds": [0, 1]}}))
+    for seed in (0, 1):
+        for e in (0, 1):
+            store.write(fake_record("pusht/kv2x", "frozen", seed, e, True))
+    store.write(fake_record("pusht/kv2x", "sandwich", 0, 0, False))  # 1 of its 4 episodes
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "**Interim:** 5 of the 8 episodes the grids plan." in report
+    assert "| pusht/kv2x | **100.0 ± 0.0** | 0.0 (1/4) | -100.0 |" in report  # finished cells carry no mark
