@@ -9,8 +9,9 @@ Reads the episode records of one or more run directories of ``recipes/evaluate.p
 with error bars over seeds, per arm), ``prediction_error.png`` (one-step prediction error vs
 cycle, per arm) and ``trajectories.png`` (start, goal and executed path of every arm from the
 same start). Table I/II: mean ± std over seeds, group averages, Δ = Sandwich − Frozen, best in
-bold; Table III: paired differences, mean ± standard error over (condition, seed) pairs. The
-paper's figures (``docs/paper_tables.csv``) are shown beside ours.
+bold; Table III: paired differences, mean ± standard error over (condition, seed) pairs; the mean
+final distance to the goal per cell. The paper's figures (``docs/paper_tables.csv``) are shown
+beside ours. While a grid runs, cells not finished are marked with their (done/planned) episodes.
 """
 from __future__ import annotations
 
@@ -136,6 +137,20 @@ def paired_table(records, subsets, arms):
             mean, se, n = paired_difference(records, "sandwich", b, conds)
             cells.append((f"{mean:+.1f} ± {se:.1f}" if n > 1 else f"{mean:+.1f}") if n else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {n} |")
+    return lines
+
+
+def distance_table(records, conditions, arms):
+    """Mean final distance to the goal per condition and arm: where success is rare, the measure
+    that still tells the arms apart (task units: maze cells, pixels, metres for the cube)."""
+    per = defaultdict(list)
+    for r in records:
+        per[(r["condition"], r["arm"])].append(r["final_distance"])
+    lines = ["### Final distance to goal (mean over episodes; lower is better)", "",
+             "| Condition | " + " | ".join(SHORT.get(a, a) for a in arms) + " |", "|" + "---|" * (len(arms) + 1)]
+    for cond in conditions:
+        cells = [f"{np.mean(per[(cond, a)]):.3g}" if per.get((cond, a)) else "–" for a in arms]
+        lines.append(f"| {cond} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -325,6 +340,7 @@ def main(argv=None):
                         f" ({100 * params['sandwich'] / params['predfirst']:.1f}%)")
     if headline:
         lines += ["### Headline ratios", ""] + headline + [""]
+    lines += distance_table(records, primary + compound + cube + others, arms) + [""]
     cycles = [r["cycles_used"] for r in records]
     lines += [f"Cycles used per episode: mean {mean_std(cycles)[0]:.1f}; "
               f"adaptation steps skipped (non-finite): {sum(r['skipped_steps'] for r in records)}.", ""]

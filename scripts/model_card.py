@@ -27,7 +27,8 @@ def main():
     n_params = sum(x.numel() for x in wm.parameters())
     lines = [
         f"# {args.checkpoint.name}", "",
-        f"JEPA world model (`{wm.config.encoder}` encoder, {wm.config.image_size} px, predictor depth "
+        f"{'Patch-token' if type(wm).__name__ == 'PatchWorldModel' else 'JEPA'} world model "
+        f"(`{type(wm).__name__}`, `{wm.config.encoder}` encoder, {wm.config.image_size} px, predictor depth "
         f"{wm.config.depth}, {wm.config.heads}×{wm.config.head_dim} heads, MLP {wm.config.mlp_dim}); "
         f"{n_params:,} parameters; checkpoint hash `{wm.checkpoint_hash}`.", "",
         *([f"**Status:** {args.status}", ""] if args.status else []),
@@ -35,7 +36,9 @@ def main():
         f"- data: `{meta.get('data')}`: {meta.get('train_rows'):,} training rows (frames), "
         f"{meta.get('heldout_rows'):,} held-out rows",
         f"- {meta.get('steps')} steps of {meta.get('batch_windows')} windows of 4 frames, "
-        f"{meta.get('train_seconds', 0) / 60:.0f} min on this project's 2-core CPU machine",
+        f"{meta.get('train_seconds', 0) / 60:.0f} min on this project's 2-core CPU machine"
+        + (f", continued from `{meta['init_from']}` ({meta.get('init_steps', '?')} steps before)"
+           if meta.get("init_from") else ""),
         f"- final latent prediction MSE (visual + proprio): train {meta.get('final_train_pred_mse'):.3f}, "
         f"held-out {meta.get('final_val_pred_mse'):.3f}",
         f"- command: `python {meta.get('recipe')}`",
