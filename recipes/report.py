@@ -100,12 +100,11 @@ def group_average(stats, conditions, arm):
 
 
 def table(stats, conditions_by_group, arms, paper, title, partial=None):
+    conditions_by_group = {g: c for g, c in conditions_by_group.items() if c}
     header = ["Condition"] + [SHORT.get(a, a) for a in arms] + ["Δ", "paper F / pl / pf / Ours"]
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     everything = []
     for group, conds in conditions_by_group.items():
-        if not conds:
-            continue
         everything += conds
         if len(conditions_by_group) > 1:
             lines.append(f"| **{group}** |" + " |" * (len(header) - 1))
