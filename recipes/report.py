@@ -341,8 +341,10 @@ def main(argv=None):
         lines += ["### Headline ratios", ""] + headline + [""]
     lines += distance_table(records, primary + compound + cube + others, arms) + [""]
     cycles = [r["cycles_used"] for r in records]
+    wall = [r["wall_time"] for r in records]
     lines += [f"Cycles used per episode: mean {mean_std(cycles)[0]:.1f}; "
-              f"adaptation steps skipped (non-finite): {sum(r['skipped_steps'] for r in records)}.", ""]
+              f"adaptation steps skipped (non-finite): {sum(r['skipped_steps'] for r in records)}; "
+              f"wall time per episode: mean {mean_std(wall)[0]:.1f} s, {sum(wall) / 3600:.1f} core-hours in all.", ""]
     lines += ["![success](success.png)", "", "![prediction error](prediction_error.png)", "",
               "![trajectories](trajectories.png)", ""]
     text = "\n".join(lines)
