@@ -69,3 +69,29 @@ def test_probe_cost_reports_both_cost_terms_per_perturbation():
     cube = JEPAWorldModel.for_config(WorldModelConfig.preset("tiny-cube", image_size=16))
     with pytest.raises(ValueError, match="push tasks"):
         cost_sensitivity(cube, goals=1)
+
+
+def test_push_motion_measures_paths_displacements_and_goal_progress(tmp_path, capsys):
+    from sandwich_rl.evaluation import RecordStore
+    from scripts.push_motion import main, motion_by_arm
+
+    base = {"condition": "pusht/kv2x", "seed": 0, "goal_state": [0, 0, 13, 10, 0, 0, 0]}
+    records = [
+        # agent 3-4-5 steps twice (path 10); block 10,10 -> 13,14 (moved 5), goal distance 3 -> 4 (+1)
+        {**base, "arm": "frozen", "episode": 0, "success": False,
+         "states": [[0, 0, 10, 10, 0, 0, 0], [3, 4, 13, 14, 0, 0, 0], [6, 8, 13, 14, 0, 0, 0]]},
+        # the block reaches the goal: moved 3, distance 3 -> 0 (-3)
+        {**base, "arm": "sandwich", "episode": 0, "success": True,
+         "states": [[0, 0, 10, 10, 0, 0, 0], [0, 0, 13, 10, 0, 0, 0]]},
+        {**base, "condition": "medium_maze/none", "arm": "frozen", "episode": 1, "success": True,
+         "states": [[0, 0, 0, 0], [1, 1, 0, 0]], "goal_state": [1, 1, 0, 0]},  # not a push task: ignored
+    ]
+    got = motion_by_arm(records)
+    assert got["frozen"] == {"episodes": 1, "agent_path": 10.0, "block_moved": 5.0, "goal_distance_change": 1.0,
+                             "success": 0.0}
+    assert got["sandwich"]["goal_distance_change"] == -3.0 and got["sandwich"]["success"] == 1.0
+    store = RecordStore(tmp_path)
+    for r in records:
+        store.write(r)
+    main([str(tmp_path)])
+    assert "| sandwich | 1 | 0 | 3.0 | -3.0 | 100.0% |" in capsys.readouterr().out
