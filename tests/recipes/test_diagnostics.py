@@ -95,3 +95,29 @@ def test_push_motion_measures_paths_displacements_and_goal_progress(tmp_path, ca
         store.write(r)
     main([str(tmp_path)])
     assert "| sandwich | 1 | 0 | 3.0 | -3.0 | 100.0% |" in capsys.readouterr().out
+
+
+def test_cube_outcomes_splits_episodes_by_where_the_cube_starts_and_ends(tmp_path, capsys):
+    from sandwich_rl.evaluation import RecordStore
+    from scripts.cube_outcomes import main, outcomes
+
+    def state(x, z):
+        return [0.0] * 14 + [x, 0.0, z] + [0.0] * 31  # [qpos (21); qvel (20); ctrl (7)]
+
+    records = [
+        # held at the start, dropped 0.1 m away next to a goal on the table: success
+        {"condition": "cube/none", "arm": "frozen", "seed": 0, "episode": 0, "success": True,
+         "states": [state(0.3, 0.15), state(0.4, 0.02)], "goal_state": state(0.41, 0.02)},
+        # on the table, goal in the air: lifted once, put back where it was
+        {"condition": "cube/light0.3", "arm": "frozen", "seed": 0, "episode": 1, "success": False,
+         "states": [state(0.3, 0.02), state(0.3, 0.1), state(0.3, 0.02)], "goal_state": state(0.5, 0.18)},
+    ]
+    got = outcomes(records)
+    assert got[("frozen", "air -> table")] == {"episodes": 1, "success": 1.0, "ends_on_table": 1.0, "lifted": 0.0,
+                                               "travel": 0.1}
+    assert got[("frozen", "table -> air")]["lifted"] == 1.0 and got[("frozen", "table -> air")]["travel"] == 0.0
+    store = RecordStore(tmp_path)
+    for r in records:
+        store.write(r)
+    main([str(tmp_path)])
+    assert "| frozen | table -> air | 1 | 0% | 100% | 100% | 0.000 |" in capsys.readouterr().out
