@@ -22,9 +22,11 @@ import mujoco
 import numpy as np
 import torch
 from mujoco.rendering.classic import gl_context as _gl_context
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from envs._outputs import reset_output, step_output
 
 if os.environ["MUJOCO_GL"] == "egl":
     from mujoco.egl import GLContext as _EGLContext
@@ -547,20 +549,9 @@ class PointMazeEnv(EnvBase):
         self.set_state(goal)
         self._goal_pixels = torch.from_numpy(self.render_frame())
         self.set_state(start)
-        # TorchRL forbids done after reset; a start inside the goal radius terminates at step 1.
-        not_done = torch.zeros(1, dtype=torch.bool)
-        return TensorDict({**self._observation(), "done": not_done, "terminated": not_done.clone(),
-                           "truncated": not_done.clone()}, batch_size=[])
+        return reset_output(self._observation())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict["action"].detach().cpu().double().numpy()
-        for action in actions:
+        for action in tensordict["action"].detach().cpu().double().numpy():
             self.step_low_level(action)
-        obs = self._observation()
-        success = obs["success"]
-        terminated = success.clone() if self.terminate_on_success else torch.zeros(1, dtype=torch.bool)
-        return TensorDict(
-            {**obs, "reward": success.float(), "done": terminated, "terminated": terminated.clone(),
-             "truncated": torch.zeros(1, dtype=torch.bool)},
-            batch_size=[],
-        )
+        return step_output(self._observation(), self.terminate_on_success)

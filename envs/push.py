@@ -16,9 +16,11 @@ import numpy as np
 import pymunk
 import torch
 from PIL import Image, ImageDraw
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from envs._outputs import reset_output, step_output
 
 logger = logging.getLogger(__name__)
 
@@ -536,25 +538,13 @@ class PushEnv(EnvBase):
         self._goal_state = np.asarray(goal, dtype=np.float64).reshape(STATE_DIM)
         self._goal_frame_version = -1
         self.set_state(start)
-        obs = self._observation()
-        false = torch.zeros(1, dtype=torch.bool, device=self.device)
-        obs.update(done=false, terminated=false.clone(), truncated=false.clone())
-        return TensorDict(obs, batch_size=[], device=self.device)
+        return reset_output(self._observation(), self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get("action").detach().cpu().double().numpy().reshape(FRAMESKIP, 2)
         for action in actions:
             self.step_low_level(action)
-        obs = self._observation()
-        success = obs["success"]
-        terminated = success.clone() if self.terminate_on_success else torch.zeros_like(success)
-        obs.update(
-            reward=success.float(),
-            done=terminated.clone(),
-            terminated=terminated,
-            truncated=torch.zeros_like(success),
-        )
-        return TensorDict(obs, batch_size=[], device=self.device)
+        return step_output(self._observation(), self.terminate_on_success, self.device)
 
 
 def _disc_clear_of_box(centre: np.ndarray, radius: float, box: np.ndarray) -> bool:

@@ -1,0 +1,26 @@
+"""The done flags every simulator here returns from ``_reset`` and ``_step``.
+
+One place for them, so the three simulators agree: success is reported every step, and it ends an
+episode (``terminated``) only when the env was built with ``terminate_on_success``. TorchRL forbids
+``done`` right after a reset, so a start already inside the goal radius terminates at step 1.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+
+def reset_output(obs: dict, device: torch.device | str | None = None) -> TensorDict:
+    """``obs`` with ``done`` / ``terminated`` / ``truncated`` all false."""
+    false = torch.zeros(1, dtype=torch.bool, device=device)
+    return TensorDict({**obs, "done": false, "terminated": false.clone(), "truncated": false.clone()},
+                      batch_size=[], device=device)
+
+
+def step_output(obs: dict, terminate_on_success: bool, device: torch.device | str | None = None) -> TensorDict:
+    """``obs`` (which holds ``success``) with its reward (= success) and done flags."""
+    success = obs["success"]
+    terminated = success.clone() if terminate_on_success else torch.zeros_like(success)
+    return TensorDict({**obs, "reward": success.float(), "done": terminated.clone(), "terminated": terminated,
+                       "truncated": torch.zeros_like(success)}, batch_size=[], device=device)
