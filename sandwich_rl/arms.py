@@ -59,6 +59,18 @@ class Arm:
         param_groups: Adam parameter groups ``{"params": [...], "lr": float}``.
         fresh_optimizer: build a new Adam for every step (AdaJEPA) instead of once per episode.
         train_modules: modules switched to train mode during an adaptation step.
+
+    Examples:
+        >>> import torch
+        >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+        >>> arm = make_arm("sandwich", JEPAWorldModel(WorldModelConfig.preset("tiny")))
+        >>> arm.num_trainable, [group["lr"] for group in arm.param_groups]
+        (99520, [0.01, 0.0005])
+        >>> with torch.no_grad():
+        ...     _ = arm.parameters()[0].add_(1.0)
+        >>> arm.reset()  # back to the values it was built with, bitwise
+        >>> make_arm("frozen", arm.model).adapts
+        False
     """
 
     name: str
@@ -112,11 +124,21 @@ class Arm:
 
 
 class LoRALinear(nn.Module):
-    """A frozen ``nn.Linear`` plus a trainable low-rank update ``(alpha / r) · B A x`` (B = 0 at init)."""
+    """A frozen ``nn.Linear`` plus a trainable low-rank update ``(alpha / r) · B A x`` (B = 0 at init).
+
+    Examples:
+        >>> import torch
+        >>> layer = LoRALinear(torch.nn.Linear(8, 4), rank=2)
+        >>> [name for name, p in layer.named_parameters() if p.requires_grad]
+        ['lora_a', 'lora_b']
+        >>> x = torch.randn(3, 8)
+        >>> torch.equal(layer(x), layer.base(x))  # B = 0: the identity until it is trained
+        True
+    """
 
     def __init__(self, base: nn.Linear, rank: int = LORA_RANK, alpha: float = LORA_ALPHA):
         super().__init__()
-        self.base = base
+        self.base = base.requires_grad_(False)
         self.scale = alpha / rank
         self.lora_a = nn.Parameter(torch.empty(rank, base.in_features))
         self.lora_b = nn.Parameter(torch.zeros(base.out_features, rank))

@@ -135,6 +135,16 @@ class EpisodeAdam:
         groups: ``[(parameters, lr)]``; every parameter's first dimension is the episode.
         copies: the number of episodes ``E``.
         betas, eps: Adam's constants (PyTorch's defaults).
+
+    Examples:
+        >>> import torch
+        >>> w = torch.zeros(2, 3)  # two episodes' copies of one parameter
+        >>> opt = EpisodeAdam([([w], 0.1)], copies=2)
+        >>> w.grad = torch.ones(2, 3)
+        >>> opt.step(torch.tensor([0]))  # only episode 0 steps
+        >>> w
+        tensor([[-0.1000, -0.1000, -0.1000],
+                [ 0.0000,  0.0000,  0.0000]])
     """
 
     def __init__(self, groups: list[tuple[list[torch.Tensor], float]], copies: int,

@@ -78,6 +78,14 @@ class EvalSettings:
         planning: planner keyword arguments over the task's :data:`TASK_PLANNING` (for example
             ``{"proprio_weight": 10.0}``), for studies of the planning cost; as a tuple of
             ``(key, value)`` pairs, so the settings stay hashable.
+
+    Examples:
+        >>> settings = EVAL_PRESETS["cpu"]
+        >>> settings.episodes * len(settings.seeds), settings.cycles, settings.num_candidates
+        (20, 20, 200)
+        >>> from dataclasses import replace
+        >>> replace(settings, cycles=10).to_dict()["cycles"]  # the cube's budget
+        10
     """
 
     episodes: int
@@ -119,6 +127,12 @@ RECORD_FIELDS = (
 
 
 def episode_seed(seed: int, episode: int) -> int:
+    """The seed of one episode's start, goal and planner noise: the same for every arm (the paired design).
+
+    Examples:
+        >>> episode_seed(1, 7)
+        100007
+    """
     return seed * 100_000 + episode
 
 
@@ -136,7 +150,22 @@ def code_version() -> str:
 
 
 class RecordStore:
-    """Episode records under ``root/records/<condition>/<arm>/seed<s>/ep<e>.json``, written atomically."""
+    """Episode records under ``root/records/<condition>/<arm>/seed<s>/ep<e>.json``, written atomically.
+
+    Examples:
+        >>> import tempfile
+        >>> store = RecordStore(tempfile.mkdtemp())
+        >>> store.write({"condition": "pusht/kv2x", "arm": "sandwich", "seed": 0, "episode": 3,
+        ...              "success": True, "checkpoint_hash": "abc"})
+        >>> store.path("pusht/kv2x", "sandwich", 0, 3).relative_to(store.root).as_posix()
+        'records/pusht__kv2x/sandwich/seed0/ep0003.json'
+        >>> store.exists("pusht/kv2x", "sandwich", 0, 3), [r["success"] for r in store.load()]
+        (True, [True])
+        >>> store.require_checkpoint("pusht/kv2x", "def", "checkpoints/pusht")
+        Traceback (most recent call last):
+        ...
+        ValueError: ... holds pusht/kv2x episodes of checkpoint abc, but checkpoints/pusht is now def: ...
+    """
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
@@ -195,6 +224,16 @@ def _goal_source(condition, checkpoint: Path) -> dict:
 
 
 def build_policy(arm, task: str, settings: EvalSettings, seed: int) -> AdaptivePlanningPolicy:
+    """The evaluation's policy for one arm: its CEM planner (the settings' and the task's planning
+    options) and its adapter (the settings' reset mode; no steps when ``settings.online`` is False).
+
+    Examples:
+        >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+        >>> arm = make_arm("sandwich", JEPAWorldModel(WorldModelConfig.preset("tiny")))
+        >>> policy = build_policy(arm, "medium_maze", EVAL_PRESETS["smoke"], seed=0)
+        >>> policy.planner.num_candidates, policy.planner.horizon
+        (16, 3)
+    """
     planner = LatentCEMPlanner(
         arm.model,
         num_candidates=settings.num_candidates,

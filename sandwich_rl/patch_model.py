@@ -275,6 +275,12 @@ class DINOv2Encoder(nn.Module):
 
     Pixels (uint8, or float in [0, 1]) are normalised with the ImageNet mean and std DINOv2 was
     trained with. Its parameters never require grad.
+
+    Examples:
+        >>> import torch
+        >>> encoder = DINOv2Encoder(WorldModelConfig.preset("paper-cube"))  # random weights; see load_dinov2
+        >>> encoder(torch.zeros(1, 224, 224, 3, dtype=torch.uint8)).shape  # 16 x 16 patches of 14 px
+        torch.Size([1, 256, 384])
     """
 
     def __init__(self, config: WorldModelConfig):
@@ -299,6 +305,12 @@ class ConvPatchEncoder(nn.Module):
     The stride-2 GroupNorm stages of ``encoder_channels`` (64 px → 4 x 4 for 4 stages), then
     ``Linear(channels, visual_dim) → LayerNorm`` per cell. Pixels are normalised with mean 0.5
     and std 0.5. Unlike the DINOv2 encoder it is trained by pretraining, then frozen like it.
+
+    Examples:
+        >>> import torch
+        >>> encoder = ConvPatchEncoder(WorldModelConfig.preset("cpu-cube"))
+        >>> encoder(torch.zeros(2, 64, 64, 3, dtype=torch.uint8)).shape  # 4 x 4 cells
+        torch.Size([2, 16, 384])
     """
 
     def __init__(self, config: WorldModelConfig):

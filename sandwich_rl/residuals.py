@@ -13,6 +13,12 @@ class ResidualMLP(nn.Module):
     The paper writes the init as N(0, 10⁻⁴) without saying whether 10⁻⁴ is the variance or the
     standard deviation; we read it as the standard deviation, so a residual's initial output is
     ~4e-4 per feature and the corrected model starts within 1e-3 of the frozen one.
+
+    Examples:
+        >>> import torch
+        >>> r = ResidualMLP(384)
+        >>> bool(r(torch.randn(10, 384)).abs().max() < 1e-2)  # starts close to zero
+        True
     """
 
     def __init__(self, dim: int, hidden: int = 64, init_std: float = 1e-4):

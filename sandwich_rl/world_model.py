@@ -39,7 +39,15 @@ CONFIG_FILE = "config.json"
 
 
 class CheckpointError(ValueError):
-    """A checkpoint that is missing, malformed, or does not match the expected configuration."""
+    """A checkpoint that is missing, malformed, or does not match the expected configuration.
+
+    Examples:
+        >>> import tempfile
+        >>> JEPAWorldModel.from_checkpoint(tempfile.mkdtemp())
+        Traceback (most recent call last):
+        ...
+        sandwich_rl.world_model.CheckpointError: ... is not a checkpoint: expected model.safetensors and config.json in it
+    """
 
 
 def _check_trailing_shape(name: str, x: torch.Tensor, expected: tuple[int, ...]) -> None:
@@ -85,6 +93,12 @@ class ImageEncoder(nn.Module):
     A backbone of downsampling stages, then the projection head
     ``Linear(flat, head_hidden) → GELU → Linear(head_hidden, visual_dim) → LayerNorm``
     (the "enclast" part AdaJEPA adapts). Pixels are normalised with mean 0.5 and std 0.5.
+
+    Examples:
+        >>> import torch
+        >>> encoder = ImageEncoder(WorldModelConfig.preset("tiny"))
+        >>> encoder(torch.zeros(2, 5, 16, 16, 3, dtype=torch.uint8)).shape  # any leading dims
+        torch.Size([2, 5, 384])
     """
 
     def __init__(self, config: WorldModelConfig):
@@ -192,6 +206,18 @@ class Predictor(nn.Module):
     the prediction at every position: ``pred[t]`` predicts frame ``t + 1``. A frame's tokens see
     the tokens of all frames up to its own. With ``last_only=True`` only the last frame's
     prediction is computed (the final block evaluates queries for that frame alone).
+
+    Examples:
+        >>> import torch
+        >>> cfg = WorldModelConfig.preset("tiny")
+        >>> predictor = Predictor(cfg).eval()
+        >>> z_v, z_p, z_a = (torch.randn(4, 3, d) for d in (cfg.visual_dim, cfg.proprio_dim, cfg.action_dim))
+        >>> pred_v, pred_p = predictor(z_v, z_p, z_a)
+        >>> pred_v.shape, pred_p.shape
+        (torch.Size([4, 3, 384]), torch.Size([4, 3, 10]))
+        >>> last_v, _ = predictor(z_v, z_p, z_a, last_only=True)
+        >>> torch.allclose(last_v[:, -1], pred_v[:, -1], atol=1e-5)
+        True
     """
 
     def __init__(self, config: WorldModelConfig):
