@@ -786,6 +786,10 @@ class ExploratoryGoalSource:
     Args:
         n_steps (int, optional): low-level steps per trajectory (at least 25). Defaults to 60.
         p_push (float, optional): the pusher's probability of a push plan. Defaults to 0.8.
+        push_speed (tuple of float, optional): the pusher's push speed range (px per low-level
+            step). Defaults to :class:`ExploratoryPusher`'s ``(15.0, 40.0)``; evaluation passes
+            the speed of the checkpoint's held-out trajectories, so a shape without trajectories
+            gets pairs as far apart as a shape with them.
 
     Examples:
         >>> env = PushEnv(seed=0)
@@ -793,16 +797,17 @@ class ExploratoryGoalSource:
         (1, 31, 7)
     """
 
-    def __init__(self, n_steps: int = 60, p_push: float = 0.8):
+    def __init__(self, n_steps: int = 60, p_push: float = 0.8, push_speed: tuple[float, float] = (15.0, 40.0)):
         if n_steps < GOAL_OFFSET:
             raise ValueError(f"n_steps must be at least {GOAL_OFFSET}, got {n_steps}.")
         self.n_steps = n_steps
         self.p_push = p_push
+        self.push_speed = (float(push_speed[0]), float(push_speed[1]))
 
     def __call__(self, env: PushEnv, rng: np.random.Generator) -> np.ndarray:
         gains = dict(env._gains)
         env._gains = dict(env._nominal)
-        pusher = ExploratoryPusher(shape=env.block_shape, p_push=self.p_push)
+        pusher = ExploratoryPusher(shape=env.block_shape, p_push=self.p_push, push_speed=self.push_speed)
         env.set_state(env.random_state(rng))
         states = [env.get_state()]
         while len(states) <= self.n_steps:

@@ -70,9 +70,7 @@ import envs as conditions  # noqa: E402
 from envs.cube import CubeEnv, cube_explorer  # noqa: E402
 from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
 from envs.push import SHAPES, ExploratoryPusher, PushEnv  # noqa: E402
-
-
-PROGRESS_FILE = "collect_progress.json"
+from sandwich_rl.data import PROGRESS_FILE  # noqa: E402
 
 
 def maze_explorer(envs, rng, num_blocks):

@@ -52,7 +52,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
-from sandwich_rl.data import load_buffer, proprio_statistics  # noqa: E402
+from sandwich_rl.data import collect_config, load_buffer, proprio_statistics  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 
@@ -141,10 +141,12 @@ def lr_at(step, args):
     return args.lr * (0.1 + 0.9 * 0.5 * (1 + torch.cos(torch.tensor(frac * torch.pi)).item()))
 
 
-def save_goal_trajectories(heldout, path: Path):
+def save_goal_trajectories(heldout, path: Path, push_speed=None):
     """Held-out trajectories beside the checkpoint: the push and cube tasks draw start/goal pairs
     from them (goal 5 rows = 25 low-level steps after the start; the cube's context, the rows and
-    action blocks before the start), so evaluation needs no data set."""
+    action blocks before the start), so evaluation needs no data set. ``push_speed``, the speed
+    range the push trajectories were collected at, is stored with them: evaluation generates
+    pairs at that speed for a shape they do not hold."""
     rows = heldout.storage.get(torch.arange(len(heldout)))
     order = torch.argsort(rows["episode"] * 10_000 + rows["step"])
     rows = rows[order]
@@ -152,7 +154,8 @@ def save_goal_trajectories(heldout, path: Path):
     states = rows["state"].reshape(n_traj, -1, rows["state"].shape[-1]).numpy()
     actions = rows["action"].reshape(n_traj, -1, *rows["action"].shape[1:]).numpy()
     shape = rows["layout"].reshape(n_traj, -1)[:, 0].numpy()
-    np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5))
+    extra = {} if push_speed is None else {"push_speed": np.asarray(push_speed, dtype=np.float64)}
+    np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5), **extra)
 
 
 def save_curves(run_dir: Path):
@@ -295,7 +298,8 @@ def main(argv=None):
         "recipe": shlex.join(["recipes/pretrain.py", *map(str, sys.argv[1:] if argv is None else argv)]),
     }
     model.eval().save(args.out, metadata=metadata)
-    save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES)
+    goal_dir = args.goal_data if args.goal_data is not None else args.data
+    save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES, collect_config(goal_dir).get("push_speed"))
     save_curves(run_dir)
     log.info("saved %s (hash %s): %s", args.out, model.checkpoint_hash, metadata)
 

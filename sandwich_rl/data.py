@@ -9,7 +9,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, Sampler
 
-__all__ = ["load_buffer", "proprio_statistics", "window_frames"]
+__all__ = ["collect_config", "load_buffer", "proprio_statistics", "window_frames"]
+
+PROGRESS_FILE = "collect_progress.json"  # written by recipes/collect.py beside its buffer
 
 
 def load_buffer(path: str | Path, sampler: Sampler | None = None, batch_size: int | None = None) -> ReplayBuffer:
@@ -35,6 +37,20 @@ def load_buffer(path: str | Path, sampler: Sampler | None = None, batch_size: in
     storage = LazyMemmapStorage(length, scratch_dir=path / "storage", existsok=True)
     storage.loads(path / "storage")
     return ReplayBuffer(storage=storage, sampler=sampler or RandomSampler(), batch_size=batch_size)
+
+
+def collect_config(path: str | Path) -> dict:
+    """The arguments ``recipes/collect.py`` wrote a buffer with (``DIR`` or ``DIR/heldout``), or ``{}``.
+
+    Examples:
+        >>> collect_config("no/such/buffer")
+        {}
+    """
+    path = Path(path)
+    for candidate in (path / PROGRESS_FILE, path.parent / PROGRESS_FILE):
+        if candidate.is_file():
+            return json.loads(candidate.read_text()).get("config", {})
+    return {}
 
 
 def proprio_statistics(buffer: ReplayBuffer, max_rows: int = 100_000) -> tuple[torch.Tensor, torch.Tensor]:

@@ -214,13 +214,19 @@ def _goal_source(condition, checkpoint: Path) -> dict:
     data = np.load(file)
     if condition.task == "cube":
         return {"goal_source": (data["states"], data["actions"])}
-    from envs.push import SHAPES
+    from envs.push import SHAPES, ExploratoryGoalSource
 
     shape = condition.base_kwargs.get("shape", "T")
     states = data["states"][data["shape"] == SHAPES.index(shape)]
-    if not len(states):
-        return {}  # a shape unseen in training: the env generates its own trajectories
-    return {"goal_source": states, "goal_offset": int(data["goal_offset"])}
+    if len(states):
+        return {"goal_source": states, "goal_offset": int(data["goal_offset"])}
+    # A shape unseen in training: the env generates its own trajectories, at the push speed of the
+    # held-out ones, so its pairs are as far apart as the seen shapes'.
+    if "push_speed" not in data:
+        log.warning("%s does not say the speed of its pushes: %s pairs come from pushes at the "
+                    "generator's default speed", file, condition.name)
+        return {}
+    return {"goal_source": ExploratoryGoalSource(push_speed=tuple(data["push_speed"]))}
 
 
 def build_policy(arm, task: str, settings: EvalSettings, seed: int) -> AdaptivePlanningPolicy:

@@ -4,6 +4,7 @@ import runpy
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sandwich_rl import JEPAWorldModel
@@ -155,3 +156,50 @@ def test_early_stop_does_not_change_success(tmp_path):
         outcome[early] = {(r["arm"], r["episode"]): (r["success"], r["cycles_used"]) for r in RecordStore(out).load()}
     assert outcome[True] == outcome[False]
     assert any(ok and cycles < settings.cycles for ok, cycles in outcome[True].values()), "no episode stopped early"
+
+
+def _goal_file(path, push_speed=None):
+    from envs.push import SHAPES
+
+    states = np.zeros((2, 21, 7))
+    extra = {} if push_speed is None else {"push_speed": np.asarray(push_speed, dtype=float)}
+    np.savez(path / "goal_trajectories.npz", states=states, actions=np.zeros((2, 21, 5, 2)),
+             shape=np.full(2, SHAPES.index("T")), goal_offset=np.int64(5), **extra)
+
+
+def test_an_unseen_shape_draws_its_pairs_at_the_held_out_push_speed(tmp_path, caplog):
+    import envs
+    from envs.push import ExploratoryGoalSource
+    from sandwich_rl.evaluation import _goal_source
+
+    _goal_file(tmp_path, push_speed=(3.0, 8.0))
+    seen = _goal_source(envs.get_condition("pushobj/T"), tmp_path)
+    assert seen["goal_source"].shape == (2, 21, 7) and seen["goal_offset"] == 5
+    unseen = _goal_source(envs.get_condition("pushobj/square"), tmp_path)["goal_source"]
+    assert isinstance(unseen, ExploratoryGoalSource) and unseen.push_speed == (3.0, 8.0)
+
+    _goal_file(tmp_path)  # an older file, without the speed
+    assert _goal_source(envs.get_condition("pushobj/square"), tmp_path) == {}
+    assert "does not say the speed" in caplog.text
+
+
+def test_goal_trajectories_script_adds_the_speed_and_refuses_another_buffer(monkeypatch, tmp_path):
+    from scripts.goal_trajectories import rewrite
+
+    def collect(argv):
+        monkeypatch.setattr(sys, "argv", ["collect.py", *argv])
+        runpy.run_path(str(SCRIPT.with_name("collect.py")), run_name="__main__")
+
+    collect(["--task", "pushobj", "--episodes", "4", "--blocks-per-episode", "6", "--heldout-fraction", "0.5",
+             "--image-size", "16", "--push-speed", "3", "8", "--out", str(tmp_path / "data")])
+    collect(["--task", "pushobj", "--episodes", "4", "--blocks-per-episode", "6", "--heldout-fraction", "0.5",
+             "--image-size", "16", "--push-speed", "3", "8", "--seed", "1", "--out", str(tmp_path / "other")])
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    rewrite(ckpt, tmp_path / "data" / "heldout")
+    first = dict(np.load(ckpt / "goal_trajectories.npz"))
+    assert first["push_speed"].tolist() == [3.0, 8.0]
+    rewrite(ckpt, tmp_path / "data" / "heldout")  # same buffer: allowed, same file
+    assert np.array_equal(np.load(ckpt / "goal_trajectories.npz")["states"], first["states"])
+    with pytest.raises(SystemExit, match="other trajectories"):
+        rewrite(ckpt, tmp_path / "other" / "heldout")
