@@ -1,12 +1,15 @@
 """How each arm moved the agent and the block in push episodes, from evaluation records.
 
     python -m scripts.push_motion results/cpu/pusht
+    python -m scripts.push_motion results/cpu/pushobj --starts
 
 Success and the mean final distance can disagree (an arm that succeeds more often can still
 end farther from the goal on average). This reads the executed states of every PushT / PushObj
 record (``[agent x, y, block x, y, angle, agent vx, vy]``, one per cycle) and prints, per arm:
 the agent's path length, how far the block was displaced from its start, how much closer to
-the goal position it ended (negative: closer), and the success rate.
+the goal position it ended (negative: closer), and the success rate. ``--starts`` prints instead,
+per condition, how far each episode's block starts from its goal (position and angle): the
+pairs are the same for every arm, so this is what makes one condition harder than another.
 
 Examples:
     >>> rec = {"condition": "pusht/none", "arm": "frozen", "success": False,
@@ -44,11 +47,45 @@ def motion_by_arm(records) -> dict[str, dict[str, float]]:
             for arm, v in per.items()}
 
 
+def start_distances(records) -> dict[str, dict[str, float]]:
+    """Per condition: mean block-goal distance (px) and angle difference (degrees) at the start.
+
+    Each (condition, seed, episode) counts once: every arm plays the same pairs.
+
+    Examples:
+        >>> rec = {"condition": "pushobj/I", "seed": 0, "episode": 0,
+        ...        "start_state": [0, 0, 10, 10, 0.5, 0, 0], "goal_state": [0, 0, 13, 14, 0, 0, 0]}
+        >>> start_distances([rec, {**rec, "arm": "sandwich"}])["pushobj/I"]
+        {'episodes': 1, 'block_goal_px': 5.0, 'angle_deg': 28.6}
+    """
+    pairs = {}
+    for r in records:
+        if r["condition"].split("/")[0] in PUSH_TASKS:
+            pairs[(r["condition"], r["seed"], r["episode"])] = (np.asarray(r["start_state"], float),
+                                                                np.asarray(r["goal_state"], float))
+    per = defaultdict(list)
+    for (condition, _, _), (start, goal) in pairs.items():
+        angle = abs((start[4] - goal[4] + np.pi) % (2 * np.pi) - np.pi)
+        per[condition].append((np.linalg.norm(start[2:4] - goal[2:4]), np.degrees(angle)))
+    return {c: {"episodes": len(v), "block_goal_px": round(float(np.mean(v, axis=0)[0]), 1),
+                "angle_deg": round(float(np.mean(v, axis=0)[1]), 1)} for c, v in sorted(per.items())}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="evaluation run directories")
+    p.add_argument("--starts", action="store_true", help="per condition, how far the blocks start from their goals")
     args = p.parse_args(argv)
     records = [r for run in args.runs for r in RecordStore(run).load()]
+    if args.starts:
+        starts = start_distances(records)
+        if not starts:
+            raise SystemExit(f"no PushT / PushObj records under {[str(r) for r in args.runs]}")
+        print("| condition | episodes | block-goal distance at start (px) | angle to goal (deg) |")
+        print("|---|---|---|---|")
+        for condition, m in starts.items():
+            print(f"| {condition} | {m['episodes']} | {m['block_goal_px']:.1f} | {m['angle_deg']:.1f} |")
+        return
     table = motion_by_arm(records)
     if not table:
         raise SystemExit(f"no PushT / PushObj records under {[str(r) for r in args.runs]}")

@@ -97,6 +97,22 @@ def test_push_motion_measures_paths_displacements_and_goal_progress(tmp_path, ca
     assert "| sandwich | 1 | 0 | 3.0 | -3.0 | 100.0% |" in capsys.readouterr().out
 
 
+def test_push_starts_counts_each_pair_once_per_condition(tmp_path, capsys):
+    from sandwich_rl.evaluation import RecordStore
+    from scripts.push_motion import main, start_distances
+
+    pair = {"condition": "pushobj/square", "seed": 0, "episode": 0, "success": False,
+            "start_state": [0, 0, 0, 0, 0, 0, 0], "goal_state": [0, 0, 30, 40, np.pi / 2, 0, 0]}
+    far = {**pair, "episode": 1, "start_state": [0, 0, 0, 0, -np.pi / 2, 0, 0], "goal_state": [0, 0, 0, 150, 0, 0, 0]}
+    records = [{**pair, "arm": "frozen"}, {**pair, "arm": "sandwich"}, {**far, "arm": "frozen"}]
+    assert start_distances(records) == {"pushobj/square": {"episodes": 2, "block_goal_px": 100.0, "angle_deg": 90.0}}
+    store = RecordStore(tmp_path)
+    for r in records:
+        store.write(r)
+    main([str(tmp_path), "--starts"])
+    assert "| pushobj/square | 2 | 100.0 | 90.0 |" in capsys.readouterr().out
+
+
 def test_cube_outcomes_splits_episodes_by_where_the_cube_starts_and_ends(tmp_path, capsys):
     from sandwich_rl.evaluation import RecordStore
     from scripts.cube_outcomes import main, outcomes
