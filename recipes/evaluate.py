@@ -30,7 +30,10 @@ import argparse
 import importlib.util
 import json
 import logging
+import os
 import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path
@@ -81,6 +84,19 @@ def expand_conditions(patterns):
             if name not in names:
                 names.append(name)
     return names
+
+
+def _exit_with(parent_pid: int) -> None:
+    """Pool initializer: the worker ends when the grid's process does (killed or interrupted)
+    instead of playing its cell on unseen. Its unfinished episode is lost; records are only ever
+    whole, so a restarted grid replays it."""
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(2)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _cell(args):
@@ -150,7 +166,7 @@ def main(argv=None):
             run_cell(c, a, s, settings, args.checkpoints, args.out, on_episode=lambda r: bar.update(1),
                      batch_episodes=args.batch_episodes)
     elif args.backend == "process":
-        with ProcessPoolExecutor(args.workers) as pool:
+        with ProcessPoolExecutor(args.workers, initializer=_exit_with, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_cell, job) for job in jobs]
             for future in as_completed(futures):
                 c, a, s, n = future.result()

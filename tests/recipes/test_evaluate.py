@@ -1,4 +1,5 @@
 import importlib.util
+import os
 import json
 import runpy
 import sys
@@ -203,3 +204,50 @@ def test_goal_trajectories_script_adds_the_speed_and_refuses_another_buffer(monk
     assert np.array_equal(np.load(ckpt / "goal_trajectories.npz")["states"], first["states"])
     with pytest.raises(SystemExit, match="other trajectories"):
         rewrite(ckpt, tmp_path / "other" / "heldout")
+
+
+def _children(pid):
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:  # fields: state, ppid, ...
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _alive(pid):
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the process table from /proc")
+def test_killing_a_process_backend_run_ends_its_workers(tmp_path, checkpoints):
+    import signal
+    import subprocess
+    import time
+
+    run = subprocess.Popen([sys.executable, str(SCRIPT), "--conditions", "medium_maze/none", "--arms", "frozen",
+                            "sandwich", "--preset", "smoke", "--episodes", "200", "--checkpoints", str(checkpoints),
+                            "--backend", "process", "--workers", "2", "--out", str(tmp_path / "run")],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        while not list((tmp_path / "run").glob("records/*/*/seed0/ep*.json")) and time.time() < deadline:
+            time.sleep(0.5)  # the workers are playing once a record exists
+        workers = _children(run.pid)
+        assert workers, "the pool did not start"
+        run.send_signal(signal.SIGKILL)
+        run.wait()
+        deadline = time.time() + 60
+        while any(map(_alive, workers)) and time.time() < deadline:
+            time.sleep(0.5)
+        assert not any(map(_alive, workers)), "workers kept playing after the grid was killed"
+    finally:
+        run.kill()
+        for pid in _children(run.pid):
+            os.kill(pid, signal.SIGKILL)
