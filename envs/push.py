@@ -25,6 +25,7 @@ from envs._outputs import reset_output, step_output
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "DEFAULT_PUSH_SPEED",
     "SHAPES",
     "BlockGeometry",
     "ExploratoryGoalSource",
@@ -44,6 +45,7 @@ SUBSTEPS = 10  # 100 Hz simulation under a 10 Hz controller
 FRAMESKIP = 5  # low-level actions per action block
 ACTION_SCALE = 100.0  # px of target offset per unit of action
 GOAL_OFFSET = 25  # low-level steps between the start and the goal state
+DEFAULT_PUSH_SPEED = (15.0, 40.0)  # px per low-level step: the exploratory pusher's range
 ANCHOR_POSE = (256.0, 256.0, math.pi / 4)
 SUCCESS_POS_TOL = 20.0
 SUCCESS_ANGLE_TOL = math.pi / 9
@@ -625,7 +627,7 @@ class ExploratoryPusher:
         k_p: float = 100.0,
         k_v: float = 20.0,
         seed: int | None = None,
-        push_speed: tuple[float, float] = (15.0, 40.0),
+        push_speed: tuple[float, float] = DEFAULT_PUSH_SPEED,
         action_noise: float = 0.0,
     ):
         lo, hi = push_speed
@@ -797,7 +799,7 @@ class ExploratoryGoalSource:
         (1, 31, 7)
     """
 
-    def __init__(self, n_steps: int = 60, p_push: float = 0.8, push_speed: tuple[float, float] = (15.0, 40.0)):
+    def __init__(self, n_steps: int = 60, p_push: float = 0.8, push_speed: tuple[float, float] = DEFAULT_PUSH_SPEED):
         if n_steps < GOAL_OFFSET:
             raise ValueError(f"n_steps must be at least {GOAL_OFFSET}, got {n_steps}.")
         self.n_steps = n_steps

@@ -69,7 +69,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs as conditions  # noqa: E402
 from envs.cube import CubeEnv, cube_explorer  # noqa: E402
 from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
-from envs.push import SHAPES, ExploratoryPusher, PushEnv  # noqa: E402
+from envs.push import DEFAULT_PUSH_SPEED, SHAPES, ExploratoryPusher, PushEnv  # noqa: E402
 from sandwich_rl.data import PROGRESS_FILE  # noqa: E402
 
 
@@ -80,7 +80,7 @@ def maze_explorer(envs, rng, num_blocks):
     return env, env.sample_random_start(rng), lambda env: next(blocks)
 
 
-def push_explorer(envs, rng, num_blocks, push_speed=(15.0, 40.0), action_noise=None):
+def push_explorer(envs, rng, num_blocks, push_speed=DEFAULT_PUSH_SPEED, action_noise=None):
     """A shape drawn uniformly from the task's shapes, a gym-pusht random start, and the
     :class:`~envs.push.ExploratoryPusher` (purposeful pushes 80% of the time, at ``push_speed``
     px per low-level step; with ``action_noise=(lo, hi)``, Gaussian action noise of a standard

@@ -52,6 +52,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
+from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
 from sandwich_rl.data import collect_config, load_buffer, proprio_statistics  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
@@ -156,6 +157,14 @@ def save_goal_trajectories(heldout, path: Path, push_speed=None):
     shape = rows["layout"].reshape(n_traj, -1)[:, 0].numpy()
     extra = {} if push_speed is None else {"push_speed": np.asarray(push_speed, dtype=np.float64)}
     np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5), **extra)
+
+
+def goal_push_speed(goal_dir) -> tuple[float, float] | None:
+    """The push speed the push trajectories of ``goal_dir`` were collected at (None: not a push buffer)."""
+    config = collect_config(goal_dir)
+    if config.get("task") not in ("pusht", "pushobj"):
+        return None
+    return tuple(config.get("push_speed") or DEFAULT_PUSH_SPEED)
 
 
 def save_curves(run_dir: Path):
@@ -299,7 +308,7 @@ def main(argv=None):
     }
     model.eval().save(args.out, metadata=metadata)
     goal_dir = args.goal_data if args.goal_data is not None else args.data
-    save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES, collect_config(goal_dir).get("push_speed"))
+    save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES, goal_push_speed(goal_dir))
     save_curves(run_dir)
     log.info("saved %s (hash %s): %s", args.out, model.checkpoint_hash, metadata)
 

@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 import pretrain  # noqa: E402  (recipes/pretrain.py)
 
 from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
-from sandwich_rl.data import collect_config, load_buffer  # noqa: E402
+from sandwich_rl.data import load_buffer  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 
 
@@ -50,9 +50,10 @@ def export(run_dir: Path, out: Path) -> JEPAWorldModel:
         "recipe": f"python -m scripts.export_snapshot {run_dir} {out}",
     }
     model.eval().save(out, metadata=metadata)
-    goal_dir = Path(args["goal_data"]) if args.get("goal_data") else data / "heldout"
+    goal_data = args.get("goal_data", "None")  # args.json holds every value as a string
+    goal_dir = data / "heldout" if goal_data == "None" else Path(goal_data)
     goal = heldout if goal_dir == data / "heldout" else load_buffer(goal_dir)
-    pretrain.save_goal_trajectories(goal, out / GOAL_TRAJECTORIES, collect_config(goal_dir).get("push_speed"))
+    pretrain.save_goal_trajectories(goal, out / GOAL_TRAJECTORIES, pretrain.goal_push_speed(goal_dir))
     return model
 
 

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 import pretrain  # noqa: E402  (recipes/pretrain.py)
 
-from sandwich_rl.data import collect_config, load_buffer  # noqa: E402
+from sandwich_rl.data import load_buffer  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 
 
@@ -28,7 +28,7 @@ def rewrite(checkpoint: Path, buffer: Path) -> dict:
     path = checkpoint / GOAL_TRAJECTORIES
     old = dict(np.load(path)) if path.is_file() else None
     tmp = path.with_name("goal_trajectories.tmp.npz")
-    pretrain.save_goal_trajectories(load_buffer(buffer), tmp, collect_config(buffer).get("push_speed"))
+    pretrain.save_goal_trajectories(load_buffer(buffer), tmp, pretrain.goal_push_speed(buffer))
     new = dict(np.load(tmp))
     if old is not None and any(not np.array_equal(old[k], new[k]) for k in old if k != "push_speed"):
         tmp.unlink()

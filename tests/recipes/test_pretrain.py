@@ -196,6 +196,7 @@ def test_goal_data_sets_the_goal_trajectories_saved_beside_the_checkpoint(monkey
     run(monkeypatch, "pretrain.py", *base, "--goal-data", data, "--run-dir", tmp_path / "a", "--out", tmp_path / "c")
     saved = np.load(tmp_path / "c" / "goal_trajectories.npz")
     assert saved["states"].shape[0] == 4, "the 4 training trajectories, not the 2 held-out ones"
+    assert saved["push_speed"].tolist() == [15.0, 40.0], "collected at the pusher's default speed"
     maze = tmp_path / "maze"
     run(monkeypatch, "collect.py", "--task", "medium_maze", "--episodes", "1", "--blocks-per-episode", "2",
         "--image-size", "16", "--out", maze)
