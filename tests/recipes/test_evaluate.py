@@ -1,6 +1,6 @@
 import importlib.util
-import os
 import json
+import os
 import runpy
 import sys
 from pathlib import Path
@@ -235,6 +235,7 @@ def test_killing_a_process_backend_run_ends_its_workers(tmp_path, checkpoints):
                             "sandwich", "--preset", "smoke", "--episodes", "200", "--checkpoints", str(checkpoints),
                             "--backend", "process", "--workers", "2", "--out", str(tmp_path / "run")],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers = []
     try:
         deadline = time.time() + 300
         while not list((tmp_path / "run").glob("records/*/*/seed0/ep*.json")) and time.time() < deadline:
@@ -248,6 +249,10 @@ def test_killing_a_process_backend_run_ends_its_workers(tmp_path, checkpoints):
             time.sleep(0.5)
         assert not any(map(_alive, workers)), "workers kept playing after the grid was killed"
     finally:
+        workers += _children(run.pid)  # those of a run that failed before the kill
         run.kill()
-        for pid in _children(run.pid):
-            os.kill(pid, signal.SIGKILL)
+        for pid in workers:  # once the run is gone they are no longer its children
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
