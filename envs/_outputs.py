@@ -1,4 +1,4 @@
-"""The done flags every simulator here returns from ``_reset`` and ``_step``.
+"""The done flags every simulator here returns from ``_reset`` and ``_step``, and the shared ``_step``.
 
 One place for them, so the three simulators agree: success is reported every step, and it ends an
 episode (``terminated``) only when the env was built with ``terminate_on_success``. TorchRL forbids
@@ -8,7 +8,7 @@ episode (``terminated``) only when the env was built with ``terminate_on_success
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
 
 def reset_output(obs: dict, device: torch.device | str | None = None) -> TensorDict:
@@ -24,3 +24,11 @@ def step_output(obs: dict, terminate_on_success: bool, device: torch.device | st
     terminated = success.clone() if terminate_on_success else torch.zeros_like(success)
     return TensorDict({**obs, "reward": success.float(), "done": terminated.clone(), "terminated": terminated,
                        "truncated": torch.zeros_like(success)}, batch_size=[], device=device)
+
+
+def play_block(env, tensordict: TensorDictBase, device: torch.device | str | None = None) -> TensorDict:
+    """The ``_step`` of every simulator here: play ``tensordict["action"]`` (``(frameskip, d)``) one
+    low-level step per row through ``env.step_low_level``, then report ``env._observation()``."""
+    for action in tensordict["action"].detach().cpu().double().numpy():
+        env.step_low_level(action)
+    return step_output(env._observation(), env.terminate_on_success, device)

@@ -26,7 +26,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs._outputs import reset_output, step_output
+from envs._outputs import play_block, reset_output
 
 if os.environ["MUJOCO_GL"] == "egl":
     from mujoco.egl import GLContext as _EGLContext
@@ -552,6 +552,4 @@ class PointMazeEnv(EnvBase):
         return reset_output(self._observation())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        for action in tensordict["action"].detach().cpu().double().numpy():
-            self.step_low_level(action)
-        return step_output(self._observation(), self.terminate_on_success)
+        return play_block(self, tensordict)

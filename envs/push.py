@@ -20,7 +20,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs._outputs import reset_output, step_output
+from envs._outputs import play_block, reset_output
 
 logger = logging.getLogger(__name__)
 
@@ -543,10 +543,7 @@ class PushEnv(EnvBase):
         return reset_output(self._observation(), self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict.get("action").detach().cpu().double().numpy().reshape(FRAMESKIP, 2)
-        for action in actions:
-            self.step_low_level(action)
-        return step_output(self._observation(), self.terminate_on_success, self.device)
+        return play_block(self, tensordict, self.device)
 
 
 def _disc_clear_of_box(centre: np.ndarray, radius: float, box: np.ndarray) -> bool:

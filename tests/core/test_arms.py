@@ -35,7 +35,6 @@ def snapshot(module):
 
 
 def test_sandwich_at_init_predicts_what_the_frozen_model_predicts(wm):
-    cfg = wm.config
     arm = make_arm("sandwich", wm)
     td = TensorDict({
         "pixels": torch.randint(0, 256, (4, 3, 16, 16, 3), dtype=torch.uint8),

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+from sandwich_rl import JEPAWorldModel, WorldModelConfig
 from sandwich_rl.batched import EpisodeAdam, StackedResiduals
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
 from sandwich_rl.residuals import SandwichResiduals
