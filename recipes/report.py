@@ -99,6 +99,18 @@ def group_average(stats, conditions, arm):
     return sum(values) / len(values) if values and len(values) == len(conditions) else None
 
 
+def paper_average(paper, conditions):
+    """The paper's F / pl / pf / Ours averaged over ``conditions``, as the paper column shows it
+    (empty when the paper has no number for one of them). It averages the paper's rounded rows, so
+    it can differ by 0.1 from the paper's own average row (PushT Frozen: 47.6 here, 47.5 there)."""
+    arms = ("frozen", "predlast", "predfirst", "sandwich")
+    try:
+        values = [[float(paper[c][a]) for c in conditions] for a in arms]
+    except (KeyError, ValueError):
+        return ""
+    return " / ".join(f"{sum(v) / len(v):.1f}" for v in values) if conditions else ""
+
+
 def table(stats, conditions_by_group, arms, paper, title, partial=None):
     conditions_by_group = {g: c for g, c in conditions_by_group.items() if c}
     header = ["Condition"] + [SHORT.get(a, a) for a in arms] + ["Δ", "paper F / pl / pf / Ours"]
@@ -113,13 +125,13 @@ def table(stats, conditions_by_group, arms, paper, title, partial=None):
             avgs = {a: group_average(stats, conds, a) for a in arms}
             lines.append("| *average* | " + " | ".join(f"*{v:.1f}*" if v is not None else "–" for v in avgs.values())
                          + " | " + (f"*{avgs['sandwich'] - avgs['frozen']:+.1f}*" if avgs.get("sandwich") is not None
-                                    and avgs.get("frozen") is not None else "–") + " | |")
+                                    and avgs.get("frozen") is not None else "–") + f" | {paper_average(paper, conds)} |")
     if len(conditions_by_group) > 1 and everything:
         avgs = {a: group_average(stats, everything, a) for a in arms}
         lines.append(f"| **All {len(everything)} conditions** | " + " | ".join(
             f"**{v:.1f}**" if v is not None else "–" for v in avgs.values()) + " | " + (
             f"**{avgs['sandwich'] - avgs['frozen']:+.1f}**" if avgs.get("sandwich") is not None
-            and avgs.get("frozen") is not None else "–") + " | |")
+            and avgs.get("frozen") is not None else "–") + f" | {paper_average(paper, everything)} |")
     return lines
 
 

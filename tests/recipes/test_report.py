@@ -54,6 +54,8 @@ def test_cube_records_make_table_iv_with_the_redrawn_starts_counted(tmp_path, mo
     table = report[report.index("Table IV: OGBench-Cube"):]
     assert table.index("| cube/none |") < table.index("| cube/camera10 |")  # no shift first
     assert "| cube/none | 50.0 | **100.0** | +50.0 | 62.7 / 60.7 / 64.0 / 60.7 |" in table
+    # the paper column of the average row: (62.7 + 54.0) / 2, (60.7 + 51.3) / 2, (64.0 + 52.0) / 2, (60.7 + 56.0) / 2
+    assert "| *average* | *50.0* | *100.0* | *+50.0* | 58.4 / 56.0 / 58.0 / 58.4 |" in table
     assert "redrawn before the episode (LeWorldModel protocol): 4 over 8 episodes" in report
     assert "| Cube (2) | +50.0 ± 0.0 | 2 |" in report
     assert "OGBench-Cube" in (tmp_path / "report" / "tables.tex").read_text()
