@@ -27,8 +27,10 @@ def step_output(obs: dict, terminate_on_success: bool, device: torch.device | st
 
 
 def play_block(env, tensordict: TensorDictBase, device: torch.device | str | None = None) -> TensorDict:
-    """The ``_step`` of every simulator here: play ``tensordict["action"]`` (``(frameskip, d)``) one
-    low-level step per row through ``env.step_low_level``, then report ``env._observation()``."""
-    for action in tensordict["action"].detach().cpu().double().numpy():
+    """The ``_step`` of every simulator here: play ``tensordict["action"]`` (``(frameskip, d)``, or
+    the same flattened) one low-level step per row through ``env.step_low_level``, then report
+    ``env._observation()``."""
+    actions = tensordict["action"].detach().cpu().double().numpy()
+    for action in actions.reshape(-1, env.action_spec.shape[-1]):
         env.step_low_level(action)
     return step_output(env._observation(), env.terminate_on_success, device)

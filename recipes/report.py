@@ -38,6 +38,10 @@ GROUPS = ["medium_maze", "diverse_maze", "pushobj", "pusht"]
 BASELINES = ["frozen", "predlast", "predfirst"]
 
 
+# The arms of the paper's tables, in the order of the report's "paper F / pl / pf / Ours" column.
+PAPER_ARMS = ("frozen", "predlast", "predfirst", "sandwich")
+
+
 def paper_numbers():
     path = ROOT / "docs" / "paper_tables.csv"
     return {r["condition"]: r for r in csv.DictReader(open(path))} if path.exists() else {}
@@ -89,7 +93,7 @@ def success_rows(stats, conditions, arms, paper, partial=None):
         else:
             row.append("–")
         p = paper.get(cond)
-        row.append(" / ".join(p[a] for a in ("frozen", "predlast", "predfirst", "sandwich")) if p else "–")
+        row.append(" / ".join(p[a] for a in PAPER_ARMS) if p else "–")
         lines.append("| " + " | ".join(row) + " |")
     return lines
 
@@ -103,9 +107,8 @@ def paper_average(paper, conditions):
     """The paper's F / pl / pf / Ours averaged over ``conditions``, as the paper column shows it
     (empty when the paper has no number for one of them). It averages the paper's rounded rows, so
     it can differ by 0.1 from the paper's own average row (PushT Frozen: 47.6 here, 47.5 there)."""
-    arms = ("frozen", "predlast", "predfirst", "sandwich")
     try:
-        values = [[float(paper[c][a]) for c in conditions] for a in arms]
+        values = [[float(paper[c][a]) for c in conditions] for a in PAPER_ARMS]
     except (KeyError, ValueError):
         return ""
     return " / ".join(f"{sum(v) / len(v):.1f}" for v in values) if conditions else ""

@@ -57,6 +57,16 @@ def test_step_runs_five_low_level_actions(env):
     np.testing.assert_allclose(td["next", "proprio"].numpy(), env.proprio(), atol=1e-3)
 
 
+def test_a_flattened_action_block_steps_like_the_block(env):
+    env.reset()
+    start = env.get_state()
+    actions = torch.rand(5, 2) * 2 - 1
+    block = env.step(TensorDict({"action": actions}, []))["next", "state"]
+    env.set_state(start)
+    flat = env.step(TensorDict({"action": actions.flatten()}, []))["next", "state"]
+    torch.testing.assert_close(flat, block)
+
+
 def test_same_seed_gives_identical_pixels():
     a, b = PushEnv(seed=0), PushEnv(seed=1)
     frames = []
