@@ -107,11 +107,22 @@ def paper_average(paper, conditions):
     """The paper's F / pl / pf / Ours averaged over ``conditions``, as the paper column shows it
     (empty when the paper has no number for one of them). It averages the paper's rounded rows, so
     it can differ by 0.1 from the paper's own average row (PushT Frozen: 47.6 here, 47.5 there)."""
+    if not conditions:
+        return ""
     try:
         values = [[float(paper[c][a]) for c in conditions] for a in PAPER_ARMS]
     except (KeyError, ValueError):
         return ""
-    return " / ".join(f"{sum(v) / len(v):.1f}" for v in values) if conditions else ""
+    return " / ".join(f"{sum(v) / len(v):.1f}" for v in values)
+
+
+def average_row(stats, conditions, arms, paper, label, mark):
+    """``label | arm averages | Δ | paper average``, every number wrapped in ``mark`` (``*`` or ``**``)."""
+    avgs = {a: group_average(stats, conditions, a) for a in arms}
+    cells = [f"{mark}{v:.1f}{mark}" if v is not None else "–" for v in avgs.values()]
+    delta = (f"{mark}{avgs['sandwich'] - avgs['frozen']:+.1f}{mark}"
+             if avgs.get("sandwich") is not None and avgs.get("frozen") is not None else "–")
+    return "| " + " | ".join([label, *cells, delta]) + f" | {paper_average(paper, conditions)} |"
 
 
 def table(stats, conditions_by_group, arms, paper, title, partial=None):
@@ -125,16 +136,9 @@ def table(stats, conditions_by_group, arms, paper, title, partial=None):
             lines.append(f"| **{group}** |" + " |" * (len(header) - 1))
         lines += success_rows(stats, conds, arms, paper, partial)
         if len(conds) > 1:
-            avgs = {a: group_average(stats, conds, a) for a in arms}
-            lines.append("| *average* | " + " | ".join(f"*{v:.1f}*" if v is not None else "–" for v in avgs.values())
-                         + " | " + (f"*{avgs['sandwich'] - avgs['frozen']:+.1f}*" if avgs.get("sandwich") is not None
-                                    and avgs.get("frozen") is not None else "–") + f" | {paper_average(paper, conds)} |")
+            lines.append(average_row(stats, conds, arms, paper, "*average*", "*"))
     if len(conditions_by_group) > 1 and everything:
-        avgs = {a: group_average(stats, everything, a) for a in arms}
-        lines.append(f"| **All {len(everything)} conditions** | " + " | ".join(
-            f"**{v:.1f}**" if v is not None else "–" for v in avgs.values()) + " | " + (
-            f"**{avgs['sandwich'] - avgs['frozen']:+.1f}**" if avgs.get("sandwich") is not None
-            and avgs.get("frozen") is not None else "–") + f" | {paper_average(paper, everything)} |")
+        lines.append(average_row(stats, everything, arms, paper, f"**All {len(everything)} conditions**", "**"))
     return lines
 
 
