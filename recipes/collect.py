@@ -47,6 +47,18 @@ condition's variant (a maze layout set, a push shape)::
 
     python recipes/collect.py --condition medium_maze/damping50x --episodes 200 \\
         --out data/shifted/medium_maze__damping50x
+
+Data from the planner itself (``--planner CHECKPOINT``, the push tasks): instead of the
+exploratory pusher, each trajectory is the Frozen CEM planner of that checkpoint (the evaluation's
+settings and planning cost) playing ``--blocks-per-episode`` blocks, without stopping at success,
+toward a goal 25 low-level steps after a start on a trajectory of ``--planner-goals`` (the buffer
+the model was trained on). It records where the model's plans take the simulator, which is where
+the learned dynamics must be right (model-based RL's data loop; arXiv 2512.09929); the rows are in
+the format above, to train on with ``recipes/pretrain.py --mix-data``. One trajectory of 10 blocks
+costs about 10 s of one core::
+
+    python recipes/collect.py --task pusht --planner checkpoints/pusht --planner-goals data/pusht_mix \
+        --episodes 120 --blocks-per-episode 10 --out data/pusht_planner_r1
 """
 from __future__ import annotations
 
@@ -109,6 +121,61 @@ EXPLORERS = {
     "cube": cube_explorer,
 }
 PUSHOBJ_TRAIN_SHAPES = ("T", "L", "Z", "plus")
+
+
+def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
+    """``play(rng, num_blocks, episode) -> rows``: the Frozen planner of ``checkpoint`` playing one
+    trajectory (see the module docstring), in the rows of :func:`collect_trajectory`."""
+    from torchrl.envs import InitTracker
+
+    from sandwich_rl import JEPAWorldModel, make_arm
+    from sandwich_rl.data import load_buffer
+    from sandwich_rl.evaluation import EVAL_PRESETS, build_policy
+
+    wm = JEPAWorldModel.from_checkpoint(checkpoint)
+    if wm.config.image_size != image_size:
+        raise SystemExit(f"--planner {checkpoint} sees {wm.config.image_size} px frames, not --image-size {image_size}")
+    rb = load_buffer(goals)
+    rows = rb.storage.get(torch.arange(len(rb)))
+    if rows["state"].shape[-1] != PushEnv("T").get_state().shape[0]:
+        raise SystemExit(f"--planner-goals {goals}: states of size {rows['state'].shape[-1]} are not push states")
+    order = torch.argsort(rows["episode"] * 10_000 + rows["step"])
+    n_traj = int(rows["episode"].unique().numel())
+    states = rows["state"][order].reshape(n_traj, -1, rows["state"].shape[-1]).numpy()
+    shapes = rows["layout"][order].reshape(n_traj, -1)[:, 0].numpy()
+    names = ("T",) if task == "pusht" else PUSHOBJ_TRAIN_SHAPES
+    envs_ = []
+    for shape in names:
+        trajs = states[shapes == SHAPES.index(shape)]
+        if not len(trajs):
+            raise SystemExit(f"--planner-goals {goals} holds no trajectory of the {shape} block")
+        condition = "pusht/none" if task == "pusht" else f"pushobj/{shape}"
+        env = conditions.make_env(condition, image_size=image_size, terminate_on_success=False,
+                                  goal_source=trajs, goal_offset=5)
+        envs_.append((env.append_transform(InitTracker()), SHAPES.index(shape)))
+    policy = build_policy(make_arm("frozen", wm), task, EVAL_PRESETS["cpu"], seed=0)
+
+    def play(rng, num_blocks: int, episode: int) -> TensorDictBase:
+        env, variant = envs_[int(rng.integers(len(envs_)))]
+        seed = int(rng.integers(2**31 - 1))
+        torch.manual_seed(seed)
+        env.set_seed(seed)
+        policy.reset(seed=seed)
+        ro = env.rollout(num_blocks, policy, break_when_any_done=False)  # (T,)
+        last = lambda key: torch.cat([ro[key], ro["next", key][-1:]])  # noqa: E731  (T + 1, ...)
+        n = num_blocks + 1
+        return TensorDict(
+            pixels=last("pixels"), proprio=last("proprio"), state=last("state"),
+            action=torch.cat([ro["action"], torch.zeros_like(ro["action"][:1])]),
+            action_valid=torch.arange(n) < num_blocks,
+            episode=torch.full((n,), episode, dtype=torch.int64),
+            step=torch.arange(n, dtype=torch.int64),
+            layout=torch.full((n,), variant, dtype=torch.int64),
+            planner_success=torch.full((n,), bool(ro["next", "success"].any())),
+            batch_size=[n],
+        )
+
+    return play
 
 
 def _make_buffer(path: Path, capacity: int) -> ReplayBuffer:
@@ -183,6 +250,11 @@ if __name__ == "__main__":
                         help="push tasks: the pusher's speed range in px per low-level step (default 15 40)")
     parser.add_argument("--action-noise", type=float, nargs=2, metavar=("LO", "HI"),
                         help="push tasks: per-trajectory std range of Gaussian noise on the pusher's actions")
+    parser.add_argument("--planner", type=Path, metavar="CHECKPOINT",
+                        help="push tasks: trajectories of this checkpoint's Frozen CEM planner, not the explorer")
+    parser.add_argument("--planner-goals", type=Path, metavar="BUFFER",
+                        help="with --planner: the buffer whose trajectories give the start/goal pairs")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (the planner's)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     log = logging.getLogger("collect")
@@ -193,8 +265,10 @@ if __name__ == "__main__":
         args.task = task
     args.task = args.task or "medium_maze"
     # what must match for a restart to continue the same run (no condition: as before it existed)
-    config = {k: v for k, v in vars(args).items()
-              if k not in ("out", "checkpoint_every") and not (k in ("condition", "push_speed", "action_noise") and v is None)}
+    torch.set_num_threads(args.threads)
+    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+              if k not in ("out", "checkpoint_every", "threads")
+              and not (k in ("condition", "push_speed", "action_noise", "planner", "planner_goals") and v is None)}
 
     # ---- build ----
     n_heldout = int(round(args.episodes * args.heldout_fraction))
@@ -212,6 +286,13 @@ if __name__ == "__main__":
         envs, condition_filter = condition_envs(args.condition, args.image_size)
         frame_filter = lambda pixels, i: condition_filter(pixels, args.seed * 100_000 + i)  # noqa: E731
     explorer = EXPLORERS[args.task]
+    play = None
+    if args.planner is not None:
+        if args.task not in ("pusht", "pushobj") or args.condition is not None:
+            parser.error("--planner collects the push tasks' unshifted trajectories (--task pusht or pushobj)")
+        if args.planner_goals is None:
+            parser.error("--planner needs --planner-goals BUFFER (the trajectories its start/goal pairs come from)")
+        play = planner_player(args.planner, args.planner_goals, args.task, args.image_size)
     if args.push_speed is not None or args.action_noise is not None:
         if explorer is not push_explorer:
             parser.error(f"--push-speed and --action-noise apply to the push tasks, not {args.task}")
@@ -247,11 +328,15 @@ if __name__ == "__main__":
         tmp.replace(progress_path)
 
     # ---- loop ----
-    start_time, blocks = time.perf_counter(), 0
+    start_time, blocks, solved = time.perf_counter(), 0, 0
     for i in tqdm(range(completed, args.episodes), initial=completed, total=args.episodes,
                   desc=f"collect {args.condition or args.task}"):
         rng = np.random.default_rng((args.seed, i))
-        rows = collect_trajectory(envs, explorer, rng, args.blocks_per_episode, episode=i, frame_filter=frame_filter)
+        if play is not None:
+            rows = play(rng, args.blocks_per_episode, episode=i)
+            solved += bool(rows["planner_success"][0])
+        else:
+            rows = collect_trajectory(envs, explorer, rng, args.blocks_per_episode, episode=i, frame_filter=frame_filter)
         buffers["heldout" if i in heldout_ids else "train"].extend(rows)
         blocks += args.blocks_per_episode
         if (i + 1) % args.checkpoint_every == 0 or i + 1 == args.episodes:
@@ -261,6 +346,8 @@ if __name__ == "__main__":
     elapsed = time.perf_counter() - start_time
     log.info("%d new blocks in %.1f s: %.1f blocks/s (rendering included)",
              blocks, elapsed, blocks / max(elapsed, 1e-9))
+    if play is not None:
+        log.info("the planner reached its goal in %d of %d new trajectories", solved, args.episodes - completed)
     log.info("train rows %d, held-out rows %d -> %s",
              len(buffers["train"]) if "train" in buffers else 0,
              len(buffers["heldout"]) if "heldout" in buffers else 0, args.out)

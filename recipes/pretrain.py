@@ -47,13 +47,15 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from safetensors.torch import load_file
+from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import SliceSampler
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
+from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
 from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
-from sandwich_rl.data import collect_config, load_buffer, proprio_statistics  # noqa: E402
+from sandwich_rl.data import action_statistics, collect_config, load_buffer, proprio_statistics  # noqa: E402
 from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 
@@ -80,9 +82,22 @@ def parse_args(argv=None):
                    help="measure VCReg spread within the scenes named by this buffer key (e.g. layout)")
     p.add_argument("--reconstruction-weight", type=float, default=0.0,
                    help="weight of an auxiliary pixel reconstruction term (a training-only decoder)")
-    p.add_argument("--init-from", type=Path, default=None, metavar="LAST_PT",
-                   help="start from the weights (and decoder) of another run's last.pt, with a fresh "
-                        "optimiser and schedule (to train a finished run longer)")
+    p.add_argument("--init-from", type=Path, default=None, metavar="LAST_PT_OR_CHECKPOINT",
+                   help="start from the weights (and decoder) of another run's last.pt, or from a saved "
+                        "checkpoint directory (weights only), with a fresh optimiser and schedule")
+    p.add_argument("--freeze-encoder", action="store_true",
+                   help="keep the image encoder as initialised (--init-from) and train the rest on its "
+                        "latents, each frame encoded once")
+    p.add_argument("--mix-data", type=Path, nargs="+", default=None, metavar="BUFFER",
+                   help="more buffers of the same task (e.g. the planner's own trajectories, "
+                        "recipes/collect.py --planner) that give --mix-fraction of every batch's windows")
+    p.add_argument("--mix-fraction", type=float, default=0.5)
+    p.add_argument("--action-stats", choices=["identity", "fit"], default="identity",
+                   help="fit: standardise actions with the training data's mean and std, stored in the "
+                        "checkpoint; the planner samples in those units (identity: raw units)")
+    p.add_argument("--straightening-weight", type=float, default=0.0,
+                   help="weight of the temporal-straightening term on z_v (1 - cos of consecutive "
+                        "latent differences; 0.1 in its paper)")
     p.add_argument("--goal-data", type=Path, default=None, metavar="HELDOUT_BUFFER",
                    help="held-out buffer whose trajectories evaluation draws start/goal pairs from "
                         "(default: --data/heldout); e.g. a fixed goal set shared by models trained on other data")
@@ -96,9 +111,26 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def sample_windows(buffer, k, extra=()):
-    batch = buffer.sample()
-    return batch.reshape(-1, k + 1).select("pixels", "proprio", "action", *extra)  # (B, K + 1)
+def sample_windows(buffer, k, extra=(), mix=None):
+    """Windows ``(B, K + 1)`` of ``buffer`` (and of each ``mix`` buffer, concatenated)."""
+    batches = [buffer.sample()] + [rb.sample() for rb in (mix or [])]
+    keys = ["z_v" if "z_v" in batches[0].keys() else "pixels", "proprio", "action", *extra]
+    return torch.cat([b.reshape(-1, k + 1).select(*keys, strict=False) for b in batches])  # (B, K + 1)
+
+
+@torch.no_grad()
+def encoded_buffer(buffer, model, windows: int, k: int, extra=(), chunk: int = 1024) -> ReplayBuffer:
+    """An in-memory copy of a trajectory buffer with each frame's pixels replaced by the frozen
+    image encoder's ``z_v`` (encoded once, in chunks), sampled in windows of ``K + 1`` frames."""
+    n = len(buffer)
+    keys = ["proprio", "action", "episode", *extra]
+    rows = buffer.storage.get(torch.arange(n)).select(*keys, strict=False).to_tensordict()
+    pixels = buffer.storage.get(torch.arange(n)).get("pixels")
+    rows["z_v"] = torch.cat([model.image_encoder(pixels[i : i + chunk]) for i in range(0, n, chunk)])
+    out = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SliceSampler(slice_len=k + 1, traj_key="episode"),
+                       batch_size=windows * (k + 1))
+    out.extend(rows)
+    return out
 
 
 @torch.no_grad()
@@ -115,8 +147,23 @@ def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None
     Refuses a file that is not a run checkpoint, or one whose model or decoder does not match this
     run's configuration, before any step is taken.
     """
+    if path.is_dir():
+        try:
+            stored = JEPAWorldModel.from_checkpoint(path)
+        except CheckpointError as err:
+            raise SystemExit(f"--init-from {path}: {err}") from None
+        if stored.config != model.config:
+            diff = {k: (v, stored.config.to_dict()[k]) for k, v in model.config.to_dict().items()
+                    if stored.config.to_dict()[k] != v}
+            raise SystemExit(f"--init-from {path}: made with another config; (this run, the checkpoint): {diff}")
+        if decoder is not None:
+            raise SystemExit(f"--init-from {path}: a checkpoint holds no reconstruction decoder; "
+                             "use --reconstruction-weight 0 or a run's last.pt")
+        model.load_weights(load_file(str(path / "model.safetensors")), source=str(path))
+        log.info("initialised from checkpoint %s (hash %s)", path, stored.checkpoint_hash)
+        return int(json.loads((path / "config.json").read_text())["metadata"].get("steps", 0))
     if not path.is_file():
-        raise SystemExit(f"--init-from {path}: no such file (give a run directory's last.pt)")
+        raise SystemExit(f"--init-from {path}: no such file (give a run directory's last.pt or a checkpoint directory)")
     state = torch.load(path, weights_only=False, map_location="cpu")
     if not isinstance(state, dict) or "model" not in state:
         raise SystemExit(f"--init-from {path}: not a checkpoint of recipes/pretrain.py (no 'model' entry)")
@@ -220,6 +267,22 @@ def main(argv=None):
     if args.vcreg_groups is not None and args.vcreg_groups not in train_rb.storage[0].keys():
         raise SystemExit(f"--vcreg-groups {args.vcreg_groups!r}: {args.data} has no such key "
                          f"(it has {sorted(train_rb.storage[0].keys())})")
+    if args.freeze_encoder and (args.init_from is None or args.reconstruction_weight or args.straightening_weight):
+        raise SystemExit("--freeze-encoder trains on the latents of an encoder loaded with --init-from; "
+                         "reconstruction and straightening terms would not change it")
+    if not 0.0 < args.mix_fraction < 1.0:
+        raise SystemExit(f"--mix-fraction must be in (0, 1), got {args.mix_fraction}")
+    mix_rbs = []
+    if args.mix_data:
+        n_mix = max(1, round(args.batch_size * args.mix_fraction / len(args.mix_data)))
+        mix_rbs = [load_buffer(d, SliceSampler(slice_len=k + 1, traj_key="episode"), n_mix * (k + 1))
+                   for d in args.mix_data]
+        train_rb = load_buffer(args.data, SliceSampler(slice_len=k + 1, traj_key="episode"),
+                               (args.batch_size - n_mix * len(mix_rbs)) * (k + 1))
+        for d, rb in zip(args.mix_data, mix_rbs):
+            if rb.storage[0]["pixels"].shape != train_rb.storage[0]["pixels"].shape:
+                raise SystemExit(f"--mix-data {d}: frames {tuple(rb.storage[0]['pixels'].shape)}, "
+                                 f"{args.data}'s {tuple(train_rb.storage[0]['pixels'].shape)}")
     model = JEPAWorldModel.for_config(config)
     if config.encoder == "dinov2":
         model.image_encoder.requires_grad_(False)  # a pretrained ViT stays frozen (DINO-WM)
@@ -228,15 +291,31 @@ def main(argv=None):
         model.proprio_encoder.mean.copy_(mean)
         model.proprio_encoder.std.copy_(std)
     decoder = PixelDecoder(config.visual_dim, config.image_size) if args.reconstruction_weight > 0 else None
+    init_steps = load_initial_weights(args.init_from, model, decoder) if args.init_from is not None else 0
+    if args.action_stats == "fit":
+        a_mean, a_std = action_statistics(train_rb)
+        if args.init_from is not None:
+            model.set_action_statistics(a_mean, a_std)  # refolded: the loaded encoder keeps its function
+        else:
+            model.action_encoder.mean.copy_(a_mean.repeat(config.frameskip))
+            model.action_encoder.std.copy_(a_std.repeat(config.frameskip))
+        log.info("action statistics: mean %s, std %s", a_mean.tolist(), a_std.tolist())
+    if args.freeze_encoder:
+        model.image_encoder.requires_grad_(False)
+        extra = [args.vcreg_groups] if args.vcreg_groups else []
+        log.info("encoding every frame once with the frozen image encoder")
+        train_rb = encoded_buffer(train_rb, model, train_rb.batch_size // (k + 1), k, extra)
+        val_rb = encoded_buffer(val_rb, model, args.val_windows, k)
+        mix_rbs = [encoded_buffer(rb, model, rb.batch_size // (k + 1), k, extra) for rb in mix_rbs]
     trained = nn.ModuleList([model] + ([decoder] if decoder is not None else []))
-    optimizer = torch.optim.AdamW(trained.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    optimizer = torch.optim.AdamW([p for p in trained.parameters() if p.requires_grad], lr=args.lr,
+                                  weight_decay=args.weight_decay)
     g = torch.random.get_rng_state()
     torch.manual_seed(args.seed + 1)
     val_windows = sample_windows(val_rb, k)  # a fixed validation set
     torch.random.set_rng_state(g)
     start, elapsed = 0, 0.0
     ckpt = run_dir / "last.pt"
-    init_steps = load_initial_weights(args.init_from, model, decoder) if args.init_from is not None else 0
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
         model.load_state_dict(state["model"])
@@ -259,12 +338,13 @@ def main(argv=None):
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, args)
-        windows = sample_windows(train_rb, k, extra=[args.vcreg_groups] if args.vcreg_groups else [])
+        windows = sample_windows(train_rb, k, extra=[args.vcreg_groups] if args.vcreg_groups else [], mix=mix_rbs)
         loss, parts = pretraining_loss(
             model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
             visual_variance_weight=args.visual_variance_weight,
             visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
             decoder=decoder, reconstruction_weight=args.reconstruction_weight,
+            straightening_weight=args.straightening_weight,
         )
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite pretraining loss at step {step}: {parts}")
@@ -300,6 +380,8 @@ def main(argv=None):
         "heldout_rows": len(val_rb),
         "steps": args.steps,
         **({"init_from": str(args.init_from), "init_steps": init_steps} if args.init_from is not None else {}),
+        **({"mix_data": [str(d) for d in args.mix_data], "mix_fraction": args.mix_fraction} if args.mix_data else {}),
+        **({"frozen_encoder": True} if args.freeze_encoder else {}),
         "batch_windows": args.batch_size,
         "train_seconds": round(last_val["time"], 1),
         "final_train_pred_mse": sum(last_train) / len(last_train),

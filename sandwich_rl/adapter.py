@@ -30,7 +30,11 @@ def latent_prediction_errors(
     False (end-to-end pretraining). With ``return_latents``, also returns ``(z_v, z_p)`` of
     all frames (for regularisers).
     """
-    z_v, z_p = model.encode_obs(frames["pixels"], frames.get("proprio", None))  # (F, [P,] Dv), (F, Dp)
+    proprio = frames.get("proprio", None)
+    if "z_v" in frames.keys():  # a frozen encoder's latents, computed beforehand (pretraining)
+        z_v, z_p = model.encode_obs(None, proprio, z_v=frames["z_v"])
+    else:
+        z_v, z_p = model.encode_obs(frames["pixels"], proprio)  # (F, [P,] Dv), (F, Dp)
     z_a_raw = model.encode_action_raw(frames["action"])  # (F, Da)
     index = windows["index"]  # (W, K)
     target = (index + 1).clamp(max=z_v.shape[0] - 1)

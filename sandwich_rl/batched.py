@@ -211,10 +211,9 @@ class EpisodeBatchPlanner:
         model = pl.model
         e, n, h = len(rows), pl.num_candidates, pl.horizon
         shape = pl.action_spec.shape
-        low, high = pl.action_spec.space.low, pl.action_spec.space.high
-        mean = torch.zeros(e, h, *shape)
+        mean = torch.zeros(e, h, *shape)  # planning units (LatentCEMPlanner.to_actions)
         if pl.warm_start and self.plans is not None:
-            mean = torch.cat([self.plans[rows][:, 1:], torch.zeros(e, 1, *shape)], 1)
+            mean = torch.cat([pl.to_planning_units(self.plans[rows][:, 1:]), torch.zeros(e, 1, *shape)], 1)
         std = torch.ones(e, h, *shape)
         rep = lambda x: None if x is None else x.repeat_interleave(n, 0)  # noqa: E731  (e, ...) → (e * n, ...)
         z_v, z_p, goal_v, goal_p = rep(z_v), rep(z_p), rep(goal_v), rep(goal_p)
@@ -225,13 +224,14 @@ class EpisodeBatchPlanner:
             noise = torch.stack([torch.randn(n, h, *shape, generator=self.generators[int(i)]) for i in rows])
             candidates = mean[:, None] + std[:, None] * noise
             candidates[:, 0] = mean
-            candidates = torch.maximum(torch.minimum(candidates, high), low)  # (e, N, H, fs, ad)
-            z_a = torch.cat([past, model.encode_action_raw(candidates.flatten(0, 1))], dim=1)
+            candidates, actions = pl.to_actions(candidates)  # (e, N, H, fs, ad) each
+            z_a = torch.cat([past, model.encode_action_raw(actions.flatten(0, 1))], dim=1)
             with autocast:
                 pred_v, pred_p = model.rollout(z_v, z_p, z_a, h, groups=e)
             cost = pl.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
             elites = candidates[pick, torch.topk(cost.reshape(e, n), pl.top_k, largest=False).indices]
             mean, std = elites.mean(1), elites.std(1)
+        mean = pl.to_actions(mean)[1]
         if self.plans is None:
             self.plans = torch.zeros(self.copies, h, *shape)
         self.plans[rows] = mean

@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, Sampler
 
-__all__ = ["collect_config", "load_buffer", "proprio_statistics", "window_frames"]
+__all__ = ["action_statistics", "collect_config", "load_buffer", "proprio_statistics", "window_frames"]
 
 PROGRESS_FILE = "collect_progress.json"  # written by recipes/collect.py beside its buffer
 
@@ -59,6 +59,23 @@ def proprio_statistics(buffer: ReplayBuffer, max_rows: int = 100_000) -> tuple[t
     index = torch.linspace(0, n - 1, min(n, max_rows)).long()
     proprio = buffer.storage.get(index)["proprio"].float()
     return proprio.mean(0), proprio.std(0).clamp_min(1e-6)
+
+
+def action_statistics(buffer: ReplayBuffer, max_rows: int = 100_000) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std per action dimension ``(action_in,)`` of the executed blocks of a buffer.
+
+    Rows whose ``action_valid`` is False (the last row of a trajectory, zeros) are left out; the
+    statistics are pooled over the blocks' low-level steps (every step of a block is the same
+    kind of action), as DINO-WM normalises each action dimension.
+    """
+    n = len(buffer)
+    index = torch.linspace(0, n - 1, min(n, max_rows)).long()
+    rows = buffer.storage.get(index)
+    actions = rows["action"][rows["action_valid"]].float()  # (N, frameskip, action_in)
+    if actions.shape[0] < 2:
+        raise ValueError(f"{actions.shape[0]} executed action blocks: too few to fit action statistics")
+    flat = actions.reshape(-1, actions.shape[-1])
+    return flat.mean(0), flat.std(0).clamp_min(1e-6)
 
 
 def window_frames(windows: TensorDictBase, history: int) -> tuple[TensorDictBase, TensorDictBase]:

@@ -61,6 +61,11 @@ class LatentCEMPlanner(MPCPlannerBase):
     encoded goal, with ``w_t ∝ 2^t`` (``"all"``), only the last step (``"terminal"``), or
     ``"staged"``: terminal for the first ``terminal_cycles`` calls of an episode, then all.
 
+    CEM samples in the data's normalised action units (the model's
+    :attr:`~sandwich_rl.JEPAWorldModel.action_statistics`: std 1 there is the data's std) and the
+    returned block is de-normalised and clipped to ``[-1, 1]`` (:meth:`to_actions`). A model whose
+    statistics are 0 and 1 plans in raw units.
+
     Reads ``pixels``, ``proprio``, ``goal_pixels``, ``goal_proprio`` and, when present, a
     ``context`` sub-tensordict with up to ``K - 1`` earlier frames (``pixels``, ``proprio``)
     and the action blocks executed from them (``action``).
@@ -253,13 +258,42 @@ class LatentCEMPlanner(MPCPlannerBase):
         matrices = TensorDict.from_module(predictor).apply(lambda w: w.to(dtype) if w.dim() == 2 else w)
         return matrices.to_module(predictor)
 
+    def _action_units(self):
+        # a model without action statistics (any object with the rollout interface) plans in raw units
+        stats = getattr(self.model, "action_statistics", None)
+        return stats if stats is not None else (0.0, 1.0)
+
+    def to_planning_units(self, actions: torch.Tensor) -> torch.Tensor:
+        """Raw action blocks ``(..., frameskip, action_in)`` → the units CEM samples in
+        (standardised with the model's :attr:`~sandwich_rl.JEPAWorldModel.action_statistics`)."""
+        loc, scale = self._action_units()
+        return (actions - loc) / scale
+
+    def to_actions(self, units: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Samples in planning units → ``(units, actions)``: the raw blocks de-normalised and clipped
+        to the action spec, and the clipped samples back in planning units (what CEM refits on).
+
+        Examples:
+            >>> import torch
+            >>> from sandwich_rl import JEPAWorldModel
+            >>> wm = JEPAWorldModel("tiny").eval()
+            >>> wm.set_action_statistics(torch.tensor([0.0, 0.5]), torch.tensor([0.2, 0.4]))
+            >>> planner = LatentCEMPlanner(wm, num_candidates=8, top_k=2, optim_steps=1)
+            >>> units, actions = planner.to_actions(torch.tensor([[1.0, 2.0]]).expand(5, 2))
+            >>> actions[0].tolist(), units[0].tolist()  # 0.5 + 0.4 * 2 = 1.3 is clipped to 1
+            ([0.20000000298023224, 1.0], [1.0, 1.25])
+        """
+        loc, scale = self._action_units()
+        low, high = self.action_spec.space.low, self.action_spec.space.high
+        actions = torch.maximum(torch.minimum(loc + scale * units, high), low)
+        return (actions - loc) / scale, actions
+
     def _cem(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
         n, h = self.num_candidates, self.horizon
         shape = self.action_spec.shape  # (frameskip, action_in)
-        low, high = self.action_spec.space.low, self.action_spec.space.high
-        mean = torch.zeros(h, *shape)
+        mean = torch.zeros(h, *shape)  # in planning units: the data's mean block
         if self.warm_start and self._plan is not None:
-            mean = torch.cat([self._plan[1:], torch.zeros(1, *shape)])
+            mean = torch.cat([self.to_planning_units(self._plan[1:]), torch.zeros(1, *shape)])
         std = torch.ones(h, *shape)
         autocast = torch.autocast("cpu", self.autocast_dtype or torch.bfloat16, enabled=self.autocast_dtype is not None)
         past = self.model.encode_action_raw(past_actions).unsqueeze(0).expand(n, -1, -1)  # (N, T-1, Da)
@@ -267,11 +301,11 @@ class LatentCEMPlanner(MPCPlannerBase):
             noise = torch.randn(n, h, *shape, generator=self.generator)
             candidates = mean + std * noise
             candidates[0] = mean
-            candidates = torch.maximum(torch.minimum(candidates, high), low)  # (N, H, fs, ad)
-            z_a = torch.cat([past, self.model.encode_action_raw(candidates)], dim=1)  # (N, T-1+H, Da)
+            candidates, actions = self.to_actions(candidates)  # (N, H, fs, ad) each
+            z_a = torch.cat([past, self.model.encode_action_raw(actions)], dim=1)  # (N, T-1+H, Da)
             with autocast:
                 pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h)
             cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
             elites = candidates[torch.topk(cost, self.top_k, largest=False).indices]
             mean, std = elites.mean(0), elites.std(0)
-        return mean
+        return self.to_actions(mean)[1]

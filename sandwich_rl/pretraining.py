@@ -9,7 +9,7 @@ from torch import nn
 from sandwich_rl.adapter import latent_prediction_errors
 from sandwich_rl.data import window_frames
 
-__all__ = ["vcreg", "pretraining_loss", "PixelDecoder"]
+__all__ = ["vcreg", "straightening", "pretraining_loss", "PixelDecoder"]
 
 
 class PixelDecoder(nn.Module):
@@ -89,6 +89,23 @@ def vcreg(z: torch.Tensor, eps: float = 1e-4, groups: torch.Tensor | None = None
     return variance, off.pow(2).sum() / d
 
 
+def straightening(z: torch.Tensor) -> torch.Tensor:
+    """Temporal-straightening term on latent trajectories ``(B, T, ...)``, ``T >= 3``: the mean of
+    ``1 - cos(z[t+1] - z[t], z[t+2] - z[t+1])`` over consecutive differences (arXiv 2603.12231),
+    0 when each trajectory moves along a straight line at any speed, 2 when it turns back.
+
+    Examples:
+        >>> line = torch.tensor([[[0.0, 0.0], [1.0, 1.0], [3.0, 3.0]]])
+        >>> turn = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]])
+        >>> [round(straightening(z).item(), 4) for z in (line, turn)]
+        [0.0, 1.0]
+    """
+    if z.shape[1] < 3:
+        raise ValueError(f"straightening needs at least 3 frames per trajectory, got shape {tuple(z.shape)}")
+    d = (z[:, 1:] - z[:, :-1]).flatten(2)  # (B, T - 1, D)
+    return (1.0 - torch.nn.functional.cosine_similarity(d[:, 1:], d[:, :-1], dim=-1, eps=1e-8)).mean()
+
+
 def pretraining_loss(
     model,
     windows: TensorDictBase,
@@ -102,6 +119,7 @@ def pretraining_loss(
     decoder: PixelDecoder | None = None,
     reconstruction_weight: float = 0.0,
     reconstruction_frames: int = 64,
+    straightening_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss on dense windows ``(B, K + 1)`` of ``pixels``, ``proprio``, ``action``.
 
@@ -112,6 +130,8 @@ def pretraining_loss(
     apart from those of ``z_p`` (``None``: the shared weights), so that reconstruction alone can
     shape ``z_v`` while VCReg keeps ``z_p`` spread. ``group_key`` (e.g. ``"layout"``) names a
     per-frame scene id in ``windows``: VCReg then measures spread within scenes (:func:`vcreg`).
+    ``straightening_weight`` adds :func:`straightening` of each window's ``z_v`` (part ``straight``).
+    Windows may carry a frozen encoder's precomputed ``z_v`` instead of ``pixels``.
     """
     frames, index = window_frames(windows, model.config.history)
     errors, (z_v, z_p) = latent_prediction_errors(
@@ -132,6 +152,10 @@ def pretraining_loss(
         loss = loss + variance_weight * var_p + covariance_weight * cov_p
         var, cov = var + var_p, cov + cov_p
     parts = {"pred": float(pred.detach()), "var": float(var.detach()), "cov": float(cov.detach())}
+    if straightening_weight:
+        straight = straightening(z_v.reshape(windows.shape[0], windows.shape[1], *z_v.shape[1:]))
+        loss = loss + straightening_weight * straight
+        parts["straight"] = float(straight.detach())
     if decoder is not None:
         pick = torch.linspace(0, z_v.shape[0] - 1, min(reconstruction_frames, z_v.shape[0])).long()
         recon = reconstruction_loss(decoder, z_v[pick], frames["pixels"][pick])

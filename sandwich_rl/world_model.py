@@ -146,6 +146,23 @@ class _VectorEncoder(nn.Module):
         x = x.flatten(x.dim() - len(self.in_shape)).float()
         return self.norm(self.proj((x - self.mean) / self.std))
 
+    @torch.no_grad()
+    def restandardise(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Sets new ``mean``/``std`` buffers and refolds ``proj`` so the encoder's output is unchanged.
+
+        ``W ((x - m0) / s0) + b == W' ((x - m1) / s1) + b'`` with ``W' = W s1 / s0`` and
+        ``b' = b + W (m1 - m0) / s0``: a trained encoder keeps its function while its input units
+        change (e.g. the planner's action units, :attr:`JEPAWorldModel.action_statistics`).
+        """
+        mean = torch.as_tensor(mean, dtype=self.mean.dtype).reshape(self.mean.shape)
+        std = torch.as_tensor(std, dtype=self.std.dtype).reshape(self.std.shape)
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all() and (std > 0).all()):
+            raise ValueError(f"{self.name} statistics must be finite with std > 0, got mean {mean}, std {std}")
+        self.proj.bias.add_(self.proj.weight @ ((mean - self.mean) / self.std))
+        self.proj.weight.mul_(std / self.std)
+        self.mean.copy_(mean)
+        self.std.copy_(std)
+
 
 class _Attention(nn.Module):
     def __init__(self, dim: int, heads: int, head_dim: int, dropout: float):
@@ -396,9 +413,15 @@ class JEPAWorldModel(TensorDictSequential):
         return model
 
     # -- stages -----------------------------------------------------------------------------
-    def encode_obs(self, pixels: torch.Tensor, proprio: torch.Tensor | None = None):
-        """Encodes observations: ``z_v`` (``r_v_in``-corrected when attached) and ``z_p``."""
-        z_v = self.image_encoder(pixels)
+    def encode_obs(self, pixels: torch.Tensor | None, proprio: torch.Tensor | None = None, *, z_v=None):
+        """Encodes observations: ``z_v`` (``r_v_in``-corrected when attached) and ``z_p``.
+
+        ``z_v``, when given, is the frozen image encoder's output for these frames, computed
+        beforehand (``pixels`` is then not read): training a predictor on a frozen encoder
+        encodes each frame of a data set once.
+        """
+        if z_v is None:
+            z_v = self.image_encoder(pixels)
         if self.residuals is not None:
             z_v = self.residuals.visual_in(z_v)
         z_p = None
@@ -407,6 +430,35 @@ class JEPAWorldModel(TensorDictSequential):
                 raise ValueError("this world model needs proprio observations")
             z_p = self.proprio_encoder(proprio)
         return z_v, z_p
+
+    @property
+    def action_statistics(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std ``(frameskip, action_in)`` of the training data's action blocks.
+
+        The action encoder standardises raw blocks with them, and :class:`~sandwich_rl.LatentCEMPlanner`
+        samples in those units (as DINO-WM and AdaJEPA plan in the data's normalised action space)
+        and de-normalises before the env gets a block. A checkpoint trained before they were fitted
+        holds 0 and 1: raw units, as it was evaluated.
+        """
+        enc = self.action_encoder
+        return enc.mean.reshape(enc.in_shape), enc.std.reshape(enc.in_shape)
+
+    def set_action_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Sets :attr:`action_statistics` (broadcast to ``(frameskip, action_in)``, e.g. per action
+        dimension ``(action_in,)``) without changing what the action encoder computes.
+
+        Examples:
+            >>> import torch
+            >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny"))
+            >>> block = torch.rand(5, 2)
+            >>> before = wm.encode_action_raw(block)
+            >>> wm.set_action_statistics(torch.tensor([0.1, -0.2]), torch.tensor([0.3, 0.5]))
+            >>> torch.allclose(wm.encode_action_raw(block), before, atol=1e-5), wm.action_statistics[1][0].tolist()
+            (True, [0.30000001192092896, 0.5])
+        """
+        shape = self.action_encoder.in_shape
+        mean, std = (torch.as_tensor(x, dtype=torch.float32).expand(shape) for x in (mean, std))
+        self.action_encoder.restandardise(mean, std)
 
     def encode_action_raw(self, action: torch.Tensor) -> torch.Tensor:
         """Encodes action blocks ``(..., frameskip, action_in)`` with the frozen action encoder."""

@@ -95,3 +95,57 @@ def test_is_an_mpc_planner_and_plans_with_a_world_model_and_context():
     assert action.shape == (5, 2) and action.abs().max() <= 1
     with pytest.raises(ValueError, match="one episode at a time"):
         planner.planning(td.expand(2))
+
+
+class UnitsToyModel(ToyLatentModel):
+    """The toy model with action statistics: the planner samples in their units."""
+
+    def __init__(self, goal, loc, scale):
+        super().__init__()
+        self.goal = torch.as_tensor(goal)
+        self.action_statistics = (torch.as_tensor(loc).expand(5, 2), torch.as_tensor(scale).expand(5, 2))
+
+    def encode_obs(self, pixels, proprio=None):
+        return self.goal.expand(*pixels.shape[:-3], 2).clone(), None
+
+
+def test_identity_action_statistics_plan_exactly_as_raw_units():
+    raw = LatentCEMPlanner(ToyLatentModel(), num_candidates=32, top_k=4, optim_steps=3, horizon=3)
+    units = LatentCEMPlanner(UnitsToyModel(GOAL, [0.0, 0.0], [1.0, 1.0]), num_candidates=32, top_k=4,
+                             optim_steps=3, horizon=3)
+    for _ in range(2):  # the second call is warm-started
+        assert torch.equal(raw(task())["action"], units(task())["action"])
+    assert torch.equal(raw.plan, units.plan)
+
+
+def test_cem_samples_in_the_data_units_and_returns_the_denormalised_clipped_block():
+    model = UnitsToyModel([2.0, -0.3], loc=[0.9, -0.3], scale=[0.5, 0.05])
+    planner = LatentCEMPlanner(model, num_candidates=200, top_k=30, optim_steps=10, horizon=3)
+    action = planner(task())["action"]
+    first = model.seen[0][:, -3:].unflatten(-1, (5, 2))  # the first iteration's raw candidates
+    torch.testing.assert_close(first[..., 1].std(), torch.tensor(0.05), atol=0.005, rtol=0)  # std 1 in units
+    assert first.max() <= 1.0
+    # the goal (2.0) is out of the action range: the plan climbs from the mean 0.9 to the bound
+    assert (action[:, 0] > 0.95).all() and (action[:, 0] <= 1.0).all()
+    torch.testing.assert_close(action[:, 1], torch.full((5,), -0.3), atol=0.05, rtol=0)  # within 1 data std
+    assert action.max() <= 1.0 and torch.equal(planner.plan[0], action)
+    units, back = planner.to_actions(planner.to_planning_units(planner.plan))
+    assert torch.equal(back, planner.plan)  # the stored plan is already de-normalised and clipped
+
+
+def test_the_env_receives_the_denormalised_plan():
+    from sandwich_rl import AdaptivePlanningPolicy
+
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+    wm.set_action_statistics(torch.tensor([0.6, -0.2]), torch.tensor([0.8, 0.1]))
+    planner = LatentCEMPlanner(wm, num_candidates=16, top_k=4, optim_steps=2, horizon=2)
+    policy = AdaptivePlanningPolicy(planner)
+    frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
+    td = TensorDict({"pixels": frame, "proprio": torch.zeros(4), "goal_pixels": frame + 50,
+                     "goal_proprio": torch.ones(4), "is_init": torch.ones(1, dtype=torch.bool)}, [])
+    action = policy(td)["action"]
+    assert torch.equal(action, planner.plan[0])
+    loc, scale = wm.action_statistics
+    units = planner.to_planning_units(action)
+    torch.testing.assert_close(action, (loc + scale * units).clamp(-1, 1))
+    assert (action[:, 1] - (-0.2)).abs().max() < 0.5  # std 0.1 around -0.2, not the [-1, 1] range

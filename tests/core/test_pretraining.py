@@ -52,3 +52,30 @@ def test_vcreg_groups_measure_spread_within_scenes():
     scenes = torch.arange(64) // 16  # 4 scenes of 16 frames
     z = torch.randn(64, 8) * 0.1 + 10.0 * scenes[:, None].float()  # spread between scenes only
     assert vcreg(z)[0] < 0.01 < 0.8 < vcreg(z, groups=scenes)[0]
+
+
+def test_precomputed_latents_give_the_pixel_loss(model_and_windows):
+    wm, windows = model_and_windows
+    wm.eval()
+    with torch.no_grad():
+        latents = windows.exclude("pixels").set("z_v", wm.image_encoder(windows["pixels"]))
+        assert pretraining_loss(wm, windows)[1] == pretraining_loss(wm, latents)[1]
+
+
+def test_straightening_term_on_a_hand_computed_window(model_and_windows):
+    from sandwich_rl.pretraining import straightening
+
+    # differences (1, 0), (1, 0), (0, 1): cosines 1 and 0 -> mean(1 - cos) = 0.5
+    z = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 1.0]]])
+    assert straightening(z).item() == pytest.approx(0.5)
+    assert straightening(torch.tensor([[[0.0], [1.0], [0.0]]])).item() == pytest.approx(2.0)  # turns back
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        straightening(z[:, :2])
+    wm, windows = model_and_windows
+    wm.eval()
+    base, parts = pretraining_loss(wm, windows)
+    loss, parts = pretraining_loss(wm, windows, straightening_weight=0.1)
+    with torch.no_grad():
+        expected = straightening(wm.image_encoder(windows["pixels"]))
+    assert parts["straight"] == pytest.approx(expected.item(), rel=1e-5)
+    assert loss.item() == pytest.approx(base.item() + 0.1 * expected.item(), rel=1e-5)

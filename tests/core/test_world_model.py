@@ -107,3 +107,21 @@ def test_config_rejects_bad_values():
         WorldModelConfig.preset("nope")
     with pytest.raises(ValueError, match="unknown WorldModelConfig fields"):
         WorldModelConfig.from_dict({"widht": 3})
+
+
+def test_action_statistics_are_saved_loaded_and_keep_the_encoder(tmp_path):
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny"))
+    blocks = torch.rand(7, 5, 2) * 2 - 1
+    before = wm.encode_action_raw(blocks)
+    assert torch.equal(wm.action_statistics[0], torch.zeros(5, 2))  # a fresh model plans in raw units
+    wm.set_action_statistics(torch.tensor([0.1, -0.2]), torch.tensor([0.3, 0.6]))
+    torch.testing.assert_close(wm.encode_action_raw(blocks), before, atol=1e-5, rtol=1e-5)
+    wm.save(tmp_path)
+    loaded = JEPAWorldModel.from_checkpoint(tmp_path)
+    mean, std = loaded.action_statistics
+    assert mean.shape == (5, 2) and torch.allclose(mean[:, 1], torch.tensor(-0.2))
+    assert torch.allclose(std[:, 0], torch.tensor(0.3))
+    torch.testing.assert_close(loaded.encode_action_raw(blocks), before, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="std > 0"):
+        wm.set_action_statistics(torch.zeros(2), torch.tensor([0.0, 1.0]))

@@ -82,3 +82,43 @@ def test_action_noise_is_pinned_for_push_tasks_and_refused_elsewhere(tmp_path, m
         collect("medium_maze", tmp_path / "maze", "--action-noise", "0.5", "1.0")
     with pytest.raises(SystemExit):
         collect("pusht", tmp_path / "bad", "--action-noise", "1.0", "0.5")
+
+
+def test_planner_collection_resumes_to_the_uninterrupted_buffer(tmp_path, monkeypatch):
+    import json
+
+    from envs.push import PushEnv
+    from sandwich_rl import JEPAWorldModel, WorldModelConfig
+
+    def collect(task, out, *extra):
+        monkeypatch.setattr(sys, "argv", ["collect.py", "--task", task, "--image-size", "16", "--out", str(out),
+                                          "--checkpoint-every", "1", *extra])
+        runpy.run_path(str(SCRIPT), run_name="__main__")
+
+    collect("pusht", tmp_path / "goals", "--episodes", "3", "--blocks-per-episode", "8")
+    JEPAWorldModel(WorldModelConfig.preset("tiny")).eval().save(tmp_path / "ckpt")
+    planner = ["--episodes", "3", "--blocks-per-episode", "2", "--planner", str(tmp_path / "ckpt"),
+               "--planner-goals", str(tmp_path / "goals")]
+    collect("pusht", tmp_path / "full", *planner)
+
+    original, calls = PushEnv.step_low_level, {"n": 0}
+
+    def crashing(self, action):  # dies inside the third trajectory (two are checkpointed)
+        calls["n"] += 1
+        if calls["n"] > 2 * 2 * 5 + 3:
+            raise KeyboardInterrupt
+        original(self, action)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(PushEnv, "step_low_level", crashing)
+        with pytest.raises(KeyboardInterrupt):
+            collect("pusht", tmp_path / "resumed", *planner)
+    assert json.loads((tmp_path / "resumed" / "collect_progress.json").read_text())["completed"] == 2
+    collect("pusht", tmp_path / "resumed", *planner)
+    full, resumed = _rows(tmp_path / "full"), _rows(tmp_path / "resumed")
+    assert full.batch_size == resumed.batch_size == torch.Size([3 * 3])
+    assert (full == resumed).all()
+    assert full["action_valid"].tolist() == [True, True, False] * 3
+    assert full["action"].abs().max() <= 1.0 and full["pixels"].shape == (9, 16, 16, 3)
+    with pytest.raises(SystemExit):  # --planner needs its goal buffer
+        collect("pusht", tmp_path / "other", "--episodes", "1", "--planner", str(tmp_path / "ckpt"))

@@ -217,3 +217,45 @@ def test_plot_curves_joins_a_continued_run_after_its_parent(monkeypatch, tmp_pat
     assert (tmp_path / "curves.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="not a recipes/pretrain.py run"):
         main([str(tmp_path), "--out", str(tmp_path / "x.png")])
+
+
+def test_action_statistics_are_fitted_and_saved(monkeypatch, tmp_path, data):
+    from sandwich_rl.data import action_statistics, load_buffer
+
+    run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
+        "--steps", 2, "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--warmup", "1",
+        "--action-stats", "fit", "--threads", "1", "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
+    mean, std = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt").action_statistics
+    want_mean, want_std = action_statistics(load_buffer(data))
+    assert mean.shape == (5, 2) and not torch.allclose(std, torch.ones(5, 2))
+    torch.testing.assert_close(mean, want_mean.expand(5, 2))
+    torch.testing.assert_close(std, want_std.expand(5, 2))
+
+
+def test_frozen_encoder_continues_a_checkpoint_on_mixed_data(monkeypatch, tmp_path, data):
+    pretrain(monkeypatch, data, tmp_path / "base_run", tmp_path / "base", 2)
+    run(monkeypatch, "pretrain.py", "--data", data, "--mix-data", data / "heldout", "--mix-fraction", "0.5",
+        "--preset", "cpu-push", "--config-override", TINY, "--init-from", tmp_path / "base", "--freeze-encoder",
+        "--action-stats", "fit", "--steps", 3, "--batch-size", "4", "--val-windows", "4", "--val-every", "3",
+        "--warmup", "1", "--threads", "1", "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
+    base, tuned = (JEPAWorldModel.from_checkpoint(tmp_path / d) for d in ("base", "ckpt"))
+    for (name, a), b in zip(base.image_encoder.state_dict().items(), tuned.image_encoder.state_dict().values()):
+        assert torch.equal(a, b), name  # the encoder, hence the planning cost, is the base's
+    assert not torch.equal(base.predictor.blocks[0].mlp[1].weight, tuned.predictor.blocks[0].mlp[1].weight)
+    blocks = torch.rand(3, 5, 2) * 2 - 1  # the action statistics were refolded, not retrained from scratch
+    assert tuned.action_statistics[1].ne(1).all()
+    meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())["metadata"]
+    assert meta["frozen_encoder"] and meta["mix_data"] == [str(data / "heldout")] and meta["init_steps"] == 2
+    assert torch.isfinite(tuned.encode_action_raw(blocks)).all()
+
+
+def test_frozen_encoder_needs_a_loaded_encoder(monkeypatch, tmp_path, data):
+    with pytest.raises(SystemExit, match="--freeze-encoder"):
+        pretrain_args = ["--data", data, "--preset", "cpu-push", "--config-override", TINY, "--freeze-encoder",
+                         "--steps", 1, "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt"]
+        run(monkeypatch, "pretrain.py", *pretrain_args)
+    other = json.dumps({**json.loads(TINY), "depth": 2})
+    pretrain(monkeypatch, data, tmp_path / "base_run", tmp_path / "base", 2)
+    with pytest.raises(SystemExit, match="another config"):
+        run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", other,
+            "--init-from", tmp_path / "base", "--steps", 1, "--run-dir", tmp_path / "run2", "--out", tmp_path / "c2")
