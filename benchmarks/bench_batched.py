@@ -19,7 +19,8 @@ from pathlib import Path
 import torch
 
 from sandwich_rl import JEPAWorldModel
-from sandwich_rl.evaluation import EvalSettings, run_cell
+from envs.benchmark import run_cell
+from sandwich_rl.evaluation import EvalSettings
 
 CKPT = Path(__file__).resolve().parents[1] / "checkpoints"
 

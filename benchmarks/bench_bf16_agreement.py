@@ -16,7 +16,7 @@ from torchrl.data.replay_buffers import SliceSampler
 
 from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
 from sandwich_rl.data import load_buffer
-from sandwich_rl.evaluation import TASK_PLANNING
+from envs.benchmark import TASK_PLANNING
 
 
 def main():

@@ -130,6 +130,7 @@ def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
 
     from sandwich_rl import JEPAWorldModel, make_arm
     from sandwich_rl.data import load_buffer
+    from envs.benchmark import TASK_PLANNING
     from sandwich_rl.evaluation import EVAL_PRESETS, build_policy
 
     wm = JEPAWorldModel.from_checkpoint(checkpoint)
@@ -153,7 +154,7 @@ def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
         env = conditions.make_env(condition, image_size=image_size, terminate_on_success=False,
                                   goal_source=trajs, goal_offset=5)
         envs_.append((env.append_transform(InitTracker()), SHAPES.index(shape)))
-    policy = build_policy(make_arm("frozen", wm), task, EVAL_PRESETS["cpu"], seed=0)
+    policy = build_policy(make_arm("frozen", wm), EVAL_PRESETS["cpu"], seed=0, planning=TASK_PLANNING[task])
 
     def play(rng, num_blocks: int, episode: int) -> TensorDictBase:
         env, variant = envs_[int(rng.integers(len(envs_)))]

@@ -43,7 +43,8 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl import ARMS, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
-from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell  # noqa: E402
+from envs.benchmark import run_cell  # noqa: E402
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
 
 log = logging.getLogger("evaluate")

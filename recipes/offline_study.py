@@ -15,7 +15,7 @@ condition's checkpoint ``CHECKPOINTS/<model>``:
    ``sandwich_rl.offline.fit_arm`` on at most each of ``--sizes`` transitions, all scored on
    the same held-out trajectories; parameters and provenance go to
    ``OUT/fits/<condition>/<arm>/n<size>``.
-3. **planning**: evaluation cells (``sandwich_rl.evaluation.run_cell``) of four variants:
+3. **planning**: evaluation cells (``envs.benchmark.run_cell``) of four variants:
    ``frozen``, ``online`` (Sandwich adapted online, the paper's protocol), ``offline``
    (Sandwich fitted on ``--eval-size`` transitions, a fixed correction) and ``offline_online``
    (the offline fit as the starting point of every episode's online adaptation), records under
@@ -48,7 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl import JEPAWorldModel, make_arm  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
-from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell  # noqa: E402
+from envs.benchmark import run_cell  # noqa: E402
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
 from sandwich_rl.offline import (  # noqa: E402
     PROVENANCE_FILE, fit_arm, load_arm_parameters, read_provenance, save_arm_parameters, score_arm,
 )

@@ -56,7 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
 from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
 from sandwich_rl.data import action_statistics, collect_config, load_buffer, proprio_statistics  # noqa: E402
-from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
+from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 
 log = logging.getLogger("pretrain")

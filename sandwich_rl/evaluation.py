@@ -1,13 +1,13 @@
-"""The evaluation protocol (paper §IV-A, SPEC §5-§6): cells of (condition, arm, seed) episodes.
+"""Episodes of any TorchRL env and their records: the protocol settings, the policy, one episode.
 
-One *cell* loads the condition's checkpoint, builds the arm, the planner and the adapter once,
-and plays its episodes with :meth:`torchrl.envs.EnvBase.rollout`. Episode ``e`` of seed ``s``
-seeds the environment (start and goal) and the planner noise with ``s * 100_000 + e``, so every
-arm sees the same start/goal pairs and the same noise (the paired design).
-
-Each finished episode is one JSON record (see :data:`RECORD_FIELDS`) written atomically by
-:class:`RecordStore`; a cell skips the episodes whose record exists, so an interrupted run started
-again loses nothing and repeats nothing.
+This module knows no task: :func:`run_episode` plays an :class:`~sandwich_rl.AdaptivePlanningPolicy`
+in any env that reports ``success``, ``distance`` and ``state`` (paper §IV-A), and
+:class:`RecordStore` keeps one JSON record per episode (see :data:`RECORD_FIELDS`), written
+atomically, so an interrupted run started again loses nothing and repeats nothing. Episode ``e``
+of seed ``s`` is seeded with :func:`episode_seed` (start, goal and planner noise), so every arm
+sees the same start/goal pairs and the same noise (the paired design). The benchmark's cells of
+(condition, arm, seed) episodes, with its checkpoints, planning costs and start/goal sources,
+are ``envs.benchmark.run_cell``.
 """
 from __future__ import annotations
 
@@ -21,40 +21,23 @@ from dataclasses import asdict, dataclass
 from typing import Any
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from sandwich_rl.adapter import TestTimeAdapter
-from sandwich_rl.arms import make_arm
-from sandwich_rl.batched import BATCHABLE_ARMS, play_episodes
-from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy
-from sandwich_rl.world_model import JEPAWorldModel
 
 __all__ = [
     "EvalSettings",
     "EVAL_PRESETS",
-    "TASK_PLANNING",
     "RecordStore",
+    "build_policy",
     "episode_seed",
-    "run_cell",
     "run_episode",
     "code_version",
 ]
 
 log = logging.getLogger(__name__)
-
-# Per-task cost (SPEC §5). The paper gives PushObj's; PushT uses the same pushing cost.
-TASK_PLANNING = {
-    "medium_maze": dict(cost="all", proprio_weight=0.0),
-    "diverse_maze": dict(cost="all", proprio_weight=1.0),
-    "pusht": dict(cost="staged", proprio_weight=1.0),
-    "pushobj": dict(cost="staged", proprio_weight=1.0),
-    "cube": dict(cost="terminal", proprio_weight=0.0),  # DINO-WM's objective: the last predicted frame
-}
-GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push checkpoint
-
 
 @dataclass(frozen=True)
 class EvalSettings:
@@ -75,7 +58,7 @@ class EvalSettings:
             without parameters (``frozen``) ignore it; any other arm must be the saved one.
         online: False makes the arm a fixed correction: the adapter measures the prediction
             error but takes no adaptation step.
-        planning: planner keyword arguments over the task's :data:`TASK_PLANNING` (for example
+        planning: planner keyword arguments over the task's planning cost (for example
             ``{"proprio_weight": 10.0}``), for studies of the planning cost; as a tuple of
             ``(key, value)`` pairs, so the settings stay hashable.
 
@@ -203,42 +186,25 @@ class RecordStore:
             )
 
 
-def _goal_source(condition, checkpoint: Path) -> dict:
-    """Push and cube tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
-    if condition.task not in ("pusht", "pushobj", "cube"):
-        return {}
-    file = checkpoint / GOAL_TRAJECTORIES
-    if not file.is_file():
-        log.warning("%s not found: start/goal pairs come from the env's own exploratory generator", file)
-        return {}
-    data = np.load(file)
-    if condition.task == "cube":
-        return {"goal_source": (data["states"], data["actions"])}
-    from envs.push import SHAPES, ExploratoryGoalSource
+def build_policy(arm, settings: EvalSettings, seed: int, planning: dict | None = None) -> AdaptivePlanningPolicy:
+    """The evaluation's policy for one arm: its CEM planner (the settings' CEM sizes, and the
+    planning cost ``planning`` over ``settings.planning``) and its adapter (the settings' reset
+    mode; no steps when ``settings.online`` is False).
 
-    shape = condition.base_kwargs.get("shape", "T")
-    states = data["states"][data["shape"] == SHAPES.index(shape)]
-    if len(states):
-        return {"goal_source": states, "goal_offset": int(data["goal_offset"])}
-    # A shape unseen in training: the env generates its own trajectories, at the push speed of the
-    # held-out ones, so its pairs are as far apart as the seen shapes'.
-    if "push_speed" not in data:
-        log.warning("%s does not say the speed of its pushes: %s pairs come from pushes at the "
-                    "generator's default speed", file, condition.name)
-        return {}
-    return {"goal_source": ExploratoryGoalSource(push_speed=tuple(data["push_speed"]))}
-
-
-def build_policy(arm, task: str, settings: EvalSettings, seed: int) -> AdaptivePlanningPolicy:
-    """The evaluation's policy for one arm: its CEM planner (the settings' and the task's planning
-    options) and its adapter (the settings' reset mode; no steps when ``settings.online`` is False).
+    Args:
+        arm: the :class:`~sandwich_rl.Arm` to play.
+        settings: the protocol.
+        seed: the policy's base seed (:class:`~sandwich_rl.AdaptivePlanningPolicy`).
+        planning: :class:`~sandwich_rl.LatentCEMPlanner` cost options of the task (e.g.
+            ``{"cost": "staged", "proprio_weight": 1.0}``; the benchmark's are
+            ``envs.benchmark.TASK_PLANNING``); ``settings.planning`` overrides them.
 
     Examples:
         >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
         >>> arm = make_arm("sandwich", JEPAWorldModel(WorldModelConfig.preset("tiny")))
-        >>> policy = build_policy(arm, "medium_maze", EVAL_PRESETS["smoke"], seed=0)
-        >>> policy.planner.num_candidates, policy.planner.horizon
-        (16, 3)
+        >>> policy = build_policy(arm, EVAL_PRESETS["smoke"], seed=0, planning={"cost": "all"})
+        >>> policy.planner.num_candidates, policy.planner.horizon, policy.planner.cost
+        (16, 3, 'all')
     """
     planner = LatentCEMPlanner(
         arm.model,
@@ -246,7 +212,7 @@ def build_policy(arm, task: str, settings: EvalSettings, seed: int) -> AdaptiveP
         top_k=settings.top_k,
         optim_steps=settings.optim_steps,
         horizon=settings.horizon,
-        **{**TASK_PLANNING.get(task, {}), **dict(settings.planning)},
+        **{**(planning or {}), **dict(settings.planning)},
     )
     adapter = TestTimeAdapter(arm, reset=settings.reset, update=settings.online)
     return AdaptivePlanningPolicy(planner, adapter, seed=seed)
@@ -280,76 +246,3 @@ def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSe
         "states": [rollout["state"][0].tolist()] + rollout["next", "state"].tolist(),
         **({"excluded_starts": int(rollout["excluded_starts"][0])} if "excluded_starts" in rollout.keys() else {}),
     }
-
-
-def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
-             out: str | Path, on_episode=None, batch_episodes: int = 1) -> int:
-    """Plays the missing episodes of one cell; returns how many it played.
-
-    Args:
-        condition_name: a registered condition (``envs.list_conditions()``).
-        arm_name: an arm of :data:`sandwich_rl.ARMS`.
-        seed: evaluation seed.
-        settings: the protocol.
-        checkpoints: directory holding one checkpoint per model name (``medium_maze``, ...).
-        out: the run directory (records go under ``out/records``).
-        on_episode: optional callback ``(record) -> None`` after each episode (progress bars).
-        batch_episodes: play this many episodes together (:func:`sandwich_rl.batched.play_episodes`:
-            one predictor batch for all their candidates, per-episode residuals and Adam states).
-            Only for ``frozen`` and the Sandwich arms with ``reset="episode"``; other arms play one
-            at a time. The records equal sequential ones to floating-point tolerance.
-    """
-    import envs
-    from torchrl.envs import InitTracker
-
-    torch.set_num_threads(settings.threads)
-    store = RecordStore(out)
-    todo = [e for e in range(settings.episodes) if not store.exists(condition_name, arm_name, seed, e)]
-    if not todo:
-        return 0
-    condition = envs.get_condition(condition_name)
-    ckpt = Path(checkpoints) / condition.model
-    wm = JEPAWorldModel.from_checkpoint(ckpt)
-    store.require_checkpoint(condition_name, wm.checkpoint_hash, ckpt)
-    arm = make_arm(arm_name, wm)
-    if settings.init_params is not None and arm.adapts:
-        load_arm_parameters(arm, settings.init_params)
-        arm.set_initial_state()  # the per-episode reset returns to the loaded values
-    policy = build_policy(arm, condition.task, settings, seed)
-    goal_source = _goal_source(condition, ckpt)
-
-    def make_env():
-        env = envs.make_env(
-            condition_name, image_size=wm.config.image_size, terminate_on_success=settings.early_stop, **goal_source
-        )
-        env.append_transform(InitTracker())
-        return env
-
-    version = code_version()
-
-    def finish(episode: int, measured: dict) -> None:
-        record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
-        record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version)
-        store.write(record)
-        if on_episode is not None:
-            on_episode(record)
-
-    batched = batch_episodes > 1 and arm_name in BATCHABLE_ARMS and settings.reset == "episode"
-    if batched:
-        pool = [make_env() for _ in range(min(batch_episodes, len(todo)))]
-        for i in range(0, len(todo), batch_episodes):
-            chunk = todo[i : i + batch_episodes]
-            seeds = [episode_seed(seed, e) for e in chunk]
-            results = play_episodes(pool[: len(chunk)], arm, policy.planner, seeds, cycles=settings.cycles,
-                                    early_stop=settings.early_stop, online=settings.online)
-            for episode, measured in zip(chunk, results):
-                finish(episode, measured)
-        for env in pool:
-            env.close()
-        return len(todo)
-    env = make_env()
-    for episode in todo:
-        finish(episode, run_episode(env, policy, episode_seed(seed, episode), settings))
-    env.close()
-    return len(todo)
-

@@ -26,7 +26,7 @@ import pretrain  # noqa: E402  (recipes/pretrain.py)
 
 from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
-from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
+from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
 
 
 def export(run_dir: Path, out: Path) -> JEPAWorldModel:

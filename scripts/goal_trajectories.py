@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 import pretrain  # noqa: E402  (recipes/pretrain.py)
 
 from sandwich_rl.data import load_buffer  # noqa: E402
-from sandwich_rl.evaluation import GOAL_TRAJECTORIES  # noqa: E402
+from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
 
 
 def rewrite(checkpoint: Path, buffer: Path) -> dict:

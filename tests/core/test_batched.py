@@ -6,7 +6,8 @@ import torch
 
 from sandwich_rl import JEPAWorldModel, WorldModelConfig
 from sandwich_rl.batched import EpisodeAdam, StackedResiduals
-from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
+from envs.benchmark import run_cell
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore
 from sandwich_rl.residuals import SandwichResiduals
 
 

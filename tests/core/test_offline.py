@@ -13,7 +13,8 @@ from sandwich_rl import JEPAWorldModel, TestTimeAdapter, make_arm
 from sandwich_rl.adapter import latent_prediction_errors
 from sandwich_rl.arms import Arm
 from sandwich_rl.data import load_buffer, window_frames
-from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
+from envs.benchmark import run_cell
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore
 from sandwich_rl.offline import (
     fit_arm,
     load_arm_parameters,
@@ -258,7 +259,7 @@ def test_a_fixed_correction_measures_but_never_steps(pretrained):
 
 
 def test_run_cell_starts_every_episode_from_the_loaded_parameters(pretrained, tmp_path, monkeypatch):
-    import sandwich_rl.evaluation as evaluation
+    import envs.benchmark as evaluation
 
     wm = JEPAWorldModel.from_checkpoint(pretrained)
     fitted = make_arm("sandwich", wm)

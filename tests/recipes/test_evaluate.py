@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sandwich_rl import JEPAWorldModel
-from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore, run_cell
+from envs.benchmark import run_cell
+from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore
 
 SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "evaluate.py"
 VOLATILE = ("wall_time", "code_version")
@@ -92,10 +93,11 @@ def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_pa
     from dataclasses import replace
 
     from sandwich_rl.arms import make_arm
+    from envs.benchmark import TASK_PLANNING
     from sandwich_rl.evaluation import build_policy
 
     settings = replace(EVAL_PRESETS["smoke"], planning=(("proprio_weight", 7.0),))
-    planner = build_policy(make_arm("frozen", JEPAWorldModel("tiny")), "pusht", settings, seed=0).planner
+    planner = build_policy(make_arm("frozen", JEPAWorldModel("tiny")), settings, seed=0, planning=TASK_PLANNING["pusht"]).planner
     assert planner.proprio_weight == 7.0 and planner.cost == "staged"  # the task's own cost stays
     base = ["--conditions", "pusht/none", "--arms", "frozen", "--preset", "smoke", "--checkpoints", checkpoints,
             "--out", tmp_path]
@@ -171,16 +173,16 @@ def _goal_file(path, push_speed=None):
 def test_an_unseen_shape_draws_its_pairs_at_the_held_out_push_speed(tmp_path, caplog):
     import envs
     from envs.push import ExploratoryGoalSource
-    from sandwich_rl.evaluation import _goal_source
+    from envs.benchmark import goal_source
 
     _goal_file(tmp_path, push_speed=(3.0, 8.0))
-    seen = _goal_source(envs.get_condition("pushobj/T"), tmp_path)
+    seen = goal_source(envs.get_condition("pushobj/T"), tmp_path)
     assert seen["goal_source"].shape == (2, 21, 7) and seen["goal_offset"] == 5
-    unseen = _goal_source(envs.get_condition("pushobj/square"), tmp_path)["goal_source"]
+    unseen = goal_source(envs.get_condition("pushobj/square"), tmp_path)["goal_source"]
     assert isinstance(unseen, ExploratoryGoalSource) and unseen.push_speed == (3.0, 8.0)
 
     _goal_file(tmp_path)  # an older file, without the speed
-    assert _goal_source(envs.get_condition("pushobj/square"), tmp_path) == {}
+    assert goal_source(envs.get_condition("pushobj/square"), tmp_path) == {}
     assert "does not say the speed" in caplog.text
 
 

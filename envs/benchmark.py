@@ -1,0 +1,136 @@
+"""The benchmark's evaluation protocol: cells of (condition, arm, seed) episodes (paper §IV-A).
+
+One *cell* loads the condition's checkpoint (``CHECKPOINTS/<model>``), builds the arm, the
+planner (with the task's planning cost, :data:`TASK_PLANNING`) and the adapter once, and plays
+its episodes with :func:`sandwich_rl.evaluation.run_episode`, from the start/goal pairs of the
+held-out trajectories shipped beside a push or cube checkpoint (:func:`goal_source`). Episode
+``e`` of seed ``s`` seeds the environment and the planner noise with
+:func:`~sandwich_rl.evaluation.episode_seed`, so every arm sees the same pairs and noise.
+
+This is the part of evaluation that knows the benchmark; ``sandwich_rl`` plays any env.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.envs import InitTracker
+
+from envs.push import SHAPES, ExploratoryGoalSource
+from envs.registry import get_condition, make_env
+from sandwich_rl.arms import make_arm
+from sandwich_rl.batched import BATCHABLE_ARMS, play_episodes
+from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, code_version, episode_seed,
+                                    run_episode)
+from sandwich_rl.offline import load_arm_parameters
+from sandwich_rl.world_model import JEPAWorldModel
+
+__all__ = ["GOAL_TRAJECTORIES", "TASK_PLANNING", "goal_source", "run_cell"]
+
+log = logging.getLogger(__name__)
+
+# Per-task planning cost (the paper's §IV-A). The paper gives PushObj's; PushT uses the same pushing cost.
+TASK_PLANNING = {
+    "medium_maze": dict(cost="all", proprio_weight=0.0),
+    "diverse_maze": dict(cost="all", proprio_weight=1.0),
+    "pusht": dict(cost="staged", proprio_weight=1.0),
+    "pushobj": dict(cost="staged", proprio_weight=1.0),
+    "cube": dict(cost="terminal", proprio_weight=0.0),  # DINO-WM's objective: the last predicted frame
+}
+GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push checkpoint
+
+
+def goal_source(condition, checkpoint: Path) -> dict:
+    """Push and cube tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
+    if condition.task not in ("pusht", "pushobj", "cube"):
+        return {}
+    file = checkpoint / GOAL_TRAJECTORIES
+    if not file.is_file():
+        log.warning("%s not found: start/goal pairs come from the env's own exploratory generator", file)
+        return {}
+    data = np.load(file)
+    if condition.task == "cube":
+        return {"goal_source": (data["states"], data["actions"])}
+    shape = condition.base_kwargs.get("shape", "T")
+    states = data["states"][data["shape"] == SHAPES.index(shape)]
+    if len(states):
+        return {"goal_source": states, "goal_offset": int(data["goal_offset"])}
+    # A shape unseen in training: the env generates its own trajectories, at the push speed of the
+    # held-out ones, so its pairs are as far apart as the seen shapes'.
+    if "push_speed" not in data:
+        log.warning("%s does not say the speed of its pushes: %s pairs come from pushes at the "
+                    "generator's default speed", file, condition.name)
+        return {}
+    return {"goal_source": ExploratoryGoalSource(push_speed=tuple(data["push_speed"]))}
+
+
+def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
+             out: str | Path, on_episode=None, batch_episodes: int = 1) -> int:
+    """Plays the missing episodes of one cell; returns how many it played.
+
+    Args:
+        condition_name: a registered condition (``envs.list_conditions()``).
+        arm_name: an arm of :data:`sandwich_rl.ARMS`.
+        seed: evaluation seed.
+        settings: the protocol.
+        checkpoints: directory holding one checkpoint per model name (``medium_maze``, ...).
+        out: the run directory (records go under ``out/records``).
+        on_episode: optional callback ``(record) -> None`` after each episode (progress bars).
+        batch_episodes: play this many episodes together (:func:`sandwich_rl.batched.play_episodes`:
+            one predictor batch for all their candidates, per-episode residuals and Adam states).
+            Only for ``frozen`` and the Sandwich arms with ``reset="episode"``; other arms play one
+            at a time. The records equal sequential ones to floating-point tolerance.
+    """
+    torch.set_num_threads(settings.threads)
+    store = RecordStore(out)
+    todo = [e for e in range(settings.episodes) if not store.exists(condition_name, arm_name, seed, e)]
+    if not todo:
+        return 0
+    condition = get_condition(condition_name)
+    ckpt = Path(checkpoints) / condition.model
+    wm = JEPAWorldModel.from_checkpoint(ckpt)
+    store.require_checkpoint(condition_name, wm.checkpoint_hash, ckpt)
+    arm = make_arm(arm_name, wm)
+    if settings.init_params is not None and arm.adapts:
+        load_arm_parameters(arm, settings.init_params)
+        arm.set_initial_state()  # the per-episode reset returns to the loaded values
+    policy = build_policy(arm, settings, seed, TASK_PLANNING.get(condition.task))
+    goal = goal_source(condition, ckpt)
+
+    def cell_env():
+        env = make_env(
+            condition_name, image_size=wm.config.image_size, terminate_on_success=settings.early_stop, **goal
+        )
+        env.append_transform(InitTracker())
+        return env
+
+    version = code_version()
+
+    def finish(episode: int, measured: dict) -> None:
+        record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
+        record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version)
+        store.write(record)
+        if on_episode is not None:
+            on_episode(record)
+
+    batched = batch_episodes > 1 and arm_name in BATCHABLE_ARMS and settings.reset == "episode"
+    if batched:
+        pool = [cell_env() for _ in range(min(batch_episodes, len(todo)))]
+        for i in range(0, len(todo), batch_episodes):
+            chunk = todo[i : i + batch_episodes]
+            seeds = [episode_seed(seed, e) for e in chunk]
+            results = play_episodes(pool[: len(chunk)], arm, policy.planner, seeds, cycles=settings.cycles,
+                                    early_stop=settings.early_stop, online=settings.online)
+            for episode, measured in zip(chunk, results):
+                finish(episode, measured)
+        for env in pool:
+            env.close()
+        return len(todo)
+    env = cell_env()
+    for episode in todo:
+        finish(episode, run_episode(env, policy, episode_seed(seed, episode), settings))
+    env.close()
+    return len(todo)
+
