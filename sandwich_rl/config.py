@@ -29,6 +29,10 @@ class WorldModelConfig:
         encoder_channels: output channels of each downsampling stage (``"dinov2"``: unused).
         head_hidden: hidden width of the projection head ``Linear(flat, head_hidden) → GELU →
             Linear(head_hidden, visual_dim) → LayerNorm``.
+        head: ``"mlp"`` (that head: one global vector) or ``"spatial"`` (a 1×1 convolution of the
+            backbone's grid to ``visual_dim / grid²`` channels, flattened, then LayerNorm: the
+            latent keeps where things are, as the temporal-straightening paper's spatial latent;
+            the token, predictor and residuals are unchanged).
         visual_dim: width of the visual latent ``z_v``.
         proprio_in: proprio input size (0: no proprio, as in DINO-WM).
         proprio_dim: width of ``z_p``.
@@ -53,6 +57,7 @@ class WorldModelConfig:
     encoder: str = "conv"
     encoder_channels: tuple[int, ...] = (32, 64, 128, 128)
     head_hidden: int = 512
+    head: str = "mlp"
     visual_dim: int = 384
     proprio_in: int = 4
     proprio_dim: int = 10
@@ -86,6 +91,11 @@ class WorldModelConfig:
                 f"a {self.encoder!r} encoder at {self.image_size} px gives {self.encoder_grid**2} patches, "
                 f"but num_patches is {self.num_patches}"
             )
+        if self.head not in ("mlp", "spatial"):
+            raise ValueError(f"head must be 'mlp' or 'spatial', got {self.head!r}")
+        if self.head == "spatial" and (self.encoder not in ("conv", "resnet") or self.visual_dim % self.encoder_grid**2):
+            raise ValueError(f"a spatial head needs a conv/resnet encoder and visual_dim divisible by its "
+                             f"{self.encoder_grid}x{self.encoder_grid} grid, got {self.encoder!r}, {self.visual_dim}")
         if self.history < 1 or self.depth < 1:
             raise ValueError("history and depth must be at least 1")
 

@@ -110,6 +110,10 @@ class ImageEncoder(nn.Module):
         stage = _ResBlock if config.encoder == "resnet" else _conv_stage
         self.backbone = nn.Sequential(*(stage(a, b) for a, b in zip(chans[:-1], chans[1:])))
         flat = chans[-1] * config.encoder_grid**2
+        if config.head == "spatial":  # (B, C, g, g) → (B, visual_dim / g², g, g) → (B, visual_dim)
+            cells = config.visual_dim // config.encoder_grid**2
+            self.head = nn.Sequential(nn.Conv2d(chans[-1], cells, 1), nn.Flatten(1), nn.LayerNorm(config.visual_dim))
+            return
         self.head = nn.Sequential(
             nn.Linear(flat, config.head_hidden),
             nn.GELU(),
@@ -119,7 +123,8 @@ class ImageEncoder(nn.Module):
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         x, lead = image_batch(pixels, self.image_size)
-        z = self.head(self.backbone((x - 0.5) / 0.5).flatten(1))  # (B, visual_dim)
+        h = self.backbone((x - 0.5) / 0.5)  # (B, C, g, g)
+        z = self.head(h if isinstance(self.head[0], nn.Conv2d) else h.flatten(1))  # (B, visual_dim)
         return z.reshape(*lead, -1)
 
 

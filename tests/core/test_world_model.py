@@ -125,3 +125,19 @@ def test_action_statistics_are_saved_loaded_and_keep_the_encoder(tmp_path):
     torch.testing.assert_close(loaded.encode_action_raw(blocks), before, atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="std > 0"):
         wm.set_action_statistics(torch.zeros(2), torch.tensor([0.0, 1.0]))
+
+
+def test_spatial_head_keeps_the_grid_in_one_token(tmp_path):
+    cfg = WorldModelConfig.preset("cpu-push", image_size=64, encoder_channels=(32, 64, 128), head="spatial")
+    wm = JEPAWorldModel(cfg)
+    frames = torch.zeros(2, 3, 64, 64, 3, dtype=torch.uint8)
+    z = wm.image_encoder(frames)
+    assert z.shape == (2, 3, 384) and cfg.token_dim == 404
+    conv = wm.image_encoder.head[0]
+    assert (conv.in_channels, conv.out_channels, conv.kernel_size) == (128, 6, (1, 1))
+    assert sum(p.numel() for p in wm.image_encoder.parameters()) == 166_048 + 774 + 768  # conv stages, the 1x1 conv, the LayerNorm
+    assert make_arm("sandwich", wm).num_trainable == 99_520  # the residuals see the same 384-d z_v
+    wm.save(tmp_path)
+    assert JEPAWorldModel.from_checkpoint(tmp_path).config.head == "spatial"
+    with pytest.raises(ValueError, match="divisible"):
+        WorldModelConfig.preset("cpu-push", image_size=64, encoder_channels=(32, 64, 128), head="spatial", visual_dim=100)
