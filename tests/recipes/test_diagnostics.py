@@ -137,3 +137,29 @@ def test_cube_outcomes_splits_episodes_by_where_the_cube_starts_and_ends(tmp_pat
         store.write(r)
     main([str(tmp_path)])
     assert "| frozen | table -> air | 1 | 0% | 100% | 100% | 0.000 |" in capsys.readouterr().out
+
+
+def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):
+    import json
+
+    from sandwich_rl.evaluation import RecordStore
+    from scripts.ladder import main
+
+    def rung(name, successes, seconds, checkpoint):
+        store = RecordStore(tmp_path / name)
+        for e, ok in enumerate(successes):
+            store.write({"condition": "pusht/none", "arm": "frozen", "seed": 0, "episode": e, "success": ok,
+                         "final_distance": 10.0 * (e + 1), "wall_time": seconds, "checkpoint_hash": checkpoint})
+        store.write({"condition": "pusht/kv2x", "arm": "frozen", "seed": 0, "episode": 0, "success": True,
+                     "final_distance": 0.0, "wall_time": 1.0, "checkpoint_hash": checkpoint})  # another condition
+        (tmp_path / name / "model_config.json").write_text(json.dumps({"metadata": {"steps": 3000, "train_seconds": 600}}))
+
+    rung("a", [False, True, False], 20.0, "h1")
+    rung("b", [True, False, True], 30.0, "h2")
+    (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [
+        {"rung": "a", "lever": "base"}, {"rung": "b", "lever": "more", "steps": "0"}, {"rung": "missing"}]}))
+    main([str(tmp_path)])
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 4  # header, rule, the two rungs with records
+    assert out[2] == "| `a` | base |  | 3,000 | 10 | 1/3 (33%) | – | 20.0 | 20.0 | `h1` |"
+    assert out[3] == "| `b` | more |  | 0 | 10 | 2/3 (67%) | +2 / −1 of 3 | 20.0 | 30.0 | `h2` |"

@@ -1,0 +1,95 @@
+"""The table of a ladder of candidate models scored on the same episodes, from their records.
+
+    python -m scripts.ladder results/candidates/pusht_ladder
+
+A ladder directory holds ``ladder.json``, the condition the rungs are scored on and the rungs in
+order::
+
+    {"condition": "pusht/none",
+     "rungs": [{"rung": "r0_pushobj_init", "lever": "the shipped pushobj weights", "data": "..."}, ...]}
+
+and one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
+``recipes/evaluate.py``; or the rung's ``"run"``, a run directory elsewhere in the repository)
+beside a copy of that rung's checkpoint ``config.json`` as ``<dir>/<rung>/model_config.json``
+(its training facts; the weights are not kept). Every rung is
+scored on the same episodes (same conditions, seeds, start/goal pairs and planner noise), so the
+rungs compare pair by pair: the table gives each rung's success, its paired wins and losses
+against the rung above, the mean final block distance and the seconds one failing episode took.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sandwich_rl.evaluation import RecordStore  # noqa: E402
+
+
+def rung_dir(directory: Path, rung: dict) -> Path:
+    return ROOT / rung["run"] if "run" in rung else directory / rung["rung"]
+
+
+def rung_row(directory: Path, rung: dict, condition: str) -> dict:
+    """The measured facts of one rung (its records of ``condition`` and its training metadata)."""
+    run = rung_dir(directory, rung)
+    records = [r for r in RecordStore(run).load() if r["condition"] == condition]
+    if not records:
+        raise SystemExit(f"{run}: no episode records (run recipes/evaluate.py --out {run} first)")
+    hashes = {r["checkpoint_hash"] for r in records}
+    if len(hashes) != 1:
+        raise SystemExit(f"{run}: records of {len(hashes)} checkpoints {sorted(hashes)}: one model per rung")
+    meta_file = directory / rung["rung"] / "model_config.json"
+    meta = json.loads(meta_file.read_text())["metadata"] if meta_file.is_file() else {}
+    failing = [r["wall_time"] for r in records if not r["success"]]
+    return {
+        "rung": rung["rung"], "lever": rung.get("lever", ""), "data": rung.get("data", meta.get("data", "")),
+        # a rung may state its own training (e.g. none, for a re-planned model)
+        "steps": rung.get("steps", meta.get("steps")),
+        "minutes": rung.get("minutes", meta["train_seconds"] / 60 if "train_seconds" in meta else None),
+        "outcomes": {(r["condition"], r["seed"], r["episode"]): bool(r["success"]) for r in records},
+        "final_distance": sum(r["final_distance"] for r in records) / len(records),
+        "failing_seconds": sum(failing) / len(failing) if failing else float("nan"),
+        "hash": hashes.pop(),
+    }
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| rung | lever | data | steps | training (min) | Frozen success | vs rung above (won/lost) "
+             "| final block distance (px) | s per failing episode | checkpoint |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    previous = None
+    for row in rows:
+        out = row["outcomes"]
+        wins = f"{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
+        paired = "–"
+        if previous is not None:
+            common = sorted(set(out) & set(previous["outcomes"]))
+            won = sum(out[k] and not previous["outcomes"][k] for k in common)
+            lost = sum(previous["outcomes"][k] and not out[k] for k in common)
+            paired = f"+{won} / −{lost} of {len(common)}"
+        steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
+        minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
+        lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {wins} | {paired} "
+                     f"| {row['final_distance']:.1f} | {row['failing_seconds']:.1f} | `{row['hash']}` |")
+        previous = row
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("directory", type=Path, help="a ladder directory with ladder.json")
+    args = p.parse_args(argv)
+    spec = args.directory / "ladder.json"
+    if not spec.is_file():
+        raise SystemExit(f"{args.directory}: no ladder.json (the rungs, in order)")
+    ladder = json.loads(spec.read_text())
+    rungs = [r for r in ladder["rungs"] if (rung_dir(args.directory, r) / "records").is_dir()]
+    print(markdown([rung_row(args.directory, r, ladder["condition"]) for r in rungs]))
+
+
+if __name__ == "__main__":
+    main()
