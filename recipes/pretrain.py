@@ -95,6 +95,9 @@ def parse_args(argv=None):
     p.add_argument("--action-stats", choices=["identity", "fit"], default="identity",
                    help="fit: standardise actions with the training data's mean and std, stored in the "
                         "checkpoint; the planner samples in those units (identity: raw units)")
+    p.add_argument("--rollout-steps", type=int, default=0,
+                   help="add the latent error of open-loop rollouts this many blocks deep (the planner's "
+                        "horizon is 5); windows then hold max(K, H) + 1 frames")
     p.add_argument("--straightening-weight", type=float, default=0.0,
                    help="weight of the temporal-straightening term on z_v (1 - cos of consecutive "
                         "latent differences; 0.1 in its paper)")
@@ -111,34 +114,37 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def sample_windows(buffer, k, extra=(), mix=None):
-    """Windows ``(B, K + 1)`` of ``buffer`` (and of each ``mix`` buffer, concatenated)."""
+def sample_windows(buffer, length, extra=(), mix=None):
+    """Windows ``(B, length)`` of ``buffer`` (and of each ``mix`` buffer, concatenated)."""
     batches = [buffer.sample()] + [rb.sample() for rb in (mix or [])]
     keys = ["z_v" if "z_v" in batches[0].keys() else "pixels", "proprio", "action", *extra]
-    return torch.cat([b.reshape(-1, k + 1).select(*keys, strict=False) for b in batches])  # (B, K + 1)
+    return torch.cat([b.reshape(-1, length).select(*keys, strict=False) for b in batches])  # (B, length)
 
 
 @torch.no_grad()
-def encoded_buffer(buffer, model, windows: int, k: int, extra=(), chunk: int = 1024) -> ReplayBuffer:
+def encoded_buffer(buffer, model, windows: int, length: int, extra=(), chunk: int = 1024) -> ReplayBuffer:
     """An in-memory copy of a trajectory buffer with each frame's pixels replaced by the frozen
-    image encoder's ``z_v`` (encoded once, in chunks), sampled in windows of ``K + 1`` frames."""
+    image encoder's ``z_v`` (encoded once, in chunks), sampled in windows of ``length`` frames."""
     n = len(buffer)
     keys = ["proprio", "action", "episode", *extra]
     rows = buffer.storage.get(torch.arange(n)).select(*keys, strict=False).to_tensordict()
     pixels = buffer.storage.get(torch.arange(n)).get("pixels")
     rows["z_v"] = torch.cat([model.image_encoder(pixels[i : i + chunk]) for i in range(0, n, chunk)])
-    out = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SliceSampler(slice_len=k + 1, traj_key="episode"),
-                       batch_size=windows * (k + 1))
+    out = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SliceSampler(slice_len=length, traj_key="episode"),
+                       batch_size=windows * length)
     out.extend(rows)
     return out
 
 
 @torch.no_grad()
-def validation_error(model, windows, chunk=128):
+def validation_error(model, windows, chunk=128, rollout_steps=0):
+    """Held-out teacher-forced prediction MSE (and, with ``rollout_steps``, the open-loop rollout MSE)."""
     model.eval()
-    errs = [pretraining_loss(model, windows[i : i + chunk])[1]["pred"] for i in range(0, windows.shape[0], chunk)]
+    parts = [pretraining_loss(model, windows[i : i + chunk], rollout_steps=rollout_steps)[1]
+             for i in range(0, windows.shape[0], chunk)]
     model.train()
-    return sum(errs) / len(errs)
+    mean = lambda key: sum(p[key] for p in parts) / len(parts)  # noqa: E731
+    return mean("pred"), (mean("rollout") if rollout_steps else None)
 
 
 def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:
@@ -256,8 +262,9 @@ def main(argv=None):
 
     # ---- build ----
     torch.manual_seed(args.seed)
-    train_rb = load_buffer(args.data, SliceSampler(slice_len=k + 1, traj_key="episode"), args.batch_size * (k + 1))
-    val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=k + 1, traj_key="episode"), args.val_windows * (k + 1))
+    length = max(k, args.rollout_steps) + 1  # frames per window
+    train_rb = load_buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"), args.batch_size * length)
+    val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=length, traj_key="episode"), args.val_windows * length)
     goal_rb = val_rb
     if args.goal_data is not None:
         goal_rb = load_buffer(args.goal_data)
@@ -275,10 +282,10 @@ def main(argv=None):
     mix_rbs = []
     if args.mix_data:
         n_mix = max(1, round(args.batch_size * args.mix_fraction / len(args.mix_data)))
-        mix_rbs = [load_buffer(d, SliceSampler(slice_len=k + 1, traj_key="episode"), n_mix * (k + 1))
+        mix_rbs = [load_buffer(d, SliceSampler(slice_len=length, traj_key="episode"), n_mix * length)
                    for d in args.mix_data]
-        train_rb = load_buffer(args.data, SliceSampler(slice_len=k + 1, traj_key="episode"),
-                               (args.batch_size - n_mix * len(mix_rbs)) * (k + 1))
+        train_rb = load_buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"),
+                               (args.batch_size - n_mix * len(mix_rbs)) * length)
         for d, rb in zip(args.mix_data, mix_rbs):
             if rb.storage[0]["pixels"].shape != train_rb.storage[0]["pixels"].shape:
                 raise SystemExit(f"--mix-data {d}: frames {tuple(rb.storage[0]['pixels'].shape)}, "
@@ -304,15 +311,15 @@ def main(argv=None):
         model.image_encoder.requires_grad_(False)
         extra = [args.vcreg_groups] if args.vcreg_groups else []
         log.info("encoding every frame once with the frozen image encoder")
-        train_rb = encoded_buffer(train_rb, model, train_rb.batch_size // (k + 1), k, extra)
-        val_rb = encoded_buffer(val_rb, model, args.val_windows, k)
-        mix_rbs = [encoded_buffer(rb, model, rb.batch_size // (k + 1), k, extra) for rb in mix_rbs]
+        train_rb = encoded_buffer(train_rb, model, train_rb.batch_size // length, length, extra)
+        val_rb = encoded_buffer(val_rb, model, args.val_windows, length)
+        mix_rbs = [encoded_buffer(rb, model, rb.batch_size // length, length, extra) for rb in mix_rbs]
     trained = nn.ModuleList([model] + ([decoder] if decoder is not None else []))
     optimizer = torch.optim.AdamW([p for p in trained.parameters() if p.requires_grad], lr=args.lr,
                                   weight_decay=args.weight_decay)
     g = torch.random.get_rng_state()
     torch.manual_seed(args.seed + 1)
-    val_windows = sample_windows(val_rb, k)  # a fixed validation set
+    val_windows = sample_windows(val_rb, length)  # a fixed validation set
     torch.random.set_rng_state(g)
     start, elapsed = 0, 0.0
     ckpt = run_dir / "last.pt"
@@ -338,13 +345,13 @@ def main(argv=None):
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, args)
-        windows = sample_windows(train_rb, k, extra=[args.vcreg_groups] if args.vcreg_groups else [], mix=mix_rbs)
+        windows = sample_windows(train_rb, length, extra=[args.vcreg_groups] if args.vcreg_groups else [], mix=mix_rbs)
         loss, parts = pretraining_loss(
             model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
             visual_variance_weight=args.visual_variance_weight,
             visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
             decoder=decoder, reconstruction_weight=args.reconstruction_weight,
-            straightening_weight=args.straightening_weight,
+            straightening_weight=args.straightening_weight, rollout_steps=args.rollout_steps,
         )
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite pretraining loss at step {step}: {parts}")
@@ -354,7 +361,9 @@ def main(argv=None):
         optimizer.step()
         record = {"step": step + 1, "loss": float(loss.detach()), **parts, "time": time.time() - t0}
         if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
-            record["val_pred"] = validation_error(model, val_windows)
+            record["val_pred"], rollout = validation_error(model, val_windows, rollout_steps=args.rollout_steps)
+            if rollout is not None:
+                record["val_rollout"] = rollout
             bar.set_postfix(pred=f"{parts['pred']:.4f}", val=f"{record['val_pred']:.4f}")
         if (step + 1) % 10 == 0 or "val_pred" in record:
             logf.write(json.dumps(record) + "\n")

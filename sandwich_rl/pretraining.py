@@ -9,7 +9,7 @@ from torch import nn
 from sandwich_rl.adapter import latent_prediction_errors
 from sandwich_rl.data import window_frames
 
-__all__ = ["vcreg", "straightening", "pretraining_loss", "PixelDecoder"]
+__all__ = ["vcreg", "straightening", "rollout_error", "pretraining_loss", "PixelDecoder"]
 
 
 class PixelDecoder(nn.Module):
@@ -106,6 +106,31 @@ def straightening(z: torch.Tensor) -> torch.Tensor:
     return (1.0 - torch.nn.functional.cosine_similarity(d[:, 1:], d[:, :-1], dim=-1, eps=1e-8)).mean()
 
 
+def rollout_error(model, windows: TensorDictBase, horizon: int) -> torch.Tensor:
+    """Latent MSE (visual + proprio) of an open-loop rollout, as the planner imagines one.
+
+    From the first frame of each window ``(B, >= horizon + 1)``, :meth:`JEPAWorldModel.rollout`
+    predicts ``horizon`` frames from the window's executed action blocks, each prediction fed
+    back as the next input; they are compared with the encoded frames that followed (under
+    stop-gradient). Teacher forcing trains one step from true latents only; a plan is scored on
+    the model's own predictions ``horizon`` blocks deep, where errors compound.
+    """
+    if windows.shape[1] < horizon + 1:
+        raise ValueError(f"a {horizon}-step rollout needs windows of {horizon + 1} frames, got {windows.shape[1]}")
+    windows = windows[:, : horizon + 1]
+    pixels, proprio = windows.get("pixels", None), windows.get("proprio", None)
+    if "z_v" in windows.keys():
+        z_v, z_p = model.encode_obs(None, proprio, z_v=windows["z_v"])  # (B, H + 1, ...)
+    else:
+        z_v, z_p = model.encode_obs(pixels, proprio)
+    z_a = model.encode_action_raw(windows["action"][:, :horizon])  # (B, H, Da)
+    pred_v, pred_p = model.rollout(z_v[:, :1], z_p[:, :1] if z_p is not None else None, z_a, horizon)
+    sq = (pred_v - z_v[:, 1:].detach()).pow(2).flatten(2)  # (B, H, Dv)
+    if pred_p is not None:
+        sq = torch.cat([sq, (pred_p - z_p[:, 1:].detach()).pow(2)], -1)
+    return sq.mean()
+
+
 def pretraining_loss(
     model,
     windows: TensorDictBase,
@@ -120,6 +145,8 @@ def pretraining_loss(
     reconstruction_weight: float = 0.0,
     reconstruction_frames: int = 64,
     straightening_weight: float = 0.0,
+    rollout_steps: int = 0,
+    rollout_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss on dense windows ``(B, K + 1)`` of ``pixels``, ``proprio``, ``action``.
 
@@ -132,7 +159,12 @@ def pretraining_loss(
     per-frame scene id in ``windows``: VCReg then measures spread within scenes (:func:`vcreg`).
     ``straightening_weight`` adds :func:`straightening` of each window's ``z_v`` (part ``straight``).
     Windows may carry a frozen encoder's precomputed ``z_v`` instead of ``pixels``.
+    ``rollout_steps`` ``H > 0`` adds ``rollout_weight`` times :func:`rollout_error` of an
+    ``H``-step open-loop rollout (part ``rollout``); the windows then hold ``max(K, H) + 1``
+    frames, of which the teacher-forced terms use the first ``K + 1``.
     """
+    full = windows
+    windows = windows[:, : model.config.history + 1]
     frames, index = window_frames(windows, model.config.history)
     errors, (z_v, z_p) = latent_prediction_errors(
         model, frames, index, detach_targets=detach_targets, return_latents=True
@@ -156,6 +188,10 @@ def pretraining_loss(
         straight = straightening(z_v.reshape(windows.shape[0], windows.shape[1], *z_v.shape[1:]))
         loss = loss + straightening_weight * straight
         parts["straight"] = float(straight.detach())
+    if rollout_steps:
+        rollout = rollout_error(model, full, rollout_steps)
+        loss = loss + rollout_weight * rollout
+        parts["rollout"] = float(rollout.detach())
     if decoder is not None:
         pick = torch.linspace(0, z_v.shape[0] - 1, min(reconstruction_frames, z_v.shape[0])).long()
         recon = reconstruction_loss(decoder, z_v[pick], frames["pixels"][pick])

@@ -79,3 +79,24 @@ def test_straightening_term_on_a_hand_computed_window(model_and_windows):
         expected = straightening(wm.image_encoder(windows["pixels"]))
     assert parts["straight"] == pytest.approx(expected.item(), rel=1e-5)
     assert loss.item() == pytest.approx(base.item() + 0.1 * expected.item(), rel=1e-5)
+
+
+def test_rollout_error_scores_the_models_own_open_loop_predictions(model_and_windows):
+    from sandwich_rl.pretraining import rollout_error
+
+    wm, windows = model_and_windows
+    wm.eval()
+    h = windows.shape[1] - 1
+    with torch.no_grad():
+        z_v, z_p = wm.encode_obs(windows["pixels"], windows["proprio"])
+        pred_v, pred_p = wm.rollout(z_v[:, :1], z_p[:, :1], wm.encode_action_raw(windows["action"][:, :h]), h)
+        expected = torch.cat([(pred_v - z_v[:, 1:]).pow(2), (pred_p - z_p[:, 1:]).pow(2)], -1).mean()
+        assert rollout_error(wm, windows, h).item() == pytest.approx(expected.item(), rel=1e-5)
+        # one step from a true frame is the teacher-forced prediction of position 0
+        tf = latent_prediction_errors(wm, *window_frames(windows, wm.config.history))[:, 0].mean()
+        assert rollout_error(wm, windows, 1).item() == pytest.approx(tf.item(), rel=1e-5)
+    with pytest.raises(ValueError, match="windows of"):
+        rollout_error(wm, windows, h + 1)
+    loss, parts = pretraining_loss(wm, windows, rollout_steps=h, rollout_weight=2.0)
+    base, _ = pretraining_loss(wm, windows)
+    assert loss.item() == pytest.approx(base.item() + 2.0 * parts["rollout"], rel=1e-5)

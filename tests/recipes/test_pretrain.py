@@ -236,8 +236,8 @@ def test_frozen_encoder_continues_a_checkpoint_on_mixed_data(monkeypatch, tmp_pa
     pretrain(monkeypatch, data, tmp_path / "base_run", tmp_path / "base", 2)
     run(monkeypatch, "pretrain.py", "--data", data, "--mix-data", data / "heldout", "--mix-fraction", "0.5",
         "--preset", "cpu-push", "--config-override", TINY, "--init-from", tmp_path / "base", "--freeze-encoder",
-        "--action-stats", "fit", "--steps", 3, "--batch-size", "4", "--val-windows", "4", "--val-every", "3",
-        "--warmup", "1", "--threads", "1", "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
+        "--action-stats", "fit", "--rollout-steps", "5", "--steps", 3, "--batch-size", "4", "--val-windows", "4",
+        "--val-every", "3", "--warmup", "1", "--threads", "1", "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
     base, tuned = (JEPAWorldModel.from_checkpoint(tmp_path / d) for d in ("base", "ckpt"))
     for (name, a), b in zip(base.image_encoder.state_dict().items(), tuned.image_encoder.state_dict().values()):
         assert torch.equal(a, b), name  # the encoder, hence the planning cost, is the base's
@@ -247,6 +247,8 @@ def test_frozen_encoder_continues_a_checkpoint_on_mixed_data(monkeypatch, tmp_pa
     meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())["metadata"]
     assert meta["frozen_encoder"] and meta["mix_data"] == [str(data / "heldout")] and meta["init_steps"] == 2
     assert torch.isfinite(tuned.encode_action_raw(blocks)).all()
+    last = json.loads((tmp_path / "run" / "log.jsonl").read_text().splitlines()[-1])
+    assert last["rollout"] > 0 and last["val_rollout"] > 0  # 5-block rollouts from 6-frame windows
 
 
 def test_frozen_encoder_needs_a_loaded_encoder(monkeypatch, tmp_path, data):
