@@ -4,13 +4,16 @@
 
 Each run directory's ``log.jsonl`` gives its held-out latent prediction MSE against steps. A run
 started with ``--init-from OTHER/last.pt`` is drawn after the run it came from (its steps offset
-by the steps that run had trained), so a continued run reads as one curve. The errors of runs
+by the steps that run had trained), so a continued run reads as one curve; one started from a
+saved checkpoint is drawn after the run its checkpoint names (``--run-dir`` of its recipe), when
+that run directory is here. The errors of runs
 on different data are each on their own held-out split: compare shapes, not levels, across data.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 from pathlib import Path
 
 
@@ -23,6 +26,11 @@ def val_curve(run_dir: Path) -> tuple[list[int], list[float]]:
     errors = [r["val_pred"] for r in rows if "val_pred" in r]
     args = json.loads((run_dir / "args.json").read_text()) if (run_dir / "args.json").is_file() else {}
     parent = args.get("init_from", "None")
+    if parent != "None" and Path(parent).is_dir():  # a saved checkpoint: continue the run that made it
+        recipe = shlex.split(json.loads((Path(parent) / "config.json").read_text())["metadata"].get("recipe", ""))
+        parent = str(Path(recipe[recipe.index("--run-dir") + 1]) / "last.pt") if "--run-dir" in recipe else "None"
+        if parent != "None" and not Path(parent).parent.joinpath("log.jsonl").is_file():
+            parent = "None"  # that run is not on this machine: the curve starts at 0
     if parent != "None":
         parent_steps, _ = val_curve(Path(parent).parent)
         offset = parent_steps[-1] if parent_steps else 0

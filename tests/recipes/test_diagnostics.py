@@ -1,8 +1,10 @@
 """The diagnostic scripts of scripts/: what a planning failure is made of."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from envs.push import ExploratoryPusher, PushEnv
 from sandwich_rl import JEPAWorldModel, WorldModelConfig
@@ -163,3 +165,28 @@ def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):
     assert len(out) == 4  # header, rule, the two rungs with records
     assert out[2] == "| `a` | base |  | 3,000 | 10 | 1/3 (33%) | – | 20.0 | 20.0 | `h1` |"
     assert out[3] == "| `b` | more |  | 0 | 10 | 2/3 (67%) | +2 / −1 of 3 | 20.0 | 30.0 | `h2` |"
+
+
+def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
+    import runpy
+    import sys as _sys
+
+    from scripts.rollout_errors import main, rollout_errors
+
+    collect = Path(__file__).resolve().parents[2] / "recipes" / "collect.py"
+    argv = ["collect.py", "--task", "pusht", "--episodes", "2", "--blocks-per-episode", "6", "--image-size", "16",
+            "--out", str(tmp_path / "data")]
+    old, _sys.argv = _sys.argv, argv
+    try:
+        runpy.run_path(str(collect), run_name="__main__")
+    finally:
+        _sys.argv = old
+    torch.manual_seed(0)
+    for name in ("a", "b"):
+        JEPAWorldModel(WorldModelConfig.preset("tiny")).eval().save(tmp_path / name)
+    got = rollout_errors([tmp_path / "a", tmp_path / "b"], [tmp_path / "data"], horizons=(1, 5), windows=4)
+    assert len(got) == 2 and all(len(v) == 2 and all(e > 0 for e in v) for v in got.values())
+    again = rollout_errors([tmp_path / "a"], [tmp_path / "data"], horizons=(1, 5), windows=4)
+    assert again[(str(tmp_path / "data"), str(tmp_path / "a"))] == got[(str(tmp_path / "data"), str(tmp_path / "a"))]
+    main(["--buffers", str(tmp_path / "data"), "--checkpoints", str(tmp_path / "a"), "--horizons", "1", "5"])
+    assert "| 1-block error | 5-block error |" in capsys.readouterr().out
