@@ -18,7 +18,8 @@ Conditions are names or groups of ``envs.list_conditions`` (``pusht/*``, ``compo
 ``primary``, ``all``); arms are those of ``sandwich_rl.make_arm``. Every finished episode is one
 JSON record under ``OUT/records`` (schema: ``sandwich_rl.evaluation.RECORD_FIELDS``); started
 again with the same arguments the run skips what is done. ``OUT/grid.json`` pins the arguments:
-a different grid into the same directory is refused. Backends: ``inprocess`` (default),
+a different grid into the same directory is refused, except one that grows it (more episodes,
+other conditions or arms, the same protocol and checkpoints otherwise; :func:`grow_grid`). Backends: ``inprocess`` (default),
 ``process`` (a local pool), ``ray`` (cells are Ray tasks of ``--threads`` CPUs each, on the cluster
 at ``--ray-address`` or ``$RAY_ADDRESS``, else on a local instance; ``pip install ray``; records
 are written by the workers, so on a cluster ``--out`` must be a shared file system). Each cell runs with
@@ -107,6 +108,34 @@ def _cell(args):
     return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out, batch_episodes=batch)
 
 
+def grow_grid(stored: dict, spec: dict) -> dict | None:
+    """The grid a run directory holds after ``spec`` is added to ``stored``, or None if they differ.
+
+    A grid may grow: more episodes per cell, other conditions or arms, with the same protocol
+    otherwise and the same checkpoints. Records are seeded per episode, so those already written
+    stay what they are; the directory's ``grid.json`` then holds the union.
+
+    Examples:
+        >>> old = {"conditions": ["pusht/none"], "arms": ["frozen"], "checkpoints": "c",
+        ...        "settings": {"episodes": 20, "cycles": 20}}
+        >>> new = {**old, "conditions": ["pusht/kv2x"], "settings": {"episodes": 50, "cycles": 20}}
+        >>> grown = grow_grid(old, new)
+        >>> grown["conditions"], grown["settings"]["episodes"]
+        (['pusht/none', 'pusht/kv2x'], 50)
+        >>> grow_grid(old, {**old, "settings": {"episodes": 20, "cycles": 10}}) is None
+        True
+    """
+    if stored == spec:
+        return spec
+    same = lambda d: {**d, "conditions": None, "arms": None, "settings": {**d["settings"], "episodes": None}}  # noqa: E731
+    if same(stored) != same(spec):
+        return None
+    union = lambda a, b: a + [x for x in b if x not in a]  # noqa: E731
+    return {**spec, "conditions": union(stored["conditions"], spec["conditions"]),
+            "arms": union(stored["arms"], spec["arms"]),
+            "settings": {**spec["settings"], "episodes": max(stored["settings"]["episodes"], spec["settings"]["episodes"])}}
+
+
 def main(argv=None):
     # ---- config ----
     args = parse_args(argv)
@@ -136,10 +165,12 @@ def main(argv=None):
     grid_file = args.out / "grid.json"
     if grid_file.exists():
         stored = json.loads(grid_file.read_text())
-        if stored != spec:
+        grown = grow_grid(stored, spec)
+        if grown is None:
             changed = sorted(k for k in spec if stored.get(k) != spec[k])
             raise SystemExit(f"{args.out} holds another grid (differs in {changed}); see {grid_file}. "
                              "Use another --out, or the same arguments to resume.")
+        spec = grown
     grid_file.write_text(json.dumps(spec, indent=2))
     command = "python recipes/evaluate.py " + " ".join(sys.argv[1:] if argv is None else map(str, argv))
     (args.out / "command.txt").write_text(command + "\n")

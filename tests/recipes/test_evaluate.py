@@ -53,8 +53,22 @@ def test_smoke_grid_runs_end_to_end_and_resumes_exactly(monkeypatch, tmp_path, c
 def test_a_different_grid_into_the_same_directory_is_refused(monkeypatch, tmp_path, checkpoints):
     base = ["--arms", "frozen", "--preset", "smoke", "--checkpoints", checkpoints, "--out", tmp_path]
     evaluate(monkeypatch, "--conditions", "medium_maze/none", *base)
-    with pytest.raises(SystemExit, match="another grid"):
-        evaluate(monkeypatch, "--conditions", "medium_maze/damping50x", *base)
+    with pytest.raises(SystemExit, match="another grid"):  # another protocol
+        evaluate(monkeypatch, "--conditions", "medium_maze/none", "--cycles", "2", *base)
+
+
+def test_a_grid_grows_by_episodes_and_conditions_and_keeps_its_records(monkeypatch, tmp_path, checkpoints):
+    base = ["--arms", "frozen", "--preset", "smoke", "--checkpoints", checkpoints, "--out", tmp_path]
+    evaluate(monkeypatch, "--conditions", "medium_maze/none", "--episodes", "1", *base)
+    first = RecordStore(tmp_path).load()
+    evaluate(monkeypatch, "--conditions", "medium_maze/none", "--episodes", "2", *base)
+    evaluate(monkeypatch, "--conditions", "medium_maze/damping50x", "--episodes", "1", *base)
+    records = RecordStore(tmp_path).load()
+    assert sorted((r["condition"], r["episode"]) for r in records) == [
+        ("medium_maze/damping50x", 0), ("medium_maze/none", 0), ("medium_maze/none", 1)]
+    assert [r for r in records if r["condition"] == "medium_maze/none" and r["episode"] == 0] == first
+    grid = json.loads((tmp_path / "grid.json").read_text())
+    assert grid["conditions"] == ["medium_maze/none", "medium_maze/damping50x"] and grid["settings"]["episodes"] == 2
 
 
 def test_resuming_after_the_checkpoint_changed_is_refused(tmp_path):
