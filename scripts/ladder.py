@@ -8,13 +8,14 @@ order::
     {"condition": "pusht/none",
      "rungs": [{"rung": "r0_pushobj_init", "lever": "the shipped pushobj weights", "data": "..."}, ...]}
 
-and one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
+(a rung's ``"vs"`` names the rung its paired wins and losses are counted against; by default
+the one above it) and one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
 ``recipes/evaluate.py``; or the rung's ``"run"``, a run directory elsewhere in the repository)
 beside a copy of that rung's checkpoint ``config.json`` as ``<dir>/<rung>/model_config.json``
 (its training facts; the weights are not kept). Every rung is
 scored on the same episodes (same conditions, seeds, start/goal pairs and planner noise), so the
 rungs compare pair by pair: the table gives each rung's success, its paired wins and losses
-against the rung above, the mean final block distance and the seconds one failing episode took.
+against another rung on the episodes both played, the mean final block distance and the seconds one failing episode took.
 """
 from __future__ import annotations
 
@@ -54,23 +55,25 @@ def rung_row(directory: Path, rung: dict, condition: str) -> dict:
         "final_distance": sum(r["final_distance"] for r in records) / len(records),
         "failing_seconds": sum(failing) / len(failing) if failing else float("nan"),
         "hash": hashes.pop(),
+        "vs": rung.get("vs"),
     }
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| rung | lever | data | steps | training (min) | Frozen success | vs rung above (won/lost) "
+    lines = ["| rung | lever | data | steps | training (min) | Frozen success | paired against (won/lost) "
              "| final block distance (px) | s per failing episode | checkpoint |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    previous = None
+    previous, by_name = None, {row["rung"]: row for row in rows}
     for row in rows:
         out = row["outcomes"]
         wins = f"{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
         paired = "–"
-        if previous is not None:
-            common = sorted(set(out) & set(previous["outcomes"]))
-            won = sum(out[k] and not previous["outcomes"][k] for k in common)
-            lost = sum(previous["outcomes"][k] and not out[k] for k in common)
-            paired = f"+{won} / −{lost} of {len(common)}"
+        base = by_name.get(row["vs"]) if row["vs"] else previous
+        if base is not None:
+            common = sorted(set(out) & set(base["outcomes"]))
+            won = sum(out[k] and not base["outcomes"][k] for k in common)
+            lost = sum(base["outcomes"][k] and not out[k] for k in common)
+            paired = f"`{base['rung']}`: +{won} / −{lost} of {len(common)}"
         steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
         minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
         lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {wins} | {paired} "

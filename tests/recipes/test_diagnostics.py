@@ -159,12 +159,15 @@ def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):
     rung("a", [False, True, False], 20.0, "h1")
     rung("b", [True, False, True], 30.0, "h2")
     (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [
-        {"rung": "a", "lever": "base"}, {"rung": "b", "lever": "more", "steps": "0"}, {"rung": "missing"}]}))
+        {"rung": "a", "lever": "base"}, {"rung": "b", "lever": "more", "steps": "0"}, {"rung": "missing"},
+        {"rung": "c", "lever": "branch", "vs": "a"}]}))
+    rung("c", [True], 5.0, "h3")
     main([str(tmp_path)])
     out = capsys.readouterr().out.splitlines()
-    assert len(out) == 4  # header, rule, the two rungs with records
+    assert len(out) == 5  # header, rule, the three rungs with records
     assert out[2] == "| `a` | base |  | 3,000 | 10 | 1/3 (33%) | – | 20.0 | 20.0 | `h1` |"
-    assert out[3] == "| `b` | more |  | 0 | 10 | 2/3 (67%) | +2 / −1 of 3 | 20.0 | 30.0 | `h2` |"
+    assert out[3] == "| `b` | more |  | 0 | 10 | 2/3 (67%) | `a`: +2 / −1 of 3 | 20.0 | 30.0 | `h2` |"
+    assert out[4] == "| `c` | branch |  | 3,000 | 10 | 1/1 (100%) | `a`: +1 / −0 of 1 | 10.0 | nan | `h3` |"
 
 
 def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
