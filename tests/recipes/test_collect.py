@@ -20,6 +20,22 @@ def _collect(out: Path, monkeypatch) -> None:
     runpy.run_path(str(SCRIPT), run_name="__main__")
 
 
+def _killed_after(monkeypatch, env_cls, steps: int, run) -> None:
+    """Runs ``run()`` with ``env_cls.step_low_level`` raising KeyboardInterrupt after ``steps`` steps."""
+    original, calls = env_cls.step_low_level, {"n": 0}
+
+    def crashing(self, action):
+        calls["n"] += 1
+        if calls["n"] > steps:
+            raise KeyboardInterrupt
+        original(self, action)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(env_cls, "step_low_level", crashing)
+        with pytest.raises(KeyboardInterrupt):
+            run()
+
+
 def _rows(path: Path):
     rb = load_buffer(path)
     return rb[: len(rb)]
@@ -29,18 +45,7 @@ def test_resumed_collection_equals_uninterrupted(tmp_path, monkeypatch):
     _collect(tmp_path / "full", monkeypatch)
 
     # Crash in the middle of the third trajectory (two are checkpointed, the third half written).
-    original, calls = PointMazeEnv.step_low_level, {"n": 0}
-
-    def crashing(self, action):
-        calls["n"] += 1
-        if calls["n"] > 2 * 3 * 5 + 7:
-            raise KeyboardInterrupt
-        original(self, action)
-
-    with monkeypatch.context() as patch:
-        patch.setattr(PointMazeEnv, "step_low_level", crashing)
-        with pytest.raises(KeyboardInterrupt):
-            _collect(tmp_path / "resumed", monkeypatch)
+    _killed_after(monkeypatch, PointMazeEnv, 2 * 3 * 5 + 7, lambda: _collect(tmp_path / "resumed", monkeypatch))
     _collect(tmp_path / "resumed", monkeypatch)
 
     for split in ("", "heldout"):
@@ -101,18 +106,8 @@ def test_planner_collection_resumes_to_the_uninterrupted_buffer(tmp_path, monkey
                "--planner-goals", str(tmp_path / "goals")]
     collect("pusht", tmp_path / "full", *planner)
 
-    original, calls = PushEnv.step_low_level, {"n": 0}
-
-    def crashing(self, action):  # dies inside the third trajectory (two are checkpointed)
-        calls["n"] += 1
-        if calls["n"] > 2 * 2 * 5 + 3:
-            raise KeyboardInterrupt
-        original(self, action)
-
-    with monkeypatch.context() as patch:
-        patch.setattr(PushEnv, "step_low_level", crashing)
-        with pytest.raises(KeyboardInterrupt):
-            collect("pusht", tmp_path / "resumed", *planner)
+    # dies inside the third trajectory (two are checkpointed)
+    _killed_after(monkeypatch, PushEnv, 2 * 2 * 5 + 3, lambda: collect("pusht", tmp_path / "resumed", *planner))
     assert json.loads((tmp_path / "resumed" / "collect_progress.json").read_text())["completed"] == 2
     collect("pusht", tmp_path / "resumed", *planner)
     full, resumed = _rows(tmp_path / "full"), _rows(tmp_path / "resumed")
