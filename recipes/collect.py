@@ -81,7 +81,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs as conditions  # noqa: E402
 from envs.cube import CubeEnv, cube_explorer  # noqa: E402
 from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
-from envs.push import DEFAULT_PUSH_SPEED, SHAPES, ExploratoryPusher, PushEnv  # noqa: E402
+from envs.push import DEFAULT_PUSH_SPEED, SHAPES, STATE_DIM, ExploratoryPusher, PushEnv  # noqa: E402
 from sandwich_rl.data import PROGRESS_FILE  # noqa: E402
 
 
@@ -129,30 +129,26 @@ def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
     from torchrl.envs import InitTracker
 
     from sandwich_rl import JEPAWorldModel, make_arm
-    from sandwich_rl.data import load_buffer
+    from sandwich_rl.data import load_buffer, trajectory_arrays
     from envs.benchmark import TASK_PLANNING
     from sandwich_rl.evaluation import EVAL_PRESETS, build_policy
 
     wm = JEPAWorldModel.from_checkpoint(checkpoint)
     if wm.config.image_size != image_size:
         raise SystemExit(f"--planner {checkpoint} sees {wm.config.image_size} px frames, not --image-size {image_size}")
-    rb = load_buffer(goals)
-    rows = rb.storage.get(torch.arange(len(rb)))
-    if rows["state"].shape[-1] != PushEnv("T").get_state().shape[0]:
-        raise SystemExit(f"--planner-goals {goals}: states of size {rows['state'].shape[-1]} are not push states")
-    order = torch.argsort(rows["episode"] * 10_000 + rows["step"])
-    n_traj = int(rows["episode"].unique().numel())
-    states = rows["state"][order].reshape(n_traj, -1, rows["state"].shape[-1]).numpy()
-    shapes = rows["layout"][order].reshape(n_traj, -1)[:, 0].numpy()
+    trajs = trajectory_arrays(load_buffer(goals), ["state", "layout"])
+    states, shapes = trajs["state"], trajs["layout"][:, 0]
+    if states.shape[-1] != STATE_DIM:
+        raise SystemExit(f"--planner-goals {goals}: states of size {states.shape[-1]} are not push states")
     names = ("T",) if task == "pusht" else PUSHOBJ_TRAIN_SHAPES
     envs_ = []
     for shape in names:
-        trajs = states[shapes == SHAPES.index(shape)]
-        if not len(trajs):
+        of_shape = states[shapes == SHAPES.index(shape)]
+        if not len(of_shape):
             raise SystemExit(f"--planner-goals {goals} holds no trajectory of the {shape} block")
         condition = "pusht/none" if task == "pusht" else f"pushobj/{shape}"
         env = conditions.make_env(condition, image_size=image_size, terminate_on_success=False,
-                                  goal_source=trajs, goal_offset=5)
+                                  goal_source=of_shape, goal_offset=5)
         envs_.append((env.append_transform(InitTracker()), SHAPES.index(shape)))
     policy = build_policy(make_arm("frozen", wm), EVAL_PRESETS["cpu"], seed=0, planning=TASK_PLANNING[task])
 

@@ -47,7 +47,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from safetensors.torch import load_file
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import SliceSampler
 from tqdm import tqdm
@@ -55,7 +54,8 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
 from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
-from sandwich_rl.data import action_statistics, collect_config, load_buffer, proprio_statistics  # noqa: E402
+from sandwich_rl.data import (action_statistics, collect_config, load_buffer, proprio_statistics,  # noqa: E402
+                              read_rows, trajectory_arrays)
 from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 
@@ -126,10 +126,9 @@ def encoded_buffer(buffer, model, windows: int, length: int, extra=(), chunk: in
     """An in-memory copy of a trajectory buffer with each frame's pixels replaced by the frozen
     image encoder's ``z_v`` (encoded once, in chunks), sampled in windows of ``length`` frames."""
     n = len(buffer)
-    keys = ["proprio", "action", "episode", *extra]
-    rows = buffer.storage.get(torch.arange(n)).select(*keys, strict=False).to_tensordict()
-    pixels = buffer.storage.get(torch.arange(n)).get("pixels")
-    rows["z_v"] = torch.cat([model.image_encoder(pixels[i : i + chunk]) for i in range(0, n, chunk)])
+    rows = read_rows(buffer, ["proprio", "action", "episode", *extra])
+    rows["z_v"] = torch.cat([model.image_encoder(read_rows(buffer, ["pixels"], torch.arange(i, min(i + chunk, n)))["pixels"])
+                             for i in range(0, n, chunk)])
     out = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SliceSampler(slice_len=length, traj_key="episode"),
                        batch_size=windows * length)
     out.extend(rows)
@@ -154,18 +153,14 @@ def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None
     run's configuration, before any step is taken.
     """
     if path.is_dir():
-        try:
-            stored = JEPAWorldModel.from_checkpoint(path)
-        except CheckpointError as err:
-            raise SystemExit(f"--init-from {path}: {err}") from None
-        if stored.config != model.config:
-            diff = {k: (v, stored.config.to_dict()[k]) for k, v in model.config.to_dict().items()
-                    if stored.config.to_dict()[k] != v}
-            raise SystemExit(f"--init-from {path}: made with another config; (this run, the checkpoint): {diff}")
         if decoder is not None:
             raise SystemExit(f"--init-from {path}: a checkpoint holds no reconstruction decoder; "
                              "use --reconstruction-weight 0 or a run's last.pt")
-        model.load_weights(load_file(str(path / "model.safetensors")), source=str(path))
+        try:  # refuses a checkpoint of another configuration, naming the fields that differ
+            stored = JEPAWorldModel.from_checkpoint(path, config=model.config)
+        except CheckpointError as err:
+            raise SystemExit(f"--init-from {path}: {err}") from None
+        model.load_state_dict(stored.state_dict())
         log.info("initialised from checkpoint %s (hash %s)", path, stored.checkpoint_hash)
         return int(json.loads((path / "config.json").read_text())["metadata"].get("steps", 0))
     if not path.is_file():
@@ -201,13 +196,8 @@ def save_goal_trajectories(heldout, path: Path, push_speed=None):
     action blocks before the start), so evaluation needs no data set. ``push_speed``, the speed
     range the push trajectories were collected at, is stored with them: evaluation generates
     pairs at that speed for a shape they do not hold."""
-    rows = heldout.storage.get(torch.arange(len(heldout)))
-    order = torch.argsort(rows["episode"] * 10_000 + rows["step"])
-    rows = rows[order]
-    n_traj = int(rows["episode"].unique().numel())
-    states = rows["state"].reshape(n_traj, -1, rows["state"].shape[-1]).numpy()
-    actions = rows["action"].reshape(n_traj, -1, *rows["action"].shape[1:]).numpy()
-    shape = rows["layout"].reshape(n_traj, -1)[:, 0].numpy()
+    trajs = trajectory_arrays(heldout, ["state", "action", "layout"])
+    states, actions, shape = trajs["state"], trajs["action"], trajs["layout"][:, 0]
     extra = {} if push_speed is None else {"push_speed": np.asarray(push_speed, dtype=np.float64)}
     np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5), **extra)
 
@@ -262,8 +252,14 @@ def main(argv=None):
 
     # ---- build ----
     torch.manual_seed(args.seed)
+    if not 0.0 < args.mix_fraction < 1.0:
+        raise SystemExit(f"--mix-fraction must be in (0, 1), got {args.mix_fraction}")
     length = max(k, args.rollout_steps) + 1  # frames per window
-    train_rb = load_buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"), args.batch_size * length)
+    n_mix = max(1, round(args.batch_size * args.mix_fraction / len(args.mix_data))) if args.mix_data else 0
+    mix_rbs = [load_buffer(d, SliceSampler(slice_len=length, traj_key="episode"), n_mix * length)
+               for d in args.mix_data or []]
+    train_rb = load_buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"),
+                           (args.batch_size - n_mix * len(mix_rbs)) * length)
     val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=length, traj_key="episode"), args.val_windows * length)
     goal_rb = val_rb
     if args.goal_data is not None:
@@ -277,19 +273,10 @@ def main(argv=None):
     if args.freeze_encoder and (args.init_from is None or args.reconstruction_weight or args.straightening_weight):
         raise SystemExit("--freeze-encoder trains on the latents of an encoder loaded with --init-from; "
                          "reconstruction and straightening terms would not change it")
-    if not 0.0 < args.mix_fraction < 1.0:
-        raise SystemExit(f"--mix-fraction must be in (0, 1), got {args.mix_fraction}")
-    mix_rbs = []
-    if args.mix_data:
-        n_mix = max(1, round(args.batch_size * args.mix_fraction / len(args.mix_data)))
-        mix_rbs = [load_buffer(d, SliceSampler(slice_len=length, traj_key="episode"), n_mix * length)
-                   for d in args.mix_data]
-        train_rb = load_buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"),
-                               (args.batch_size - n_mix * len(mix_rbs)) * length)
-        for d, rb in zip(args.mix_data, mix_rbs):
-            if rb.storage[0]["pixels"].shape != train_rb.storage[0]["pixels"].shape:
-                raise SystemExit(f"--mix-data {d}: frames {tuple(rb.storage[0]['pixels'].shape)}, "
-                                 f"{args.data}'s {tuple(train_rb.storage[0]['pixels'].shape)}")
+    for d, rb in zip(args.mix_data or [], mix_rbs):
+        if rb.storage[0]["pixels"].shape != train_rb.storage[0]["pixels"].shape:
+            raise SystemExit(f"--mix-data {d}: frames {tuple(rb.storage[0]['pixels'].shape)}, "
+                             f"{args.data}'s {tuple(train_rb.storage[0]['pixels'].shape)}")
     model = JEPAWorldModel.for_config(config)
     if config.encoder == "dinov2":
         model.image_encoder.requires_grad_(False)  # a pretrained ViT stays frozen (DINO-WM)

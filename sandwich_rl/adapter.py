@@ -20,6 +20,15 @@ def _sq_err(pred: torch.Tensor, target: torch.Tensor, lead: int) -> tuple[torch.
     return diff.sum(-1), diff.shape[-1]
 
 
+def encode_frames(model, frames: TensorDictBase):
+    """``(z_v, z_p)`` of frames that carry ``pixels``, or a frozen image encoder's ``z_v`` computed
+    beforehand (pretraining on encoded frames), through the arm's corrected model."""
+    proprio = frames.get("proprio", None)
+    if "z_v" in frames.keys():
+        return model.encode_obs(None, proprio, z_v=frames["z_v"])
+    return model.encode_obs(frames["pixels"], proprio)
+
+
 def latent_prediction_errors(
     model, frames: TensorDictBase, windows: TensorDictBase, *, detach_targets: bool = True, return_latents: bool = False
 ):
@@ -30,11 +39,7 @@ def latent_prediction_errors(
     False (end-to-end pretraining). With ``return_latents``, also returns ``(z_v, z_p)`` of
     all frames (for regularisers).
     """
-    proprio = frames.get("proprio", None)
-    if "z_v" in frames.keys():  # a frozen encoder's latents, computed beforehand (pretraining)
-        z_v, z_p = model.encode_obs(None, proprio, z_v=frames["z_v"])
-    else:
-        z_v, z_p = model.encode_obs(frames["pixels"], proprio)  # (F, [P,] Dv), (F, Dp)
+    z_v, z_p = encode_frames(model, frames)  # (F, [P,] Dv), (F, Dp)
     z_a_raw = model.encode_action_raw(frames["action"])  # (F, Da)
     index = windows["index"]  # (W, K)
     target = (index + 1).clamp(max=z_v.shape[0] - 1)

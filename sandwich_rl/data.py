@@ -4,14 +4,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, Sampler
 
-__all__ = ["action_statistics", "collect_config", "load_buffer", "proprio_statistics", "window_frames"]
+__all__ = ["action_statistics", "collect_config", "load_buffer", "proprio_statistics", "read_rows",
+           "trajectory_arrays", "window_frames"]
 
 PROGRESS_FILE = "collect_progress.json"  # written by recipes/collect.py beside its buffer
+_READ_CHUNK = 4096  # rows per read from a memory-mapped storage: bounds the memory of a pass
 
 
 def load_buffer(path: str | Path, sampler: Sampler | None = None, batch_size: int | None = None) -> ReplayBuffer:
@@ -51,6 +54,36 @@ def collect_config(path: str | Path) -> dict:
         if candidate.is_file():
             return json.loads(candidate.read_text()).get("config", {})
     return {}
+
+
+def read_rows(buffer: ReplayBuffer, keys: list[str], index: torch.Tensor | None = None) -> TensorDictBase:
+    """Rows ``index`` (all by default, in that order) of ``keys`` from the buffer's storage.
+
+    A slice of a memory-mapped storage is a view: selecting the keys before indexing reads
+    only those keys of those rows from disk.
+    """
+    if index is None:
+        return torch.cat([buffer.storage.get(slice(i, min(i + _READ_CHUNK, len(buffer)))).select(*keys).clone()
+                          for i in range(0, len(buffer), _READ_CHUNK)])
+    rows, order = torch.sort(index)
+    chunks = []
+    for i in range(0, len(rows), _READ_CHUNK):
+        part = rows[i : i + _READ_CHUNK]
+        lo, hi = int(part[0]), int(part[-1]) + 1
+        chunks.append(buffer.storage.get(slice(lo, hi)).select(*keys)[part - lo])
+    return torch.cat(chunks)[torch.argsort(order)]
+
+
+def trajectory_arrays(buffer: ReplayBuffer, keys: list[str]) -> dict[str, np.ndarray]:
+    """``keys`` of a buffer's trajectories as arrays ``(trajectories, rows, ...)``, each trajectory's
+    rows in step order and trajectories by id (all trajectories must have the same length).
+
+    Only ``keys`` (and ``episode``, ``step``) are read from disk, in chunks: no frames unless asked.
+    """
+    rows = read_rows(buffer, [*dict.fromkeys([*keys, "episode", "step"])])
+    rows = rows[torch.argsort(rows["episode"] * 10_000 + rows["step"])]
+    n_traj = int(rows["episode"].unique().numel())
+    return {k: rows[k].reshape(n_traj, -1, *rows[k].shape[1:]).numpy() for k in keys}
 
 
 def proprio_statistics(buffer: ReplayBuffer, max_rows: int = 100_000) -> tuple[torch.Tensor, torch.Tensor]:

@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from sandwich_rl.adapter import latent_prediction_errors
 from sandwich_rl.arms import Arm
-from sandwich_rl.data import window_frames
+from sandwich_rl.data import read_rows as _read, window_frames
 
 __all__ = [
     "FitResult",
@@ -61,7 +61,6 @@ log = logging.getLogger(__name__)
 
 PARAMS_FILE = "arm.safetensors"
 PROVENANCE_FILE = "arm.json"
-_READ_CHUNK = 4096  # rows per read from a memory-mapped storage: bounds the memory of a pass
 
 
 @dataclass(frozen=True)
@@ -140,24 +139,6 @@ class FitResult:
             "val_episodes": list(self.split.val_episodes),
             "settings": dict(self.settings),
         }
-
-
-def _read(buffer: ReplayBuffer, keys: list[str], index: torch.Tensor | None = None) -> TensorDictBase:
-    """Rows ``index`` (all by default, in that order) of ``keys`` from the buffer's storage.
-
-    A slice of a memory-mapped storage is a view: selecting the keys before indexing reads
-    only those keys of those rows from disk.
-    """
-    if index is None:
-        return torch.cat([buffer.storage.get(slice(i, min(i + _READ_CHUNK, len(buffer)))).select(*keys).clone()
-                          for i in range(0, len(buffer), _READ_CHUNK)])
-    rows, order = torch.sort(index)
-    chunks = []
-    for i in range(0, len(rows), _READ_CHUNK):
-        part = rows[i : i + _READ_CHUNK]
-        lo, hi = int(part[0]), int(part[-1]) + 1
-        chunks.append(buffer.storage.get(slice(lo, hi)).select(*keys)[part - lo])
-    return torch.cat(chunks)[torch.argsort(order)]
 
 
 def _check_keys(buffer: ReplayBuffer, needed: list[str]) -> None:

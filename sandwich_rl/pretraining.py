@@ -6,7 +6,7 @@ from einops import rearrange
 from tensordict import TensorDictBase
 from torch import nn
 
-from sandwich_rl.adapter import latent_prediction_errors
+from sandwich_rl.adapter import encode_frames, latent_prediction_errors
 from sandwich_rl.data import window_frames
 
 __all__ = ["vcreg", "straightening", "rollout_error", "pretraining_loss", "PixelDecoder"]
@@ -118,11 +118,7 @@ def rollout_error(model, windows: TensorDictBase, horizon: int) -> torch.Tensor:
     if windows.shape[1] < horizon + 1:
         raise ValueError(f"a {horizon}-step rollout needs windows of {horizon + 1} frames, got {windows.shape[1]}")
     windows = windows[:, : horizon + 1]
-    pixels, proprio = windows.get("pixels", None), windows.get("proprio", None)
-    if "z_v" in windows.keys():
-        z_v, z_p = model.encode_obs(None, proprio, z_v=windows["z_v"])  # (B, H + 1, ...)
-    else:
-        z_v, z_p = model.encode_obs(pixels, proprio)
+    z_v, z_p = encode_frames(model, windows)  # (B, H + 1, ...)
     z_a = model.encode_action_raw(windows["action"][:, :horizon])  # (B, H, Da)
     pred_v, pred_p = model.rollout(z_v[:, :1], z_p[:, :1] if z_p is not None else None, z_a, horizon)
     sq = (pred_v - z_v[:, 1:].detach()).pow(2).flatten(2)  # (B, H, Dv)
