@@ -47,6 +47,18 @@ def condition_stats(records: Iterable[dict]) -> dict[tuple[str, str], tuple[floa
     return {k: (*mean_std(v), len(v)) for k, v in per.items()}
 
 
+def mcnemar_exact(won: int, lost: int) -> float:
+    """Two-sided exact McNemar p-value of ``won`` against ``lost`` discordant pairs (a binomial
+    test at 1/2 on the pairs where exactly one side succeeded).
+
+    Examples:
+        >>> round(mcnemar_exact(8, 3), 3), mcnemar_exact(2, 2), mcnemar_exact(0, 0)
+        (0.227, 1.0, 1.0)
+    """
+    n, k = won + lost, min(won, lost)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
+
+
 def paired_difference(
     records: Iterable[dict], arm: str, baseline: str, conditions: Sequence[str] | None = None
 ) -> tuple[float, float, int]:

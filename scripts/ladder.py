@@ -8,14 +8,17 @@ order::
     {"condition": "pusht/none",
      "rungs": [{"rung": "r0_pushobj_init", "lever": "the shipped pushobj weights", "data": "..."}, ...]}
 
-(a rung's ``"vs"`` names the rung its paired wins and losses are counted against; by default
-the one above it) and one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
+(a rung's ``"vs"`` names the rung its paired wins and losses are counted against, by default
+the one above it; its ``"condition"`` scores it on another condition of the same pairs, e.g. a
+shift) and one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
 ``recipes/evaluate.py``; or the rung's ``"run"``, a run directory elsewhere in the repository)
 beside a copy of that rung's checkpoint ``config.json`` as ``<dir>/<rung>/model_config.json``
 (its training facts; the weights are not kept). Every rung is
 scored on the same episodes (same conditions, seeds, start/goal pairs and planner noise), so the
 rungs compare pair by pair: the table gives each rung's success, its paired wins and losses
-against another rung on the episodes both played, the mean final block distance and the seconds one failing episode took.
+against another rung on the episodes both played (same seed and episode: the same start/goal
+pair and planner noise) with the exact McNemar p-value, ``--first N`` the same on the first ``N``
+episodes, the mean final block distance and the seconds one failing episode took.
 """
 from __future__ import annotations
 
@@ -28,41 +31,46 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
+from sandwich_rl.metrics import mcnemar_exact  # noqa: E402
 
 
 def rung_dir(directory: Path, rung: dict) -> Path:
     return ROOT / rung["run"] if "run" in rung else directory / rung["rung"]
 
 
-def rung_row(directory: Path, rung: dict, condition: str) -> dict:
-    """The measured facts of one rung (its records of ``condition`` and its training metadata)."""
+def rung_row(directory: Path, rung: dict, condition: str, first: int | None = None) -> dict:
+    """The measured facts of one rung (its records of ``condition``, or of the rung's own, of the
+    first ``first`` episodes if given, and its training metadata)."""
     run = rung_dir(directory, rung)
-    records = [r for r in RecordStore(run).load() if r["condition"] == condition]
+    condition = rung.get("condition", condition)
+    records = [r for r in RecordStore(run).load()
+               if r["condition"] == condition and (first is None or r["episode"] < first)]
     if not records:
         raise SystemExit(f"{run}: no episode records (run recipes/evaluate.py --out {run} first)")
     hashes = {r["checkpoint_hash"] for r in records}
     if len(hashes) != 1:
         raise SystemExit(f"{run}: records of {len(hashes)} checkpoints {sorted(hashes)}: one model per rung")
-    meta_file = directory / rung["rung"] / "model_config.json"
-    meta = json.loads(meta_file.read_text())["metadata"] if meta_file.is_file() else {}
+    meta_files = [d / "model_config.json" for d in (directory / rung["rung"], run) if (d / "model_config.json").is_file()]
+    meta = json.loads(meta_files[0].read_text())["metadata"] if meta_files else {}
     failing = [r["wall_time"] for r in records if not r["success"]]
     return {
         "rung": rung["rung"], "lever": rung.get("lever", ""), "data": rung.get("data", meta.get("data", "")),
         # a rung may state its own training (e.g. none, for a re-planned model)
         "steps": rung.get("steps", meta.get("steps")),
         "minutes": rung.get("minutes", meta["train_seconds"] / 60 if "train_seconds" in meta else None),
-        "outcomes": {(r["condition"], r["seed"], r["episode"]): bool(r["success"]) for r in records},
+        "outcomes": {(r["seed"], r["episode"]): bool(r["success"]) for r in records},
         "final_distance": sum(r["final_distance"] for r in records) / len(records),
         "failing_seconds": sum(failing) / len(failing) if failing else float("nan"),
+        "val_mse": meta.get("final_val_pred_mse"),
         "hash": hashes.pop(),
         "vs": rung.get("vs"),
     }
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| rung | lever | data | steps | training (min) | Frozen success | paired against (won/lost) "
-             "| final block distance (px) | s per failing episode | checkpoint |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| rung | lever | data | steps | training (min) | held-out pred. MSE | Frozen success "
+             "| paired against (won/lost) | final block distance (px) | s per failing episode | checkpoint |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     previous, by_name = None, {row["rung"]: row for row in rows}
     for row in rows:
         out = row["outcomes"]
@@ -73,10 +81,11 @@ def markdown(rows: list[dict]) -> str:
             common = sorted(set(out) & set(base["outcomes"]))
             won = sum(out[k] and not base["outcomes"][k] for k in common)
             lost = sum(base["outcomes"][k] and not out[k] for k in common)
-            paired = f"`{base['rung']}`: +{won} / −{lost} of {len(common)}"
+            paired = f"`{base['rung']}`: +{won} / −{lost} of {len(common)} (p = {mcnemar_exact(won, lost):.2f})"
         steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
         minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
-        lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {wins} | {paired} "
+        val = "–" if row["val_mse"] is None else f"{row['val_mse']:.3f}"
+        lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {val} | {wins} | {paired} "
                      f"| {row['final_distance']:.1f} | {row['failing_seconds']:.1f} | `{row['hash']}` |")
         previous = row
     return "\n".join(lines)
@@ -85,13 +94,14 @@ def markdown(rows: list[dict]) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("directory", type=Path, help="a ladder directory with ladder.json")
+    p.add_argument("--first", type=int, help="only the first N episodes of every rung")
     args = p.parse_args(argv)
     spec = args.directory / "ladder.json"
     if not spec.is_file():
         raise SystemExit(f"{args.directory}: no ladder.json (the rungs, in order)")
     ladder = json.loads(spec.read_text())
     rungs = [r for r in ladder["rungs"] if (rung_dir(args.directory, r) / "records").is_dir()]
-    print(markdown([rung_row(args.directory, r, ladder["condition"]) for r in rungs]))
+    print(markdown([rung_row(args.directory, r, ladder["condition"], args.first) for r in rungs]))
 
 
 if __name__ == "__main__":

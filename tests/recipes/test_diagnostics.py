@@ -154,20 +154,26 @@ def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):
                          "final_distance": 10.0 * (e + 1), "wall_time": seconds, "checkpoint_hash": checkpoint})
         store.write({"condition": "pusht/kv2x", "arm": "frozen", "seed": 0, "episode": 0, "success": True,
                      "final_distance": 0.0, "wall_time": 1.0, "checkpoint_hash": checkpoint})  # another condition
-        (tmp_path / name / "model_config.json").write_text(json.dumps({"metadata": {"steps": 3000, "train_seconds": 600}}))
+        (tmp_path / name / "model_config.json").write_text(json.dumps({"metadata": {"steps": 3000, "train_seconds": 600, "final_val_pred_mse": 0.0594}}))
 
     rung("a", [False, True, False], 20.0, "h1")
     rung("b", [True, False, True], 30.0, "h2")
     (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [
         {"rung": "a", "lever": "base"}, {"rung": "b", "lever": "more", "steps": "0"}, {"rung": "missing"},
-        {"rung": "c", "lever": "branch", "vs": "a"}]}))
+        {"rung": "c", "lever": "branch", "vs": "a"},
+        {"rung": "a_shifted", "run": str(tmp_path / "a"), "condition": "pusht/kv2x", "vs": "a"}]}))
     rung("c", [True], 5.0, "h3")
+    (tmp_path / "a_shifted").mkdir()
     main([str(tmp_path)])
     out = capsys.readouterr().out.splitlines()
-    assert len(out) == 5  # header, rule, the three rungs with records
-    assert out[2] == "| `a` | base |  | 3,000 | 10 | 1/3 (33%) | – | 20.0 | 20.0 | `h1` |"
-    assert out[3] == "| `b` | more |  | 0 | 10 | 2/3 (67%) | `a`: +2 / −1 of 3 | 20.0 | 30.0 | `h2` |"
-    assert out[4] == "| `c` | branch |  | 3,000 | 10 | 1/1 (100%) | `a`: +1 / −0 of 1 | 10.0 | nan | `h3` |"
+    assert len(out) == 6  # header, rule, the four rungs with records
+    assert out[2] == "| `a` | base |  | 3,000 | 10 | 0.059 | 1/3 (33%) | – | 20.0 | 20.0 | `h1` |"
+    assert out[3] == "| `b` | more |  | 0 | 10 | 0.059 | 2/3 (67%) | `a`: +2 / −1 of 3 (p = 1.00) | 20.0 | 30.0 | `h2` |"
+    assert out[4] == "| `c` | branch |  | 3,000 | 10 | 0.059 | 1/1 (100%) | `a`: +1 / −0 of 1 (p = 1.00) | 10.0 | nan | `h3` |"
+    # the same model under a shift, paired with its unshifted episodes; its metadata from its run
+    assert out[5] == "| `a_shifted` |  |  | 3,000 | 10 | 0.059 | 1/1 (100%) | `a`: +1 / −0 of 1 (p = 1.00) | 0.0 | nan | `h1` |"
+    main([str(tmp_path), "--first", "1"])
+    assert capsys.readouterr().out.splitlines()[2] == "| `a` | base |  | 3,000 | 10 | 0.059 | 0/1 (0%) | – | 10.0 | 20.0 | `h1` |"
 
 
 def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
