@@ -20,8 +20,8 @@ from torchrl.envs import InitTracker
 
 from envs.push import SHAPES, ExploratoryGoalSource
 from envs.registry import get_condition, make_env
-from sandwich_rl.arms import make_arm
-from sandwich_rl.batched import BATCHABLE_ARMS, play_episodes
+from sandwich_rl.arms import ARM_SPECS, make_arm
+from sandwich_rl.batched import play_episodes
 from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, code_version, episode_seed,
                                     run_episode)
 from sandwich_rl.offline import load_arm_parameters
@@ -115,7 +115,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         if on_episode is not None:
             on_episode(record)
 
-    batched = batch_episodes > 1 and arm_name in BATCHABLE_ARMS and settings.reset == "episode"
+    batched = batch_episodes > 1 and ARM_SPECS[arm_name].batchable and settings.reset == "episode"
     if batched:
         pool = [cell_env() for _ in range(min(batch_episodes, len(todo)))]
         for i in range(0, len(todo), batch_episodes):

@@ -26,14 +26,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
+from sandwich_rl.arms import ARM_SPECS  # noqa: E402
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
 from sandwich_rl.metrics import condition_stats, mean_std, paired_difference  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-ARM_ORDER = ["frozen", "predlast", "predfirst", "lora", "sandwich"]
-ABLATIONS = ["sandwich", "sandwich-no-action", "sandwich-no-out", "sandwich-no-in"]
-SHORT = {"frozen": "Frozen", "predlast": "pl", "predfirst": "pf", "lora": "LoRA", "sandwich": "Ours",
-         "sandwich-no-action": "−r_a", "sandwich-no-out": "−r_out", "sandwich-no-in": "−r_in"}
+ARM_ORDER = [name for name, spec in ARM_SPECS.items() if not spec.ablation]  # the main tables' columns
+ABLATIONS = ["sandwich"] + [name for name, spec in ARM_SPECS.items() if spec.ablation]
+SHORT = {name: spec.label for name, spec in ARM_SPECS.items()}
 GROUPS = ["medium_maze", "diverse_maze", "pushobj", "pusht"]
 BASELINES = ["frozen", "predlast", "predfirst"]
 

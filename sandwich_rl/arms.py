@@ -11,12 +11,15 @@ arm                    trainable parameters                                     
 ``sandwich-no-action`` Sandwich without ``r_a``                                     1e-2 / 5e-4
 ``sandwich-no-out``    Sandwich without ``r_v_out``, ``r_p_out``                    1e-2 / 5e-4
 ``sandwich-no-in``     Sandwich without ``r_a``, ``r_v_in``                         1e-2 / 5e-4
+``sandwich-adajepa``   Sandwich, stepped in AdaJEPA's loop (below)                  1e-2 / 5e-4
 =====================  ==========================================================  ===========
 
 AdaJEPA's arms (``predlast``, ``predfirst``, ``lora``) are, as in AdaJEPA's code, stepped with the
 predictor in train mode (dropout on) and a fresh Adam each call; they change pretrained weights,
 so :func:`make_arm` gives them a deep copy and the caller's model is never modified. Sandwich arms
-step with the frozen model in eval mode and keep their Adam state through an episode. LoRA's
+step with the frozen model in eval mode and keep their Adam state through an episode
+(``sandwich-adajepa``: the same residuals in AdaJEPA's loop, the paper's reading of "the same
+update schedule"). :data:`ARM_SPECS` holds all of this per arm. LoRA's
 rank and learning rate are not given by the paper: rank 8 (alpha 16) and 1e-3 are our choice.
 """
 from __future__ import annotations
@@ -31,21 +34,81 @@ from torch import nn
 from sandwich_rl.residuals import SandwichResiduals
 from sandwich_rl.world_model import JEPAWorldModel
 
-__all__ = ["Arm", "make_arm", "ARMS", "LoRALinear"]
+__all__ = ["Arm", "ArmSpec", "ARM_SPECS", "ARMS", "BATCHABLE_ARMS", "LoRALinear", "make_arm"]
 
-ARMS = (
-    "frozen",
-    "predlast",
-    "predfirst",
-    "lora",
-    "sandwich",
-    "sandwich-no-action",
-    "sandwich-no-out",
-    "sandwich-no-in",
-)
 PRED_LR, HEAD_LR = 5e-4, 1e-5
 LINEAR_LR, MLP_LR = 1e-2, 5e-4
 LORA_LR, LORA_RANK, LORA_ALPHA = 1e-3, 8, 16.0
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """What an arm adapts and how: one entry of :data:`ARM_SPECS`, read by :func:`make_arm`, the
+    episode batcher and the report instead of tests on the arm's name.
+
+    Attributes:
+        name: the arm's name (``--arms`` on the command line, ``record["arm"]``).
+        label: its column in the report's tables.
+        kind: ``"frozen"`` (nothing), ``"sandwich"`` (residuals around the frozen model),
+            ``"block"`` (a predictor block and the encoder's head, AdaJEPA) or ``"lora"``.
+        adapts: what changes at test time, in words.
+        lrs: Adam learning rate of each parameter group.
+        fresh_optimizer: a new Adam for every step (AdaJEPA's schedule) rather than one per episode.
+        train_mode: the predictor is in train mode (dropout on) during an adaptation step, as in
+            AdaJEPA's loop; otherwise the frozen model stays in eval mode.
+        batchable: the arm's episodes can share one predictor batch (the pretrained weights stay
+            the same in every episode: :func:`sandwich_rl.batched.play_episodes`).
+        ablation: a Sandwich ablation (the report's ablation table, not the main ones).
+        options: the builder's arguments (``block``: ``"first"``/``"last"``; Sandwich: which
+            residuals are kept, as :class:`~sandwich_rl.SandwichResiduals` flags).
+
+    Examples:
+        >>> from sandwich_rl import ARM_SPECS
+        >>> ARM_SPECS["predfirst"].fresh_optimizer, ARM_SPECS["sandwich"].fresh_optimizer
+        (True, False)
+        >>> [name for name, spec in ARM_SPECS.items() if spec.batchable][:2]
+        ['frozen', 'sandwich']
+    """
+
+    name: str
+    label: str
+    kind: str
+    adapts: str
+    lrs: tuple[float, ...] = ()
+    fresh_optimizer: bool = False
+    train_mode: bool = False
+    batchable: bool = False
+    ablation: bool = False
+    options: tuple[tuple[str, object], ...] = ()
+
+
+def _sandwich(name: str, label: str, adapts: str, **flags) -> ArmSpec:
+    return ArmSpec(name, label, "sandwich", adapts, (LINEAR_LR, MLP_LR), batchable=True,
+                   ablation=bool(flags), options=tuple(sorted(flags.items())))
+
+
+_ADAJEPA = dict(fresh_optimizer=True, train_mode=True)  # AdaJEPA's update loop (the module docstring)
+
+
+_SPECS = (
+    ArmSpec("frozen", "Frozen", "frozen", "nothing", batchable=True),
+    ArmSpec("predlast", "pl", "block", "last predictor block + final LayerNorm; encoder projection head",
+            (PRED_LR, HEAD_LR), options=(("block", "last"),), **_ADAJEPA),
+    ArmSpec("predfirst", "pf", "block", "first predictor block; encoder projection head",
+            (PRED_LR, HEAD_LR), options=(("block", "first"),), **_ADAJEPA),
+    ArmSpec("lora", "LoRA", "lora", f"rank-{LORA_RANK} adapters on every nn.Linear of predictor and head",
+            (LORA_LR,), **_ADAJEPA),
+    _sandwich("sandwich", "Ours", "Sandwich-Residuals r_a, r_v_in, r_v_out, r_p_out"),
+    ArmSpec("sandwich-adajepa", "Ours†", "sandwich", "Sandwich-Residuals, stepped in AdaJEPA's loop",
+            (LINEAR_LR, MLP_LR), **_ADAJEPA),
+    _sandwich("sandwich-no-action", "−r_a", "Sandwich without r_a", action=False),
+    _sandwich("sandwich-no-out", "−r_out", "Sandwich without r_v_out, r_p_out", outputs=False),
+    _sandwich("sandwich-no-in", "−r_in", "Sandwich without r_a, r_v_in", inputs=False),
+)
+ARM_SPECS: dict[str, ArmSpec] = {spec.name: spec for spec in _SPECS}
+"""Every arm, in the order the report's tables show them."""
+ARMS = tuple(ARM_SPECS)
+BATCHABLE_ARMS = tuple(name for name, spec in ARM_SPECS.items() if spec.batchable)
 
 
 @dataclass
@@ -166,7 +229,7 @@ def make_arm(name: str, world_model: JEPAWorldModel, *, init_seed: int = 0, **re
     The world model's own parameters are frozen (``requires_grad_(False)``).
 
     Args:
-        name: one of :data:`ARMS`.
+        name: one of :data:`ARMS` (see :data:`ARM_SPECS`).
         world_model: the pretrained model.
         init_seed: seed of the new parameters' random init (residual MLPs, LoRA ``A``), drawn
             without touching the global RNG, so an arm is the same whatever ran before it.
@@ -189,41 +252,42 @@ def make_arm(name: str, world_model: JEPAWorldModel, *, init_seed: int = 0, **re
 
 
 def _build_arm(name: str, world_model: JEPAWorldModel, residual_kwargs: dict) -> Arm:
-    if name == "frozen":
+    spec = ARM_SPECS[name]
+    options = dict(spec.options)
+    if spec.kind == "frozen":
         return Arm(name, world_model)
-    if name.startswith("sandwich"):
+    if spec.kind == "sandwich":
         cfg = world_model.config
-        ablation = {
-            "sandwich": {},
-            "sandwich-no-action": {"action": False},
-            "sandwich-no-out": {"outputs": False},
-            "sandwich-no-in": {"inputs": False},
-        }[name]
         residuals = SandwichResiduals(
-            cfg.visual_dim, cfg.proprio_dim if cfg.has_proprio else 0, cfg.action_dim, **{**ablation, **residual_kwargs}
+            cfg.visual_dim, cfg.proprio_dim if cfg.has_proprio else 0, cfg.action_dim, **{**options, **residual_kwargs}
         )
+        linear_lr, mlp_lr = spec.lrs
         groups = [
-            {"params": residuals.linear_parameters(), "lr": LINEAR_LR},
-            {"params": residuals.mlp_parameters(), "lr": MLP_LR},
+            {"params": residuals.linear_parameters(), "lr": linear_lr},
+            {"params": residuals.mlp_parameters(), "lr": mlp_lr},
         ]
-        return Arm(name, world_model.with_residuals(residuals), [g for g in groups if g["params"]])
+        model = world_model.with_residuals(residuals)
+        return Arm(name, model, [g for g in groups if g["params"]], fresh_optimizer=spec.fresh_optimizer,
+                   train_modules=(model.predictor,) if spec.train_mode else ())
 
     model = copy.deepcopy(world_model)
     model.checkpoint_hash = world_model.checkpoint_hash
     predictor = model.predictor
     head = getattr(model.image_encoder, "head", None)
-    if name == "lora":
+    if spec.kind == "lora":
         params = _inject_lora(predictor) + (_inject_lora(head) if head is not None else [])
-        groups = [{"params": params, "lr": LORA_LR}]
+        groups = [{"params": params, "lr": spec.lrs[0]}]
     else:
-        block = predictor.blocks[-1] if name == "predlast" else predictor.blocks[0]
-        pred_params = list(block.parameters())
-        if name == "predlast":
+        last = options["block"] == "last"
+        pred_params = list((predictor.blocks[-1] if last else predictor.blocks[0]).parameters())
+        if last:
             pred_params += list(predictor.norm.parameters())
-        groups = [{"params": pred_params, "lr": PRED_LR}]
+        pred_lr, head_lr = spec.lrs
+        groups = [{"params": pred_params, "lr": pred_lr}]
         if head is not None:
-            groups.append({"params": list(head.parameters()), "lr": HEAD_LR})
+            groups.append({"params": list(head.parameters()), "lr": head_lr})
     for group in groups:
         for p in group["params"]:
             p.requires_grad_(True)
-    return Arm(name, model, groups, fresh_optimizer=True, train_modules=(predictor,))
+    return Arm(name, model, groups, fresh_optimizer=spec.fresh_optimizer,
+               train_modules=(predictor,) if spec.train_mode else ())

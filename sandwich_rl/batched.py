@@ -30,7 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 from torchrl.envs.utils import step_mdp
 
-from sandwich_rl.arms import Arm
+from sandwich_rl.arms import ARM_SPECS, BATCHABLE_ARMS, Arm
 from sandwich_rl.buffer import AdaptationBuffer
 from sandwich_rl.adapter import latent_prediction_errors
 from sandwich_rl.planner import LatentCEMPlanner
@@ -38,8 +38,6 @@ from sandwich_rl.policy import context_history
 from sandwich_rl.residuals import SandwichResiduals
 
 __all__ = ["StackedResiduals", "EpisodeAdam", "EpisodeBatchPlanner", "play_episodes", "BATCHABLE_ARMS"]
-
-BATCHABLE_ARMS = ("frozen", "sandwich", "sandwich-no-action", "sandwich-no-out", "sandwich-no-in")
 
 
 class _StackedLinear(nn.Module):
@@ -241,12 +239,13 @@ class EpisodeBatchPlanner:
 
 def _batched_model(arm: Arm, copies: int):
     """The arm's model with its residuals stacked ``copies`` times (the model itself if frozen)."""
-    if arm.name not in BATCHABLE_ARMS:
+    spec = ARM_SPECS[arm.name]
+    if not spec.batchable or spec.fresh_optimizer:
         raise NotImplementedError(
             f"arm {arm.name!r} adapts the predictor itself, which differs per episode: "
             f"play its episodes one at a time (episode batching supports {BATCHABLE_ARMS})"
         )
-    if arm.name == "frozen":
+    if not arm.adapts:
         return arm.model, None, None
     stacked = StackedResiduals(arm.model.residuals, copies)
     lr_of = {id(p): g["lr"] for g in arm.param_groups for p in g["params"]}

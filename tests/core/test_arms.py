@@ -2,7 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sandwich_rl import ARMS, JEPAWorldModel, TestTimeAdapter, make_arm
+from sandwich_rl import ARM_SPECS, ARMS, JEPAWorldModel, TestTimeAdapter, make_arm
 
 
 def obs(cfg, g):
@@ -135,3 +135,39 @@ def test_frozen_arm_reports_its_error_but_changes_nothing(wm):
 def test_unknown_arm_is_refused(wm):
     with pytest.raises(ValueError, match="unknown arm 'predmiddle'"):
         make_arm("predmiddle", wm)
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_each_arm_is_built_as_its_spec_says(wm, name):
+    spec = ARM_SPECS[name]
+    arm = make_arm(name, wm)
+    assert arm.fresh_optimizer == spec.fresh_optimizer
+    assert bool(arm.train_modules) == spec.train_mode
+    assert [g["lr"] for g in arm.param_groups] == list(spec.lrs)[: len(arm.param_groups)]
+    assert arm.adapts == (spec.kind != "frozen")
+
+
+def test_sandwich_in_adajepas_loop_steps_with_a_fresh_adam_and_dropout_on(wm):
+    """The same residuals as ``sandwich``; AdaJEPA's schedule: a new Adam per step, predictor in train mode."""
+    assert make_arm("sandwich-adajepa", wm).num_trainable == make_arm("sandwich", wm).num_trainable
+    modes = []
+    hook = wm.predictor.register_forward_pre_hook(lambda m, _: modes.append(m.training))
+    try:
+        for name in ("sandwich", "sandwich-adajepa"):
+            adapter = TestTimeAdapter(make_arm(name, wm))
+            optimizers = []  # the objects themselves: a freed one's id can be reused
+            g = torch.Generator().manual_seed(0)
+            o = obs(wm.config, g)
+            for _ in range(3):
+                nxt = obs(wm.config, g)
+                adapter.observe(o, torch.rand(5, 2, generator=g) * 2 - 1, nxt)
+                modes.clear()
+                adapter.step()
+                if not any(adapter.optimizer is seen for seen in optimizers):
+                    optimizers.append(adapter.optimizer)
+                o = nxt
+            assert len(optimizers) == (3 if name == "sandwich-adajepa" else 1)
+            assert set(modes) == {name == "sandwich-adajepa"}
+    finally:
+        hook.remove()
+    assert not wm.predictor.training  # the step restores eval mode
