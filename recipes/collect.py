@@ -41,8 +41,8 @@ condition's own transform objects from ``envs.make_env(NAME)`` are used in the t
 support. Simulator settings (``DynamicsShift``, ``Recolor``) call the env's hooks before a reset
 and stay in effect for the env's lifetime: one ``reset()`` applies them. Appearance filters
 (blur, noise, brightness) are applied to each trajectory's rendered frames with
-``Transform.forward``, as a replay-buffer transform would be, after ``ShiftedEnv.set_seed(seed *
-100_000 + i)`` so that the noise of trajectory ``i`` is reproducible. The env keeps the
+``Transform.forward``, as a replay-buffer transform would be, after ``ShiftedEnv.set_seed(
+episode_seed(seed, i))`` so that the noise of trajectory ``i`` is reproducible. The env keeps the
 condition's variant (a maze layout set, a push shape)::
 
     python recipes/collect.py --condition medium_maze/damping50x --episodes 200 \\
@@ -83,6 +83,7 @@ from envs.cube import CubeEnv, cube_explorer  # noqa: E402
 from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
 from envs.push import DEFAULT_PUSH_SPEED, SHAPES, STATE_DIM, ExploratoryPusher, PushEnv  # noqa: E402
 from sandwich_rl.data import PROGRESS_FILE  # noqa: E402
+from sandwich_rl.policy import episode_seed  # noqa: E402
 
 
 def maze_explorer(envs, rng, num_blocks):
@@ -281,7 +282,7 @@ if __name__ == "__main__":
         envs = ENVS[args.task](args.image_size)
     else:
         envs, condition_filter = condition_envs(args.condition, args.image_size)
-        frame_filter = lambda pixels, i: condition_filter(pixels, args.seed * 100_000 + i)  # noqa: E731
+        frame_filter = lambda pixels, i: condition_filter(pixels, episode_seed(args.seed, i))  # noqa: E731
     explorer = EXPLORERS[args.task]
     play = None
     if args.planner is not None:

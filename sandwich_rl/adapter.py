@@ -8,9 +8,9 @@ import torch
 from tensordict import TensorDictBase
 
 from sandwich_rl.arms import Arm
-from sandwich_rl.buffer import AdaptationBuffer
+from sandwich_rl.buffer import ADAPTATION_BUFFER_SIZE, AdaptationBuffer
 
-__all__ = ["TestTimeAdapter", "latent_prediction_errors"]
+__all__ = ["TestTimeAdapter", "finite_backward", "latent_prediction_errors"]
 
 log = logging.getLogger(__name__)
 
@@ -18,6 +18,39 @@ log = logging.getLogger(__name__)
 def _sq_err(pred: torch.Tensor, target: torch.Tensor, lead: int) -> tuple[torch.Tensor, int]:
     diff = (pred - target).pow(2).flatten(lead)
     return diff.sum(-1), diff.shape[-1]
+
+
+def finite_backward(loss: torch.Tensor, params, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """Backpropagates ``loss`` and says which adaptation steps may be taken: the one guard
+    against a non-finite loss or gradient (online, batched and offline adaptation all use it).
+
+    ``loss`` is a scalar, or one loss per episode ``(E,)`` when ``params`` are stacked per episode
+    (their rows ``rows`` belong to those losses: :class:`~sandwich_rl.batched.StackedResiduals`).
+    Non-finite losses are not backpropagated. Returns a bool tensor shaped like ``loss``: True
+    where the loss and every gradient of its parameters are finite. Gradients are accumulated
+    into ``p.grad``; the caller zeroes them and steps only what is True.
+
+    Examples:
+        >>> w = torch.ones(2, requires_grad=True)
+        >>> bool(finite_backward((w * 3).sum(), [w])), w.grad.tolist()
+        (True, [3.0, 3.0])
+        >>> bool(finite_backward(w.sum() * float("nan"), [w]))
+        False
+    """
+    finite = torch.isfinite(loss.detach())
+    if not finite.any():
+        return finite
+    if rows is None and loss.dim() == 0:
+        loss.backward()
+    else:
+        torch.where(finite, loss, torch.zeros_like(loss)).sum().backward()
+    ok = finite.clone()
+    for p in params:
+        if p.grad is None:
+            continue
+        grad = p.grad if rows is None else p.grad[rows]
+        ok &= torch.isfinite(grad).all() if rows is None else torch.isfinite(grad).flatten(1).all(1)
+    return ok
 
 
 def encode_frames(model, frames: TensorDictBase):
@@ -91,7 +124,7 @@ class TestTimeAdapter:
         if reset not in ("episode", "never"):
             raise ValueError(f"reset must be 'episode' or 'never', got {reset!r}")
         self.arm = arm
-        self.buffer = buffer if buffer is not None else AdaptationBuffer(5, arm.model.config.history)
+        self.buffer = buffer if buffer is not None else AdaptationBuffer(ADAPTATION_BUFFER_SIZE, arm.model.config.history)
         self.reset_mode = reset
         self.update = update
         self.optimizer: torch.optim.Optimizer | None = None
@@ -151,15 +184,11 @@ class TestTimeAdapter:
             loss = errors[mask].mean()
             if not self.arm.adapts or not self.update:
                 return float(loss.detach())
-            if not torch.isfinite(loss):
-                return self._skip(f"non-finite loss {float(loss.detach())}")
             optimizer = self._optimizer()
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grads = [p.grad for p in self.arm.parameters() if p.grad is not None]
-            if not all(torch.isfinite(g).all() for g in grads):
+            if not finite_backward(loss, self.arm.parameters()):
                 optimizer.zero_grad(set_to_none=True)
-                return self._skip("non-finite gradient")
+                return self._skip(f"non-finite loss or gradient (loss {float(loss.detach())})")
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
         self.steps += 1

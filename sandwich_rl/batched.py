@@ -31,8 +31,8 @@ from torch.nn import functional as F
 from torchrl.envs.utils import step_mdp
 
 from sandwich_rl.arms import ARM_SPECS, BATCHABLE_ARMS, Arm
-from sandwich_rl.buffer import AdaptationBuffer
-from sandwich_rl.adapter import latent_prediction_errors
+from sandwich_rl.buffer import ADAPTATION_BUFFER_SIZE, AdaptationBuffer
+from sandwich_rl.adapter import finite_backward, latent_prediction_errors
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import context_history
 from sandwich_rl.residuals import SandwichResiduals
@@ -292,7 +292,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
     cfg = model.config
     k, has_p = cfg.history, cfg.has_proprio
     obs_keys = ["pixels"] + (["proprio"] if has_p else [])
-    buffers = [AdaptationBuffer(5, k) for _ in range(copies)]
+    buffers = [AdaptationBuffer(ADAPTATION_BUFFER_SIZE, k) for _ in range(copies)]
     t0 = time.perf_counter()
     tds = []
     for env, seed in zip(envs, seeds):
@@ -396,13 +396,8 @@ def _adapt(model, stacked, optimizer, buffers, rows, *, update: bool, out: list[
             errors[i] = float(err[j][newest[j]][0].detach()) if newest[j].any() else math.nan
         if not update:
             return losses, errors
-        finite = torch.isfinite(loss.detach())
         optimizer.zero_grad()
-        torch.where(finite, loss, torch.zeros_like(loss)).sum().backward()
-        ok = finite.clone()
-        for p, *_ in optimizer.params:
-            if p.grad is not None:
-                ok &= torch.isfinite(p.grad[rows]).flatten(1).all(1)
+        ok = finite_backward(loss, [p for p, *_ in optimizer.params], rows)
         for j, i in enumerate(rows.tolist()):
             if not bool(ok[j]):
                 losses[i] = math.nan

@@ -5,7 +5,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-__all__ = ["AdaptationBuffer"]
+__all__ = ["ADAPTATION_BUFFER_SIZE", "AdaptationBuffer"]
+
+ADAPTATION_BUFFER_SIZE = 5
+"""Transitions the adaptation loss is computed on: the five most recent (paper §III-B)."""
 
 
 class AdaptationBuffer(ReplayBuffer):
@@ -41,7 +44,7 @@ class AdaptationBuffer(ReplayBuffer):
         12
     """
 
-    def __init__(self, capacity: int = 5, history: int = 3):
+    def __init__(self, capacity: int = ADAPTATION_BUFFER_SIZE, history: int = 3):
         super().__init__(storage=LazyTensorStorage(capacity), batch_size=capacity)
         self.capacity = capacity
         self.history = history

@@ -25,7 +25,7 @@ import torch
 
 from sandwich_rl.adapter import TestTimeAdapter
 from sandwich_rl.planner import LatentCEMPlanner
-from sandwich_rl.policy import AdaptivePlanningPolicy
+from sandwich_rl.policy import AdaptivePlanningPolicy, episode_seed
 
 __all__ = [
     "EvalSettings",
@@ -107,16 +107,6 @@ RECORD_FIELDS = (
     "adapt_loss", "prediction_error", "wall_time", "num_trainable", "skipped_steps",
     "checkpoint_hash", "code_version", "start_state", "goal_state", "states",
 )
-
-
-def episode_seed(seed: int, episode: int) -> int:
-    """The seed of one episode's start, goal and planner noise: the same for every arm (the paired design).
-
-    Examples:
-        >>> episode_seed(1, 7)
-        100007
-    """
-    return seed * 100_000 + episode
 
 
 def code_version() -> str:

@@ -12,7 +12,7 @@ from tensordict.utils import NestedKey
 from sandwich_rl.adapter import TestTimeAdapter
 from sandwich_rl.planner import LatentCEMPlanner
 
-__all__ = ["AdaptivePlanningPolicy"]
+__all__ = ["AdaptivePlanningPolicy", "episode_seed"]
 
 
 def context_history(tensordict: TensorDictBase, has_proprio: bool) -> list[tuple[TensorDictBase, torch.Tensor]]:
@@ -34,6 +34,16 @@ def context_history(tensordict: TensorDictBase, has_proprio: bool) -> list[tuple
     return pairs
 
 
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of one episode's start, goal and planner noise: the same for every arm (the paired design).
+
+    Examples:
+        >>> episode_seed(1, 7)
+        100007
+    """
+    return seed * 100_000 + episode
+
+
 class AdaptivePlanningPolicy(TensorDictModuleBase):
     """Plan-execute-adapt policy for ``env.rollout`` and :class:`torchrl.collectors.Collector`.
 
@@ -52,7 +62,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         planner: a :class:`LatentCEMPlanner` built on the arm's model.
         adapter: a :class:`TestTimeAdapter` (``None``: plan without adaptation, the Frozen arm).
         seed: base seed; episode ``e`` (counted from 0 by this policy) seeds the planner noise
-            with ``seed * 1_000_003 + e``, so two arms run in the same order share their noise.
+            with :func:`episode_seed` ``(seed, e)``, so two arms run in the same order share their noise.
         action_key, pixels_key, proprio_key: tensordict keys.
 
     Examples:
@@ -106,7 +116,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         self.episode += 1
         if self.adapter is not None:
             self.adapter.reset()
-        self.planner.reset(seed=self.seed * 1_000_003 + self.episode if seed is None else seed)
+        self.planner.reset(seed=episode_seed(self.seed, self.episode) if seed is None else seed)
         self._history.clear()
         self._last = None
 
