@@ -51,7 +51,7 @@ from sandwich_rl.data import load_buffer  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
 from sandwich_rl.offline import (  # noqa: E402
-    PROVENANCE_FILE, fit_arm, load_arm_parameters, read_provenance, save_arm_parameters, score_arm,
+    PARAMS_FILE, PROVENANCE_FILE, fit_arm, load_arm_parameters, read_provenance, save_arm_parameters, score_arm,
 )
 
 log = logging.getLogger("offline_study")
@@ -266,25 +266,37 @@ def main(argv=None):
 
         # ---- fits ----
         fits[condition], frozen_scores = {}, {}
+
+        def fitted(arm_name: str, size: int, need_params: bool) -> Path:
+            """The fit's directory, fitted now if it is not finished (``arm.json`` is written
+            last), or if its parameters are needed and absent: the repository keeps a fit's
+            provenance and score, not its regenerable ``arm.safetensors``."""
+            out = fit_dir(args, condition, arm_name, size)
+            if not (out / PROVENANCE_FILE).is_file() or (need_params and not (out / PARAMS_FILE).is_file()):
+                log.info("fit %s on %s, at most %d transitions", arm_name, condition, size)
+                arm = make_arm(arm_name, wm, init_seed=args.seed)
+                result = fit_arm(arm, buffer, epochs=args.epochs, batch_size=args.batch_size,
+                                 val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
+                                 max_transitions=size)
+                save_arm_parameters(arm, out, {"buffer": str(buffer_dir), "checkpoint": str(ckpt),
+                                               "condition": condition, **result.summary()})
+            return out
+
         for arm_name in args.arms:
             for size in args.sizes:
-                out = fit_dir(args, condition, arm_name, size)
-                if not (out / PROVENANCE_FILE).is_file():  # written last: a finished fit
-                    log.info("fit %s on %s, at most %d transitions", arm_name, condition, size)
-                    arm = make_arm(arm_name, wm, init_seed=args.seed)
-                    result = fit_arm(arm, buffer, epochs=args.epochs, batch_size=args.batch_size,
-                                     val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
-                                     max_transitions=size)
-                    save_arm_parameters(arm, out, {"buffer": str(buffer_dir), "checkpoint": str(ckpt),
-                                                   "condition": condition, **result.summary()})
-                fits[condition].setdefault(arm_name, []).append(scored(read_provenance(out), out, wm, buffer, frozen_scores))
+                out = fitted(arm_name, size, need_params=not (fit_dir(args, condition, arm_name, size) / SCORE_FILE).is_file())
+                prov = read_provenance(out, require_params=False)
+                fits[condition].setdefault(arm_name, []).append(scored(prov, out, wm, buffer, frozen_scores))
 
         # ---- planning ----
         for variant in args.variants:
             arm_name, offline, online = VARIANTS[variant]
-            init = str(fit_dir(args, condition, "sandwich", args.eval_size)) if offline else None
-            cell_settings = replace(settings, init_params=init, online=online)
             run_dir = args.out / "eval" / slug(condition) / variant
+            store = RecordStore(run_dir)
+            missing = not all(store.exists(condition, arm_name, seed, e)
+                              for seed in settings.seeds for e in range(settings.episodes))
+            init = str(fitted("sandwich", args.eval_size, need_params=missing)) if offline else None
+            cell_settings = replace(settings, init_params=init, online=online)
             for seed in settings.seeds:
                 log.info("planning %s %s seed %d", condition, variant, seed)
                 run_cell(condition, arm_name, seed, cell_settings, args.checkpoints, run_dir)

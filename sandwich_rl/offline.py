@@ -42,7 +42,7 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from tqdm import tqdm
 
-from sandwich_rl.adapter import latent_prediction_errors
+from sandwich_rl.adapter import finite_backward, latent_prediction_errors
 from sandwich_rl.arms import Arm
 from sandwich_rl.data import read_rows as _read, window_frames
 
@@ -404,11 +404,7 @@ def fit_arm(
                 for i in range(0, len(order), batch_size):
                     loss = _errors(model, fit_frames, order[i : i + batch_size], history).mean()
                     optimizer.zero_grad(set_to_none=True)
-                    if not torch.isfinite(loss):
-                        skipped += 1
-                        continue
-                    loss.backward()
-                    if not all(torch.isfinite(p.grad).all() for p in arm.parameters() if p.grad is not None):
+                    if not finite_backward(loss, arm.parameters()):
                         skipped += 1
                         continue
                     optimizer.step()
@@ -486,11 +482,12 @@ def save_arm_parameters(arm: Arm, path: str | Path, provenance: dict | None = No
     return path
 
 
-def read_provenance(path: str | Path) -> dict:
-    """The ``arm.json`` of parameters saved by :func:`save_arm_parameters`."""
+def read_provenance(path: str | Path, require_params: bool = True) -> dict:
+    """The ``arm.json`` of parameters saved by :func:`save_arm_parameters` (with
+    ``require_params=False`` also when their ``arm.safetensors`` is gone: a fit's record)."""
     path = Path(path)
     file = path / PROVENANCE_FILE
-    if not file.is_file() or not (path / PARAMS_FILE).is_file():
+    if not file.is_file() or (require_params and not (path / PARAMS_FILE).is_file()):
         raise FileNotFoundError(f"{path} holds no saved arm parameters (expected {PARAMS_FILE} and {PROVENANCE_FILE})")
     return json.loads(file.read_text())
 

@@ -129,5 +129,17 @@ def test_offline_study_runs_on_tiny_inputs_and_resumes(tmp_path, monkeypatch, ch
     (out / "study.json").write_text(json.dumps(spec))
     run(monkeypatch, "offline_study.py", *args)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    # A clone keeps a fit's arm.json and score.json, not its parameters: nothing is refitted
+    # while its records are whole; an evaluation that needs them fits them again.
+    for params in out.glob("fits/*/*/n*/arm.safetensors"):
+        params.unlink()
+    run(monkeypatch, "offline_study.py", *args)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    for record in (out / "eval" / "medium_maze__damping50x" / "offline").rglob("ep*.json"):
+        record.unlink()
+    run(monkeypatch, "offline_study.py", *args)
+    eval_fit = out / "fits" / "medium_maze__damping50x" / "sandwich" / "n12"
+    assert [p.parent for p in out.glob("fits/*/*/n*/arm.safetensors")] == [eval_fit]
+    assert len(RecordStore(out / "eval" / "medium_maze__damping50x" / "offline").load()) == 1
     with pytest.raises(SystemExit, match="other arguments"):
         run(monkeypatch, "offline_study.py", *args[:-1], out, "--epochs", 2)
