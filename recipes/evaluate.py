@@ -46,6 +46,7 @@ import envs  # noqa: E402
 from sandwich_rl import ARMS, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
+from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
 
 log = logging.getLogger("evaluate")
@@ -161,6 +162,11 @@ def main(argv=None):
     grid = [(c, a, s) for c in conditions for a in args.arms for s in settings.seeds]
     spec = {"conditions": conditions, "arms": list(args.arms), "settings": settings.to_dict(),
             "checkpoints": str(args.checkpoints)}
+    with command_lock(args.out, "evaluation"):
+        _run_grid(args, settings, conditions, grid, spec, argv)
+
+
+def _run_grid(args, settings, conditions, grid, spec, argv):
     args.out.mkdir(parents=True, exist_ok=True)
     grid_file = args.out / "grid.json"
     if grid_file.exists():

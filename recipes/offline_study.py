@@ -50,6 +50,7 @@ from sandwich_rl import JEPAWorldModel, make_arm  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
+from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.offline import (  # noqa: E402
     PARAMS_FILE, PROVENANCE_FILE, fit_arm, load_arm_parameters, read_provenance, save_arm_parameters, score_arm,
 )
@@ -228,8 +229,13 @@ def write_report(args, fits: dict, evals: dict) -> None:
 
 
 def main(argv=None):
-    # ---- config ----
     args = parse_args(argv)
+    with command_lock(args.out, "offline study"):
+        _study(args)
+
+
+def _study(args):
+    # ---- config ----
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     torch.set_num_threads(args.threads)

@@ -57,6 +57,7 @@ from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
 from sandwich_rl.data import (action_statistics, collect_config, load_buffer, proprio_statistics,  # noqa: E402
                               read_rows, trajectory_arrays)
 from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
+from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 
 log = logging.getLogger("pretrain")
@@ -231,8 +232,13 @@ def save_curves(run_dir: Path):
 
 
 def main(argv=None):
-    # ---- config ----
     args = parse_args(argv)
+    with command_lock(args.run_dir, "pretraining run"):
+        _pretrain(args, argv)
+
+
+def _pretrain(args, argv):
+    # ---- config ----
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     torch.set_num_threads(args.threads)
     run_dir = args.run_dir

@@ -1,0 +1,151 @@
+"""One run per directory: an exclusive lock file that names its holder.
+
+A run directory (an evaluation grid, a pretraining run, a data collection) is written by one
+process at a time; a second command into the same directory would interleave records or
+checkpoints. :class:`RunLock` creates ``DIR/.lock`` atomically (``O_EXCL``) holding the pid, the
+host, the process's start time and the command, and removes it on exit. A lock left by a process
+that has died (killed, machine restarted: its pid is gone, or now belongs to a process that started
+later) is reclaimed; one held by a live process is refused with a message naming it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["LOCK_FILE", "RunLock", "RunLockedError", "command_lock"]
+
+LOCK_FILE = ".lock"
+_PARTIAL_GRACE_S = 30.0  # a lock file still empty or half-written this long after its creation is stale
+
+
+class RunLockedError(RuntimeError):
+    """The run directory is locked by another live process."""
+
+
+def _start_time(pid: int) -> str | None:
+    """The process's start time in clock ticks since boot (Linux ``/proc``), None elsewhere or if gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat.rsplit(")", 1)[1].split()[19]  # field 22, counted after the command name
+
+
+def _alive(holder: dict) -> bool:
+    if holder.get("host") != socket.gethostname():
+        return True  # cannot tell: another machine's process (a shared file system)
+    pid = int(holder.get("pid", -1))
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # exists, owned by someone else
+    started = _start_time(pid)
+    return started is None or holder.get("start_time") in (None, started)
+
+
+class RunLock:
+    """Exclusive lock on a run directory for the life of a ``with`` block.
+
+    Args:
+        directory: the run directory (created if missing).
+        what: how the holder is described in the refusal (e.g. ``"evaluation"``).
+
+    Raises:
+        RunLockedError: another live process holds the directory; the message names its pid,
+            host, start and command.
+
+    Examples:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> with RunLock(d):
+        ...     try:
+        ...         RunLock(d).acquire()
+        ...     except RunLockedError as e:
+        ...         print("refused:", "in use by pid" in str(e))
+        refused: True
+        >>> with RunLock(d):  # released on exit: free again
+        ...     pass
+    """
+
+    def __init__(self, directory: str | Path, what: str = "run"):
+        self.directory = Path(directory)
+        self.file = self.directory / LOCK_FILE
+        self.what = what
+        self._held = False
+
+    def _holder(self) -> dict | None:
+        try:
+            return json.loads(self.file.read_text())
+        except FileNotFoundError:
+            return {}
+        except (OSError, ValueError):
+            return None  # being written, or half-written by a process killed in between
+
+    def acquire(self) -> RunLock:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "start_time": _start_time(os.getpid()),
+              "started": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join(sys.argv)}
+        for _ in range(5):
+            try:
+                fd = os.open(self.file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = self._holder()
+                if holder == {}:
+                    continue  # released meanwhile
+                if holder is None:
+                    try:
+                        young = time.time() - self.file.stat().st_mtime < _PARTIAL_GRACE_S
+                    except FileNotFoundError:
+                        continue
+                    if young:
+                        time.sleep(0.2)
+                        continue
+                elif _alive(holder):
+                    raise RunLockedError(
+                        f"{self.directory} is in use by pid {holder.get('pid')} on {holder.get('host')} "
+                        f"since {holder.get('started')} ({holder.get('command')}): wait for that {self.what} "
+                        f"to end, or use another directory (a dead holder's {self.file} is reclaimed on its own)"
+                    ) from None
+                self.file.unlink(missing_ok=True)  # stale: its process is gone
+                continue
+            with os.fdopen(fd, "w") as f:
+                json.dump(me, f)
+                f.flush()
+                os.fsync(f.fileno())
+            self._held = True
+            return self
+        raise RunLockedError(f"could not take {self.file}: it keeps changing hands")
+
+    def release(self) -> None:
+        if self._held:
+            holder = self._holder()
+            if holder and holder.get("pid") == os.getpid():
+                self.file.unlink(missing_ok=True)
+            self._held = False
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+@contextmanager
+def command_lock(directory: str | Path, what: str):
+    """:class:`RunLock` for a command line: a locked directory ends the command with its message."""
+    lock = RunLock(directory, what)
+    try:
+        lock.acquire()
+    except RunLockedError as e:
+        raise SystemExit(str(e)) from None
+    try:
+        yield lock
+    finally:
+        lock.release()
