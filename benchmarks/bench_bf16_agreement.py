@@ -16,14 +16,14 @@ from torchrl.data.replay_buffers import SliceSampler
 
 from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
 from sandwich_rl.data import load_buffer
-from envs.benchmark import TASK_PLANNING
+from envs import get_task, list_tasks
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--buffer", required=True)
-    p.add_argument("--task", default="medium_maze", choices=sorted(TASK_PLANNING))
+    p.add_argument("--task", default="medium_maze", choices=list_tasks())
     p.add_argument("--cycles", type=int, default=20)
     p.add_argument("--tol", type=float, default=0.05)
     args = p.parse_args()
@@ -42,7 +42,7 @@ def main():
                                    "action": w["action"][:2]}, [2]),
         }, [])
         plan = lambda seed, dtype=None: LatentCEMPlanner(  # noqa: E731
-            wm, seed=seed, autocast_dtype=dtype, **TASK_PLANNING[args.task])(td.clone())["action"]
+            wm, seed=seed, autocast_dtype=dtype, **get_task(args.task).planning)(td.clone())["action"]
         ref = plan(i)
         diffs["bf16 vs fp32 (same seed)"].append((plan(i, torch.bfloat16) - ref).abs().max().item())
         diffs["fp32 vs fp32 (other seed)"].append((plan(i + 10_000) - ref).abs().max().item())

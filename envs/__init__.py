@@ -1,4 +1,4 @@
-"""Simulators, test-time shifts and the registry of evaluation conditions.
+"""Simulators, test-time shifts and the registry of benchmark tasks and evaluation conditions.
 
 ``import envs`` is cheap: the simulators (``envs.maze``, ``envs.push``) and TorchRL are imported
 only when an env is built.
@@ -13,8 +13,11 @@ Examples:
 from envs.registry import (
     Condition,
     ShiftSpec,
+    Task,
     get_condition,
+    get_task,
     list_conditions,
+    list_tasks,
     make_env,
     parse_condition,
     register_condition,
@@ -24,8 +27,11 @@ from envs.registry import (
 __all__ = [
     "Condition",
     "ShiftSpec",
+    "Task",
     "get_condition",
+    "get_task",
     "list_conditions",
+    "list_tasks",
     "make_env",
     "parse_condition",
     "register_condition",

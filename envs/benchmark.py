@@ -1,9 +1,9 @@
 """The benchmark's evaluation protocol: cells of (condition, arm, seed) episodes (paper §IV-A).
 
 One *cell* loads the condition's checkpoint (``CHECKPOINTS/<model>``), builds the arm, the
-planner (with the task's planning cost, :data:`TASK_PLANNING`) and the adapter once, and plays
+planner (with the task's planning cost, ``envs.get_task(task).planning``) and the adapter once, and plays
 its episodes with :func:`sandwich_rl.evaluation.run_episode`, from the start/goal pairs of the
-held-out trajectories shipped beside a push or cube checkpoint (:func:`goal_source`). Episode
+held-out trajectories shipped beside a push or cube checkpoint (:func:`goal_source`, the task's). Episode
 ``e`` of seed ``s`` seeds the environment and the planner noise with
 :func:`~sandwich_rl.evaluation.episode_seed`, so every arm sees the same pairs and noise.
 
@@ -19,7 +19,7 @@ import torch
 from torchrl.envs import InitTracker
 
 from envs.push import SHAPES, ExploratoryGoalSource
-from envs.registry import get_condition, make_env
+from envs.registry import get_condition, get_task, make_env, resolve
 from sandwich_rl.arms import ARM_SPECS, make_arm
 from sandwich_rl.batched import play_episodes
 from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, code_version, episode_seed,
@@ -27,32 +27,27 @@ from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, cod
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.world_model import JEPAWorldModel
 
-__all__ = ["GOAL_TRAJECTORIES", "TASK_PLANNING", "goal_source", "run_cell"]
+__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_source", "push_goals", "run_cell"]
 
 log = logging.getLogger(__name__)
 
-# Per-task planning cost (the paper's §IV-A). The paper gives PushObj's; PushT uses the same pushing cost.
-TASK_PLANNING = {
-    "medium_maze": dict(cost="all", proprio_weight=0.0),
-    "diverse_maze": dict(cost="all", proprio_weight=1.0),
-    "pusht": dict(cost="staged", proprio_weight=1.0),
-    "pushobj": dict(cost="staged", proprio_weight=1.0),
-    "cube": dict(cost="terminal", proprio_weight=0.0),  # DINO-WM's objective: the last predicted frame
-}
-GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push checkpoint
+GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push or cube checkpoint
 
 
-def goal_source(condition, checkpoint: Path) -> dict:
-    """Push and cube tasks: start/goal pairs from the held-out trajectories shipped with the checkpoint."""
-    if condition.task not in ("pusht", "pushobj", "cube"):
-        return {}
-    file = checkpoint / GOAL_TRAJECTORIES
+def _goal_file(checkpoint: Path):
+    file = Path(checkpoint) / GOAL_TRAJECTORIES
     if not file.is_file():
         log.warning("%s not found: start/goal pairs come from the env's own exploratory generator", file)
+        return None
+    return np.load(file)
+
+
+def push_goals(condition, checkpoint: Path) -> dict:
+    """Push tasks' start/goal pairs: the held-out trajectories of the condition's shape shipped
+    with the checkpoint; for a shape unseen in training, the env's own pushes at their speed."""
+    data = _goal_file(checkpoint)
+    if data is None:
         return {}
-    data = np.load(file)
-    if condition.task == "cube":
-        return {"goal_source": (data["states"], data["actions"])}
     shape = condition.base_kwargs.get("shape", "T")
     states = data["states"][data["shape"] == SHAPES.index(shape)]
     if len(states):
@@ -61,9 +56,22 @@ def goal_source(condition, checkpoint: Path) -> dict:
     # held-out ones, so its pairs are as far apart as the seen shapes'.
     if "push_speed" not in data:
         log.warning("%s does not say the speed of its pushes: %s pairs come from pushes at the "
-                    "generator's default speed", file, condition.name)
+                    "generator's default speed", checkpoint, condition.name)
         return {}
     return {"goal_source": ExploratoryGoalSource(push_speed=tuple(data["push_speed"]))}
+
+
+def cube_goals(condition, checkpoint: Path) -> dict:
+    """Cube start/goal pairs: the held-out expert trajectories (states and actions) shipped with the checkpoint."""
+    data = _goal_file(checkpoint)
+    return {} if data is None else {"goal_source": (data["states"], data["actions"])}
+
+
+def goal_source(condition, checkpoint: Path) -> dict:
+    """The env keyword arguments giving a condition its start/goal pairs (its task's
+    ``goal_source``; none: the env draws its own)."""
+    source = get_task(condition.task).goal_source
+    return {} if source is None else resolve(source)(condition, checkpoint)
 
 
 def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
@@ -96,7 +104,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
     if settings.init_params is not None and arm.adapts:
         load_arm_parameters(arm, settings.init_params)
         arm.set_initial_state()  # the per-episode reset returns to the loaded values
-    policy = build_policy(arm, settings, seed, TASK_PLANNING.get(condition.task))
+    policy = build_policy(arm, settings, seed, dict(get_task(condition.task).planning))
     goal = goal_source(condition, ckpt)
 
     def cell_env():

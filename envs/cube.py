@@ -467,9 +467,7 @@ def register_cube() -> list[str]:
         >>> register_cube()  # doctest: +SKIP
         ['cube/none', 'cube/light0.3', 'cube/camera10', 'cube/armgain0.5']
     """
-    from envs.registry import Condition, ShiftSpec, get_condition, register_condition, register_task
-
-    register_task("cube", "envs.cube:CubeEnv")
+    from envs.registry import Condition, ShiftSpec, get_condition, register_condition  # the task is registered there
     for name, (kind, transform, args) in CUBE_CONDITIONS.items():
         spec_kind = "dynamics" if kind == "dynamics" else "appearance"
         shifts = () if transform is None else (ShiftSpec(transform, args, spec_kind),)

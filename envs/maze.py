@@ -46,6 +46,7 @@ __all__ = [
     "bfs_distances",
     "is_connected",
     "random_exploration_actions",
+    "maze_explorer",
     "PointMazeEnv",
 ]
 
@@ -553,3 +554,13 @@ class PointMazeEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return play_block(self, tensordict)
+
+
+def maze_explorer(envs, rng, num_blocks):
+    """PLDM-style maze exploration: a random start on a random layout, smooth random blocks.
+
+    The collection explorer of the maze tasks (``recipes/collect.py``): ``explorer(envs, rng,
+    num_blocks) -> (env, start_state, next_block)``, ``next_block(env)`` called once per block."""
+    env = envs[0]
+    blocks = iter(random_exploration_actions(rng, num_blocks))
+    return env, env.sample_random_start(rng), lambda env: next(blocks)

@@ -31,6 +31,7 @@ __all__ = [
     "ExploratoryGoalSource",
     "ExploratoryPusher",
     "PushEnv",
+    "push_explorer",
     "push_success",
 ]
 
@@ -815,3 +816,15 @@ class ExploratoryGoalSource:
                 states.append(env.get_state())
         env._gains = gains
         return np.stack(states[: self.n_steps + 1])[None]
+
+
+def push_explorer(envs, rng, num_blocks, push_speed=DEFAULT_PUSH_SPEED, action_noise=None):
+    """A shape drawn uniformly from the task's shapes, a gym-pusht random start, and the
+    :class:`~envs.push.ExploratoryPusher` (purposeful pushes 80% of the time, at ``push_speed``
+    px per low-level step; with ``action_noise=(lo, hi)``, Gaussian action noise of a standard
+    deviation drawn uniformly from that range per trajectory). The collection explorer of the
+    push tasks (``recipes/collect.py``); ``next_block(env)`` looks at the state (closed loop)."""
+    env = envs[int(rng.integers(len(envs)))]
+    sigma = 0.0 if action_noise is None else float(rng.uniform(*action_noise))
+    pusher = ExploratoryPusher(env.block_shape, push_speed=push_speed, action_noise=sigma)
+    return env, env.random_state(rng), lambda env: pusher.actions(env, rng)

@@ -35,8 +35,11 @@ from typing import Any
 __all__ = [
     "Condition",
     "ShiftSpec",
+    "Task",
     "get_condition",
+    "get_task",
     "list_conditions",
+    "list_tasks",
     "make_env",
     "parse_condition",
     "register_condition",
@@ -51,8 +54,8 @@ class ShiftSpec:
     """A shift transform to build fresh for each env: ``transform(*args)``.
 
     Args:
-        transform (str): a class of ``envs.shifts``, or ``"module:Class"`` for one defined
-            elsewhere.
+        transform (str or callable): a class of ``envs.shifts``, ``"module:Class"`` for one
+            defined elsewhere, or the class itself.
         args (tuple): its positional arguments.
         kind (str): ``"appearance"`` or ``"dynamics"``, the condition kind it makes. Defaults to
             ``"appearance"``.
@@ -62,16 +65,19 @@ class ShiftSpec:
         DynamicsShift(name='damping', factor=50.0)
     """
 
-    transform: str
+    transform: str | Callable
     args: tuple = ()
     kind: str = "appearance"
 
     def build(self):
+        if callable(self.transform):
+            return self.transform(*self.args)
         module, _, name = self.transform.rpartition(":")
         return getattr(importlib.import_module(module or "envs.shifts"), name)(*self.args)
 
     def __repr__(self) -> str:
-        return f"{self.transform}({', '.join(map(repr, self.args))})"
+        name = getattr(self.transform, "__name__", self.transform)
+        return f"{name}({', '.join(map(repr, self.args))})"
 
 
 @dataclass(frozen=True)
@@ -108,17 +114,89 @@ class Condition:
             raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}.")
 
 
-# task -> (env class as "module:Class", model checkpoint, default env kwargs)
-_TASKS: dict[str, tuple[str | Callable, str, dict[str, Any]]] = {
-    "medium_maze": ("envs.maze:PointMazeEnv", "medium_maze", {"layout": "medium"}),
-    "diverse_maze": ("envs.maze:PointMazeEnv", "diverse_maze", {"layout": "diverse_train"}),
-    "pusht": ("envs.push:PushEnv", "pusht", {"shape": "T"}),
-    "pushobj": ("envs.push:PushEnv", "pushobj", {"shape": "T"}),
-}
+@dataclass(frozen=True)
+class Task:
+    """One benchmark family: what collection, evaluation, the report and the scripts know of it.
+
+    Adding a family is one :func:`register_task` call (``docs/extending.md`` has a worked example).
+
+    Args:
+        name (str): the conditions' prefix, e.g. ``"pusht"``.
+        env (str or callable): the env class as ``"module:Class"`` (imported only when an env is
+            built) or a callable returning an ``EnvBase``; called with ``env_kwargs``, the
+            variant's kwargs and ``image_size``.
+        model (str): the checkpoint evaluated on it (``CHECKPOINTS/<model>``). Defaults to ``name``.
+        env_kwargs (Mapping): keyword arguments of every env of the family.
+        variants (Mapping): condition tokens that pick a task variant, e.g.
+            ``{"unseen_layouts": {"layout": "diverse_test"}}``: their env keyword arguments.
+        train_variants (tuple): the variants the training data covers (collection draws an env of
+            one of them per trajectory; empty: the default env). Any other variant a condition
+            names is a task shift (kind ``"task"``).
+        explorer (str): ``"module:function"``, the collection policy
+            ``explorer(envs, rng, num_blocks) -> (env, start_state, next_block)``.
+        planning (Mapping): :class:`~sandwich_rl.LatentCEMPlanner` cost options (paper §IV-A).
+        goal_source (str or None): ``"module:function"`` giving start/goal pairs,
+            ``f(condition, checkpoint_dir) -> env kwargs``; ``None``: the env draws its own.
+        simulator (str): tasks sharing a simulator and state layout (``"maze"``, ``"push"``,
+            ``"cube"``): scripts that read states (``scripts/push_motion.py``) select by it.
+        table_group (bool): the family is a row group of Tables I-II (the report's groups, in
+            registration order).
+
+    Examples:
+        >>> from envs import get_task
+        >>> task = get_task("pushobj")
+        >>> task.train_variants, task.planning["cost"]
+        (('T', 'L', 'Z', 'plus'), 'staged')
+        >>> task.variant_kwargs("square")
+        {'shape': 'square'}
+    """
+
+    name: str
+    env: str | Callable
+    model: str = ""
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    variants: Mapping[str, Mapping[str, Any]] = field(default_factory=dict, hash=False)
+    train_variants: tuple[str, ...] = ()
+    explorer: str = ""
+    planning: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    goal_source: str | None = None
+    simulator: str = ""
+    table_group: bool = True
+
+    def __post_init__(self):
+        if not self.model:
+            object.__setattr__(self, "model", self.name)
+        unknown = [v for v in self.train_variants if v not in self.variants]
+        if unknown:
+            raise ValueError(f"task {self.name!r}: train_variants {unknown} are not among its variants {list(self.variants)}")
+
+    def variant_kwargs(self, token: str) -> dict[str, Any]:
+        """The env keyword arguments of variant ``token`` (``KeyError`` if it is none)."""
+        return dict(self.variants[token])
+
+    def make_env(self, variant: str | None = None, **env_kwargs):
+        """One env of the family (no shift), e.g. for collection: ``env_kwargs`` over its own."""
+        cls = resolve(self.env)
+        return cls(**{**self.env_kwargs, **(self.variants[variant] if variant else {}), **env_kwargs})
+
+    def training_envs(self, image_size: int) -> list:
+        """The envs the training data is collected in: one per training variant (or the default env)."""
+        return [self.make_env(v, image_size=image_size) for v in self.train_variants or (None,)]
+
+
+def resolve(target: str | Callable) -> Callable:
+    """``"module:attr"`` imported (the registry's lazy references), a callable as it is."""
+    if not isinstance(target, str):
+        return target
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+_TASKS: dict[str, Task] = {}
 _CONDITIONS: dict[str, Condition] = {}
 
 PUSH_SHAPES = ("T", "L", "Z", "plus", "I", "small_T", "square")
-TRAIN_SHAPES = ("T", "L", "Z", "plus")
+TRAIN_SHAPES = ("T", "L", "Z", "plus")  # the PushObj training shapes
 _NUMBER = r"(\d+(?:\.\d+)?)"
 RED = (255, 0, 0)
 
@@ -155,22 +233,18 @@ def parse_condition(name: str, table: str = "I") -> Condition:
         >>> parse_condition("medium_maze/damping50x").shifts
         (DynamicsShift('damping', 50.0),)
     """
-    task, sep, rest = name.partition("/")
-    if not sep or task not in _TASKS:
+    task_name, sep, rest = name.partition("/")
+    if not sep or task_name not in _TASKS:
         raise ValueError(f"{name!r}: expected '<task>/<tokens>' with a task in {sorted(_TASKS)}.")
-    _, model, base_kwargs = _TASKS[task]
-    base_kwargs = dict(base_kwargs)
+    task = _TASKS[task_name]
+    base_kwargs = dict(task.env_kwargs)
     shifts, task_tokens = [], []
     for token in rest.split("+"):
         if token == "none":
             continue
-        if task == "diverse_maze" and token == "unseen_layouts":
-            base_kwargs["layout"] = "diverse_test"
-            task_tokens.append(token)
-            continue
-        if task == "pushobj" and token in PUSH_SHAPES:
-            base_kwargs["shape"] = token
-            if token not in TRAIN_SHAPES:
+        if token in task.variants:
+            base_kwargs.update(task.variants[token])
+            if token not in task.train_variants:
                 task_tokens.append(token)
             continue
         for pattern, spec in _SHIFT_TOKENS:
@@ -187,26 +261,43 @@ def parse_condition(name: str, table: str = "I") -> Condition:
         raise ValueError(f"{name!r} mixes {sorted(kinds)}: register it in table II.")
     else:
         kind = kinds.pop() if kinds else "none"
-    group = "compound" if table == "II" else task
-    return Condition(name, task, model, table, group, kind, base_kwargs, tuple(shifts))
+    group = "compound" if table == "II" else task_name
+    return Condition(name, task_name, task.model, table, group, kind, base_kwargs, tuple(shifts))
 
 
-def register_task(
-    task: str, env: str | Callable, model: str | None = None, **default_kwargs
-) -> None:
-    """Declares an env family that conditions can name.
-
-    Args:
-        task (str): the name prefix, e.g. ``"cube"``.
-        env (str or callable): ``"module:Class"`` (imported only by ``make_env``) or a callable
-            returning an ``EnvBase``.
-        model (str, optional): the checkpoint evaluated on it. Defaults to ``task``.
-        **default_kwargs: env keyword arguments of every condition of this task.
+def register_task(task: Task, overwrite: bool = False) -> Task:
+    """Declares a benchmark family that conditions can name (see :class:`Task`).
 
     Examples:
-        >>> register_task("cube", "envs.cube:CubeEnv")  # doctest: +SKIP
+        >>> register_task(Task("cube", "envs.cube:CubeEnv"), overwrite=True)  # doctest: +SKIP
     """
-    _TASKS[task] = (env, model or task, dict(default_kwargs))
+    if task.name in _TASKS and not overwrite and _TASKS[task.name] != task:
+        raise ValueError(f"task {task.name!r} is already registered (as {_TASKS[task.name]})")
+    _TASKS[task.name] = task
+    return task
+
+
+def get_task(name: str) -> Task:
+    """The registered :class:`Task` called ``name``.
+
+    Examples:
+        >>> get_task("medium_maze").model
+        'medium_maze'
+    """
+    try:
+        return _TASKS[name]
+    except KeyError:
+        raise KeyError(f"unknown task {name!r}; registered: {list(_TASKS)}") from None
+
+
+def list_tasks() -> list[str]:
+    """Names of the registered tasks, in registration order (the report's group order).
+
+    Examples:
+        >>> list_tasks()[:4]
+        ['medium_maze', 'diverse_maze', 'pushobj', 'pusht']
+    """
+    return list(_TASKS)
 
 
 def register_condition(
@@ -321,16 +412,33 @@ def make_env(name: str, seed: int | None = None, **env_kwargs):
 
     from envs.shifts import ShiftedEnv
 
-    env_cls, _, _ = _TASKS[condition.task]
-    if isinstance(env_cls, str):
-        module, _, attr = env_cls.partition(":")
-        env_cls = getattr(importlib.import_module(module), attr)
-    base = env_cls(**{**condition.base_kwargs, **env_kwargs})
+    base = resolve(_TASKS[condition.task].env)(**{**condition.base_kwargs, **env_kwargs})
     env = ShiftedEnv(base, Compose(*(s.build() for s in condition.shifts)))
     if seed is not None:
         env.set_seed(seed)
     return env
 
+
+_PUSH_PLANNING = {"cost": "staged", "proprio_weight": 1.0}  # the paper gives PushObj's; PushT uses the same
+for _task in (
+    Task("medium_maze", "envs.maze:PointMazeEnv", env_kwargs={"layout": "medium"},
+         explorer="envs.maze:maze_explorer", planning={"cost": "all", "proprio_weight": 0.0}, simulator="maze"),
+    Task("diverse_maze", "envs.maze:PointMazeEnv", env_kwargs={"layout": "diverse_train"},
+         variants={"unseen_layouts": {"layout": "diverse_test"}}, explorer="envs.maze:maze_explorer",
+         planning={"cost": "all", "proprio_weight": 1.0}, simulator="maze"),
+    Task("pushobj", "envs.push:PushEnv", env_kwargs={"shape": "T"},
+         variants={shape: {"shape": shape} for shape in PUSH_SHAPES}, train_variants=TRAIN_SHAPES,
+         explorer="envs.push:push_explorer", planning=_PUSH_PLANNING,
+         goal_source="envs.benchmark:push_goals", simulator="push"),
+    Task("pusht", "envs.push:PushEnv", env_kwargs={"shape": "T"}, explorer="envs.push:push_explorer",
+         planning=_PUSH_PLANNING, goal_source="envs.benchmark:push_goals", simulator="push"),
+    # OGBench-Cube (Table IV): DINO-WM's objective, the last predicted frame. Its conditions are
+    # registered on demand (below), so that "all" stays Tables I and II.
+    Task("cube", "envs.cube:CubeEnv", explorer="envs.cube:cube_explorer",
+         planning={"cost": "terminal", "proprio_weight": 0.0}, goal_source="envs.benchmark:cube_goals",
+         simulator="cube", table_group=False),
+):
+    register_task(_task)
 
 PRIMARY = (
     "medium_maze/none",

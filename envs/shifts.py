@@ -33,6 +33,7 @@ __all__ = [
     "Brightness",
     "CameraShift",
     "DynamicsShift",
+    "FrameTransform",
     "GaussianBlur",
     "LightShift",
     "Recolor",
@@ -52,8 +53,12 @@ def _base_env(transform: Transform) -> EnvBase:
     return env
 
 
-class _FrameTransform(ObservationTransform):
-    """A pixel filter on uint8 channels-last frames, applied at reset and at every step."""
+class FrameTransform(ObservationTransform):
+    """A pixel filter on uint8 channels-last frames, applied at reset and at every step.
+
+    Subclasses implement ``_filter(frames) -> frames`` (same shape, uint8); the observed and the
+    goal frame are filtered alike (``docs/extending.md`` writes one).
+    """
 
     def __init__(
         self,
@@ -100,7 +105,7 @@ def gaussian_kernel1d(sigma: float, kernel_size: int) -> torch.Tensor:
     return kernel / kernel.sum()
 
 
-class GaussianBlur(_FrameTransform):
+class GaussianBlur(FrameTransform):
     """Separable Gaussian blur of uint8 frames, rounded back to uint8.
 
     The definition is torchvision's ``gaussian_blur`` (and OpenCV's ``GaussianBlur``): a normalised
@@ -158,7 +163,7 @@ class GaussianBlur(_FrameTransform):
         )
 
 
-class SaltAndPepper(_FrameTransform):
+class SaltAndPepper(FrameTransform):
     """Impulse noise: ``n = round(amount * H * W)`` pixels set to 255 and ``n`` others set to 0.
 
     All channels of a chosen pixel are set, the ``2n`` pixels are distinct, and every frame (each
@@ -217,7 +222,7 @@ class SaltAndPepper(_FrameTransform):
         return f"{type(self).__name__}(amount={self.amount}, in_keys={self.in_keys})"
 
 
-class Brightness(_FrameTransform):
+class Brightness(FrameTransform):
     """Scales intensities: ``round(x * factor)`` clipped to 0..255.
 
     Computed in float64 with ties to even, so it equals Python's ``round(x * factor)`` for every

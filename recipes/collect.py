@@ -63,6 +63,7 @@ costs about 10 s of one core::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import logging
@@ -79,49 +80,13 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs as conditions  # noqa: E402
-from envs.cube import CubeEnv, cube_explorer  # noqa: E402
-from envs.maze import PointMazeEnv, random_exploration_actions  # noqa: E402
-from envs.push import DEFAULT_PUSH_SPEED, SHAPES, STATE_DIM, ExploratoryPusher, PushEnv  # noqa: E402
+from envs.push import SHAPES, STATE_DIM, PushEnv  # noqa: E402
+from envs.registry import get_task, list_tasks, resolve  # noqa: E402
 from sandwich_rl.data import PROGRESS_FILE  # noqa: E402
+from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.policy import episode_seed  # noqa: E402
 
-
-def maze_explorer(envs, rng, num_blocks):
-    """PLDM-style maze exploration: a random start on a random layout, smooth random blocks."""
-    env = envs[0]
-    blocks = iter(random_exploration_actions(rng, num_blocks))
-    return env, env.sample_random_start(rng), lambda env: next(blocks)
-
-
-def push_explorer(envs, rng, num_blocks, push_speed=DEFAULT_PUSH_SPEED, action_noise=None):
-    """A shape drawn uniformly from the task's shapes, a gym-pusht random start, and the
-    :class:`~envs.push.ExploratoryPusher` (purposeful pushes 80% of the time, at ``push_speed``
-    px per low-level step; with ``action_noise=(lo, hi)``, Gaussian action noise of a standard
-    deviation drawn uniformly from that range per trajectory)."""
-    env = envs[int(rng.integers(len(envs)))]
-    sigma = 0.0 if action_noise is None else float(rng.uniform(*action_noise))
-    pusher = ExploratoryPusher(env.block_shape, push_speed=push_speed, action_noise=sigma)
-    return env, env.random_state(rng), lambda env: pusher.actions(env, rng)
-
-
-# Task registry: how to build each task's envs and its exploratory policy
-# ``explorer(envs, rng, num_blocks) -> (env, start_state, next_block)`` with
-# ``next_block(env) -> (5, 2)`` called once per block (closed loop: the pusher looks at the state).
-ENVS = {
-    "medium_maze": lambda size: [PointMazeEnv("medium", image_size=size)],
-    "diverse_maze": lambda size: [PointMazeEnv("diverse_train", image_size=size)],
-    "pusht": lambda size: [PushEnv("T", image_size=size)],
-    "pushobj": lambda size: [PushEnv(shape, image_size=size) for shape in PUSHOBJ_TRAIN_SHAPES],
-    "cube": lambda size: [CubeEnv(image_size=size)],
-}
-EXPLORERS = {
-    "medium_maze": maze_explorer,
-    "diverse_maze": maze_explorer,
-    "pusht": push_explorer,
-    "pushobj": push_explorer,
-    "cube": cube_explorer,
-}
-PUSHOBJ_TRAIN_SHAPES = ("T", "L", "Z", "plus")
+log = logging.getLogger("collect")
 
 
 def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
@@ -131,7 +96,6 @@ def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
 
     from sandwich_rl import JEPAWorldModel, make_arm
     from sandwich_rl.data import load_buffer, trajectory_arrays
-    from envs.benchmark import TASK_PLANNING
     from sandwich_rl.evaluation import EVAL_PRESETS, build_policy
 
     wm = JEPAWorldModel.from_checkpoint(checkpoint)
@@ -141,17 +105,17 @@ def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
     states, shapes = trajs["state"], trajs["layout"][:, 0]
     if states.shape[-1] != STATE_DIM:
         raise SystemExit(f"--planner-goals {goals}: states of size {states.shape[-1]} are not push states")
-    names = ("T",) if task == "pusht" else PUSHOBJ_TRAIN_SHAPES
+    spec = get_task(task)
     envs_ = []
-    for shape in names:
+    for variant in spec.train_variants or (None,):  # the training shapes' unshifted conditions
+        shape = {**spec.env_kwargs, **(spec.variants[variant] if variant else {})}["shape"]
         of_shape = states[shapes == SHAPES.index(shape)]
         if not len(of_shape):
             raise SystemExit(f"--planner-goals {goals} holds no trajectory of the {shape} block")
-        condition = "pusht/none" if task == "pusht" else f"pushobj/{shape}"
-        env = conditions.make_env(condition, image_size=image_size, terminate_on_success=False,
+        env = conditions.make_env(f"{task}/{variant or 'none'}", image_size=image_size, terminate_on_success=False,
                                   goal_source=of_shape, goal_offset=5)
         envs_.append((env.append_transform(InitTracker()), SHAPES.index(shape)))
-    policy = build_policy(make_arm("frozen", wm), EVAL_PRESETS["cpu"], seed=0, planning=TASK_PLANNING[task])
+    policy = build_policy(make_arm("frozen", wm), EVAL_PRESETS["cpu"], seed=0, planning=dict(spec.planning))
 
     def play(rng, num_blocks: int, episode: int) -> TensorDictBase:
         env, variant = envs_[int(rng.integers(len(envs_)))]
@@ -232,10 +196,16 @@ def collect_trajectory(envs, explorer, rng, num_blocks: int, episode: int, frame
     )
 
 
-if __name__ == "__main__":
+def main(argv=None):
+    """The command line (module docstring); the output directory is locked while it runs."""
+    with contextlib.ExitStack() as stack:
+        _collect(argv, stack)
+
+
+def _collect(argv, stack: contextlib.ExitStack) -> None:
     # ---- config ----
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--task", choices=sorted(EXPLORERS), help="default: medium_maze, or the condition's")
+    parser.add_argument("--task", choices=list_tasks(), help="default: medium_maze, or the condition's")
     parser.add_argument("--condition", help="collect under this registered condition's shifts")
     parser.add_argument("--episodes", type=int, default=1600)
     parser.add_argument("--blocks-per-episode", type=int, default=20)
@@ -253,9 +223,8 @@ if __name__ == "__main__":
     parser.add_argument("--planner-goals", type=Path, metavar="BUFFER",
                         help="with --planner: the buffer whose trajectories give the start/goal pairs")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the planner's)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    log = logging.getLogger("collect")
     if args.condition is not None:
         task = conditions.get_condition(args.condition).task
         if args.task not in (None, task):
@@ -274,30 +243,31 @@ if __name__ == "__main__":
     rows_per_traj = args.blocks_per_episode + 1
     paths = {"train": args.out, "heldout": args.out / "heldout"}
     sizes = {"train": args.episodes - n_heldout, "heldout": n_heldout}
-    args.out.mkdir(parents=True, exist_ok=True)
+    stack.enter_context(command_lock(args.out, "collection"))
     buffers = {split: _make_buffer(paths[split], sizes[split] * rows_per_traj)
                for split in paths if sizes[split] > 0}
     frame_filter = None
+    task = get_task(args.task)
     if args.condition is None:
-        envs = ENVS[args.task](args.image_size)
+        envs = task.training_envs(args.image_size)
     else:
         envs, condition_filter = condition_envs(args.condition, args.image_size)
         frame_filter = lambda pixels, i: condition_filter(pixels, episode_seed(args.seed, i))  # noqa: E731
-    explorer = EXPLORERS[args.task]
+    explorer = resolve(task.explorer)
     play = None
     if args.planner is not None:
-        if args.task not in ("pusht", "pushobj") or args.condition is not None:
+        if task.simulator != "push" or args.condition is not None:
             parser.error("--planner collects the push tasks' unshifted trajectories (--task pusht or pushobj)")
         if args.planner_goals is None:
             parser.error("--planner needs --planner-goals BUFFER (the trajectories its start/goal pairs come from)")
         play = planner_player(args.planner, args.planner_goals, args.task, args.image_size)
     if args.push_speed is not None or args.action_noise is not None:
-        if explorer is not push_explorer:
+        if task.simulator != "push":
             parser.error(f"--push-speed and --action-noise apply to the push tasks, not {args.task}")
         if args.action_noise is not None and not 0.0 <= args.action_noise[0] <= args.action_noise[1]:
             parser.error(f"--action-noise must be a range 0 <= LO <= HI, got {args.action_noise}")
         given = {"push_speed": args.push_speed, "action_noise": args.action_noise}
-        explorer = functools.partial(push_explorer, **{k: tuple(v) for k, v in given.items() if v is not None})
+        explorer = functools.partial(explorer, **{k: tuple(v) for k, v in given.items() if v is not None})
 
     progress_path = args.out / PROGRESS_FILE
     completed = 0
@@ -349,3 +319,7 @@ if __name__ == "__main__":
     log.info("train rows %d, held-out rows %d -> %s",
              len(buffers["train"]) if "train" in buffers else 0,
              len(buffers["heldout"]) if "heldout" in buffers else 0, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ARM_ORDER = [name for name, spec in ARM_SPECS.items() if not spec.ablation]  # the main tables' columns
 ABLATIONS = ["sandwich"] + [name for name, spec in ARM_SPECS.items() if spec.ablation]
 SHORT = {name: spec.label for name, spec in ARM_SPECS.items()}
-GROUPS = ["medium_maze", "diverse_maze", "pushobj", "pusht"]
+GROUPS = [t for t in envs.list_tasks() if envs.get_task(t).table_group]  # Table I's row groups
 BASELINES = ["frozen", "predlast", "predfirst"]
 
 

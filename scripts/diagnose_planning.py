@@ -32,7 +32,7 @@ from torchrl.data.replay_buffers import SliceSampler
 
 from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
 from sandwich_rl.data import load_buffer
-from envs.benchmark import TASK_PLANNING
+from envs import get_task, list_tasks
 
 
 def window_td(w: TensorDict, has_proprio: bool) -> TensorDict:
@@ -84,7 +84,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("checkpoint")
     p.add_argument("--buffer", required=True, help="held-out buffer of recipes/collect.py")
-    p.add_argument("--task", default="pusht", choices=sorted(TASK_PLANNING))
+    p.add_argument("--task", default="pusht", choices=list_tasks())
     p.add_argument("--pairs", type=int, default=20)
     p.add_argument("--planning", type=json.loads, default={}, help="JSON planner arguments over the task's")
     p.add_argument("--seed", type=int, default=0)
@@ -101,7 +101,7 @@ def main(argv=None):
     for i in range(args.pairs):
         w = windows[i]
         td = window_td(w, wm.config.has_proprio)
-        planner = LatentCEMPlanner(wm, seed=args.seed + i, **{**TASK_PLANNING[args.task], **args.planning})
+        planner = LatentCEMPlanner(wm, seed=args.seed + i, **{**get_task(args.task).planning, **args.planning})
         planner(td.clone())
         full_plan = planner.plan  # (horizon, frameskip, action_in): the whole plan, not only its first block
         planner.cycle = 0  # score with the weights of the call that planned
@@ -123,7 +123,7 @@ def main(argv=None):
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
     med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
     print(f"{args.checkpoint} on {args.pairs} held-out pairs of {args.buffer} ({args.task}, "
-          f"planning {json.dumps({**TASK_PLANNING[args.task], **args.planning})})")
+          f"planning {json.dumps({**get_task(args.task).planning, **args.planning})})")
     print(f"  median cost: CEM plan {med('cem'):.4f}   expert {med('expert'):.4f}   random {med('random'):.4f}")
     print(f"  CEM's plan costs less than the expert's in {100 * cem_lower:.0f}% of pairs")
     if push:

@@ -26,9 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+import envs
 from sandwich_rl.evaluation import RecordStore
 
-PUSH_TASKS = ("pusht", "pushobj")
+PUSH_TASKS = tuple(t for t in envs.list_tasks() if envs.get_task(t).simulator == "push")  # states [agent xy, block xy, angle]
 
 
 def motion_by_arm(records) -> dict[str, dict[str, float]]:

@@ -125,7 +125,7 @@ def test_register_condition(monkeypatch):
     monkeypatch.setattr(registry, "_ON_DEMAND", {})
     monkeypatch.setattr(registry, "_CONDITIONS", dict(registry._CONDITIONS))
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
-    envs.register_task("cube", "envs.cube:CubeEnv", env_id="cube-single")
+    envs.register_task(envs.Task("cube", "envs.cube:CubeEnv", env_kwargs={"env_id": "cube-single"}), overwrite=True)
     light = ShiftSpec("envs.shifts:Brightness", (0.3,))
     cube = Condition("cube/light0.3", "cube", "cube", "IV", "cube", "appearance", {}, (light,))
     envs.register_condition(cube)

@@ -107,11 +107,11 @@ def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_pa
     from dataclasses import replace
 
     from sandwich_rl.arms import make_arm
-    from envs.benchmark import TASK_PLANNING
+    from envs import get_task
     from sandwich_rl.evaluation import build_policy
 
     settings = replace(EVAL_PRESETS["smoke"], planning=(("proprio_weight", 7.0),))
-    planner = build_policy(make_arm("frozen", JEPAWorldModel("tiny")), settings, seed=0, planning=TASK_PLANNING["pusht"]).planner
+    planner = build_policy(make_arm("frozen", JEPAWorldModel("tiny")), settings, seed=0, planning=dict(get_task("pusht").planning)).planner
     assert planner.proprio_weight == 7.0 and planner.cost == "staged"  # the task's own cost stays
     base = ["--conditions", "pusht/none", "--arms", "frozen", "--preset", "smoke", "--checkpoints", checkpoints,
             "--out", tmp_path]
