@@ -118,7 +118,8 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
 
     def finish(episode: int, measured: dict) -> None:
         record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
-        record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version)
+        record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version,
+                      planning_dtype=settings.planning_dtype)
         store.write(record)
         if on_episode is not None:
             on_episode(record)

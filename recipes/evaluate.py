@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl import ARMS, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
-from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
+from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, RecordStore  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
 
@@ -68,6 +68,8 @@ def parse_args(argv=None):
                    help="no adaptation steps: the arm is a fixed correction (e.g. with --init-params)")
     p.add_argument("--planning", type=json.loads, default={},
                    help='JSON planner arguments over the task\'s own, e.g. \'{"proprio_weight": 10}\'')
+    p.add_argument("--planning-dtype", choices=PLANNING_DTYPES,
+                   help="dtype of the planner's imagined rollouts (default float32; recorded in every record)")
     p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--backend", choices=["inprocess", "process", "ray"], default="inprocess")
@@ -145,6 +147,7 @@ def main(argv=None):
     settings = EVAL_PRESETS[args.preset]
     overrides = {"seeds": tuple(args.seeds) if args.seeds else None, "episodes": args.episodes,
                  "cycles": args.cycles, "reset": args.reset, "threads": args.threads,
+                 "planning_dtype": args.planning_dtype,
                  "init_params": str(args.init_params) if args.init_params else None}
     settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None},
                        early_stop=not args.no_early_stop, online=not args.no_online,
@@ -174,6 +177,9 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         grown = grow_grid(stored, spec)
         if grown is None:
             changed = sorted(k for k in spec if stored.get(k) != spec[k])
+            settings_keys = set(stored.get("settings", {})) | set(spec["settings"])
+            changed += sorted(f"settings.{k}" for k in settings_keys - {"episodes"}
+                              if stored.get("settings", {}).get(k) != spec["settings"].get(k))
             raise SystemExit(f"{args.out} holds another grid (differs in {changed}); see {grid_file}. "
                              "Use another --out, or the same arguments to resume.")
         spec = grown

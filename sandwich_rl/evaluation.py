@@ -39,6 +39,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+PLANNING_DTYPES = ("float32", "bfloat16")
+
+
 @dataclass(frozen=True)
 class EvalSettings:
     """Protocol settings of a grid.
@@ -61,6 +64,9 @@ class EvalSettings:
         planning: planner keyword arguments over the task's planning cost (for example
             ``{"proprio_weight": 10.0}``), for studies of the planning cost; as a tuple of
             ``(key, value)`` pairs, so the settings stay hashable.
+        planning_dtype: ``"float32"`` or ``"bfloat16"``: the dtype of the planner's imagined
+            rollouts (:class:`~sandwich_rl.LatentCEMPlanner` ``autocast_dtype``; costs are
+            compared in fp32). Every record carries it, and a grid does not resume in another.
 
     Examples:
         >>> settings = EVAL_PRESETS["cpu"]
@@ -84,13 +90,22 @@ class EvalSettings:
     init_params: str | None = None
     online: bool = True
     planning: tuple[tuple[str, Any], ...] = ()
+    planning_dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.planning_dtype not in PLANNING_DTYPES:
+            raise ValueError(f"planning_dtype must be one of {PLANNING_DTYPES}, got {self.planning_dtype!r}")
+
+    @property
+    def autocast_dtype(self) -> torch.dtype | None:
+        return None if self.planning_dtype == "float32" else getattr(torch, self.planning_dtype)
 
     def to_dict(self) -> dict:
         out = asdict(self)
         out["seeds"] = list(self.seeds)
         out["planning"] = dict(self.planning)
         # Left out at their defaults, so grids pinned before these options existed still resume.
-        for key, default in (("init_params", None), ("online", True), ("planning", {})):
+        for key, default in (("init_params", None), ("online", True), ("planning", {}), ("planning_dtype", "float32")):
             if out[key] == default:
                 del out[key]
         return out
@@ -105,7 +120,7 @@ EVAL_PRESETS = {
 RECORD_FIELDS = (
     "condition", "arm", "seed", "episode", "success", "cycles_used", "final_distance",
     "adapt_loss", "prediction_error", "wall_time", "num_trainable", "skipped_steps",
-    "checkpoint_hash", "code_version", "start_state", "goal_state", "states",
+    "checkpoint_hash", "code_version", "start_state", "goal_state", "states", "planning_dtype",
 )
 
 
@@ -202,6 +217,7 @@ def build_policy(arm, settings: EvalSettings, seed: int, planning: dict | None =
         top_k=settings.top_k,
         optim_steps=settings.optim_steps,
         horizon=settings.horizon,
+        autocast_dtype=settings.autocast_dtype,
         **{**(planning or {}), **dict(settings.planning)},
     )
     adapter = TestTimeAdapter(arm, reset=settings.reset, update=settings.online)

@@ -123,6 +123,28 @@ def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_pa
         evaluate(monkeypatch, *base[:-1], tmp_path / "typo", "--planning", '{"proprio_wieght": 7.0}')
 
 
+def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypatch, tmp_path, checkpoints):
+    import torch
+    from dataclasses import replace
+
+    from sandwich_rl.arms import make_arm
+    from sandwich_rl.evaluation import build_policy
+
+    bf16 = replace(EVAL_PRESETS["smoke"], planning_dtype="bfloat16")
+    assert build_policy(make_arm("frozen", JEPAWorldModel("tiny")), bf16, seed=0).planner.autocast_dtype == torch.bfloat16
+    assert "planning_dtype" not in EVAL_PRESETS["smoke"].to_dict()  # fp32 grids pinned before it existed resume
+    with pytest.raises(ValueError, match="planning_dtype"):
+        replace(EVAL_PRESETS["smoke"], planning_dtype="float16")
+    base = ["--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke", "--episodes", 1,
+            "--checkpoints", checkpoints, "--out", tmp_path]
+    evaluate(monkeypatch, *base)
+    with pytest.raises(SystemExit, match=r"settings\.planning_dtype"):
+        evaluate(monkeypatch, *base, "--planning-dtype", "bfloat16")
+    evaluate(monkeypatch, *base[:-1], tmp_path / "bf16", "--planning-dtype", "bfloat16")
+    assert [r["planning_dtype"] for r in RecordStore(tmp_path).load()] == ["float32"]
+    assert [r["planning_dtype"] for r in RecordStore(tmp_path / "bf16").load()] == ["bfloat16"]
+
+
 def test_paired_design_same_starts_and_goals_across_arms(tmp_path, checkpoints):
     settings = EVAL_PRESETS["smoke"]
     for arm in ("frozen", "sandwich", "predfirst"):
