@@ -34,6 +34,7 @@ from typing import Any
 
 __all__ = [
     "Condition",
+    "SHIFT_TYPES",
     "ShiftSpec",
     "Task",
     "get_condition",
@@ -47,6 +48,10 @@ __all__ = [
 ]
 
 KINDS = ("none", "dynamics", "appearance", "task", "compound")
+SHIFT_TYPES = {  # the paper's reading of Table III: its primary conditions by the kind of shift
+    "dynamics": ("dynamics",),
+    "appearance, shape and unshifted": ("appearance", "task", "none"),
+}
 
 
 @dataclass(frozen=True)

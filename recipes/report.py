@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl.arms import ARM_SPECS  # noqa: E402
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import condition_stats, mean_std, paired_difference  # noqa: E402
+from sandwich_rl.metrics import condition_stats, mean_std, paired_difference, seed_rates  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_ORDER = [name for name, spec in ARM_SPECS.items() if not spec.ablation]  # the main tables' columns
@@ -155,6 +155,34 @@ def paired_table(records, subsets, arms):
             mean, se, n = paired_difference(records, "sandwich", b, conds)
             cells.append((f"{mean:+.1f} ± {se:.1f}" if n > 1 else f"{mean:+.1f}") if n else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {n} |")
+    return lines
+
+
+PAPER_BY_SHIFT_TYPE = {"dynamics": "+0.5 ± 1.3", "appearance, shape and unshifted": "−4.1 ± 0.9"}  # Ours − pf (paper §IV)
+
+
+def shift_type_table(records, primary, arms):
+    """Table III read by shift type, as the paper reads it: Ours − each baseline over the primary
+    conditions of each type of ``envs.registry.SHIFT_TYPES``, with wins/ties/losses over pairs."""
+    from envs.registry import SHIFT_TYPES
+
+    baselines = [b for b in BASELINES if b in arms]
+    header = ["Shift type"] + [f"Ours − {SHORT[b]}" for b in baselines] + ["pairs", "paper Ours − pf"]
+    lines = ["### Table III by shift type (percentage points, mean ± s.e. over (condition, seed) pairs; "
+             "wins / ties / losses of Ours)", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    rates = seed_rates(records)
+    for name, kinds in SHIFT_TYPES.items():
+        conds = [c for c in primary if envs.get_condition(c).kind in kinds]
+        if not conds:
+            continue
+        cells, n = [], 0
+        for b in baselines:
+            mean, se, n = paired_difference(records, "sandwich", b, conds)
+            diffs = [rates[(c, "sandwich", s)] - rates[(c, b, s)] for (c, a, s) in rates
+                     if a == "sandwich" and c in conds and (c, b, s) in rates]
+            record = f"{sum(d > 0 for d in diffs)} / {sum(d == 0 for d in diffs)} / {sum(d < 0 for d in diffs)}"
+            cells.append(((f"{mean:+.1f} ± {se:.1f}" if n > 1 else f"{mean:+.1f}") + f" ({record})") if n else "–")
+        lines.append(f"| {name} ({len(conds)}) | " + " | ".join(cells) + f" | {n} | {PAPER_BY_SHIFT_TYPE.get(name, '–')} |")
     return lines
 
 
@@ -331,6 +359,8 @@ def main(argv=None):
         subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
                    f"Compound ({len(compound)})": compound, f"Cube ({len(cube)})": cube, "Other": others}
         lines += paired_table(records, subsets, arms) + [""]
+        if primary:
+            lines += shift_type_table(records, primary, arms) + [""]
     ablation_arms = [a for a in ABLATIONS if a in arms_present]
     if len(ablation_arms) > 1:
         conds = sorted({r["condition"] for r in records if r["arm"] in ABLATIONS[1:]})

@@ -32,6 +32,8 @@ def test_report_writes_tables_and_figures_with_hand_computed_numbers(tmp_path, m
     assert "| pusht/kv2x | 75.0 ± 35.4 | 25.0 ± 35.4 | **100.0 ± 0.0** | +25.0 | 53.2 / 80.8 / 91.2 / 88.4 |" in report
     # paired: sandwich - frozen per seed = 50, 0 -> 25.0 ± 25.0 over 2 pairs
     assert "| All 1 primary | +25.0 ± 25.0 |" in report
+    # by shift type: kv2x is a dynamics condition; Ours − pf per seed = 100, 50 -> +75.0 ± 25.0, two wins
+    assert "| dynamics (1) | +25.0 ± 25.0 (1 / 1 / 0) | +75.0 ± 25.0 (2 / 0 / 0) | 2 | +0.5 ± 1.3 |" in report
     assert "(2.7%)" in report
     assert "| pusht/kv2x | 0.1 | 0.1 | 0.1 |" in report  # final distance, every fake episode at 0.1
     for fig in ("success.png", "prediction_error.png", "trajectories.png"):
