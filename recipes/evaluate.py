@@ -32,6 +32,7 @@ import importlib.util
 import json
 import logging
 import os
+import shutil
 import sys
 import threading
 import time
@@ -47,6 +48,7 @@ from sandwich_rl import ARMS, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, RecordStore  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
+from sandwich_rl.loggers import EXPERIMENT, LOGGERS, make_logger  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
 
 log = logging.getLogger("evaluate")
@@ -79,6 +81,9 @@ def parse_args(argv=None):
                         "batch for all their candidates; records equal sequential ones to float tolerance")
     p.add_argument("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local instance)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per cell")
+    p.add_argument("--logger", default="csv", choices=LOGGERS,
+                   help="TorchRL logger of every episode's success, final distance, cycles and adaptation loss "
+                        "(csv: OUT/logs/scalars/<condition>/<arm>/seed<s>/, rebuilt from the records)")
     return p.parse_args(argv)
 
 
@@ -109,6 +114,24 @@ def _cell(args):
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out, batch_episodes=batch)
+
+
+def episode_scalars(record: dict) -> dict[str, float]:
+    """What the logger gets of one episode record, under ``<condition>/<arm>/seed<s>/``, at step ``episode``.
+
+    Examples:
+        >>> r = {"condition": "pusht/kv2x", "arm": "sandwich", "seed": 0, "episode": 3, "success": True,
+        ...      "final_distance": 12.5, "cycles_used": 4, "adapt_loss": [None, 0.2, 0.4]}
+        >>> episode_scalars(r)["pusht/kv2x/sandwich/seed0/adapt_loss"]
+        0.30000000000000004
+    """
+    prefix = f"{record['condition']}/{record['arm']}/seed{record['seed']}"
+    losses = [x for x in record.get("adapt_loss") or [] if x is not None and x == x]
+    out = {"success": float(record["success"]), "final_distance": record["final_distance"],
+           "cycles_used": record["cycles_used"]}
+    if losses:
+        out["adapt_loss"] = sum(losses) / len(losses)
+    return {f"{prefix}/{k}": float(v) for k, v in out.items()}
 
 
 def grow_grid(stored: dict, spec: dict) -> dict | None:
@@ -199,6 +222,24 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
                 store.require_checkpoint(c, hashes[model], args.checkpoints / model)
             except ValueError as e:
                 raise SystemExit(str(e)) from None
+    try:
+        logger = make_logger(args.logger, args.out)
+    except ValueError as e:
+        raise SystemExit(f"--logger {args.logger}: {e}") from None
+    logged = set()
+
+    def log_records(records) -> None:
+        """Logs the episodes not logged yet (the records are the truth; the log is a view of them)."""
+        for r in records:
+            key = (r["condition"], r["arm"], r["seed"], r["episode"])
+            if logger is not None and key not in logged:
+                logged.add(key)
+                for name, value in episode_scalars(r).items():
+                    logger.log_scalar(name, value, step=r["episode"])
+
+    if args.logger == "csv":
+        shutil.rmtree(args.out / EXPERIMENT / "scalars", ignore_errors=True)  # rebuilt from the records below
+    log_records(store.load())
     total = len(grid) * settings.episodes
     done = sum(store.exists(c, a, s, e) for c, a, s in grid for e in range(settings.episodes))
     bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")
@@ -207,8 +248,8 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
     if args.backend == "inprocess":
         for c, a, s, *_ in jobs:
             bar.set_postfix_str(f"{c} {a} seed{s}")
-            run_cell(c, a, s, settings, args.checkpoints, args.out, on_episode=lambda r: bar.update(1),
-                     batch_episodes=args.batch_episodes)
+            run_cell(c, a, s, settings, args.checkpoints, args.out,
+                     on_episode=lambda r: (bar.update(1), log_records([r])), batch_episodes=args.batch_episodes)
     elif args.backend == "process":
         with ProcessPoolExecutor(args.workers, initializer=_exit_with, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_cell, job) for job in jobs]
@@ -216,6 +257,7 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
                 c, a, s, n = future.result()
                 bar.update(n)
                 bar.set_postfix_str(f"done {c} {a} seed{s}")
+                log_records(r for r in store.load() if (r["condition"], r["arm"], r["seed"]) == (c, a, s))
     else:
         if importlib.util.find_spec("ray") is None:
             raise SystemExit("the ray backend needs Ray: pip install 'sandwich-rl[ray]'")
@@ -231,6 +273,7 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
             c, a, s, n = ray.get(ready[0])
             bar.update(n)
             bar.set_postfix_str(f"done {c} {a} seed{s}")
+            log_records(r for r in store.load() if (r["condition"], r["arm"], r["seed"]) == (c, a, s))
         if started_here:
             ray.shutdown()
     bar.close()
@@ -240,6 +283,8 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
     table = {}
     for r in records:
         table.setdefault((r["condition"], r["arm"]), []).append(r["success"])
+    if args.logger == "csv":
+        print(f"\nper-episode scalars (TorchRL CSV logger): {args.out / EXPERIMENT / 'scalars'}")
     print(f"\n{'condition':34s} {'arm':20s} success")
     for (c, a), xs in sorted(table.items()):
         print(f"{c:34s} {a:20s} {100 * sum(xs) / len(xs):5.1f}%  ({sum(xs)}/{len(xs)})")

@@ -25,8 +25,9 @@ Patch-token presets (``cpu-cube``, ``tiny-cube``) train a :class:`~sandwich_rl.P
 a ``dinov2`` encoder stays frozen.
 
 The run directory holds ``args.json``, ``log.jsonl`` (one line per logged step), ``last.pt``
-(model, optimiser, RNG and step; written atomically every ``--ckpt-every`` steps) and
-``curves.png``. Started again with the same arguments, the run resumes from ``last.pt``;
+(model, optimiser, RNG and step; written atomically every ``--ckpt-every`` steps),
+``curves.png`` and the TorchRL logger's scalars (``--logger``, CSV by default under
+``logs/scalars/``: ``train/*``, ``val/pred``, ``lr``, ``time/step_s``). Started again with the same arguments, the run resumes from ``last.pt``;
 different arguments into the same directory are refused. ``--init-from RUN/last.pt`` starts a new
 run from another run's weights with a fresh optimiser and schedule (to train a finished run
 longer; the checkpoint's metadata records it). The held-out trajectories saved beside the
@@ -58,6 +59,7 @@ from sandwich_rl.data import (action_statistics, collect_config, load_buffer, pr
                               read_rows, trajectory_arrays)
 from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
+from sandwich_rl.loggers import LOGGERS, make_logger, truncate_csv  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 
 log = logging.getLogger("pretrain")
@@ -107,6 +109,8 @@ def parse_args(argv=None):
                         "(default: --data/heldout); e.g. a fixed goal set shared by models trained on other data")
     p.add_argument("--val-windows", type=int, default=512)
     p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--logger", default="csv", choices=LOGGERS,
+                   help="TorchRL logger of losses, held-out error, learning rate and step time (csv: RUN_DIR/logs/scalars)")
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -243,7 +247,7 @@ def _pretrain(args, argv):
     torch.set_num_threads(args.threads)
     run_dir = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
-    arg_record = {k: str(v) for k, v in vars(args).items() if k not in ("threads",)}
+    arg_record = {k: str(v) for k, v in vars(args).items() if k not in ("threads", "logger")}
     args_file = run_dir / "args.json"
     defaults = {k: str(v) for k, v in vars(parse_args(["--data", "-", "--run-dir", "-", "--out", "-"])).items()}
     # a run recorded before an option existed ran with that option's default
@@ -329,10 +333,16 @@ def _pretrain(args, argv):
         lines = (run_dir / "log.jsonl").read_text().splitlines() if (run_dir / "log.jsonl").exists() else []
         kept = [line for line in lines if json.loads(line)["step"] <= start]
         (run_dir / "log.jsonl").write_text("".join(line + "\n" for line in kept))
+        truncate_csv(run_dir, start)
 
     # ---- loop ----
+    try:
+        logger = make_logger(args.logger, run_dir)
+    except ValueError as e:
+        raise SystemExit(f"--logger {args.logger}: {e}") from None
     model.train()
     t0 = time.time() - elapsed
+    last_logged = (start, time.time())
     logf = open(run_dir / "log.jsonl", "a")
     bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc=f"pretrain {args.data.name}")
     for step in bar:
@@ -361,6 +371,15 @@ def _pretrain(args, argv):
         if (step + 1) % 10 == 0 or "val_pred" in record:
             logf.write(json.dumps(record) + "\n")
             logf.flush()
+            if logger is not None:
+                now = time.time()
+                scalars = {f"train/{k}": v for k, v in record.items() if k not in ("step", "time", "val_pred", "val_rollout")}
+                scalars.update({f"val/{k[4:]}": record[k] for k in ("val_pred", "val_rollout") if k in record})
+                scalars["lr"] = optimizer.param_groups[0]["lr"]
+                scalars["time/step_s"] = (now - last_logged[1]) / max(step + 1 - last_logged[0], 1)
+                for name, value in scalars.items():
+                    logger.log_scalar(name, value, step=step + 1)
+                last_logged = (step + 1, now)
         if (step + 1) % args.ckpt_every == 0 or step + 1 == args.steps:
             tmp = ckpt.with_suffix(".tmp")
             torch.save(
@@ -395,6 +414,8 @@ def _pretrain(args, argv):
     save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES, goal_push_speed(goal_dir))
     save_curves(run_dir)
     log.info("saved %s (hash %s): %s", args.out, model.checkpoint_hash, metadata)
+    if args.logger == "csv":
+        log.info("scalars (TorchRL CSV logger): %s", run_dir / "logs" / "scalars")
 
 
 if __name__ == "__main__":

@@ -145,6 +145,22 @@ def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypat
     assert [r["planning_dtype"] for r in RecordStore(tmp_path / "bf16").load()] == ["bfloat16"]
 
 
+def test_the_csv_logger_holds_every_episode_once_after_a_resume(monkeypatch, tmp_path, checkpoints):
+    from sandwich_rl.loggers import read_csv
+
+    base = ["--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke",
+            "--checkpoints", checkpoints, "--out", tmp_path]
+    evaluate(monkeypatch, *base, "--episodes", 1)
+    evaluate(monkeypatch, *base, "--episodes", 2)  # grown: the first episode is not logged twice
+    records = sorted(RecordStore(tmp_path).load(), key=lambda r: r["episode"])
+    prefix = "medium_maze/none/frozen/seed0"
+    assert read_csv(tmp_path, f"{prefix}/success") == [(r["episode"], float(r["success"])) for r in records]
+    assert [s for s, _ in read_csv(tmp_path, f"{prefix}/final_distance")] == [0, 1]
+    with pytest.raises(SystemExit, match="pip install tensorboard"):
+        monkeypatch.setattr("importlib.util.find_spec", lambda name, *a: None)
+        evaluate(monkeypatch, *base, "--logger", "tensorboard")
+
+
 def test_paired_design_same_starts_and_goals_across_arms(tmp_path, checkpoints):
     settings = EVAL_PRESETS["smoke"]
     for arm in ("frozen", "sandwich", "predfirst"):

@@ -76,6 +76,13 @@ def test_resumed_training_equals_an_uninterrupted_run(monkeypatch, tmp_path, dat
     a = JEPAWorldModel.from_checkpoint(tmp_path / "a_ckpt").state_dict()
     b = JEPAWorldModel.from_checkpoint(tmp_path / "b_ckpt").state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
+    # The CSV logger's scalars: no step twice after the resume, the same losses as the uninterrupted run.
+    from sandwich_rl.loggers import read_csv
+
+    assert [step for step, _ in read_csv(tmp_path / "b", "train/pred")] == [2, 4]
+    for name in ("train/loss", "train/pred", "val/pred", "lr"):
+        assert read_csv(tmp_path / "b", name) == read_csv(tmp_path / "a", name), name
+    assert len(read_csv(tmp_path / "b", "time/step_s")) == 2
 
 
 def test_a_snapshot_of_the_last_checkpoint_equals_the_final_model(monkeypatch, tmp_path, data):
@@ -99,6 +106,16 @@ def test_vcreg_groups_train_and_a_missing_key_is_refused(monkeypatch, tmp_path, 
     assert JEPAWorldModel.from_checkpoint(tmp_path / "c") is not None
     with pytest.raises(SystemExit, match="no such key"):
         run(monkeypatch, "pretrain.py", *base, "--vcreg-groups", "room", "--run-dir", tmp_path / "b", "--out", tmp_path / "d")
+
+
+def test_a_logger_whose_package_is_missing_is_named(monkeypatch, tmp_path, data):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(SystemExit, match="pip install wandb"):
+        run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
+            "--steps", 2, "--logger", "wandb", "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
 
 
 def test_other_arguments_into_the_same_run_dir_are_refused(monkeypatch, tmp_path, data):
