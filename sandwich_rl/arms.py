@@ -12,6 +12,7 @@ arm                    trainable parameters                                     
 ``sandwich-no-out``    Sandwich without ``r_v_out``, ``r_p_out``                    1e-2 / 5e-4
 ``sandwich-no-in``     Sandwich without ``r_a``, ``r_v_in``                         1e-2 / 5e-4
 ``sandwich-adajepa``   Sandwich, stepped in AdaJEPA's loop (below)                  1e-2 / 5e-4
+``sandwich-init1e-2``  Sandwich, MLP residuals' last layer at std 1e-2 (not 1e-4)   1e-2 / 5e-4
 =====================  ==========================================================  ===========
 
 AdaJEPA's arms (``predlast``, ``predfirst``, ``lora``) are, as in AdaJEPA's code, stepped with the
@@ -101,6 +102,9 @@ _SPECS = (
     _sandwich("sandwich", "Ours", "Sandwich-Residuals r_a, r_v_in, r_v_out, r_p_out"),
     ArmSpec("sandwich-adajepa", "Ours†", "sandwich", "Sandwich-Residuals, stepped in AdaJEPA's loop",
             (LINEAR_LR, MLP_LR), **_ADAJEPA),
+    # The paper's N(0, 1e-4) for the MLP residuals' last layer read as a variance (std 1e-2), not a std.
+    ArmSpec("sandwich-init1e-2", "Ours (σ=1e-2)", "sandwich", "Sandwich-Residuals, MLP last layers at std 1e-2",
+            (LINEAR_LR, MLP_LR), batchable=True, options=(("init_std", 1e-2),)),
     _sandwich("sandwich-no-action", "−r_a", "Sandwich without r_a", action=False),
     _sandwich("sandwich-no-out", "−r_out", "Sandwich without r_v_out, r_p_out", outputs=False),
     _sandwich("sandwich-no-in", "−r_in", "Sandwich without r_a, r_v_in", inputs=False),
