@@ -27,7 +27,7 @@ from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, cod
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.world_model import JEPAWorldModel
 
-__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_source", "push_goals", "run_cell"]
+__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_source", "push_goals", "run_cell", "video_path"]
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +74,13 @@ def goal_source(condition, checkpoint: Path) -> dict:
     return {} if source is None else resolve(source)(condition, checkpoint)
 
 
+def video_path(out: str | Path, condition: str, arm: str, seed: int, episode: int) -> Path:
+    """Where ``--video`` writes an episode's GIF, beside the records."""
+    return Path(out) / "videos" / condition.replace("/", "__") / arm / f"seed{seed}" / f"ep{episode:04d}.gif"
+
+
 def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
-             out: str | Path, on_episode=None, batch_episodes: int = 1) -> int:
+             out: str | Path, on_episode=None, batch_episodes: int = 1, video: int = 0) -> int:
     """Plays the missing episodes of one cell; returns how many it played.
 
     Args:
@@ -90,6 +95,8 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
             one predictor batch for all their candidates, per-episode residuals and Adam states).
             Only for ``frozen`` and the Sandwich arms with ``reset="episode"``; other arms play one
             at a time. The records equal sequential ones to floating-point tolerance.
+        video: write the first ``video`` episodes as GIFs (:func:`video_path`; played one at a
+            time, so those episodes are not batched).
     """
     torch.set_num_threads(settings.threads)
     store = RecordStore(out)
@@ -124,8 +131,19 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         if on_episode is not None:
             on_episode(record)
 
+    filmed = [e for e in todo if e < video]
     batched = batch_episodes > 1 and ARM_SPECS[arm_name].batchable and settings.reset == "episode"
-    if batched:
+    if filmed or not batched:
+        env = cell_env()
+        for episode in filmed if batched else todo:
+            film = video_path(out, condition_name, arm_name, seed, episode) if episode < video else None
+            finish(episode, run_episode(env, policy, episode_seed(seed, episode), settings, video=film,
+                                        title=f"{condition_name} {arm_name} seed {seed} ep {episode}"))
+        env.close()
+        if not batched:
+            return len(todo)
+    todo = [e for e in todo if e not in filmed]
+    if batched and todo:
         pool = [cell_env() for _ in range(min(batch_episodes, len(todo)))]
         for i in range(0, len(todo), batch_episodes):
             chunk = todo[i : i + batch_episodes]
@@ -136,10 +154,5 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
                 finish(episode, measured)
         for env in pool:
             env.close()
-        return len(todo)
-    env = cell_env()
-    for episode in todo:
-        finish(episode, run_episode(env, policy, episode_seed(seed, episode), settings))
-    env.close()
-    return len(todo)
+    return len(todo) + len(filmed)
 

@@ -81,6 +81,8 @@ def parse_args(argv=None):
                         "batch for all their candidates; records equal sequential ones to float tolerance")
     p.add_argument("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local instance)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per cell")
+    p.add_argument("--video", type=int, default=0, metavar="N",
+                   help="write the first N episodes of each cell as GIFs under OUT/videos (observed | goal, per cycle)")
     p.add_argument("--logger", default="csv", choices=LOGGERS,
                    help="TorchRL logger of every episode's success, final distance, cycles and adaptation loss "
                         "(csv: OUT/logs/scalars/<condition>/<arm>/seed<s>/, rebuilt from the records)")
@@ -110,10 +112,11 @@ def _exit_with(parent_pid: int) -> None:
 
 
 def _cell(args):
-    condition, arm, seed, settings, checkpoints, out, batch = args
+    condition, arm, seed, settings, checkpoints, out, batch, video = args
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out, batch_episodes=batch)
+    return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out, batch_episodes=batch,
+                                          video=video)
 
 
 def episode_scalars(record: dict) -> dict[str, float]:
@@ -244,12 +247,13 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
     done = sum(store.exists(c, a, s, e) for c, a, s in grid for e in range(settings.episodes))
     bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")
     log.info("%d cells x %d episodes, %d already done -> %s", len(grid), settings.episodes, done, args.out)
-    jobs = [(c, a, s, settings, args.checkpoints, args.out, args.batch_episodes) for c, a, s in grid]
+    jobs = [(c, a, s, settings, args.checkpoints, args.out, args.batch_episodes, args.video) for c, a, s in grid]
     if args.backend == "inprocess":
         for c, a, s, *_ in jobs:
             bar.set_postfix_str(f"{c} {a} seed{s}")
             run_cell(c, a, s, settings, args.checkpoints, args.out,
-                     on_episode=lambda r: (bar.update(1), log_records([r])), batch_episodes=args.batch_episodes)
+                     on_episode=lambda r: (bar.update(1), log_records([r])), batch_episodes=args.batch_episodes,
+                     video=args.video)
     elif args.backend == "process":
         with ProcessPoolExecutor(args.workers, initializer=_exit_with, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_cell, job) for job in jobs]
@@ -285,6 +289,8 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         table.setdefault((r["condition"], r["arm"]), []).append(r["success"])
     if args.logger == "csv":
         print(f"\nper-episode scalars (TorchRL CSV logger): {args.out / EXPERIMENT / 'scalars'}")
+    if args.video and (args.out / "videos").is_dir():
+        print(f"episode videos: {args.out / 'videos'}")
     print(f"\n{'condition':34s} {'arm':20s} success")
     for (c, a), xs in sorted(table.items()):
         print(f"{c:34s} {a:20s} {100 * sum(xs) / len(xs):5.1f}%  ({sum(xs)}/{len(xs)})")

@@ -224,10 +224,12 @@ def build_policy(arm, settings: EvalSettings, seed: int, planning: dict | None =
     return AdaptivePlanningPolicy(planner, adapter, seed=seed)
 
 
-def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSettings) -> dict:
+def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSettings,
+                video: str | Path | None = None, title: str = "") -> dict:
     """Plays one episode from ``env.set_seed(seed)``; returns the measured part of its record.
 
-    The global torch RNG is seeded too: AdaJEPA arms adapt with dropout on.
+    The global torch RNG is seeded too: AdaJEPA arms adapt with dropout on. With ``video``, the
+    episode is also written there as a GIF (:mod:`sandwich_rl.video`, captioned ``title``).
     """
     torch.manual_seed(seed)
     env.set_seed(seed)
@@ -236,6 +238,10 @@ def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSe
     t0 = time.perf_counter()
     rollout = env.rollout(settings.cycles, policy, break_when_any_done=settings.early_stop)
     wall = time.perf_counter() - t0
+    if video is not None:
+        from sandwich_rl.video import episode_frames, write_gif
+
+        write_gif(video, episode_frames(rollout, title))
     success = rollout["next", "success"].reshape(-1)
     first = int(torch.nonzero(success)[0, 0]) + 1 if bool(success.any()) else len(success)
     nan_to_none = lambda xs: [None if math.isnan(x) else x for x in xs]  # noqa: E731

@@ -161,6 +161,25 @@ def test_the_csv_logger_holds_every_episode_once_after_a_resume(monkeypatch, tmp
         evaluate(monkeypatch, *base, "--logger", "tensorboard")
 
 
+def test_video_writes_a_decodable_gif_per_filmed_episode(monkeypatch, tmp_path, checkpoints):
+    from envs.benchmark import video_path
+    from sandwich_rl.video import count_frames
+
+    evaluate(monkeypatch, "--conditions", "medium_maze/none", "--arms", "frozen", "sandwich", "--preset", "smoke",
+             "--no-early-stop", "--video", 1, "--batch-episodes", 2, "--checkpoints", checkpoints, "--out", tmp_path)
+    for arm in ("frozen", "sandwich"):
+        gif = video_path(tmp_path, "medium_maze/none", arm, 0, 0)
+        assert count_frames(gif) == EVAL_PRESETS["smoke"].cycles + 1  # every observation, the last one too
+        assert not video_path(tmp_path, "medium_maze/none", arm, 0, 1).exists()  # only the first episode
+    records = RecordStore(tmp_path).load()
+    assert len(records) == 4  # the filmed episode played alone, the other batched: all recorded
+    from scripts.side_by_side_videos import main as side_by_side
+
+    side_by_side([str(video_path(tmp_path, "medium_maze/none", a, 0, 0)) for a in ("frozen", "sandwich")]
+                 + ["--out", str(tmp_path / "both.gif")])
+    assert count_frames(tmp_path / "both.gif") == EVAL_PRESETS["smoke"].cycles + 1
+
+
 def test_paired_design_same_starts_and_goals_across_arms(tmp_path, checkpoints):
     settings = EVAL_PRESETS["smoke"]
     for arm in ("frozen", "sandwich", "predfirst"):
