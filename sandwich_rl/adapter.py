@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 
 from sandwich_rl.arms import Arm
 from sandwich_rl.buffer import ADAPTATION_BUFFER_SIZE, AdaptationBuffer
+from sandwich_rl.world_model import device_of
 
 __all__ = ["TestTimeAdapter", "finite_backward", "latent_prediction_errors"]
 
@@ -72,6 +73,8 @@ def latent_prediction_errors(
     False (end-to-end pretraining). With ``return_latents``, also returns ``(z_v, z_p)`` of
     all frames (for regularisers).
     """
+    device = device_of(model)  # the buffer's frames (from the env) go to the model's device
+    frames, windows = frames.to(device), windows.to(device)
     z_v, z_p = encode_frames(model, frames)  # (F, [P,] Dv), (F, Dp)
     z_a_raw = model.encode_action_raw(frames["action"])  # (F, Da)
     index = windows["index"]  # (W, K)

@@ -21,6 +21,7 @@ batched products round differently; ``tests/core/test_batched.py`` checks it).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
@@ -36,6 +37,7 @@ from sandwich_rl.adapter import finite_backward, latent_prediction_errors
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import context_history
 from sandwich_rl.residuals import SandwichResiduals
+from sandwich_rl.world_model import device_of
 
 __all__ = ["StackedResiduals", "EpisodeAdam", "EpisodeBatchPlanner", "play_episodes", "BATCHABLE_ARMS"]
 
@@ -149,7 +151,7 @@ class EpisodeAdam:
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
         self.params = [(p, lr, torch.zeros_like(p), torch.zeros_like(p)) for ps, lr in groups for p in ps]
         self.betas, self.eps = betas, eps
-        self.steps = torch.zeros(copies, dtype=torch.float64)
+        self.steps = torch.zeros(copies, dtype=torch.float64, device=self.params[0][0].device if self.params else None)
 
     def zero_grad(self) -> None:
         for p, *_ in self.params:
@@ -209,17 +211,19 @@ class EpisodeBatchPlanner:
         model = pl.model
         e, n, h = len(rows), pl.num_candidates, pl.horizon
         shape = pl.action_spec.shape
-        mean = torch.zeros(e, h, *shape)  # planning units (LatentCEMPlanner.to_actions)
+        device = z_v.device
+        mean = torch.zeros(e, h, *shape, device=device)  # planning units (LatentCEMPlanner.to_actions)
         if pl.warm_start and self.plans is not None:
-            mean = torch.cat([pl.to_planning_units(self.plans[rows][:, 1:]), torch.zeros(e, 1, *shape)], 1)
-        std = torch.ones(e, h, *shape)
+            mean = torch.cat([pl.to_planning_units(self.plans[rows][:, 1:]), torch.zeros(e, 1, *shape, device=device)], 1)
+        std = torch.ones(e, h, *shape, device=device)
         rep = lambda x: None if x is None else x.repeat_interleave(n, 0)  # noqa: E731  (e, ...) → (e * n, ...)
         z_v, z_p, goal_v, goal_p = rep(z_v), rep(z_p), rep(goal_v), rep(goal_p)
         past = rep(model.encode_action_raw(past_actions))  # (e * n, T - 1, Da)
-        autocast = torch.autocast("cpu", pl.autocast_dtype or torch.bfloat16, enabled=pl.autocast_dtype is not None)
-        pick = torch.arange(e)[:, None]
+        autocast = (contextlib.nullcontext() if pl.autocast_dtype is None
+                    else torch.autocast(device.type, pl.autocast_dtype))
+        pick = torch.arange(e, device=device)[:, None]
         for _ in range(pl.optim_steps):
-            noise = torch.stack([torch.randn(n, h, *shape, generator=self.generators[int(i)]) for i in rows])
+            noise = torch.stack([torch.randn(n, h, *shape, generator=self.generators[int(i)]) for i in rows]).to(device)
             candidates = mean[:, None] + std[:, None] * noise
             candidates[:, 0] = mean
             candidates, actions = pl.to_actions(candidates)  # (e, N, H, fs, ad) each
@@ -231,7 +235,7 @@ class EpisodeBatchPlanner:
             mean, std = elites.mean(1), elites.std(1)
         mean = pl.to_actions(mean)[1]
         if self.plans is None:
-            self.plans = torch.zeros(self.copies, h, *shape)
+            self.plans = torch.zeros(self.copies, h, *shape, device=device)
         self.plans[rows] = mean
         pl.cycle += 1
         return mean.clone()
@@ -285,6 +289,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
     if len(seeds) != copies:
         raise ValueError(f"{copies} envs but {len(seeds)} seeds")
     model, stacked, optimizer = _batched_model(arm, copies)
+    device = device_of(model)
     kw = {k: getattr(planner, k) for k in ("num_candidates", "top_k", "optim_steps", "horizon", "cost",
                                              "proprio_weight", "terminal_cycles", "warm_start", "autocast_dtype")}
     batch_planner = EpisodeBatchPlanner(LatentCEMPlanner(model, **kw), copies)
@@ -324,19 +329,19 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
             losses, errors = _adapt(model, stacked, optimizer, [buffers[i] for i in active], rows,
                                     update=online and stacked is not None, out=[out[i] for i in active])
         # (2) plan from the last K frames
-        with torch.inference_mode():
+        with torch.inference_mode():  # the envs' observations go to the model's device
             pixels = torch.stack([torch.stack([h[0]["pixels"] for h in history[i]] + [obs[i]["pixels"]]) for i in active])
-            z_v, z_p = model.encode_obs(pixels.flatten(0, 1),
-                                        torch.stack([torch.stack([h[0]["proprio"] for h in history[i]] + [obs[i]["proprio"]])
-                                                     for i in active]).flatten(0, 1) if has_p else None)
+            proprio = (torch.stack([torch.stack([h[0]["proprio"] for h in history[i]] + [obs[i]["proprio"]])
+                                    for i in active]).flatten(0, 1).to(device) if has_p else None)
+            z_v, z_p = model.encode_obs(pixels.flatten(0, 1).to(device), proprio)
             t = pixels.shape[1]
             z_v = z_v.reshape(len(active), t, *z_v.shape[1:])
             z_p = z_p.reshape(len(active), t, -1) if z_p is not None else None
-            goal_v, goal_p = model.encode_obs(torch.stack([tds[i]["goal_pixels"] for i in active]),
-                                              torch.stack([tds[i]["goal_proprio"] for i in active]) if has_p else None)
+            goal_v, goal_p = model.encode_obs(torch.stack([tds[i]["goal_pixels"] for i in active]).to(device),
+                                              torch.stack([tds[i]["goal_proprio"] for i in active]).to(device) if has_p else None)
         past = torch.stack([torch.stack([h[1] for h in history[i]]) if history[i] else
-                            torch.zeros(0, *planner.action_spec.shape) for i in active])
-        plans = batch_planner.optimize(z_v, z_p, past, goal_v, goal_p, rows)
+                            torch.zeros(0, *planner.action_spec.shape) for i in active]).to(device)
+        plans = batch_planner.optimize(z_v, z_p, past, goal_v, goal_p, rows).cpu()  # the envs step on the CPU
         # (3) act
         still = []
         for j, i in enumerate(active):
@@ -383,11 +388,12 @@ def _adapt(model, stacked, optimizer, buffers, rows, *, update: bool, out: list[
     n_frames = parts[0][0].shape[0]
     frames = torch.cat([f for f, _ in parts])
     windows = torch.cat([w.clone().set("index", w["index"] + j * n_frames) for j, (_, w) in enumerate(parts)])
+    windows = windows.to(device_of(model))
     e, n_win = len(buffers), parts[0][1].shape[0]
     with torch.enable_grad() if update else torch.no_grad():
         err = latent_prediction_errors(model, frames, windows).reshape(e, n_win, -1)  # (e, W, K)
         mask = windows["mask"].reshape(e, n_win, -1)
-        newest = (windows["index"].reshape(e, n_win, -1) - torch.arange(e)[:, None, None] * n_frames + 1
+        newest = (windows["index"].reshape(e, n_win, -1) - torch.arange(e, device=mask.device)[:, None, None] * n_frames + 1
                   == n_frames - 1) & mask
         loss = (err * mask).sum((1, 2)) / mask.sum((1, 2))  # (e,) each episode's mean over its windows
         losses, errors = {}, {}
@@ -397,7 +403,7 @@ def _adapt(model, stacked, optimizer, buffers, rows, *, update: bool, out: list[
         if not update:
             return losses, errors
         optimizer.zero_grad()
-        ok = finite_backward(loss, [p for p, *_ in optimizer.params], rows)
+        ok = finite_backward(loss, [p for p, *_ in optimizer.params], rows).cpu()
         for j, i in enumerate(rows.tolist()):
             if not bool(ok[j]):
                 losses[i] = math.nan

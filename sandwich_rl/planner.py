@@ -10,7 +10,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
-from sandwich_rl.world_model import JEPAWorldModel
+from sandwich_rl.world_model import JEPAWorldModel, device_of
 
 __all__ = ["LatentCEMPlanner", "COSTS"]
 
@@ -154,7 +154,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         if terminal:
             w = torch.zeros(h)
             w[-1] = 1.0
-            return w
+            return w  # moved to the cost's device by rollout_cost
         w = 2.0 ** torch.arange(h, dtype=torch.float32)
         return w / w.sum()
 
@@ -168,7 +168,7 @@ class LatentCEMPlanner(MPCPlannerBase):
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         z_v, z_p, actions, goal_v, goal_p = self._encode(tensordict)
         plan = self.optimize(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p)
-        return plan[0]
+        return plan[0].to(tensordict.get(self.keys["pixels"]).device)  # the env's device, whatever the model's
 
     def sequence_cost(self, tensordict: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """The cost ``(M,)`` this planner gives action sequences ``(M, horizon, frameskip, action_in)``
@@ -210,22 +210,23 @@ class LatentCEMPlanner(MPCPlannerBase):
             raise ValueError(f"LatentCEMPlanner plans one episode at a time, got batch size {tensordict.batch_size}")
         keys = self.keys
         has_p = self.model.config.has_proprio
-        pixels = tensordict.get(keys["pixels"]).unsqueeze(0)
-        proprio = tensordict.get(keys["proprio"]).unsqueeze(0) if has_p else None
+        device = device_of(self.model)  # the env's observations go to the model's device
+        pixels = tensordict.get(keys["pixels"]).unsqueeze(0).to(device)
+        proprio = tensordict.get(keys["proprio"]).unsqueeze(0).to(device) if has_p else None
         context = tensordict.get(self.context_key, None)
-        actions = torch.zeros(0, *self.action_spec.shape)
+        actions = torch.zeros(0, *self.action_spec.shape, device=device)
         if context is not None and context.batch_size[0] > 0:
-            pixels = torch.cat([context.get("pixels"), pixels])
-            proprio = torch.cat([context.get("proprio"), proprio]) if has_p else None
-            actions = context.get("action")
+            pixels = torch.cat([context.get("pixels").to(device), pixels])
+            proprio = torch.cat([context.get("proprio").to(device), proprio]) if has_p else None
+            actions = context.get("action").to(device)
         k = self.model.config.history
         pixels, actions = pixels[-k:], actions[-(k - 1):] if k > 1 else actions[:0]
         proprio = proprio[-k:] if proprio is not None else None
         with torch.inference_mode():
             z_v, z_p = self.model.encode_obs(pixels, proprio)  # (T, ...)
             goal_v, goal_p = self.model.encode_obs(
-                tensordict.get(keys["goal_pixels"]).unsqueeze(0),
-                tensordict.get(keys["goal_proprio"]).unsqueeze(0) if has_p else None,
+                tensordict.get(keys["goal_pixels"]).unsqueeze(0).to(device),
+                tensordict.get(keys["goal_proprio"]).unsqueeze(0).to(device) if has_p else None,
             )
         return z_v, z_p, actions, goal_v, goal_p
 
@@ -284,21 +285,24 @@ class LatentCEMPlanner(MPCPlannerBase):
             ([0.20000000298023224, 1.0], [1.0, 1.25])
         """
         loc, scale = self._action_units()
-        low, high = self.action_spec.space.low, self.action_spec.space.high
+        low, high = (bound.to(units.device) for bound in (self.action_spec.space.low, self.action_spec.space.high))
         actions = torch.maximum(torch.minimum(loc + scale * units, high), low)
         return (actions - loc) / scale, actions
 
     def _cem(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
         n, h = self.num_candidates, self.horizon
         shape = self.action_spec.shape  # (frameskip, action_in)
-        mean = torch.zeros(h, *shape)  # in planning units: the data's mean block
+        device = z_v.device
+        mean = torch.zeros(h, *shape, device=device)  # in planning units: the data's mean block
         if self.warm_start and self._plan is not None:
-            mean = torch.cat([self.to_planning_units(self._plan[1:]), torch.zeros(1, *shape)])
-        std = torch.ones(h, *shape)
-        autocast = torch.autocast("cpu", self.autocast_dtype or torch.bfloat16, enabled=self.autocast_dtype is not None)
+            mean = torch.cat([self.to_planning_units(self._plan[1:]), torch.zeros(1, *shape, device=device)])
+        std = torch.ones(h, *shape, device=device)
+        autocast = (contextlib.nullcontext() if self.autocast_dtype is None
+                    else torch.autocast(device.type, self.autocast_dtype))
         past = self.model.encode_action_raw(past_actions).unsqueeze(0).expand(n, -1, -1)  # (N, T-1, Da)
         for _ in range(self.optim_steps):
-            noise = torch.randn(n, h, *shape, generator=self.generator)
+            # drawn on the CPU generator, then moved: the same noise on every device
+            noise = torch.randn(n, h, *shape, generator=self.generator).to(device)
             candidates = mean + std * noise
             candidates[0] = mean
             candidates, actions = self.to_actions(candidates)  # (N, H, fs, ad) each

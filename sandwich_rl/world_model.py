@@ -30,7 +30,7 @@ from torch import nn
 
 from sandwich_rl.config import PATCH_ENCODERS, WorldModelConfig
 
-__all__ = ["JEPAWorldModel", "ImageEncoder", "Predictor", "CheckpointError"]
+__all__ = ["JEPAWorldModel", "ImageEncoder", "Predictor", "CheckpointError", "device_of"]
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +48,21 @@ class CheckpointError(ValueError):
         ...
         sandwich_rl.world_model.CheckpointError: ... is not a checkpoint: expected model.safetensors and config.json in it
     """
+
+
+def device_of(module) -> torch.device:
+    """The device of a module's parameters (or buffers); CPU for an object that has neither, such
+    as a model stand-in with only the rollout interface. Planner, adapter and batcher make their
+    tensors there and move the env's observations to it, so a model moved to a GPU plans on it.
+
+    Examples:
+        >>> device_of(torch.nn.Linear(2, 2)), device_of(object())
+        (device(type='cpu'), device(type='cpu'))
+    """
+    for tensors in ("parameters", "buffers"):
+        for t in getattr(module, tensors, lambda: ())():
+            return t.device
+    return torch.device("cpu")
 
 
 def _check_trailing_shape(name: str, x: torch.Tensor, expected: tuple[int, ...]) -> None:
@@ -159,8 +174,8 @@ class _VectorEncoder(nn.Module):
         ``b' = b + W (m1 - m0) / s0``: a trained encoder keeps its function while its input units
         change (e.g. the planner's action units, :attr:`JEPAWorldModel.action_statistics`).
         """
-        mean = torch.as_tensor(mean, dtype=self.mean.dtype).reshape(self.mean.shape)
-        std = torch.as_tensor(std, dtype=self.std.dtype).reshape(self.std.shape)
+        mean = torch.as_tensor(mean, dtype=self.mean.dtype, device=self.mean.device).reshape(self.mean.shape)
+        std = torch.as_tensor(std, dtype=self.std.dtype, device=self.std.device).reshape(self.std.shape)
         if not (torch.isfinite(mean).all() and torch.isfinite(std).all() and (std > 0).all()):
             raise ValueError(f"{self.name} statistics must be finite with std > 0, got mean {mean}, std {std}")
         self.proj.bias.add_(self.proj.weight @ ((mean - self.mean) / self.std))
