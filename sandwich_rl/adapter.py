@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 
 from sandwich_rl.arms import Arm
 from sandwich_rl.buffer import ADAPTATION_BUFFER_SIZE, AdaptationBuffer
-from sandwich_rl.world_model import device_of
+from sandwich_rl.world_model import check_finite, device_of
 
 __all__ = ["TestTimeAdapter", "finite_backward", "latent_prediction_errors"]
 
@@ -149,7 +149,22 @@ class TestTimeAdapter:
         self.last_prediction_error = math.nan
 
     def observe(self, obs: TensorDictBase, action: torch.Tensor, next_obs: TensorDictBase) -> None:
-        """Pushes one executed transition into the buffer."""
+        """Pushes one executed transition into the buffer.
+
+        Raises ``ValueError`` for an action block or a frame of another shape than the model's,
+        or NaN/inf in the action or a proprio reading: they would reach the loss silently.
+        """
+        cfg = self.arm.model.config
+        block = (cfg.frameskip, cfg.action_in)
+        if tuple(action.shape) != block:
+            raise ValueError(f"action block must have shape {block}, got {tuple(action.shape)}")
+        check_finite("the executed action block", action)
+        frame = (cfg.image_size, cfg.image_size, 3)
+        for name, o in (("obs", obs), ("next_obs", next_obs)):
+            if "pixels" in o.keys() and tuple(o["pixels"].shape) != frame:
+                raise ValueError(f"{name}['pixels'] must have shape {frame}, got {tuple(o['pixels'].shape)}")
+            if "proprio" in o.keys():
+                check_finite(f"{name}['proprio']", o["proprio"])
         self.buffer.add_transition(obs, action, next_obs, episode=self._episode, step=self._step_in_episode)
         self._step_in_episode += 1
 

@@ -45,6 +45,9 @@ class AdaptationBuffer(ReplayBuffer):
     """
 
     def __init__(self, capacity: int = ADAPTATION_BUFFER_SIZE, history: int = 3):
+        if capacity < 1 or history < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}" if capacity < 1
+                             else f"history must be at least 1, got {history}")
         super().__init__(storage=LazyTensorStorage(capacity), batch_size=capacity)
         self.capacity = capacity
         self.history = history

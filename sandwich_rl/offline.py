@@ -37,13 +37,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from tqdm import tqdm
 
 from sandwich_rl.adapter import finite_backward, latent_prediction_errors
 from sandwich_rl.arms import Arm
+from sandwich_rl.world_model import read_safetensors
 from sandwich_rl.data import read_rows as _read, window_frames
 
 __all__ = [
@@ -507,5 +508,5 @@ def load_arm_parameters(arm: Arm, path: str | Path) -> dict:
             f"{path} was fitted on world model {provenance['checkpoint_hash']}, but this arm's world model "
             f"has checkpoint hash {arm.model.checkpoint_hash}: fit the arm again on this checkpoint"
         )
-    arm.load_state_dict(load_file(str(Path(path) / PARAMS_FILE)))
+    arm.load_state_dict(read_safetensors(Path(path) / PARAMS_FILE))
     return provenance

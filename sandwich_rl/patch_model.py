@@ -24,7 +24,6 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from einops import rearrange
-from safetensors.torch import load_file
 from torch import nn
 
 from sandwich_rl.config import DINOV2_PATCH, WorldModelConfig
@@ -35,6 +34,7 @@ from sandwich_rl.world_model import (
     _conv_stage,
     _VectorEncoder,
     image_batch,
+    read_safetensors,
 )
 
 __all__ = ["PatchWorldModel", "DINOv2ViT", "DINOv2Encoder", "ConvPatchEncoder", "load_dinov2"]
@@ -200,7 +200,7 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise CheckpointError(f"{path}: no such file")
     if path.suffix == ".safetensors":
-        return load_file(str(path))
+        return read_safetensors(path)
     if path.suffix not in (".pth", ".pt", ".bin"):
         raise CheckpointError(f"{path}: expected a .pth, .pt, .bin or .safetensors file")
     try:

@@ -10,7 +10,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
-from sandwich_rl.world_model import JEPAWorldModel, device_of
+from sandwich_rl.world_model import JEPAWorldModel, check_finite, device_of
 
 __all__ = ["LatentCEMPlanner", "COSTS"]
 
@@ -210,6 +210,10 @@ class LatentCEMPlanner(MPCPlannerBase):
             raise ValueError(f"LatentCEMPlanner plans one episode at a time, got batch size {tensordict.batch_size}")
         keys = self.keys
         has_p = self.model.config.has_proprio
+        for key in ("proprio", "goal_proprio", "pixels", "goal_pixels"):
+            if key in ("proprio", "goal_proprio") and not has_p:
+                continue
+            check_finite(f"the planner's {keys[key]!r}", tensordict.get(keys[key]))
         device = device_of(self.model)  # the env's observations go to the model's device
         pixels = tensordict.get(keys["pixels"]).unsqueeze(0).to(device)
         proprio = tensordict.get(keys["proprio"]).unsqueeze(0).to(device) if has_p else None

@@ -30,7 +30,8 @@ from torch import nn
 
 from sandwich_rl.config import PATCH_ENCODERS, WorldModelConfig
 
-__all__ = ["JEPAWorldModel", "ImageEncoder", "Predictor", "CheckpointError", "device_of"]
+__all__ = ["JEPAWorldModel", "ImageEncoder", "Predictor", "CheckpointError", "check_finite", "device_of",
+           "read_safetensors"]
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,36 @@ def device_of(module) -> torch.device:
     return torch.device("cpu")
 
 
+def read_safetensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """The tensors of a ``.safetensors`` file; a truncated, empty or foreign file raises a
+    :class:`CheckpointError` naming it (not the library's bare header error).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> bad = Path(tempfile.mkdtemp()) / "model.safetensors"
+        >>> _ = bad.write_bytes(b"not a tensor file")
+        >>> read_safetensors(bad)
+        Traceback (most recent call last):
+        ...
+        sandwich_rl.world_model.CheckpointError: ... is not a readable safetensors file (truncated, empty or another format): ...
+    """
+    from safetensors import SafetensorError
+
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(f"{path} is not a readable safetensors file (truncated, empty or another format): {e}") from None
+
+
+def check_finite(name: str, x: torch.Tensor | None) -> None:
+    """Raises a ``ValueError`` naming ``name`` if a float tensor holds NaN or inf (an env's
+    observation or action, before it reaches a latent, a plan or an adaptation step)."""
+    if x is not None and x.is_floating_point() and x.device.type != "meta" and not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).sum())
+        raise ValueError(f"{name} holds {bad} non-finite value(s) (NaN or inf) in a tensor of shape {tuple(x.shape)}")
+
+
 def _check_trailing_shape(name: str, x: torch.Tensor, expected: tuple[int, ...]) -> None:
     if x.dim() < len(expected) or tuple(x.shape[x.dim() - len(expected):]) != expected:
         raise ValueError(
@@ -78,7 +109,13 @@ def image_batch(pixels: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Si
     _check_trailing_shape("pixels", pixels, (size, size, 3))
     lead = pixels.shape[:-3]
     x = pixels.reshape(-1, size, size, 3)
-    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+    if x.dtype == torch.uint8:
+        x = x.float() / 255.0
+    else:
+        x = x.float()
+        if x.device.type != "meta" and x.numel() and not (x.min() >= 0 and x.max() <= 1):
+            raise ValueError(f"float pixels must lie in [0, 1], got values in [{float(x.min()):.4g}, {float(x.max()):.4g}]"
+                             " (frames of 0-255 intensities: pass them as uint8)")
     return rearrange(x, "b h w c -> b c h w"), lead
 
 
@@ -629,7 +666,7 @@ class JEPAWorldModel(TensorDictSequential):
             diff = {k: (v, stored.to_dict()[k]) for k, v in config.to_dict().items() if stored.to_dict()[k] != v}
             raise CheckpointError(f"checkpoint {path} was made with another config; (expected, stored): {diff}")
         model = cls.for_config(stored)
-        model.load_weights(load_file(str(weights)), source=str(weights))
+        model.load_weights(read_safetensors(weights), source=str(weights))
         model.checkpoint_hash = file_hash(weights)
         return model.eval()
 

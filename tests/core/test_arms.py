@@ -113,7 +113,10 @@ def test_non_finite_loss_skips_the_step_and_is_counted(wm, caplog):
     g = torch.Generator().manual_seed(0)
     bad = obs(wm.config, g)
     bad["proprio"][0] = float("nan")
-    adapter.observe(obs(wm.config, g), torch.zeros(5, 2), bad)
+    with pytest.raises(ValueError, match="next_obs\\['proprio'\\] holds 1 non-finite"):
+        adapter.observe(obs(wm.config, g), torch.zeros(5, 2), bad)  # bad input is refused at the door
+    # a non-finite loss from past the door (here a transition pushed around the check) is skipped
+    adapter.buffer.add_transition(obs(wm.config, g), torch.zeros(5, 2), bad, episode=0, step=0)
     before = [p.detach().clone() for p in arm.parameters()]
     loss = adapter.step()
     assert loss != loss  # NaN
