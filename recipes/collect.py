@@ -226,7 +226,10 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.condition is not None:
-        task = conditions.get_condition(args.condition).task
+        try:
+            task = conditions.get_condition(args.condition).task
+        except KeyError as e:
+            parser.error(e.args[0])
         if args.task not in (None, task):
             parser.error(f"--condition {args.condition} is a {task} condition, not {args.task}")
         args.task = task

@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
-from sandwich_rl import ARMS, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
+from sandwich_rl import ARMS, CheckpointError, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, RecordStore  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
@@ -187,7 +187,10 @@ def main(argv=None):
         if any(a not in ("frozen", saved) for a in args.arms):
             raise SystemExit(f"--init-params {args.init_params} holds {saved!r} parameters: "
                              f"it cannot initialise the arms {[a for a in args.arms if a not in ('frozen', saved)]}")
-    conditions = expand_conditions(args.conditions)
+    try:
+        conditions = expand_conditions(args.conditions)
+    except KeyError as e:
+        raise SystemExit(f"--conditions: {e.args[0]}") from None
     grid = [(c, a, s) for c in conditions for a in args.arms for s in settings.seeds]
     spec = {"conditions": conditions, "arms": list(args.arms), "settings": settings.to_dict(),
             "checkpoints": str(args.checkpoints)}
@@ -215,12 +218,15 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
 
     # ---- run ----
     store = RecordStore(args.out)
-    hashes = {}  # refuse now, not in the middle of the grid, to mix two models' records
+    hashes = {}  # refuse now, not in the middle of the grid: a missing or bad checkpoint, two models' records
     for c in conditions:
         model = envs.get_condition(c).model
-        if store.checkpoint_hash(c) is not None:
-            if model not in hashes:
+        if model not in hashes:
+            try:
                 hashes[model] = JEPAWorldModel.from_checkpoint(args.checkpoints / model).checkpoint_hash
+            except (CheckpointError, FileNotFoundError) as e:
+                raise SystemExit(f"{c} is played on the checkpoint {args.checkpoints / model}: {e}") from None
+        if store.checkpoint_hash(c) is not None:
             try:
                 store.require_checkpoint(c, hashes[model], args.checkpoints / model)
             except ValueError as e:

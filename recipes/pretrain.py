@@ -266,14 +266,20 @@ def _pretrain(args, argv):
         raise SystemExit(f"--mix-fraction must be in (0, 1), got {args.mix_fraction}")
     length = max(k, args.rollout_steps) + 1  # frames per window
     n_mix = max(1, round(args.batch_size * args.mix_fraction / len(args.mix_data))) if args.mix_data else 0
-    mix_rbs = [load_buffer(d, SliceSampler(slice_len=length, traj_key="episode"), n_mix * length)
+    def buffer(path, *rest):
+        try:
+            return load_buffer(path, *rest)
+        except FileNotFoundError as e:  # not a collection (a typo, or collect.py not run yet)
+            raise SystemExit(str(e)) from None
+
+    mix_rbs = [buffer(d, SliceSampler(slice_len=length, traj_key="episode"), n_mix * length)
                for d in args.mix_data or []]
-    train_rb = load_buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"),
-                           (args.batch_size - n_mix * len(mix_rbs)) * length)
-    val_rb = load_buffer(args.data / "heldout", SliceSampler(slice_len=length, traj_key="episode"), args.val_windows * length)
+    train_rb = buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"),
+                      (args.batch_size - n_mix * len(mix_rbs)) * length)
+    val_rb = buffer(args.data / "heldout", SliceSampler(slice_len=length, traj_key="episode"), args.val_windows * length)
     goal_rb = val_rb
     if args.goal_data is not None:
-        goal_rb = load_buffer(args.goal_data)
+        goal_rb = buffer(args.goal_data)
         if goal_rb.storage[0]["state"].shape != val_rb.storage[0]["state"].shape:
             raise SystemExit(f"--goal-data {args.goal_data}: its states are {tuple(goal_rb.storage[0]['state'].shape)}, "
                              f"{args.data}'s {tuple(val_rb.storage[0]['state'].shape)}: another task's buffer?")

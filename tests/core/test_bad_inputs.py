@@ -1,7 +1,11 @@
 """Bad input gives an error that names the file, key or shape (expected and actual): never a bare
 library error from deep inside, never a number computed from bad data."""
 import json
+import re
+import runpy
 import shutil
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -134,3 +138,24 @@ def test_unknown_names_list_the_choices():
         JEPAWorldModel("cpu-maz")
     with pytest.raises(ValueError, match="capacity must be at least 1, got 0"):
         AdaptationBuffer(capacity=0)
+
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+
+
+@pytest.mark.parametrize("recipe, argv, message", [
+    ("evaluate.py", ["--conditions", "pusht/kv3x", "--arms", "frozen"], "--conditions: unknown condition 'pusht/kv3x'"),
+    ("evaluate.py", ["--conditions", "pusht/kv2x", "--arms", "frozen", "--checkpoints", "{tmp}/none"],
+     "pusht/kv2x is played on the checkpoint .*/none/pusht: .* is not a checkpoint"),
+    ("pretrain.py", ["--data", "{tmp}/nodata", "--run-dir", "{tmp}/run"], "nodata holds no buffer written by recipes/collect.py"),
+    ("collect.py", ["--condition", "pusht/kv3x"], None),  # argparse's usage error: exit status 2
+])
+def test_recipes_exit_with_a_message_not_a_traceback(tmp_path, monkeypatch, recipe, argv, message):
+    argv = [a.format(tmp=tmp_path) for a in argv] + ["--out", str(tmp_path / "out")]
+    monkeypatch.setattr(sys, "argv", [recipe, *argv])
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(str(RECIPES / recipe), run_name="__main__")
+    if message is None:
+        assert exit_.value.code == 2
+    else:
+        assert re.search(message, str(exit_.value.code)), exit_.value.code
