@@ -16,7 +16,8 @@ Usage::
 
 Conditions are names or groups of ``envs.list_conditions`` (``pusht/*``, ``compound``,
 ``primary``, ``all``); arms are those of ``sandwich_rl.make_arm``. Every finished episode is one
-JSON record under ``OUT/records`` (schema: ``sandwich_rl.evaluation.RECORD_FIELDS``); started
+JSON line of its cell's file ``OUT/records/<condition>/<arm>/seed<s>.jsonl`` (schema:
+``sandwich_rl.evaluation.RECORD_FIELDS``); started
 again with the same arguments the run skips what is done. ``OUT/grid.json`` pins the arguments:
 a different grid into the same directory is refused, except one that grows it (more episodes,
 other conditions or arms, the same protocol and checkpoints otherwise; :func:`grow_grid`). Backends: ``inprocess`` (default),

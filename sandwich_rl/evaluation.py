@@ -2,8 +2,8 @@
 
 This module knows no task: :func:`run_episode` plays an :class:`~sandwich_rl.AdaptivePlanningPolicy`
 in any env that reports ``success``, ``distance`` and ``state`` (paper §IV-A), and
-:class:`RecordStore` keeps one JSON record per episode (see :data:`RECORD_FIELDS`), written
-atomically, so an interrupted run started again loses nothing and repeats nothing. Episode ``e``
+:class:`RecordStore` keeps one JSON record per episode (see :data:`RECORD_FIELDS`), a line of its
+cell's file appended whole, so an interrupted run started again loses nothing and repeats nothing. Episode ``e``
 of seed ``s`` is seeded with :func:`episode_seed` (start, goal and planner noise), so every arm
 sees the same start/goal pairs and the same noise (the paired design). The benchmark's cells of
 (condition, arm, seed) episodes, with its checkpoints, planning costs and start/goal sources,
@@ -138,15 +138,23 @@ def code_version() -> str:
 
 
 class RecordStore:
-    """Episode records under ``root/records/<condition>/<arm>/seed<s>/ep<e>.json``, written atomically.
+    """Episode records, one JSON line per episode in one file per cell:
+    ``root/records/<condition>/<arm>/seed<s>.jsonl``.
+
+    A record is appended whole and fsync'd before :meth:`write` returns, so a run killed at any
+    moment leaves at most a torn last line: :meth:`load` skips it and the next :meth:`write` cuts
+    it off, and the interrupted episode is played again. One process writes a cell at a time (a
+    run directory is locked: :class:`~sandwich_rl.locking.RunLock`). Directories written before
+    this layout (one ``seed<s>/ep<e>.json`` file per episode) are read as well;
+    ``python -m scripts.pack_records DIR`` packs them.
 
     Examples:
         >>> import tempfile
         >>> store = RecordStore(tempfile.mkdtemp())
         >>> store.write({"condition": "pusht/kv2x", "arm": "sandwich", "seed": 0, "episode": 3,
         ...              "success": True, "checkpoint_hash": "abc"})
-        >>> store.path("pusht/kv2x", "sandwich", 0, 3).relative_to(store.root).as_posix()
-        'records/pusht__kv2x/sandwich/seed0/ep0003.json'
+        >>> store.cell_file("pusht/kv2x", "sandwich", 0).relative_to(store.root).as_posix()
+        'records/pusht__kv2x/sandwich/seed0.jsonl'
         >>> store.exists("pusht/kv2x", "sandwich", 0, 3), [r["success"] for r in store.load()]
         (True, [True])
         >>> store.require_checkpoint("pusht/kv2x", "def", "checkpoints/pusht")
@@ -158,26 +166,81 @@ class RecordStore:
     def __init__(self, root: str | Path):
         self.root = Path(root)
 
-    def path(self, condition: str, arm: str, seed: int, episode: int) -> Path:
+    def cell_file(self, condition: str, arm: str, seed: int) -> Path:
+        return self.root / "records" / condition.replace("/", "__") / arm / f"seed{seed}.jsonl"
+
+    def legacy_path(self, condition: str, arm: str, seed: int, episode: int) -> Path:
+        """Where the per-episode layout kept a record (read, never written)."""
         return self.root / "records" / condition.replace("/", "__") / arm / f"seed{seed}" / f"ep{episode:04d}.json"
 
+    @staticmethod
+    def read_cell(file: Path) -> list[dict]:
+        """The records of one cell file, in the order written (a torn last line left out)."""
+        records = []
+        for line in file.read_text().splitlines():
+            try:
+                records.append(json.loads(line))
+            except ValueError:
+                continue  # a line torn by a kill mid-write: that episode is played again
+        return records
+
+    def cell(self, condition: str, arm: str, seed: int) -> dict[int, dict]:
+        """The cell's records by episode (packed and legacy ones)."""
+        out = {}
+        legacy = self.cell_file(condition, arm, seed).with_suffix("")
+        if legacy.is_dir():
+            for p in sorted(legacy.glob("ep*.json")):
+                record = json.loads(p.read_text())
+                out[record["episode"]] = record
+        file = self.cell_file(condition, arm, seed)
+        if file.is_file():
+            for record in self.read_cell(file):
+                out[record["episode"]] = record
+        return out
+
     def exists(self, condition, arm, seed, episode) -> bool:
-        return self.path(condition, arm, seed, episode).is_file()
+        return episode in self.cell(condition, arm, seed)
 
     def write(self, record: dict) -> None:
-        path = self.path(record["condition"], record["arm"], record["seed"], record["episode"])
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(record))
-        os.replace(tmp, path)
+        file = self.cell_file(record["condition"], record["arm"], record["seed"])
+        file.parent.mkdir(parents=True, exist_ok=True)
+        with open(file, "a+b") as f:
+            size = f.seek(0, os.SEEK_END)
+            if size:  # cut off a line torn by a kill, so the new one starts on a line of its own
+                f.seek(0)
+                data = f.read()
+                keep = data.rfind(b"\n") + 1
+                if keep != size:
+                    f.truncate(keep)
+            f.write((json.dumps(record) + "\n").encode())
+            f.flush()
+            os.fsync(f.fileno())
+
+    def _cells(self) -> list[tuple[str, str, int]]:
+        """``(condition dir, arm, seed)`` of every cell, packed or legacy, in the order the
+        per-episode layout's sorted paths had (so reports read records in the same order)."""
+        seen = {}
+        for p in (self.root / "records").glob("*/*/seed*"):
+            packed = p.suffix == ".jsonl" and p.is_file()
+            if packed or p.is_dir():
+                name = p.name[: -len(".jsonl")] if packed else p.name
+                seen[(p.parent.parent.name, p.parent.name, name)] = int(name[len("seed"):])
+        return [(cond, arm, seed) for (cond, arm, _), seed in sorted(seen.items())]  # pathlib's order: by parts
 
     def load(self) -> list[dict]:
-        return [json.loads(p.read_text()) for p in sorted((self.root / "records").glob("*/*/seed*/ep*.json"))]
+        out = []
+        for cond, arm, seed in self._cells():
+            by_episode = self.cell(cond, arm, seed)
+            out += [by_episode[e] for e in sorted(by_episode)]
+        return out
 
     def checkpoint_hash(self, condition: str) -> str | None:
         """The checkpoint hash of the condition's records so far (any arm and seed), or None."""
-        for path in (self.root / "records" / condition.replace("/", "__")).glob("*/seed*/ep*.json"):
-            return json.loads(path.read_text())["checkpoint_hash"]
+        slug = condition.replace("/", "__")
+        for cond, arm, seed in self._cells():
+            records = self.cell(cond, arm, seed) if cond == slug else {}
+            if records:
+                return next(iter(records.values()))["checkpoint_hash"]
         return None
 
     def require_checkpoint(self, condition: str, checkpoint_hash: str, source) -> None:

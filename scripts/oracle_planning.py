@@ -1,10 +1,10 @@
 """The planning protocol's ceiling on a push task: CEM with the simulator as its model.
 
-    python -m scripts.oracle_planning --pairs RECORDS_DIR --cost state [--episodes 20]
-    python -m scripts.oracle_planning --pairs RECORDS_DIR --cost latent --checkpoint checkpoints/pusht
+    python -m scripts.oracle_planning --pairs CELL --cost state [--episodes 20]
+    python -m scripts.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
 
-Replays the start/goal pairs of an evaluation cell (``RECORDS_DIR``: one arm's per-episode
-records of ``recipes/evaluate.py``, e.g. ``results/frozen/pusht/records/pusht__none/frozen/seed0``)
+Replays the start/goal pairs of an evaluation cell (``CELL``: one arm's records of
+``recipes/evaluate.py``, e.g. ``results/frozen/pusht/records/pusht__none/frozen/seed0.jsonl``)
 with the evaluation's CEM (200 candidates, 30 elites, 10 iterations, horizon 5 blocks, warm
 start, std reset each cycle, sample 0 the mean, 20 cycles, sticky success), every candidate
 rolled out in a copy of the simulator instead of the world model. Two costs:
@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from envs.push import PushEnv, push_success
+from sandwich_rl.evaluation import RecordStore
 
 HORIZON, BLOCK = 5, 5
 
@@ -122,7 +123,7 @@ def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--pairs", type=Path, required=True, help="a directory of per-episode records")
+    parser.add_argument("--pairs", type=Path, required=True, help="one cell's records (records/<condition>/<arm>/seed<s>.jsonl)")
     parser.add_argument("--cost", choices=["state", "latent"], required=True)
     parser.add_argument("--checkpoint", help="the world model whose latent cost is used (--cost latent)")
     parser.add_argument("--proprio-weight", type=float, default=1.0)
@@ -131,9 +132,13 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    records = sorted(args.pairs.glob("ep*.json"))[: args.episodes]
+    if args.pairs.is_dir():  # a cell of the per-episode layout
+        found = [json.loads(p.read_text()) for p in sorted(args.pairs.glob("ep*.json"))]
+    else:
+        found = RecordStore.read_cell(args.pairs) if args.pairs.is_file() else []
+    records = sorted(found, key=lambda r: r["episode"])[: args.episodes]
     if not records:
-        raise SystemExit(f"{args.pairs}: no per-episode records (ep*.json) of recipes/evaluate.py")
+        raise SystemExit(f"{args.pairs}: no episode records of recipes/evaluate.py")
     wm = None
     if args.cost == "latent":
         if args.checkpoint is None:
@@ -142,15 +147,14 @@ def main(argv=None):
 
         wm = JEPAWorldModel.from_checkpoint(args.checkpoint).eval()
     solved, model_solved = 0, 0
-    for path in records:
-        record = json.loads(path.read_text())
+    for record in records:
         start, goal = np.asarray(record["start_state"]), np.asarray(record["goal_state"])
         cost_fn = state_costs if wm is None else LatentCost(wm, goal, PushEnv(shape=args.shape), args.proprio_weight)
         t0 = time.time()
         out = oracle_episode(start, goal, cost_fn, shape=args.shape, seed=args.seed + record["episode"])
         solved += out["success"]
         model_solved += bool(record["success"])
-        print(f"{path.name}: oracle {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
+        print(f"episode {record['episode']}: oracle {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
               f"(block {out['block_err_px']:.1f} px off), the recorded episode "
               f"{'solved' if record['success'] else 'failed'}; {time.time() - t0:.0f} s", flush=True)
     print(f"oracle ({args.cost} cost{'' if wm is None else ' of ' + args.checkpoint}): {solved}/{len(records)} "

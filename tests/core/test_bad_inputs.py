@@ -159,3 +159,21 @@ def test_recipes_exit_with_a_message_not_a_traceback(tmp_path, monkeypatch, reci
         assert exit_.value.code == 2
     else:
         assert re.search(message, str(exit_.value.code)), exit_.value.code
+
+
+def test_bad_dinov2_weights_and_bad_frames_for_a_shift_are_refused(tmp_path):
+    from sandwich_rl import load_dinov2
+    from envs.shifts import Brightness, GaussianBlur
+
+    (tmp_path / "vit.safetensors").write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="vit.safetensors is not a readable safetensors file"):
+        load_dinov2(tmp_path / "vit.safetensors")
+    with pytest.raises(CheckpointError, match="missing.pth: no such file"):
+        load_dinov2(tmp_path / "missing.pth")
+    frames = torch.zeros(4, 4, 3)
+    with pytest.raises(TypeError, match=r"Brightness expects uint8 frames .* got torch.float32 \(4, 4, 3\)"):
+        Brightness(0.9)(TensorDict(pixels=frames, goal_pixels=frames))
+    with pytest.raises(ValueError, match="factor must be >= 0, got -1"):
+        Brightness(-1.0)
+    with pytest.raises(TypeError, match="GaussianBlur expects uint8 frames"):
+        GaussianBlur(2.0, 13)(TensorDict(pixels=frames, goal_pixels=frames))

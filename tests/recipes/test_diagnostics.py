@@ -48,14 +48,15 @@ def test_oracle_replays_recorded_pairs(tmp_path, capsys):
     start, _, _ = expert_pair(2)
     goal = start.copy()
     goal[2] += 15.0  # within 20 px already: solved whatever the first block does to the pusher
-    (tmp_path / "ep0000.json").write_text(json.dumps(
-        {"episode": 0, "success": False, "start_state": start.tolist(), "goal_state": goal.tolist()}))
-    main(["--pairs", str(tmp_path), "--cost", "state", "--episodes", "1"])
+    cell = tmp_path / "seed0.jsonl"  # one cell's records (recipes/evaluate.py)
+    cell.write_text(json.dumps(
+        {"episode": 0, "success": False, "start_state": start.tolist(), "goal_state": goal.tolist()}) + "\n")
+    main(["--pairs", str(cell), "--cost", "state", "--episodes", "1"])
     assert "1/1 solved; the recorded episodes: 0/1" in capsys.readouterr().out
-    with pytest.raises(SystemExit, match="no per-episode records"):
-        main(["--pairs", str(tmp_path / "none"), "--cost", "state"])
+    with pytest.raises(SystemExit, match="no episode records"):
+        main(["--pairs", str(tmp_path / "none.jsonl"), "--cost", "state"])
     with pytest.raises(SystemExit, match="needs --checkpoint"):
-        main(["--pairs", str(tmp_path), "--cost", "latent"])
+        main(["--pairs", str(cell), "--cost", "latent"])
 
 
 def test_probe_cost_reports_both_cost_terms_per_perturbation():

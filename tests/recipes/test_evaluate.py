@@ -43,11 +43,15 @@ def test_smoke_grid_runs_end_to_end_and_resumes_exactly(monkeypatch, tmp_path, c
     # An interrupted run: only part of the records exist, then the same command is run again.
     part = RecordStore(tmp_path / "part")
     evaluate(monkeypatch, *args, "--out", tmp_path / "part")
-    victims = sorted((tmp_path / "part" / "records").rglob("ep0001.json"))[:3]
-    for path in victims:
-        path.unlink()
+    cells = sorted((tmp_path / "part" / "records").rglob("seed*.jsonl"))
+    for file in cells[:4]:  # episode 1 of four cells never got written
+        file.write_text("".join(line + "\n" for line in file.read_text().splitlines() if json.loads(line)["episode"] != 1))
+    with open(cells[3], "a") as f:  # the fourth cell's run was killed while writing it
+        f.write('{"condition": "pusht/kv2x", "arm": "sand')
+    assert len(part.load()) == len(full) - 4  # the torn line is not a record
     evaluate(monkeypatch, *args, "--out", tmp_path / "part")
     assert stable(part.load()) == stable(full)
+    assert all(line.startswith("{") and line.endswith("}") for f in cells for line in f.read_text().splitlines())
 
 
 def test_a_different_grid_into_the_same_directory_is_refused(monkeypatch, tmp_path, checkpoints):
@@ -311,7 +315,7 @@ def test_killing_a_process_backend_run_ends_its_workers(tmp_path, checkpoints):
     workers = []
     try:
         deadline = time.time() + 300
-        while not list((tmp_path / "run").glob("records/*/*/seed0/ep*.json")) and time.time() < deadline:
+        while not list((tmp_path / "run").glob("records/*/*/seed0.jsonl")) and time.time() < deadline:
             time.sleep(0.5)  # the workers are playing once a record exists
         workers = _children(run.pid)
         assert workers, "the pool did not start"

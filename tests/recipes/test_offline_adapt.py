@@ -135,8 +135,8 @@ def test_offline_study_runs_on_tiny_inputs_and_resumes(tmp_path, monkeypatch, ch
         params.unlink()
     run(monkeypatch, "offline_study.py", *args)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
-    for record in (out / "eval" / "medium_maze__damping50x" / "offline").rglob("ep*.json"):
-        record.unlink()
+    for cell in (out / "eval" / "medium_maze__damping50x" / "offline").rglob("seed*.jsonl"):
+        cell.unlink()
     run(monkeypatch, "offline_study.py", *args)
     eval_fit = out / "fits" / "medium_maze__damping50x" / "sandwich" / "n12"
     assert [p.parent for p in out.glob("fits/*/*/n*/arm.safetensors")] == [eval_fit]
