@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -239,6 +240,47 @@ def plot_success(stats, conditions, arms, path):
     plt.close(fig)
 
 
+def plot_benchmark(stats, primary, compound, paper, path):
+    """One picture of the benchmark: success per condition and arm, ours (solid) beside the
+    paper's (hatched), the primary conditions grouped by shift type (``envs.registry.SHIFT_TYPES``)
+    and then the compound ones."""
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from envs.registry import SHIFT_TYPES
+
+    groups = [(name, [c for c in primary if envs.get_condition(c).kind in kinds]) for name, kinds in SHIFT_TYPES.items()]
+    groups = [(name, conds) for name, conds in groups + [("compound", compound)] if conds]
+    arms = [a for a in PAPER_ARMS if any((c, a) in stats for _, conds in groups for c in conds)]
+    conditions = [c for _, conds in groups for c in conds]
+    if not conditions or not arms:
+        return
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    width = 0.8 / (2 * len(arms))
+    fig, ax = plt.subplots(figsize=(min(16, max(8, 0.6 * len(conditions))), 5))
+    x = np.arange(len(conditions))
+    for i, arm in enumerate(arms):
+        ours = [stats.get((c, arm), (np.nan, 0, 0))[0] for c in conditions]
+        theirs = [float(paper[c][arm]) if c in paper and paper[c].get(arm) else np.nan for c in conditions]
+        offset = (2 * i - (2 * len(arms) - 1) / 2) * width
+        ax.bar(x + offset, ours, width, color=colors[i % len(colors)])
+        ax.bar(x + offset + width, theirs, width, color=colors[i % len(colors)], alpha=0.35, hatch="//")
+    edge = -0.5
+    for name, conds in groups:
+        ax.axvline(edge, color="gray", lw=0.8)
+        ax.text(edge + len(conds) / 2, 103, f"{name} ({len(conds)})", ha="center", fontsize=8)
+        edge += len(conds)
+    ax.set_xticks(x, conditions, rotation=60, ha="right", fontsize=7)
+    ax.set(ylabel="success (%)", ylim=(0, 110), xlim=(-0.5, len(conditions) - 0.5))
+    handles = [Patch(color=colors[i % len(colors)], label=SHORT.get(a, a)) for i, a in enumerate(arms)]
+    handles += [Patch(facecolor="white", edgecolor="black", label="ours (solid)"),
+                Patch(facecolor="white", edgecolor="black", hatch="//", label="paper (hatched)")]
+    ax.legend(handles=handles, fontsize=7, ncol=len(handles), loc="upper center", bbox_to_anchor=(0.5, -0.32))
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
 def plot_prediction_error(records, arms, path):
     import matplotlib.pyplot as plt
 
@@ -389,11 +431,16 @@ def main(argv=None):
     if headline:
         lines += ["### Headline ratios", ""] + headline + [""]
     lines += distance_table(records, primary + compound + cube + others, arms) + [""]
+    videos = sorted(v for run in args.runs for v in (Path(run) / "videos").rglob("*.gif"))
+    if videos:
+        lines += ["### Episode videos (`recipes/evaluate.py --video`)", ""]
+        lines += [f"- [{v.relative_to(Path(v).parents[4]).as_posix()}]({os.path.relpath(v, out)})" for v in videos] + [""]
     cycles = [r["cycles_used"] for r in records]
     wall = [r["wall_time"] for r in records]
     lines += [f"Cycles used per episode: mean {mean_std(cycles)[0]:.1f}; "
               f"adaptation steps skipped (non-finite): {sum(r['skipped_steps'] for r in records)}; "
               f"wall time per episode: mean {mean_std(wall)[0]:.1f} s, {sum(wall) / 3600:.1f} core-hours in all.", ""]
+    lines += (["![ours beside the paper, by shift type](benchmark.png)", ""] if primary or compound else [])
     lines += ["![success](success.png)", "", "![prediction error](prediction_error.png)", "",
               "![trajectories](trajectories.png)", ""]
     text = "\n".join(lines)
@@ -410,6 +457,8 @@ def main(argv=None):
     # ---- figures ----
     ordered = primary + compound + cube + others
     plot_success(stats, ordered, arms, out / "success.png")
+    if primary or compound:
+        plot_benchmark(stats, primary, compound, paper, out / "benchmark.png")
     plot_prediction_error(records, arms, out / "prediction_error.png")
     plot_trajectories(records, compound + primary + cube + others, arms, out / "trajectories.png")
     print(text)

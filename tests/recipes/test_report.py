@@ -36,7 +36,7 @@ def test_report_writes_tables_and_figures_with_hand_computed_numbers(tmp_path, m
     assert "| dynamics (1) | +25.0 ± 25.0 (1 / 1 / 0) | +75.0 ± 25.0 (2 / 0 / 0) | 2 | +0.5 ± 1.3 |" in report
     assert "(2.7%)" in report
     assert "| pusht/kv2x | 0.1 | 0.1 | 0.1 |" in report  # final distance, every fake episode at 0.1
-    for fig in ("success.png", "prediction_error.png", "trajectories.png"):
+    for fig in ("success.png", "prediction_error.png", "trajectories.png", "benchmark.png"):
         assert (tmp_path / "report" / fig).stat().st_size > 1000
     assert "tabular" in (tmp_path / "report" / "tables.tex").read_text()
 
