@@ -9,7 +9,7 @@ order::
      "rungs": [{"rung": "r0_pushobj_init", "lever": "the shipped pushobj weights", "data": "..."}, ...]}
 
 (a rung's ``"vs"`` names the rung its paired wins and losses are counted against, by default
-the one above it; its ``"condition"`` scores it on another condition of the same pairs, e.g. a
+the one above it, ``"-"`` for none; its ``"condition"`` scores it on another condition of the same pairs, e.g. a
 shift) and one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
 ``recipes/evaluate.py``; or the rung's ``"run"``, a run directory elsewhere in the repository)
 beside a copy of that rung's checkpoint ``config.json`` as ``<dir>/<rung>/model_config.json``
@@ -18,7 +18,8 @@ scored on the same episodes (same conditions, seeds, start/goal pairs and planne
 rungs compare pair by pair: the table gives each rung's success, its paired wins and losses
 against another rung on the episodes both played (same seed and episode: the same start/goal
 pair and planner noise) with the exact McNemar p-value, ``--first N`` the same on the first ``N``
-episodes, the mean final block distance and the seconds one failing episode took.
+episodes, the mean final distance to the goal (the task's units: px of the block for the push
+tasks, cells for the mazes) and the seconds one failing episode took.
 """
 from __future__ import annotations
 
@@ -69,14 +70,14 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
 
 def markdown(rows: list[dict]) -> str:
     lines = ["| rung | lever | data | steps | training (min) | held-out pred. MSE | Frozen success "
-             "| paired against (won/lost) | final block distance (px) | s per failing episode | checkpoint |",
+             "| paired against (won/lost) | final distance | s per failing episode | checkpoint |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     previous, by_name = None, {row["rung"]: row for row in rows}
     for row in rows:
         out = row["outcomes"]
         wins = f"{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
         paired = "–"
-        base = by_name.get(row["vs"]) if row["vs"] else previous
+        base = None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
         if base is not None:
             common = sorted(set(out) & set(base["outcomes"]))
             won = sum(out[k] and not base["outcomes"][k] for k in common)
