@@ -14,3 +14,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(scope="session")
+def checkpoints(tmp_path_factory):
+    """A checkpoint directory holding untrained ``tiny`` ``medium_maze`` and ``pusht`` models (read
+    only: tests write their runs elsewhere)."""
+    from sandwich_rl import JEPAWorldModel
+
+    root = tmp_path_factory.mktemp("ckpt")
+    for name in ("medium_maze", "pusht"):
+        JEPAWorldModel("tiny").save(root / name)
+    return root

@@ -77,14 +77,6 @@ def test_grouped_rollout_equals_one_rollout_per_episode():
             torch.testing.assert_close(p[i * n : (i + 1) * n], pi, rtol=1e-5, atol=1e-5)
 
 
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    JEPAWorldModel("tiny").save(root / "medium_maze")
-    JEPAWorldModel("tiny").save(root / "pusht")
-    return root
-
-
 def _close(a: dict, b: dict) -> None:
     assert a["success"] == b["success"] and a["cycles_used"] == b["cycles_used"]
     assert a["start_state"] == b["start_state"] and a["goal_state"] == b["goal_state"]

@@ -16,14 +16,6 @@ SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "evaluate.py"
 VOLATILE = ("wall_time", "code_version")
 
 
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    for name in ("medium_maze", "pusht"):
-        JEPAWorldModel("tiny").save(root / name)
-    return root
-
-
 def evaluate(monkeypatch, *argv):
     monkeypatch.setattr(sys, "argv", ["evaluate.py", *map(str, argv)])
     runpy.run_path(str(SCRIPT), run_name="__main__")

@@ -24,11 +24,13 @@ VOLATILE = ("wall_time", "code_version")
 pytestmark = pytest.mark.slow
 
 
+ENV = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT)}
+
+
 def _run(argv, timeout=600):
     """Runs ``argv`` to the end; returns the completed process with its wall time as ``.seconds``."""
-    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT)}
     t0 = time.perf_counter()
-    result = subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    result = subprocess.run([sys.executable, *argv], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
     result.seconds = time.perf_counter() - t0
     return result
 
@@ -37,10 +39,9 @@ def _killed_until_done(argv, progress, targets: list[int], rng: random.Random) -
     """Starts ``argv`` and SIGKILLs it once ``progress()`` reaches each of ``targets`` (plus a random
     few tens of milliseconds, so the kill falls anywhere in the work that follows), then lets it
     finish. Returns how many kills landed on a live run."""
-    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT)}
     landed = 0
     for target in sorted(targets):
-        proc = subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+        proc = subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL, start_new_session=True)
         while proc.poll() is None and progress() < target:
             time.sleep(0.02)
@@ -57,14 +58,6 @@ def _killed_until_done(argv, progress, targets: list[int], rng: random.Random) -
 def _stable(records):
     return sorted(({k: v for k, v in r.items() if k not in VOLATILE} for r in records),
                   key=lambda r: (r["condition"], r["arm"], r["seed"], r["episode"]))
-
-
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    for name in ("medium_maze", "pusht"):
-        JEPAWorldModel("tiny").save(root / name)
-    return root
 
 
 @pytest.mark.parametrize("backend", ["inprocess", "process"])

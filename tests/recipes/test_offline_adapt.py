@@ -21,13 +21,6 @@ def run(monkeypatch, script: str, *argv) -> None:
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    JEPAWorldModel("tiny").save(root / "medium_maze")
-    return root
-
-
-@pytest.fixture(scope="module")
 def shifted_buffer(tmp_path_factory):
     out = tmp_path_factory.mktemp("data") / "medium_maze__damping50x"
     with pytest.MonkeyPatch.context() as mp:
