@@ -9,8 +9,9 @@ order::
      "rungs": [{"rung": "r0_pushobj_init", "lever": "the shipped pushobj weights", "data": "..."}, ...]}
 
 (a rung's ``"vs"`` names the rung its paired wins and losses are counted against, by default
-the one above it, ``"-"`` for none; its ``"condition"`` scores it on another condition of the same pairs, e.g. a
-shift) and one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
+the one above it, ``"-"`` for none; its ``"condition"`` scores it on another condition of the
+same pairs, e.g. a shift; its ``"arm"`` picks one arm of a run directory that holds several) and
+one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
 ``recipes/evaluate.py``; or the rung's ``"run"``, a run directory elsewhere in the repository)
 beside a copy of that rung's checkpoint ``config.json`` as ``<dir>/<rung>/model_config.json``
 (its training facts; the weights are not kept). Every rung is
@@ -44,10 +45,15 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
     first ``first`` episodes if given, and its training metadata)."""
     run = rung_dir(directory, rung)
     condition = rung.get("condition", condition)
+    arm = rung.get("arm")
     records = [r for r in RecordStore(run).load()
-               if r["condition"] == condition and (first is None or r["episode"] < first)]
+               if r["condition"] == condition and (first is None or r["episode"] < first)
+               and (arm is None or r["arm"] == arm)]
     if not records:
         raise SystemExit(f"{run}: no episode records (run recipes/evaluate.py --out {run} first)")
+    arms = {r["arm"] for r in records}
+    if len(arms) != 1:
+        raise SystemExit(f"{run}: {condition} records of the arms {sorted(arms)}: name the rung's \"arm\"")
     hashes = {r["checkpoint_hash"] for r in records}
     if len(hashes) != 1:
         raise SystemExit(f"{run}: records of {len(hashes)} checkpoints {sorted(hashes)}: one model per rung")
@@ -69,7 +75,7 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| rung | lever | data | steps | training (min) | held-out pred. MSE | Frozen success "
+    lines = ["| rung | lever | data | steps | training (min) | held-out pred. MSE | success "
              "| paired against (won/lost) | final distance | s per failing episode | checkpoint |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     previous, by_name = None, {row["rung"]: row for row in rows}

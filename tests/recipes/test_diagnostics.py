@@ -175,6 +175,17 @@ def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):
     assert out[5] == "| `a_shifted` |  |  | 3,000 | 10 | 0.059 | 1/1 (100%) | `a`: +1 / −0 of 1 (p = 1.00) | 0.0 | nan | `h1` |"
     main([str(tmp_path), "--first", "1"])
     assert capsys.readouterr().out.splitlines()[2] == "| `a` | base |  | 3,000 | 10 | 0.059 | 0/1 (0%) | – | 10.0 | 20.0 | `h1` |"
+    # a run directory of several arms: a rung names its arm, and without one it is refused
+    RecordStore(tmp_path / "a").write({"condition": "pusht/none", "arm": "sandwich", "seed": 0, "episode": 0,
+                                       "success": True, "final_distance": 1.0, "wall_time": 1.0, "checkpoint_hash": "h1"})
+    with pytest.raises(SystemExit, match=r"arms \['frozen', 'sandwich'\]: name the rung's \"arm\""):
+        main([str(tmp_path)])
+    (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [
+        {"rung": "a", "lever": "base", "arm": "frozen"}, {"rung": "a_sw", "run": str(tmp_path / "a"), "arm": "sandwich"}]}))
+    main([str(tmp_path)])
+    out = capsys.readouterr().out.splitlines()
+    assert out[2] == "| `a` | base |  | 3,000 | 10 | 0.059 | 1/3 (33%) | – | 20.0 | 20.0 | `h1` |"
+    assert out[3].startswith("| `a_sw` |  |  | 3,000 | 10 | 0.059 | 1/1 (100%) | `a`: +1 / −0 of 1 (p = 1.00) |")
 
 
 def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
