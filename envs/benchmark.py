@@ -100,7 +100,8 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
     """
     torch.set_num_threads(settings.threads)
     store = RecordStore(out)
-    todo = [e for e in range(settings.episodes) if not store.exists(condition_name, arm_name, seed, e)]
+    played = store.cell(condition_name, arm_name, seed)  # the cell's file read once
+    todo = [e for e in range(settings.episodes) if e not in played]
     if not todo:
         return 0
     condition = get_condition(condition_name)

@@ -251,7 +251,7 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         shutil.rmtree(args.out / EXPERIMENT / "scalars", ignore_errors=True)  # rebuilt from the records below
     log_records(store.load())
     total = len(grid) * settings.episodes
-    done = sum(store.exists(c, a, s, e) for c, a, s in grid for e in range(settings.episodes))
+    done = sum(sum(e < settings.episodes for e in store.cell(c, a, s)) for c, a, s in grid)  # one read per cell
     bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")
     log.info("%d cells x %d episodes, %d already done -> %s", len(grid), settings.episodes, done, args.out)
     jobs = [(c, a, s, settings, args.checkpoints, args.out, args.batch_episodes, args.video) for c, a, s in grid]
@@ -268,7 +268,7 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
                 c, a, s, n = future.result()
                 bar.update(n)
                 bar.set_postfix_str(f"done {c} {a} seed{s}")
-                log_records(r for r in store.load() if (r["condition"], r["arm"], r["seed"]) == (c, a, s))
+                log_records(store.cell(c, a, s).values())
     else:
         if importlib.util.find_spec("ray") is None:
             raise SystemExit("the ray backend needs Ray: pip install 'sandwich-rl[ray]'")
@@ -284,7 +284,7 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
             c, a, s, n = ray.get(ready[0])
             bar.update(n)
             bar.set_postfix_str(f"done {c} {a} seed{s}")
-            log_records(r for r in store.load() if (r["condition"], r["arm"], r["seed"]) == (c, a, s))
+            log_records(store.cell(c, a, s).values())
         if started_here:
             ray.shutdown()
     bar.close()

@@ -299,8 +299,8 @@ def _study(args):
             arm_name, offline, online = VARIANTS[variant]
             run_dir = args.out / "eval" / slug(condition) / variant
             store = RecordStore(run_dir)
-            missing = not all(store.exists(condition, arm_name, seed, e)
-                              for seed in settings.seeds for e in range(settings.episodes))
+            missing = any(set(range(settings.episodes)) - set(store.cell(condition, arm_name, seed))
+                          for seed in settings.seeds)
             init = str(fitted("sandwich", args.eval_size, need_params=missing)) if offline else None
             cell_settings = replace(settings, init_params=init, online=online)
             for seed in settings.seeds:

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl.arms import ARM_SPECS  # noqa: E402
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import condition_stats, mean_std, paired_difference, seed_rates  # noqa: E402
+from sandwich_rl.metrics import condition_stats, mean_std, paired_difference, paired_differences  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_ORDER = [name for name, spec in ARM_SPECS.items() if not spec.ablation]  # the main tables' columns
@@ -171,7 +171,6 @@ def shift_type_table(records, primary, arms):
     header = ["Shift type"] + [f"Ours − {SHORT[b]}" for b in baselines] + ["pairs", "paper Ours − pf"]
     lines = ["### Table III by shift type (percentage points, mean ± s.e. over (condition, seed) pairs; "
              "wins / ties / losses of Ours)", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    rates = seed_rates(records)
     for name, kinds in SHIFT_TYPES.items():
         conds = [c for c in primary if envs.get_condition(c).kind in kinds]
         if not conds:
@@ -179,8 +178,7 @@ def shift_type_table(records, primary, arms):
         cells, n = [], 0
         for b in baselines:
             mean, se, n = paired_difference(records, "sandwich", b, conds)
-            diffs = [rates[(c, "sandwich", s)] - rates[(c, b, s)] for (c, a, s) in rates
-                     if a == "sandwich" and c in conds and (c, b, s) in rates]
+            diffs = paired_differences(records, "sandwich", b, conds)
             record = f"{sum(d > 0 for d in diffs)} / {sum(d == 0 for d in diffs)} / {sum(d < 0 for d in diffs)}"
             cells.append(((f"{mean:+.1f} ± {se:.1f}" if n > 1 else f"{mean:+.1f}") + f" ({record})") if n else "–")
         lines.append(f"| {name} ({len(conds)}) | " + " | ".join(cells) + f" | {n} | {PAPER_BY_SHIFT_TYPE.get(name, '–')} |")

@@ -11,7 +11,7 @@ import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 
-__all__ = ["seed_rates", "condition_stats", "paired_difference", "mean_std"]
+__all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "mean_std"]
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -59,6 +59,28 @@ def mcnemar_exact(won: int, lost: int) -> float:
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
 
 
+def paired_differences(
+    records: Iterable[dict], arm: str, baseline: str, conditions: Sequence[str] | None = None
+) -> list[float]:
+    """``arm − baseline`` success rates (percentage points), one per (condition, seed) pair both have.
+
+    Examples:
+        >>> recs = [{"condition": "c", "arm": a, "seed": s, "success": ok}
+        ...         for a, s, ok in [("x", 0, True), ("y", 0, False), ("x", 1, True), ("y", 1, True)]]
+        >>> paired_differences(recs, "x", "y")
+        [100.0, 0.0]
+    """
+    rates = seed_rates(records)
+    diffs = []
+    for (cond, a, seed), rate in sorted(rates.items()):
+        if a != arm or (conditions is not None and cond not in conditions):
+            continue
+        other = rates.get((cond, baseline, seed))
+        if other is not None:
+            diffs.append(rate - other)
+    return diffs
+
+
 def paired_difference(
     records: Iterable[dict], arm: str, baseline: str, conditions: Sequence[str] | None = None
 ) -> tuple[float, float, int]:
@@ -72,14 +94,7 @@ def paired_difference(
         >>> paired_difference(recs, "x", "y")
         (50.0, 50.0, 2)
     """
-    rates = seed_rates(records)
-    diffs = []
-    for (cond, a, seed), rate in sorted(rates.items()):
-        if a != arm or (conditions is not None and cond not in conditions):
-            continue
-        other = rates.get((cond, baseline, seed))
-        if other is not None:
-            diffs.append(rate - other)
+    diffs = paired_differences(records, arm, baseline, conditions)
     mean, std = mean_std(diffs)
     se = std / math.sqrt(len(diffs)) if len(diffs) > 1 else math.nan  # undefined for one pair
     return mean, se, len(diffs)

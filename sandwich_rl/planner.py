@@ -210,9 +210,7 @@ class LatentCEMPlanner(MPCPlannerBase):
             raise ValueError(f"LatentCEMPlanner plans one episode at a time, got batch size {tensordict.batch_size}")
         keys = self.keys
         has_p = self.model.config.has_proprio
-        for key in ("proprio", "goal_proprio", "pixels", "goal_pixels"):
-            if key in ("proprio", "goal_proprio") and not has_p:
-                continue
+        for key in ("pixels", "goal_pixels") + (("proprio", "goal_proprio") if has_p else ()):
             check_finite(f"the planner's {keys[key]!r}", tensordict.get(keys[key]))
         device = device_of(self.model)  # the env's observations go to the model's device
         pixels = tensordict.get(keys["pixels"]).unsqueeze(0).to(device)
