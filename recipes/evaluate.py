@@ -141,8 +141,8 @@ def episode_scalars(record: dict) -> dict[str, float]:
 def grow_grid(stored: dict, spec: dict) -> dict | None:
     """The grid a run directory holds after ``spec`` is added to ``stored``, or None if they differ.
 
-    A grid may grow: more episodes per cell, other conditions or arms, with the same protocol
-    otherwise and the same checkpoints. Records are seeded per episode, so those already written
+    A grid may grow: more episodes per cell, other conditions, arms or seeds, with the same
+    protocol otherwise and the same checkpoints. Records are seeded per episode, so those already written
     stay what they are; the directory's ``grid.json`` then holds the union.
 
     Examples:
@@ -152,18 +152,24 @@ def grow_grid(stored: dict, spec: dict) -> dict | None:
         >>> grown = grow_grid(old, new)
         >>> grown["conditions"], grown["settings"]["episodes"]
         (['pusht/none', 'pusht/kv2x'], 50)
+        >>> grow_grid({**old, "settings": {**old["settings"], "seeds": [0]}},
+        ...           {**old, "settings": {**old["settings"], "seeds": [1, 2]}})["settings"]["seeds"]
+        [0, 1, 2]
         >>> grow_grid(old, {**old, "settings": {"episodes": 20, "cycles": 10}}) is None
         True
     """
     if stored == spec:
         return spec
-    same = lambda d: {**d, "conditions": None, "arms": None, "settings": {**d["settings"], "episodes": None}}  # noqa: E731
+    same = lambda d: {**d, "conditions": None, "arms": None,  # noqa: E731
+                      "settings": {**d["settings"], "episodes": None, "seeds": None}}
     if same(stored) != same(spec):
         return None
-    union = lambda a, b: a + [x for x in b if x not in a]  # noqa: E731
+    union = lambda a, b: list(a) + [x for x in b if x not in a]  # noqa: E731
+    settings = {**spec["settings"], "episodes": max(stored["settings"]["episodes"], spec["settings"]["episodes"])}
+    if "seeds" in spec["settings"]:
+        settings["seeds"] = union(stored["settings"].get("seeds", []), spec["settings"]["seeds"])
     return {**spec, "conditions": union(stored["conditions"], spec["conditions"]),
-            "arms": union(stored["arms"], spec["arms"]),
-            "settings": {**spec["settings"], "episodes": max(stored["settings"]["episodes"], spec["settings"]["episodes"])}}
+            "arms": union(stored["arms"], spec["arms"]), "settings": settings}
 
 
 def main(argv=None):
@@ -208,14 +214,16 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         if grown is None:
             changed = sorted(k for k in spec if stored.get(k) != spec[k])
             settings_keys = set(stored.get("settings", {})) | set(spec["settings"])
-            changed += sorted(f"settings.{k}" for k in settings_keys - {"episodes"}
+            changed += sorted(f"settings.{k}" for k in settings_keys - {"episodes", "seeds"}
                               if stored.get("settings", {}).get(k) != spec["settings"].get(k))
             raise SystemExit(f"{args.out} holds another grid (differs in {changed}); see {grid_file}. "
                              "Use another --out, or the same arguments to resume.")
         spec = grown
     grid_file.write_text(json.dumps(spec, indent=2))
     command = "python recipes/evaluate.py " + " ".join(sys.argv[1:] if argv is None else map(str, argv))
-    (args.out / "command.txt").write_text(command + "\n")
+    commands = (args.out / "command.txt").read_text().splitlines() if (args.out / "command.txt").exists() else []
+    if command not in commands:  # a directory grown by several commands lists each, oldest first
+        (args.out / "command.txt").write_text("\n".join([*commands, command]) + "\n")
 
     # ---- run ----
     store = RecordStore(args.out)

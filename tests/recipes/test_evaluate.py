@@ -67,6 +67,19 @@ def test_a_grid_grows_by_episodes_and_conditions_and_keeps_its_records(monkeypat
     assert grid["conditions"] == ["medium_maze/none", "medium_maze/damping50x"] and grid["settings"]["episodes"] == 2
 
 
+def test_a_grid_grows_by_seeds_and_lists_every_command(monkeypatch, tmp_path, checkpoints):
+    base = ["--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke", "--episodes", "1",
+            "--checkpoints", checkpoints, "--out", tmp_path]
+    evaluate(monkeypatch, *base, "--seeds", "0")
+    first = RecordStore(tmp_path).load()
+    evaluate(monkeypatch, *base, "--seeds", "1")
+    records = RecordStore(tmp_path).load()
+    assert sorted(r["seed"] for r in records) == [0, 1] and [r for r in records if r["seed"] == 0] == first
+    assert json.loads((tmp_path / "grid.json").read_text())["settings"]["seeds"] == [0, 1]
+    commands = (tmp_path / "command.txt").read_text().splitlines()
+    assert len(commands) == 2 and commands[0].endswith("--seeds 0") and commands[1].endswith("--seeds 1")
+
+
 def test_resuming_after_the_checkpoint_changed_is_refused(tmp_path):
     import torch
 
