@@ -9,8 +9,9 @@ as one batch of ``E * 200``, while everything that belongs to an episode stays i
   episode) is corrected row block by row block with its episode's weights.
 - :class:`EpisodeAdam` is Adam over those stacked weights with one optimiser state per episode
   (moments and step count per row block), so E episodes adapt exactly as E separate Adams.
-- :class:`EpisodeBatchPlanner` runs CEM for E episodes at once with one noise generator per
-  episode, seeded as the sequential planner would be.
+- :class:`EpisodeBatchPlanner` keeps E episodes' noise generators (seeded as the sequential
+  planner's would be) and warm starts, and plans them in one call of the planner's own CEM
+  (:meth:`~sandwich_rl.LatentCEMPlanner.cem`, the one CEM of the library).
 - :func:`play_episodes` plays E environments with all of the above and returns the same
   measurements as :func:`sandwich_rl.evaluation.run_episode` does for each one.
 
@@ -21,7 +22,6 @@ batched products round differently; ``tests/core/test_batched.py`` checks it).
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 
@@ -200,45 +200,24 @@ class EpisodeBatchPlanner:
             g.manual_seed(s)
         self.plans = None
 
-    @torch.inference_mode()
     def optimize(self, z_v, z_p, past_actions, goal_v, goal_p, rows: torch.Tensor) -> torch.Tensor:
-        """Plans ``(e, horizon, frameskip, action_in)`` for the episodes ``rows``.
+        """Plans ``(e, horizon, frameskip, action_in)`` for the episodes ``rows``
+        (:meth:`LatentCEMPlanner.cem` with their generators and warm starts).
 
         Inputs are per active episode: context ``z_v (e, T, ...)``, ``z_p (e, T, Dp)``, executed
         blocks ``past_actions (e, T - 1, frameskip, action_in)``, goals ``goal_v (e, ...)``.
         """
         pl = self.planner
-        model = pl.model
-        e, n, h = len(rows), pl.num_candidates, pl.horizon
-        shape = pl.action_spec.shape
-        device = z_v.device
-        mean = torch.zeros(e, h, *shape, device=device)  # planning units (LatentCEMPlanner.to_actions)
+        e, shape = len(rows), pl.action_spec.shape
+        mean = torch.zeros(e, pl.horizon, *shape, device=z_v.device)
         if pl.warm_start and self.plans is not None:
-            mean = torch.cat([pl.to_planning_units(self.plans[rows][:, 1:]), torch.zeros(e, 1, *shape, device=device)], 1)
-        std = torch.ones(e, h, *shape, device=device)
-        rep = lambda x: None if x is None else x.repeat_interleave(n, 0)  # noqa: E731  (e, ...) → (e * n, ...)
-        z_v, z_p, goal_v, goal_p = rep(z_v), rep(z_p), rep(goal_v), rep(goal_p)
-        past = rep(model.encode_action_raw(past_actions))  # (e * n, T - 1, Da)
-        autocast = (contextlib.nullcontext() if pl.autocast_dtype is None
-                    else torch.autocast(device.type, pl.autocast_dtype))
-        pick = torch.arange(e, device=device)[:, None]
-        for _ in range(pl.optim_steps):
-            noise = torch.stack([torch.randn(n, h, *shape, generator=self.generators[int(i)]) for i in rows]).to(device)
-            candidates = mean[:, None] + std[:, None] * noise
-            candidates[:, 0] = mean
-            candidates, actions = pl.to_actions(candidates)  # (e, N, H, fs, ad) each
-            z_a = torch.cat([past, model.encode_action_raw(actions.flatten(0, 1))], dim=1)
-            with autocast:
-                pred_v, pred_p = model.rollout(z_v, z_p, z_a, h, groups=e)
-            cost = pl.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
-            elites = candidates[pick, torch.topk(cost.reshape(e, n), pl.top_k, largest=False).indices]
-            mean, std = elites.mean(1), elites.std(1)
-        mean = pl.to_actions(mean)[1]
+            mean = pl.warm_start_mean(self.plans[rows])
+        plans = pl.cem(z_v, z_p, past_actions, goal_v, goal_p, mean, [self.generators[int(i)] for i in rows])
         if self.plans is None:
-            self.plans = torch.zeros(self.copies, h, *shape, device=device)
-        self.plans[rows] = mean
+            self.plans = torch.zeros(self.copies, *plans.shape[1:], device=plans.device)
+        self.plans[rows] = plans
         pl.cycle += 1
-        return mean.clone()
+        return plans.clone()
 
 
 def _batched_model(arm: Arm, copies: int):

@@ -241,11 +241,42 @@ class LatentCEMPlanner(MPCPlannerBase):
         Runs under :func:`torch.inference_mode`; the plan it returns is an ordinary tensor, so it
         can enter the adaptation buffer and a backward pass later.
         """
-        with torch.inference_mode(), self._low_precision_weights():
-            mean = self._cem(z_v, z_p, past_actions, goal_v, goal_p)
-        self._plan = mean.clone()
+        device = z_v.device
+        shape = self.action_spec.shape
+        mean = torch.zeros(1, self.horizon, *shape, device=device)  # in planning units: the data's mean block
+        if self.warm_start and self._plan is not None:
+            mean = self.warm_start_mean(self._plan.unsqueeze(0))
+        plan = self.cem(z_v, z_p, past_actions.unsqueeze(0), goal_v, goal_p, mean, [self.generator])
+        self._plan = plan[0].clone()
         self.cycle += 1
         return self._plan
+
+    def warm_start_mean(self, plans: torch.Tensor) -> torch.Tensor:
+        """Previous plans ``(E, horizon, frameskip, action_in)`` → the next call's initial means in
+        planning units: shifted by one block and padded with the data's mean block (zeros)."""
+        pad = torch.zeros(plans.shape[0], 1, *plans.shape[2:], device=plans.device)
+        return torch.cat([self.to_planning_units(plans[:, 1:]), pad], 1)
+
+    def cem(self, z_v, z_p, past_actions, goal_v, goal_p, mean: torch.Tensor,
+            generators: list[torch.Generator]) -> torch.Tensor:
+        """The CEM iterations for ``E = len(generators)`` episodes at once, with this planner's
+        settings and cost; every episode's candidates share one predictor batch of ``E * N``.
+
+        Args:
+            z_v, z_p: encoded context ``(E, T, ...)`` (``z_p`` may be ``None``).
+            past_actions: the ``T - 1`` executed blocks ``(E, T - 1, frameskip, action_in)``.
+            goal_v, goal_p: encoded goals ``(E, ...)``.
+            mean: initial means ``(E, horizon, frameskip, action_in)`` in planning units.
+            generators: episode ``i`` draws its noise from ``generators[i]`` (on the CPU, then
+                moved: the same noise on every device).
+
+        Returns:
+            The plans ``(E, horizon, frameskip, action_in)``, de-normalised and clipped. Updates
+            neither the warm start nor the cycle count (:meth:`optimize` does, for one episode;
+            :class:`~sandwich_rl.batched.EpisodeBatchPlanner` for several).
+        """
+        with torch.inference_mode(), self._low_precision_weights():
+            return self._cem(z_v, z_p, past_actions, goal_v, goal_p, mean, generators)
 
     def _low_precision_weights(self):
         """Swaps in the predictor's matrices (``nn.Linear`` weights) cast once for this call.
@@ -291,27 +322,30 @@ class LatentCEMPlanner(MPCPlannerBase):
         actions = torch.maximum(torch.minimum(loc + scale * units, high), low)
         return (actions - loc) / scale, actions
 
-    def _cem(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
-        n, h = self.num_candidates, self.horizon
+    def _cem(self, z_v, z_p, past_actions, goal_v, goal_p, mean, generators) -> torch.Tensor:
+        e, n, h = len(generators), self.num_candidates, self.horizon
         shape = self.action_spec.shape  # (frameskip, action_in)
         device = z_v.device
-        mean = torch.zeros(h, *shape, device=device)  # in planning units: the data's mean block
-        if self.warm_start and self._plan is not None:
-            mean = torch.cat([self.to_planning_units(self._plan[1:]), torch.zeros(1, *shape, device=device)])
-        std = torch.ones(h, *shape, device=device)
+        std = torch.ones_like(mean)
         autocast = (contextlib.nullcontext() if self.autocast_dtype is None
                     else torch.autocast(device.type, self.autocast_dtype))
-        past = self.model.encode_action_raw(past_actions).unsqueeze(0).expand(n, -1, -1)  # (N, T-1, Da)
+        past = self.model.encode_action_raw(past_actions)  # (E, T-1, Da)
+        if e == 1:  # one episode: its context broadcasts over the candidates
+            past = past.expand(n, -1, -1)
+        else:  # episode-major rows: episode i's N candidates are rows [i N, (i + 1) N)
+            rep = lambda x: None if x is None else x.repeat_interleave(n, 0)  # noqa: E731
+            z_v, z_p, goal_v, goal_p, past = rep(z_v), rep(z_p), rep(goal_v), rep(goal_p), rep(past)
+        grouped = {"groups": e} if e > 1 else {}  # a one-episode model needs only rollout(z_v, z_p, z_a, h)
+        pick = torch.arange(e, device=device)[:, None]
         for _ in range(self.optim_steps):
-            # drawn on the CPU generator, then moved: the same noise on every device
-            noise = torch.randn(n, h, *shape, generator=self.generator).to(device)
-            candidates = mean + std * noise
-            candidates[0] = mean
-            candidates, actions = self.to_actions(candidates)  # (N, H, fs, ad) each
-            z_a = torch.cat([past, self.model.encode_action_raw(actions)], dim=1)  # (N, T-1+H, Da)
+            noise = torch.stack([torch.randn(n, h, *shape, generator=g) for g in generators]).to(device)
+            candidates = mean[:, None] + std[:, None] * noise  # (E, N, H, fs, ad); sample 0 is the mean
+            candidates[:, 0] = mean
+            candidates, actions = self.to_actions(candidates)
+            z_a = torch.cat([past, self.model.encode_action_raw(actions.flatten(0, 1))], dim=1)  # (E N, T-1+H, Da)
             with autocast:
-                pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h)
+                pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h, **grouped)
             cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
-            elites = candidates[torch.topk(cost, self.top_k, largest=False).indices]
-            mean, std = elites.mean(0), elites.std(0)
+            elites = candidates[pick, torch.topk(cost.reshape(e, n), self.top_k, largest=False).indices]
+            mean, std = elites.mean(1), elites.std(1)
         return self.to_actions(mean)[1]

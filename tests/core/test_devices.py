@@ -39,10 +39,12 @@ def test_cem_makes_its_tensors_on_the_models_device():
     z_v = torch.zeros(1, 3, wm.config.visual_dim, device="meta")
     past = torch.zeros(2, wm.config.frameskip, wm.config.action_in, device="meta")
     goal = torch.zeros(1, wm.config.visual_dim, device="meta")
-    plan = planner._cem(z_v, None, past, goal, None)
+    plan = planner.optimize(z_v, None, past, goal, None)
     assert plan.device.type == "meta" and plan.shape == (planner.horizon, wm.config.frameskip, wm.config.action_in)
-    planner._plan = plan
-    assert planner._cem(z_v, None, past, goal, None).device.type == "meta"  # the warm start too
+    assert planner.optimize(z_v, None, past, goal, None).device.type == "meta"  # the warm start too
+    two = planner.cem(z_v.expand(2, -1, -1), None, past.expand(2, -1, -1, -1), goal.expand(2, -1), None,
+                      planner.warm_start_mean(torch.stack([plan, plan])), [torch.Generator(), torch.Generator()])
+    assert two.device.type == "meta" and two.shape == (2, *plan.shape)  # several episodes at once
 
 
 def test_observations_from_the_env_go_to_the_models_device():
