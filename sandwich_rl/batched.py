@@ -33,6 +33,7 @@ from torchrl.envs.utils import step_mdp
 
 from sandwich_rl.arms import ARM_SPECS, BATCHABLE_ARMS, Arm
 from sandwich_rl.buffer import ADAPTATION_BUFFER_SIZE, AdaptationBuffer
+from sandwich_rl.evaluation import episode_record
 from sandwich_rl.adapter import finite_backward, latent_prediction_errors
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import context_history
@@ -283,7 +284,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
         env.set_seed(seed)
         tds.append(env.reset())
     out = [{"success": [], "distance": [], "adapt_loss": [], "prediction_error": [], "skipped_steps": 0,
-            "start_state": tds[i]["state"].tolist(), "goal_state": tds[i]["goal_state"].tolist(),
+            "goal_state": tds[i]["goal_state"].tolist(),
             "states": [tds[i]["state"].tolist()],
             **({"excluded_starts": int(tds[i]["excluded_starts"])} if "excluded_starts" in tds[i].keys() else {})}
            for i in range(copies)]
@@ -341,24 +342,10 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
                 still.append(i)
         active = still
     wall = (time.perf_counter() - t0) / copies
-    none = lambda xs: [None if math.isnan(x) else x for x in xs]  # noqa: E731
-    results = []
-    for rec in out:
-        success = rec["success"]
-        results.append({
-            "success": any(success),
-            "cycles_used": success.index(True) + 1 if any(success) else len(success),
-            "final_distance": rec["distance"][-1],
-            "adapt_loss": none(rec["adapt_loss"]),
-            "prediction_error": none(rec["prediction_error"]),
-            "wall_time": wall,
-            "skipped_steps": rec["skipped_steps"],
-            "start_state": rec["start_state"],
-            "goal_state": rec["goal_state"],
-            "states": rec["states"],
-            **({"excluded_starts": rec["excluded_starts"]} if "excluded_starts" in rec else {}),
-        })
-    return results
+    return [episode_record(rec["success"], rec["distance"][-1], rec["adapt_loss"], rec["prediction_error"],
+                           rec["states"], rec["goal_state"], wall_time=wall, skipped_steps=rec["skipped_steps"],
+                           excluded_starts=rec.get("excluded_starts"))
+            for rec in out]
 
 
 def _adapt(model, stacked, optimizer, buffers, rows, *, update: bool, out: list[dict]):

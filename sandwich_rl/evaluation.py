@@ -305,19 +305,46 @@ def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSe
         from sandwich_rl.video import episode_frames, write_gif
 
         write_gif(video, episode_frames(rollout, title))
-    success = rollout["next", "success"].reshape(-1)
-    first = int(torch.nonzero(success)[0, 0]) + 1 if bool(success.any()) else len(success)
+    return episode_record(
+        rollout["next", "success"].reshape(-1).tolist(),
+        float(rollout["next", "distance"][-1]),
+        rollout["adapt_loss"].reshape(-1).tolist(),
+        rollout["prediction_error"].reshape(-1).tolist(),
+        [rollout["state"][0].tolist()] + rollout["next", "state"].tolist(),
+        rollout["goal_state"][0].tolist(),
+        wall_time=wall,
+        skipped_steps=policy.adapter.skipped_steps - skipped,
+        excluded_starts=int(rollout["excluded_starts"][0]) if "excluded_starts" in rollout.keys() else None,
+    )
+
+
+def episode_record(successes: list[bool], final_distance: float, adapt_loss: list[float],
+                   prediction_error: list[float], states: list, goal_state: list, *, wall_time: float,
+                   skipped_steps: int, excluded_starts: int | None = None) -> dict:
+    """The measured part of an episode's record from its per-cycle measurements, whichever loop
+    played it (:func:`run_episode`, or :func:`sandwich_rl.batched.play_episodes` for several).
+
+    ``states`` holds the start state then one per cycle; NaN losses (the first cycle, a skipped
+    step) are recorded as ``None``.
+
+    Examples:
+        >>> r = episode_record([False, True], 0.2, [float("nan"), 0.5], [float("nan"), 0.4],
+        ...                    [[0.0], [1.0], [2.0]], [2.0], wall_time=1.5, skipped_steps=0)
+        >>> r["success"], r["cycles_used"], r["adapt_loss"], r["start_state"]
+        (True, 2, [None, 0.5], [0.0])
+    """
     nan_to_none = lambda xs: [None if math.isnan(x) else x for x in xs]  # noqa: E731
+    success = any(successes)
     return {
-        "success": bool(success.any()),
-        "cycles_used": first,
-        "final_distance": float(rollout["next", "distance"][-1]),
-        "adapt_loss": nan_to_none(rollout["adapt_loss"].reshape(-1).tolist()),
-        "prediction_error": nan_to_none(rollout["prediction_error"].reshape(-1).tolist()),
-        "wall_time": wall,
-        "skipped_steps": policy.adapter.skipped_steps - skipped,
-        "start_state": rollout["state"][0].tolist(),
-        "goal_state": rollout["goal_state"][0].tolist(),
-        "states": [rollout["state"][0].tolist()] + rollout["next", "state"].tolist(),
-        **({"excluded_starts": int(rollout["excluded_starts"][0])} if "excluded_starts" in rollout.keys() else {}),
+        "success": success,
+        "cycles_used": successes.index(True) + 1 if success else len(successes),
+        "final_distance": final_distance,
+        "adapt_loss": nan_to_none(adapt_loss),
+        "prediction_error": nan_to_none(prediction_error),
+        "wall_time": wall_time,
+        "skipped_steps": skipped_steps,
+        "start_state": states[0],
+        "goal_state": goal_state,
+        "states": states,
+        **({"excluded_starts": excluded_starts} if excluded_starts is not None else {}),
     }
