@@ -37,7 +37,7 @@ import shutil
 import sys
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import replace
 from pathlib import Path
 
@@ -53,6 +53,7 @@ from sandwich_rl.loggers import EXPERIMENT, LOGGERS, make_logger  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
 
 log = logging.getLogger("evaluate")
+PROGRESS_POLL_S = 10.0  # how often the progress bar of a pool or Ray grid re-counts the records on disk
 
 
 def parse_args(argv=None):
@@ -259,8 +260,13 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         shutil.rmtree(args.out / EXPERIMENT / "scalars", ignore_errors=True)  # rebuilt from the records below
     log_records(store.load())
     total = len(grid) * settings.episodes
-    done = sum(sum(e < settings.episodes for e in store.cell(c, a, s)) for c, a, s in grid)  # one read per cell
+    on_disk = lambda: sum(sum(e < settings.episodes for e in store.cell(c, a, s)) for c, a, s in grid)  # noqa: E731
+    done = on_disk()  # one read per cell
     bar = tqdm(total=total, initial=done, desc=f"{len(grid)} cells", unit="ep")
+
+    def follow_workers():  # workers write the records: the bar follows the files, not finished cells
+        bar.update(on_disk() - bar.n)
+
     log.info("%d cells x %d episodes, %d already done -> %s", len(grid), settings.episodes, done, args.out)
     jobs = [(c, a, s, settings, args.checkpoints, args.out, args.batch_episodes, args.video) for c, a, s in grid]
     if args.backend == "inprocess":
@@ -271,12 +277,14 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
                      video=args.video)
     elif args.backend == "process":
         with ProcessPoolExecutor(args.workers, initializer=_exit_with, initargs=(os.getpid(),)) as pool:
-            futures = [pool.submit(_cell, job) for job in jobs]
-            for future in as_completed(futures):
-                c, a, s, n = future.result()
-                bar.update(n)
-                bar.set_postfix_str(f"done {c} {a} seed{s}")
-                log_records(store.cell(c, a, s).values())
+            pending = {pool.submit(_cell, job) for job in jobs}
+            while pending:
+                finished, pending = wait(pending, timeout=PROGRESS_POLL_S, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    c, a, s, _ = future.result()
+                    bar.set_postfix_str(f"done {c} {a} seed{s}")
+                    log_records(store.cell(c, a, s).values())
+                follow_workers()
     else:
         if importlib.util.find_spec("ray") is None:
             raise SystemExit("the ray backend needs Ray: pip install 'sandwich-rl[ray]'")
@@ -288,11 +296,12 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         remote = ray.remote(num_cpus=settings.threads)(_cell)
         pending = [remote.remote(job) for job in jobs]
         while pending:
-            ready, pending = ray.wait(pending)
-            c, a, s, n = ray.get(ready[0])
-            bar.update(n)
-            bar.set_postfix_str(f"done {c} {a} seed{s}")
-            log_records(store.cell(c, a, s).values())
+            ready, pending = ray.wait(pending, timeout=PROGRESS_POLL_S)
+            for ref in ready:
+                c, a, s, _ = ray.get(ref)
+                bar.set_postfix_str(f"done {c} {a} seed{s}")
+                log_records(store.cell(c, a, s).values())
+            follow_workers()
         if started_here:
             ray.shutdown()
     bar.close()
