@@ -246,7 +246,7 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
     rows_per_traj = args.blocks_per_episode + 1
     paths = {"train": args.out, "heldout": args.out / "heldout"}
     sizes = {"train": args.episodes - n_heldout, "heldout": n_heldout}
-    stack.enter_context(command_lock(args.out, "collection"))
+    stack.enter_context(command_lock(args.out, "collection", min_free_mb=200))
     buffers = {split: _make_buffer(paths[split], sizes[split] * rows_per_traj)
                for split in paths if sizes[split] > 0}
     frame_filter = None

@@ -202,7 +202,7 @@ def main(argv=None):
     grid = [(c, a, s) for c in conditions for a in args.arms for s in settings.seeds]
     spec = {"conditions": conditions, "arms": list(args.arms), "settings": settings.to_dict(),
             "checkpoints": str(args.checkpoints)}
-    with command_lock(args.out, "evaluation"):
+    with command_lock(args.out, "evaluation", min_free_mb=20):
         _run_grid(args, settings, conditions, grid, spec, argv)
 
 

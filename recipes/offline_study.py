@@ -230,7 +230,7 @@ def write_report(args, fits: dict, evals: dict) -> None:
 
 def main(argv=None):
     args = parse_args(argv)
-    with command_lock(args.out, "offline study"):
+    with command_lock(args.out, "offline study", min_free_mb=50):
         _study(args)
 
 

@@ -237,7 +237,7 @@ def save_curves(run_dir: Path):
 
 def main(argv=None):
     args = parse_args(argv)
-    with command_lock(args.run_dir, "pretraining run"):
+    with command_lock(args.run_dir, "pretraining run", min_free_mb=200):
         _pretrain(args, argv)
 
 

@@ -6,25 +6,77 @@ checkpoints. :class:`RunLock` creates ``DIR/.lock`` atomically (``O_EXCL``) hold
 host, the process's start time and the command, and removes it on exit. A lock left by a process
 that has died (killed, machine restarted: its pid is gone, or now belongs to a process that started
 later) is reclaimed; one held by a live process is refused with a message naming it.
+
+:func:`command_lock` also checks, before any work, that the directory can be written and that its
+file system has the space the command needs (:func:`check_run_directory`), and turns a disk that
+fills up or turns read-only during the run into a message that says what was kept: records are
+whole fsync'd lines and checkpoints are replaced atomically, so the same command resumes.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 import socket
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["LOCK_FILE", "RunLock", "RunLockedError", "command_lock"]
+__all__ = ["LOCK_FILE", "MIN_FREE_MB_ENV", "RunDirectoryError", "RunLock", "RunLockedError",
+           "check_run_directory", "command_lock"]
 
 LOCK_FILE = ".lock"
 _PARTIAL_GRACE_S = 30.0  # a lock file still empty or half-written this long after its creation is stale
 
 
+MIN_FREE_MB_ENV = "SANDWICH_RL_MIN_FREE_MB"  # overrides every command's free-space floor
+_DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
+
+
 class RunLockedError(RuntimeError):
     """The run directory is locked by another live process."""
+
+
+class RunDirectoryError(OSError):
+    """The run directory cannot be written, or its file system has too little free space."""
+
+
+def check_run_directory(directory: str | Path, min_free_mb: float = 0.0) -> Path:
+    """Creates ``directory`` if needed and checks, by writing a probe file, that it can be written
+    and that its file system has at least ``min_free_mb`` MiB free (``$SANDWICH_RL_MIN_FREE_MB``
+    overrides the floor).
+
+    Raises:
+        RunDirectoryError: naming the directory, what is wrong and what to do.
+
+    Examples:
+        >>> import tempfile
+        >>> check_run_directory(tempfile.mkdtemp(), min_free_mb=1).is_dir()
+        True
+        >>> try:
+        ...     check_run_directory(tempfile.mkdtemp(), min_free_mb=1e12)
+        ... except RunDirectoryError as e:
+        ...     print("refused:", "MiB free" in str(e))
+        refused: True
+    """
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / f".write-probe-{os.getpid()}"
+        probe.write_bytes(b"ok")
+        probe.unlink()
+    except OSError as e:
+        raise RunDirectoryError(e.errno, f"cannot write to the run directory {directory} ({e.strerror or e}): "
+                                "choose a writable --out / run directory") from None
+    floor = float(os.environ.get(MIN_FREE_MB_ENV, min_free_mb))
+    free = shutil.disk_usage(directory).free / 2**20
+    if free < floor:
+        raise RunDirectoryError(errno.ENOSPC, f"only {free:.0f} MiB free on the file system of {directory}; this "
+                                f"command needs at least {floor:.0f} MiB: free some space or use another "
+                                f"directory (${MIN_FREE_MB_ENV} sets the floor)")
+    return directory
 
 
 def _start_time(pid: int) -> str | None:
@@ -138,14 +190,27 @@ class RunLock:
 
 
 @contextmanager
-def command_lock(directory: str | Path, what: str):
-    """:class:`RunLock` for a command line: a locked directory ends the command with its message."""
-    lock = RunLock(directory, what)
+def command_lock(directory: str | Path, what: str, min_free_mb: float = 0.0):
+    """:class:`RunLock` for a command line, after :func:`check_run_directory`.
+
+    A locked, unwritable or nearly full directory ends the command with its message before any
+    work; a disk that fills up (or turns read-only) during the ``with`` block ends it with a
+    message saying that what was written before is intact and the same command resumes.
+    """
     try:
+        check_run_directory(directory, min_free_mb)
+        lock = RunLock(directory, what)
         lock.acquire()
-    except RunLockedError as e:
+    except (RunLockedError, RunDirectoryError) as e:
         raise SystemExit(str(e)) from None
     try:
         yield lock
+    except OSError as e:
+        if e.errno not in _DISK_ERRNOS:
+            raise
+        where = f" ({e.filename})" if e.filename else ""
+        raise SystemExit(f"the {what} in {directory} stopped: {e.strerror or e}{where}. What was written before "
+                         "is intact (records are whole lines, checkpoints are replaced atomically): free some "
+                         "space and run the same command again to resume") from None
     finally:
         lock.release()
