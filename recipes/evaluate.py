@@ -136,6 +136,9 @@ def episode_scalars(record: dict) -> dict[str, float]:
            "cycles_used": record["cycles_used"]}
     if losses:
         out["adapt_loss"] = sum(losses) / len(losses)
+    costs = [x for x in record.get("plan_cost") or [] if x is not None and x == x]
+    if costs:  # the model's own view of the episode: where it planned from first and last
+        out["plan_cost_first"], out["plan_cost_last"] = costs[0], costs[-1]
     return {f"{prefix}/{k}": float(v) for k, v in out.items()}
 
 

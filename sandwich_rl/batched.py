@@ -283,7 +283,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
     for env, seed in zip(envs, seeds):
         env.set_seed(seed)
         tds.append(env.reset())
-    out = [{"success": [], "distance": [], "adapt_loss": [], "prediction_error": [], "skipped_steps": 0,
+    out = [{"success": [], "distance": [], "adapt_loss": [], "prediction_error": [], "plan_cost": [], "skipped_steps": 0,
             "goal_state": tds[i]["goal_state"].tolist(),
             "states": [tds[i]["state"].tolist()],
             **({"excluded_starts": int(tds[i]["excluded_starts"])} if "excluded_starts" in tds[i].keys() else {})}
@@ -322,6 +322,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
         past = torch.stack([torch.stack([h[1] for h in history[i]]) if history[i] else
                             torch.zeros(0, *planner.action_spec.shape) for i in active]).to(device)
         plans = batch_planner.optimize(z_v, z_p, past, goal_v, goal_p, rows).cpu()  # the envs step on the CPU
+        costs = batch_planner.planner.last_costs.tolist()  # (e,) on the CPU for the records
         # (3) act
         still = []
         for j, i in enumerate(active):
@@ -336,6 +337,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
             rec["distance"].append(float(nxt["distance"].reshape(-1)[-1]))
             rec["adapt_loss"].append(losses[i])
             rec["prediction_error"].append(errors[i])
+            rec["plan_cost"].append(costs[j])
             rec["states"].append(nxt["state"].tolist())
             tds[i] = step_mdp(td)
             if not (early_stop and bool(nxt["done"].any())):
@@ -344,7 +346,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
     wall = (time.perf_counter() - t0) / copies
     return [episode_record(rec["success"], rec["distance"][-1], rec["adapt_loss"], rec["prediction_error"],
                            rec["states"], rec["goal_state"], wall_time=wall, skipped_steps=rec["skipped_steps"],
-                           excluded_starts=rec.get("excluded_starts"))
+                           excluded_starts=rec.get("excluded_starts"), plan_cost=rec["plan_cost"])
             for rec in out]
 
 

@@ -121,6 +121,7 @@ RECORD_FIELDS = (
     "condition", "arm", "seed", "episode", "success", "cycles_used", "final_distance",
     "adapt_loss", "prediction_error", "wall_time", "num_trainable", "skipped_steps",
     "checkpoint_hash", "code_version", "start_state", "goal_state", "states", "planning_dtype",
+    "plan_cost",
 )
 
 
@@ -315,17 +316,20 @@ def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSe
         wall_time=wall,
         skipped_steps=policy.adapter.skipped_steps - skipped,
         excluded_starts=int(rollout["excluded_starts"][0]) if "excluded_starts" in rollout.keys() else None,
+        plan_cost=rollout["plan_cost"].reshape(-1).tolist() if "plan_cost" in rollout.keys() else None,
     )
 
 
 def episode_record(successes: list[bool], final_distance: float, adapt_loss: list[float],
                    prediction_error: list[float], states: list, goal_state: list, *, wall_time: float,
-                   skipped_steps: int, excluded_starts: int | None = None) -> dict:
+                   skipped_steps: int, excluded_starts: int | None = None,
+                   plan_cost: list[float] | None = None) -> dict:
     """The measured part of an episode's record from its per-cycle measurements, whichever loop
     played it (:func:`run_episode`, or :func:`sandwich_rl.batched.play_episodes` for several).
 
     ``states`` holds the start state then one per cycle; NaN losses (the first cycle, a skipped
-    step) are recorded as ``None``.
+    step) are recorded as ``None``; ``plan_cost`` is each cycle's planning cost (the cheapest
+    candidate's, in the latent cost's units; records written before it was kept lack it).
 
     Examples:
         >>> r = episode_record([False, True], 0.2, [float("nan"), 0.5], [float("nan"), 0.4],
@@ -347,4 +351,5 @@ def episode_record(successes: list[bool], final_distance: float, adapt_loss: lis
         "goal_state": goal_state,
         "states": states,
         **({"excluded_starts": excluded_starts} if excluded_starts is not None else {}),
+        **({"plan_cost": plan_cost} if plan_cost is not None else {}),
     }

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -134,6 +135,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.generator = torch.Generator().manual_seed(seed)
         self._plan: torch.Tensor | None = None
         self.cycle = 0
+        self.last_costs = torch.full((1,), math.nan)  # per episode of the last cem() call: see last_cost
 
     def reset(self, seed: int | None = None) -> None:
         """Starts an episode: clears the warm start and the cycle count; reseeds if given."""
@@ -141,6 +143,12 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.cycle = 0
         if seed is not None:
             self.generator.manual_seed(seed)
+
+    @property
+    def last_cost(self) -> float:
+        """The cost of the cheapest candidate of the last call's last CEM iteration: the latent
+        distance to the goal the model expects the plan to leave (NaN before the first call)."""
+        return float(self.last_costs[0])
 
     @property
     def plan(self) -> torch.Tensor | None:
@@ -271,8 +279,9 @@ class LatentCEMPlanner(MPCPlannerBase):
                 moved: the same noise on every device).
 
         Returns:
-            The plans ``(E, horizon, frameskip, action_in)``, de-normalised and clipped. Updates
-            neither the warm start nor the cycle count (:meth:`optimize` does, for one episode;
+            The plans ``(E, horizon, frameskip, action_in)``, de-normalised and clipped; the cost
+            of each episode's cheapest candidate of the last iteration is left in
+            :attr:`last_costs` ``(E,)``. Updates neither the warm start nor the cycle count (:meth:`optimize` does, for one episode;
             :class:`~sandwich_rl.batched.EpisodeBatchPlanner` for several).
         """
         with torch.inference_mode(), self._low_precision_weights():
@@ -346,6 +355,8 @@ class LatentCEMPlanner(MPCPlannerBase):
             with autocast:
                 pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h, **grouped)
             cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
-            elites = candidates[pick, torch.topk(cost.reshape(e, n), self.top_k, largest=False).indices]
+            best = torch.topk(cost.reshape(e, n), self.top_k, largest=False)
+            elites = candidates[pick, best.indices]
             mean, std = elites.mean(1), elites.std(1)
+        self.last_costs = best.values[:, 0].float()  # (E,) the cheapest candidate of the last iteration
         return self.to_actions(mean)[1]

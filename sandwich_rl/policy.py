@@ -51,7 +51,8 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
     warm start and its own history, otherwise records the transition that the previous action
     produced and takes one adaptation step (with gradients enabled even under a collector's
     ``no_grad``); (2) plans from the last ``K`` frames with :class:`LatentCEMPlanner`; (3) writes
-    the first action block, the adaptation loss and the one-step prediction error.
+    the first action block, the adaptation loss, the one-step prediction error and the plan's
+    cost (``plan_cost``: the planner's :attr:`~LatentCEMPlanner.last_cost`).
 
     The env must carry an ``is_init`` key: add :class:`torchrl.envs.InitTracker` to it. An env
     that gives the frames before the start (``context_pixels``/``context_action``) has them put in
@@ -99,7 +100,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         self.action_key = action_key
         self.obs_keys = [pixels_key] + ([proprio_key] if planner.model.config.has_proprio else [])
         self.in_keys = list(planner.in_keys) + ["is_init"]
-        self.out_keys = [action_key, "adapt_loss", "prediction_error"]
+        self.out_keys = [action_key, "adapt_loss", "prediction_error", "plan_cost"]
         self.episode = -1
         self._history: deque = deque(maxlen=planner.model.config.history - 1)
         self._last: tuple[TensorDictBase, torch.Tensor] | None = None
@@ -159,4 +160,5 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         tensordict.set(self.action_key, action)
         tensordict.set("adapt_loss", torch.tensor([loss], dtype=torch.float32))
         tensordict.set("prediction_error", torch.tensor([error], dtype=torch.float32))
+        tensordict.set("plan_cost", torch.tensor([self.planner.last_cost], dtype=torch.float32))
         return tensordict

@@ -2,9 +2,10 @@
 
 ``recipes/evaluate.py --video N`` writes one for each of the first ``N`` episodes of every cell,
 beside the records (``OUT/videos/<condition>/<arm>/seed<s>/ep<e>.gif``). Each frame is the observed
-frame (left) and the goal frame (right), enlarged, under a line with the cycle, the adaptation loss
-of the step taken after that cycle's block and the one-step prediction error; a frame bordered
-green is a success. :func:`side_by_side` puts two arms' videos of the same episode next to each
+frame (left) and the goal frame (right), enlarged, under a line with the cycle and the cost of
+the plan made from it (the latent distance the model expects the plan to leave to the goal), and a
+line with the adaptation loss of the step taken after that cycle's block and the one-step
+prediction error; a frame bordered green is a success. :func:`side_by_side` puts two arms' videos of the same episode next to each
 other (``docs/medium_maze_damping50x.gif``).
 
 Examples:
@@ -50,6 +51,7 @@ def episode_frames(rollout, title: str = "") -> list[Image.Image]:
     goal = _image(rollout["goal_pixels"][0])
     losses = rollout["adapt_loss"].reshape(-1).tolist() if "adapt_loss" in rollout.keys() else []
     errors = rollout["prediction_error"].reshape(-1).tolist() if "prediction_error" in rollout.keys() else []
+    costs = rollout["plan_cost"].reshape(-1).tolist() if "plan_cost" in rollout.keys() else []
     success = rollout["next", "success"].reshape(-1).tolist()
     frames = []
     for t, obs in enumerate(pixels):
@@ -58,7 +60,8 @@ def episode_frames(rollout, title: str = "") -> list[Image.Image]:
         canvas.paste(view, (2, 2 * TEXT_H + 4))
         canvas.paste(goal, (view.width + 4, 2 * TEXT_H + 4))
         draw = ImageDraw.Draw(canvas)
-        draw.text((2, 1), f"{title}  cycle {t}", fill="black")
+        cost = f"  plan cost {_fmt(costs[t])}" if t < len(costs) else ""
+        draw.text((2, 1), f"{title}  cycle {t}{cost}", fill="black")
         if t < len(losses):
             line = f"adapt loss {_fmt(losses[t])}  pred err {_fmt(errors[t] if t < len(errors) else None)}"
         else:

@@ -82,7 +82,7 @@ def _close(a: dict, b: dict) -> None:
     assert a["start_state"] == b["start_state"] and a["goal_state"] == b["goal_state"]
     assert len(a["states"]) == len(b["states"])
     torch.testing.assert_close(torch.tensor(a["states"]), torch.tensor(b["states"]), rtol=1e-4, atol=1e-4)
-    for key in ("adapt_loss", "prediction_error"):
+    for key in ("adapt_loss", "prediction_error", "plan_cost"):
         xs = [math.nan if x is None else x for x in a[key]]
         ys = [math.nan if y is None else y for y in b[key]]
         torch.testing.assert_close(torch.tensor(xs), torch.tensor(ys), rtol=1e-4, atol=1e-5, equal_nan=True)

@@ -165,6 +165,8 @@ def test_the_csv_logger_holds_every_episode_once_after_a_resume(monkeypatch, tmp
     prefix = "medium_maze/none/frozen/seed0"
     assert read_csv(tmp_path, f"{prefix}/success") == [(r["episode"], float(r["success"])) for r in records]
     assert [s for s, _ in read_csv(tmp_path, f"{prefix}/final_distance")] == [0, 1]
+    assert read_csv(tmp_path, f"{prefix}/plan_cost_last") == [(r["episode"], r["plan_cost"][-1]) for r in records]
+    assert all(len(r["plan_cost"]) == len(r["states"]) - 1 and all(c >= 0 for c in r["plan_cost"]) for r in records)
     with pytest.raises(SystemExit, match="pip install tensorboard"):
         monkeypatch.setattr("importlib.util.find_spec", lambda name, *a: None)
         evaluate(monkeypatch, *base, "--logger", "tensorboard")
