@@ -266,7 +266,7 @@ def build_policy(arm, settings: EvalSettings, seed: int, planning: dict | None =
         seed: the policy's base seed (:class:`~sandwich_rl.AdaptivePlanningPolicy`).
         planning: :class:`~sandwich_rl.LatentCEMPlanner` cost options of the task (e.g.
             ``{"cost": "staged", "proprio_weight": 1.0}``; the benchmark's are
-            ``envs.benchmark.TASK_PLANNING``); ``settings.planning`` overrides them.
+            each ``envs.Task``'s ``planning``); ``settings.planning`` overrides them.
 
     Examples:
         >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm

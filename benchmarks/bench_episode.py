@@ -1,0 +1,128 @@
+"""Where an episode's wall time goes: planning, adaptation, simulation and rendering, encoding,
+and bookkeeping, for each task, arm and planning dtype, measured in one run.
+
+    PYTHONPATH=. python benchmarks/bench_episode.py [--episodes 3] [--conditions medium_maze/damping50x pusht/none]
+        [--arms frozen sandwich] [--dtypes float32 bfloat16] [--json OUT.json]
+
+Each (condition, arm, dtype) plays the same paired episodes (seed 0, episodes 0..N-1, the ``cpu``
+protocol, the shipped checkpoints, one torch thread) through ``envs.benchmark.run_cell``, with
+timers around:
+
+- **planning**: the CEM iterations (:meth:`sandwich_rl.LatentCEMPlanner.cem`: sampling, the
+  predictor's imagined rollouts, the cost, top-k);
+- **encoding**: the planner's encoding of the observation, its context and the goal;
+- **adaptation**: :meth:`TestTimeAdapter.observe` and :meth:`TestTimeAdapter.step` (the buffer,
+  the loss on re-encoded frames, backward and Adam; nothing for Frozen);
+- **simulation + rendering**: the base environment's ``_reset``/``_step`` (physics and the frame);
+- **bookkeeping**: the rest (shift transforms, tensordict traffic, records).
+
+Shares are of the episode's wall time; "× fp32" is the episode's wall time relative to the same
+arm's fp32 episodes in this run. Run it on an otherwise idle machine.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import platform
+import tempfile
+import time
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+PARTS = ("planning", "encoding", "adaptation", "simulation + rendering")
+
+
+@contextlib.contextmanager
+def timers(totals: dict, conditions):
+    """Wraps the methods that make up a cycle so that their wall time adds up in ``totals``."""
+    from envs.registry import get_condition, get_task, resolve
+    from sandwich_rl import LatentCEMPlanner, TestTimeAdapter
+
+    env_classes = {resolve(get_task(get_condition(c).task).env) for c in conditions}
+
+    targets = [(LatentCEMPlanner, "cem", "planning"), (LatentCEMPlanner, "_encode", "encoding"),
+               (TestTimeAdapter, "observe", "adaptation"), (TestTimeAdapter, "step", "adaptation")]
+    targets += [(cls, name, "simulation + rendering") for cls in env_classes for name in ("_reset", "_step")]
+    saved = []
+    for cls, name, part in targets:
+        original = cls.__dict__.get(name)
+        if original is None:
+            continue
+
+        def timed(*args, _original=original, _part=part, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return _original(*args, **kwargs)
+            finally:
+                totals[_part] += time.perf_counter() - t0
+
+        saved.append((cls, name, original))
+        setattr(cls, name, timed)
+    try:
+        yield totals
+    finally:
+        for cls, name, original in saved:
+            setattr(cls, name, original)
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def measure(condition: str, arm: str, dtype: str, episodes: int) -> dict:
+    from envs.benchmark import run_cell
+    from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore
+
+    settings = replace(EVAL_PRESETS["cpu"], episodes=episodes, seeds=(0,), threads=1, planning_dtype=dtype)
+    totals: dict = defaultdict(float)
+    with tempfile.TemporaryDirectory() as out, timers(totals, [condition]):
+        t0 = time.perf_counter()
+        run_cell(condition, arm, 0, settings, ROOT / "checkpoints", out)
+        wall = time.perf_counter() - t0
+        records = RecordStore(out).load()
+    cycles = sum(len(r["states"]) - 1 for r in records)
+    parts = {p: totals[p] for p in PARTS}
+    parts["bookkeeping"] = wall - sum(parts.values())  # includes loading the checkpoint once per cell
+    return {"condition": condition, "arm": arm, "dtype": dtype, "episodes": len(records), "cycles": cycles,
+            "success": sum(r["success"] for r in records), "s_per_episode": wall / len(records),
+            "ms_per_cycle": 1e3 * wall / cycles, "shares": {p: v / wall for p, v in parts.items()}}
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--conditions", nargs="+", default=["medium_maze/damping50x", "pusht/none"])
+    parser.add_argument("--arms", nargs="+", default=["frozen", "sandwich"])
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
+    parser.add_argument("--json", type=Path, help="also write the rows here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = [measure(c, a, d, args.episodes) for c in args.conditions for a in args.arms for d in args.dtypes]
+    print(f"{cpu_model()}; torch {torch.__version__}; 1 thread; {args.episodes} paired episodes per row (seed 0)")
+    head = ["condition", "arm", "dtype", "s/episode", "ms/cycle", "× fp32", "success"] + list(rows[0]["shares"])
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for r in rows:
+        base = next((b for b in rows if (b["condition"], b["arm"], b["dtype"]) == (r["condition"], r["arm"], "float32")), None)
+        ratio = f"{r['s_per_episode'] / base['s_per_episode']:.2f}" if base else "–"
+        cells = [r["condition"], r["arm"], r["dtype"], f"{r['s_per_episode']:.1f}", f"{r['ms_per_cycle']:.0f}", ratio,
+                 f"{r['success']}/{r['episodes']}"] + [f"{100 * v:.0f}%" for v in r["shares"].values()]
+        print("| " + " | ".join(cells) + " |")
+    if args.json:
+        args.json.write_text(json.dumps({"cpu": cpu_model(), "torch": torch.__version__, "rows": rows}, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
