@@ -9,7 +9,9 @@ Two kinds of work, each timed three ways in this run, on an otherwise idle machi
   per second for one process of 1 thread, one process of 2 threads, and two processes of 1 thread
   side by side (``recipes/evaluate.py --backend process --workers 2 --threads 1``);
 - **training** (``recipes/pretrain.py``): forward/backward/Adam steps of the ``cpu-push`` model at
-  64 px on batches of 64 random windows, steps per second the same three ways.
+  64 px on batches of 64 random windows, steps per second the same three ways, and once more with
+  the forward pass under bf16 autocast (``recipes/pretrain.py --autocast bfloat16``) in one
+  process of one thread.
 
 Ratios are to one process of one thread. Episodes per hour of the grid scale with planning
 cycles per second.
@@ -46,7 +48,9 @@ def _planning(threads: int, cycles: int, start, done) -> None:
     done.put(cycles / (time.perf_counter() - t0))
 
 
-def _training(threads: int, steps: int, start, done) -> None:
+def _training(threads: int, steps: int, start, done, autocast: bool = False) -> None:
+    import contextlib
+
     torch.set_num_threads(threads)
     from sandwich_rl import JEPAWorldModel, WorldModelConfig
     from sandwich_rl.adapter import latent_prediction_errors
@@ -63,7 +67,8 @@ def _training(threads: int, steps: int, start, done) -> None:
     windows = TensorDict(index=index, mask=torch.ones_like(index, dtype=torch.bool), batch_size=[b, k - 1])
 
     def step():
-        loss = latent_prediction_errors(wm, frames, windows, detach_targets=False).mean()
+        with torch.autocast("cpu", dtype=torch.bfloat16) if autocast else contextlib.nullcontext():
+            loss = latent_prediction_errors(wm, frames, windows, detach_targets=False).float().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -74,6 +79,10 @@ def _training(threads: int, steps: int, start, done) -> None:
     for _ in range(steps):
         step()
     done.put(steps / (time.perf_counter() - t0))
+
+
+def _training_bf16(threads: int, steps: int, start, done) -> None:
+    _training(threads, steps, start, done, autocast=True)
 
 
 def measure(work, amount: int, processes: int, threads: int) -> float:
@@ -102,6 +111,8 @@ def main():
             rate = measure(work, amount, processes, threads)
             print(f"{name}: {processes} process{'es' if processes > 1 else ''} x {threads} thread{'s' if threads > 1 else ''}"
                   f"{' ' if processes > 1 else '  '}{rate:6.2f} {unit}  {rate / base:.2f}x")
+    rate = measure(_training_bf16, args.steps, 1, 1)
+    print(f"training, bf16 autocast: 1 process x 1 thread  {rate:6.2f} steps/s  {rate / base:.2f}x")
 
 
 if __name__ == "__main__":

@@ -38,6 +38,7 @@ or from ``--goal-data`` (a fixed goal set for models trained on different data).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import shlex
@@ -61,6 +62,7 @@ from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.loggers import LOGGERS, make_logger, truncate_csv  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
+from sandwich_rl.world_model import device_of  # noqa: E402
 
 log = logging.getLogger("pretrain")
 
@@ -111,6 +113,9 @@ def parse_args(argv=None):
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--logger", default="csv", choices=LOGGERS,
                    help="TorchRL logger of losses, held-out error, learning rate and step time (csv: RUN_DIR/logs/scalars)")
+    p.add_argument("--autocast", choices=["none", "bfloat16"], default="none",
+                   help="run the training forward passes under autocast in this dtype (the loss, the "
+                        "optimiser and the held-out error stay fp32); recorded in the checkpoint's card")
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -347,6 +352,8 @@ def _pretrain(args, argv):
     except ValueError as e:
         raise SystemExit(f"--logger {args.logger}: {e}") from None
     model.train()
+    autocast = ((lambda: torch.autocast(device_of(model).type, dtype=torch.bfloat16)) if args.autocast == "bfloat16"
+                else contextlib.nullcontext)
     t0 = time.time() - elapsed
     last_logged = (start, time.time())
     logf = open(run_dir / "log.jsonl", "a")
@@ -355,8 +362,9 @@ def _pretrain(args, argv):
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, args)
         windows = sample_windows(train_rb, length, extra=[args.vcreg_groups] if args.vcreg_groups else [], mix=mix_rbs)
-        loss, parts = pretraining_loss(
-            model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
+        with autocast():
+            loss, parts = pretraining_loss(
+                model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
             visual_variance_weight=args.visual_variance_weight,
             visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
             decoder=decoder, reconstruction_weight=args.reconstruction_weight,
@@ -410,6 +418,7 @@ def _pretrain(args, argv):
         **({"mix_data": [str(d) for d in args.mix_data], "mix_fraction": args.mix_fraction} if args.mix_data else {}),
         **({"frozen_encoder": True} if args.freeze_encoder else {}),
         "batch_windows": args.batch_size,
+        **({"autocast": args.autocast} if args.autocast != "none" else {}),
         "train_seconds": round(last_val["time"], 1),
         "final_train_pred_mse": sum(last_train) / len(last_train),
         "final_val_pred_mse": last_val["val_pred"],

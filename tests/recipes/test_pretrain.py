@@ -146,6 +146,21 @@ def test_reconstruction_term_is_logged_and_resumes_exactly(monkeypatch, tmp_path
     assert not any(k.startswith("decoder") for k in a)
 
 
+def test_bf16_autocast_trains_is_recorded_and_is_not_resumed_in_fp32(monkeypatch, tmp_path, data):
+    run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
+        "--steps", 2, "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--warmup", "2",
+        "--threads", "1", "--autocast", "bfloat16", "--run-dir", tmp_path / "r", "--out", tmp_path / "bf16")
+    pretrain(monkeypatch, data, tmp_path / "fp32", tmp_path / "fp32_ckpt", 2)
+    card = lambda name: json.loads((tmp_path / name / "config.json").read_text())["metadata"]  # noqa: E731
+    assert card("bf16")["autocast"] == "bfloat16" and "autocast" not in card("fp32_ckpt")
+    bf16, fp32 = (JEPAWorldModel.from_checkpoint(tmp_path / name) for name in ("bf16", "fp32_ckpt"))
+    a, b = bf16.state_dict(), fp32.state_dict()
+    assert all(a[k].dtype == b[k].dtype for k in a)  # weights stay fp32
+    assert not all(torch.equal(a[k], b[k]) for k in a)  # the products were bf16
+    with pytest.raises(SystemExit, match="other arguments"):
+        pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
+
+
 def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkeypatch, tmp_path, data):
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
     args_file = tmp_path / "r" / "args.json"
