@@ -49,3 +49,34 @@ def test_windows_never_cross_episodes():
     idx, mask = windows["index"], windows["mask"]
     assert torch.equal(episodes[idx[mask]], episodes[(idx + 1)[mask]])
     assert int(mask.sum()) == (2 + 1) + (3 + 2 + 1)
+
+
+def test_a_gap_in_the_steps_starts_a_new_run_whose_frames_are_the_observations():
+    buf = AdaptationBuffer(capacity=5, history=3)
+    fill(buf, 2, start=0)  # steps 0, 1: frames 0, 1, 2
+    fill(buf, 3, start=5)  # steps 5, 6, 7: frames 5, 6, 7, 8
+    frames, windows = buf.windows()
+    # each run's last frame is the next observation of its last transition, action zeros, step + 1
+    assert frames["proprio"][:, 0].tolist() == [0, 1, 2, 5, 6, 7, 8]
+    assert frames["pixels"][:, 0, 0, 0].tolist() == [0, 1, 2, 5, 6, 7, 8]
+    assert frames["step"].tolist() == [0, 1, 2, 5, 6, 7, 8]
+    assert frames["episode"].dtype == torch.int64 and frames["step"].dtype == torch.int64
+    assert frames["action"][:, 0, 0].tolist() == [0, 1, 0, 5, 6, 7, 0]
+    assert windows["mask"].dtype == torch.bool and int(windows["mask"].sum()) == (2 + 1) + (3 + 2 + 1)
+    idx, mask = windows["index"], windows["mask"]
+    assert torch.equal(frames["step"][(idx + 1)[mask]], frames["step"][idx[mask]] + 1)  # no window crosses the gap
+
+
+def test_defaults_are_the_papers_and_bad_sizes_are_named():
+    import pytest
+
+    buf = AdaptationBuffer()
+    assert (buf.capacity, buf.history) == (5, 3)
+    with pytest.raises(ValueError, match="capacity must be at least 1, got 0"):
+        AdaptationBuffer(capacity=0)
+    with pytest.raises(ValueError, match="history must be at least 1, got 0"):
+        AdaptationBuffer(history=0)
+    with pytest.raises(RuntimeError, match="the adaptation buffer is empty"):
+        buf.transitions()
+    fill(buf, 1)
+    assert len(buf.transitions()) == 1  # one transition is not empty

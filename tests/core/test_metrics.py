@@ -43,3 +43,22 @@ def test_paired_differences_match_hand_computation():
 def test_mean_std_edge_cases():
     assert mean_std([3.0]) == (3.0, 0.0)
     assert all(math.isnan(x) for x in mean_std([]))
+
+
+def test_exact_mcnemar_is_the_two_sided_binomial_tail_on_discordant_pairs():
+    from sandwich_rl.metrics import mcnemar_exact
+
+    assert mcnemar_exact(8, 3) == mcnemar_exact(3, 8) == 2 * (1 + 11 + 55 + 165) / 2**11
+    assert mcnemar_exact(5, 1) == 2 * (1 + 6) / 2**6
+    assert mcnemar_exact(9, 0) == 2 / 2**9
+    assert mcnemar_exact(2, 2) == 1.0 and mcnemar_exact(0, 0) == 1.0  # capped at 1
+
+
+def test_one_pair_has_no_standard_error():
+    import math
+
+    from sandwich_rl.metrics import paired_difference
+
+    recs = [{"condition": "c", "arm": a, "seed": 0, "success": ok} for a, ok in [("x", True), ("y", False)]]
+    mean, se, n = paired_difference(recs, "x", "y")
+    assert (mean, n) == (100.0, 1) and math.isnan(se)

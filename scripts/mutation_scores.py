@@ -1,0 +1,90 @@
+"""Mutation scores of the core modules: the share of ``mutmut``'s mutants the fast tests kill.
+
+    pip install mutmut && python -m scripts.mutation_scores [--modules metrics buffer ...] [--json OUT]
+
+A mutant is a copy of the code with one small change (``<`` for ``<=``, a constant off by one, a
+string altered, an argument dropped); a test suite that still passes on it has not pinned that
+behaviour. For each module this copies the tracked tree to a scratch directory, points
+``mutmut`` (3.x) at the module and the test files that exercise it (:data:`TESTS`), runs it and
+counts the outcomes: killed (a test failed, or the mutant timed out), survived, and "no tests"
+(no listed test calls the mutated function). The score is killed / all mutants. Nothing is written
+to the repository.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TESTS = {  # module → the fast tests that exercise it
+    "metrics": ["tests/core/test_metrics.py"],
+    "buffer": ["tests/core/test_buffer.py"],
+    "residuals": ["tests/core/test_residuals.py"],
+    "arms": ["tests/core/test_arms.py"],
+    "adapter": ["tests/core/test_policy.py", "tests/core/test_arms.py", "tests/core/test_bad_inputs.py"],
+    "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py"],
+    "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py"],
+    "pretraining": ["tests/core/test_pretraining.py"],
+}
+KILLED = {"killed", "timeout", "segfault"}
+
+
+def score(module: str, children: int) -> Counter:
+    """Runs mutmut on ``sandwich_rl/<module>.py`` in a scratch copy; the outcome counts."""
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    with tempfile.TemporaryDirectory(prefix=f"mutmut-{module}-") as scratch:
+        for f in files:
+            if (ROOT / f).is_file() and not f.startswith("results/"):
+                (Path(scratch) / f).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(ROOT / f, Path(scratch) / f)
+        others = sorted(f'"{p}"' for p in files if re.fullmatch(r"sandwich_rl/\w+\.py", p)
+                        and p != f"sandwich_rl/{module}.py")
+        tests = ", ".join(f'"{t}"' for t in TESTS[module])
+        with open(Path(scratch) / "pyproject.toml", "a") as f:
+            f.write(f'\n[tool.mutmut]\nsource_paths = ["sandwich_rl/"]\ndo_not_mutate = [{", ".join(others)}]\n'
+                    f'pytest_add_cli_args_test_selection = [{tests}]\n'
+                    f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts"]\n')
+        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        mutmut = [sys.executable, "-m", "mutmut"]
+        run = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=scratch, env=env,
+                             capture_output=True, text=True)
+        if run.returncode:
+            raise SystemExit(f"mutmut failed on {module}:\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}")
+        listing = subprocess.run([*mutmut, "results", "--all", "true"], cwd=scratch, env=env,
+                                 capture_output=True, text=True, check=True).stdout
+    return Counter(line.rsplit(":", 1)[1].strip() for line in listing.splitlines() if "__mutmut_" in line)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--modules", nargs="+", default=list(TESTS), choices=list(TESTS))
+    p.add_argument("--children", type=int, default=1, help="mutants tested in parallel")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    if subprocess.run([sys.executable, "-c", "import mutmut"], capture_output=True).returncode:
+        raise SystemExit("needs mutmut: pip install mutmut")
+    rows = {}
+    print("| module | mutants | killed | survived | no tests | score |\n|---|---|---|---|---|---|")
+    for module in args.modules:
+        counts = score(module, args.children)
+        total, killed = sum(counts.values()), sum(counts[k] for k in KILLED)
+        rows[module] = {"mutants": total, "killed": killed, "survived": counts["survived"],
+                        "no_tests": counts["no tests"], "score": killed / total if total else float("nan")}
+        print(f"| {module} | {total} | {killed} | {counts['survived']} | {counts['no tests']} | "
+              f"{100 * rows[module]['score']:.0f}% |", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
