@@ -10,7 +10,8 @@ order::
 
 (a rung's ``"vs"`` names the rung its paired wins and losses are counted against, by default
 the one above it, ``"-"`` for none; its ``"condition"`` scores it on another condition of the
-same pairs, e.g. a shift; its ``"arm"`` picks one arm of a run directory that holds several) and
+same pairs, e.g. a shift; its ``"arm"`` picks one arm of a run directory that holds several; its
+``"seeds"`` keeps the records of those seeds only) and
 one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
 ``recipes/evaluate.py``; or the rung's ``"run"``, a run directory elsewhere in the repository)
 beside a copy of that rung's checkpoint ``config.json`` as ``<dir>/<rung>/model_config.json``
@@ -19,7 +20,8 @@ scored on the same episodes (same conditions, seeds, start/goal pairs and planne
 rungs compare pair by pair: the table gives each rung's success, its paired wins and losses
 against another rung on the episodes both played (same seed and episode: the same start/goal
 pair and planner noise) with the exact McNemar p-value, ``--first N`` the same on the first ``N``
-episodes, the mean final distance to the goal (the task's units: px of the block for the push
+episodes (over several seeds also the per-seed paired difference of success rates, mean ±
+s.e.), the mean final distance to the goal (the task's units: px of the block for the push
 tasks, cells for the mazes) and the seconds one failing episode took.
 """
 from __future__ import annotations
@@ -33,7 +35,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import mcnemar_exact  # noqa: E402
+from sandwich_rl.metrics import mcnemar_exact, mean_std  # noqa: E402
+
+
+def mean_se(xs: list[float]) -> tuple[float, float]:
+    mean, std = mean_std(xs)
+    return mean, std / len(xs) ** 0.5
 
 
 def rung_dir(directory: Path, rung: dict) -> Path:
@@ -48,7 +55,7 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
     arm = rung.get("arm")
     records = [r for r in RecordStore(run).load()
                if r["condition"] == condition and (first is None or r["episode"] < first)
-               and (arm is None or r["arm"] == arm)]
+               and (arm is None or r["arm"] == arm) and ("seeds" not in rung or r["seed"] in rung["seeds"])]
     if not records:
         raise SystemExit(f"{run}: no episode records (run recipes/evaluate.py --out {run} first)")
     arms = {r["arm"] for r in records}
@@ -89,6 +96,11 @@ def markdown(rows: list[dict]) -> str:
             won = sum(out[k] and not base["outcomes"][k] for k in common)
             lost = sum(base["outcomes"][k] and not out[k] for k in common)
             paired = f"`{base['rung']}`: +{won} / −{lost} of {len(common)} (p = {mcnemar_exact(won, lost):.2f})"
+            seeds = sorted({seed for seed, _ in common})
+            if len(seeds) > 1:  # the paper's reading: per-seed success rates, their paired difference
+                rate = lambda o, s: 100 * sum(o[k] for k in common if k[0] == s) / sum(k[0] == s for k in common)  # noqa: E731
+                diff, se = mean_se([rate(out, s) - rate(base["outcomes"], s) for s in seeds])
+                paired += f"; per seed {diff:+.1f} ± {se:.1f} pp ({len(seeds)} seeds)"
         steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
         minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
         val = "–" if row["val_mse"] is None else f"{row['val_mse']:.3f}"
