@@ -26,7 +26,7 @@ a ``dinov2`` encoder stays frozen.
 
 The run directory holds ``args.json``, ``log.jsonl`` (one line per logged step), ``last.pt``
 (model, optimiser, RNG and step; written atomically every ``--ckpt-every`` steps),
-``curves.png`` and the TorchRL logger's scalars (``--logger``, CSV by default under
+``curves.png`` (drawn from the CSV log when there is one) and the TorchRL logger's scalars (``--logger``, CSV by default under
 ``logs/scalars/``: ``train/*``, ``val/pred``, ``lr``, ``time/step_s``). Started again with the same arguments, the run resumes from ``last.pt``;
 different arguments into the same directory are refused. ``--init-from RUN/last.pt`` starts a new
 run from another run's weights with a fresh optimiser and schedule (to train a finished run
@@ -60,7 +60,7 @@ from sandwich_rl.data import (action_statistics, collect_config, load_buffer, pr
                               read_rows, trajectory_arrays)
 from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
-from sandwich_rl.loggers import LOGGERS, make_logger, truncate_csv  # noqa: E402
+from sandwich_rl.loggers import LOGGERS, make_logger, read_csv, truncate_csv  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
 from sandwich_rl.world_model import device_of  # noqa: E402
 
@@ -226,9 +226,11 @@ def save_curves(run_dir: Path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
-    train = [(r["step"], r["pred"]) for r in rows if "pred" in r]
-    val = [(r["step"], r["val_pred"]) for r in rows if "val_pred" in r]
+    train, val = read_csv(run_dir, "train/pred"), read_csv(run_dir, "val/pred")  # the CSV log, if kept
+    if not train:  # another logger, or none: the run's own log
+        rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+        train = [(r["step"], r["pred"]) for r in rows if "pred" in r]
+        val = [(r["step"], r["val_pred"]) for r in rows if "val_pred" in r]
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot(*zip(*train), label="train prediction MSE", alpha=0.7)
     if val:

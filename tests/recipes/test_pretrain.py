@@ -58,6 +58,13 @@ def test_collect_train_save_load_plan(monkeypatch, tmp_path, data):
     assert meta["steps"] == 4 and meta["train_rows"] == 4 * 7 and meta["final_val_pred_mse"] > 0
     assert (tmp_path / "ckpt" / "goal_trajectories.npz").is_file()
     assert (tmp_path / "run" / "curves.png").is_file()
+    from sandwich_rl.loggers import read_csv  # the curves' source: the CSV log, the same numbers as log.jsonl
+
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    for name, key in (("train/pred", "pred"), ("val/pred", "val_pred")):
+        logged = read_csv(tmp_path / "run", name)
+        assert [s for s, _ in logged] == [r["step"] for r in rows if key in r]
+        assert [v for _, v in logged] == pytest.approx([r[key] for r in rows if key in r])
     assert not torch.equal(wm.proprio_encoder.std, torch.ones(4)), "proprio statistics were not fitted"
     frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
     td = TensorDict({"pixels": frame, "proprio": torch.zeros(4), "goal_pixels": frame,
