@@ -93,7 +93,9 @@ class Condition:
         name (str): stable name, e.g. ``"pusht/blur2+kv2x"``.
         task (str): the env family (``medium_maze``, ``diverse_maze``, ``pusht``, ``pushobj``).
         model (str): the checkpoint evaluated on it.
-        table (str): the paper table it belongs to (``"I"`` primary, ``"II"`` compound).
+        table (str): the paper table it belongs to (``"I"`` primary, ``"II"`` compound), or
+            ``"extra"``: a condition outside the paper's tables, registered on demand from its
+            tokens the first time it is named (e.g. ``medium_maze/blur0.57``).
         group (str): the row group of that table (``paper/tables.csv``).
         kind (str): ``none``, ``dynamics``, ``appearance``, ``task`` or ``compound``.
         base_kwargs (Mapping): keyword arguments of the task's env class.
@@ -232,7 +234,8 @@ def parse_condition(name: str, table: str = "I") -> Condition:
 
     Args:
         name (str): ``<task>/<token>[+<token>...]``.
-        table (str): ``"I"`` or ``"II"``. Table II conditions are of kind ``compound``.
+        table (str): ``"I"``, ``"II"`` or ``"extra"``. Table II conditions are of kind
+            ``compound``, and so is an extra one whose shifts are of several kinds.
 
     Examples:
         >>> parse_condition("medium_maze/damping50x").shifts
@@ -260,13 +263,13 @@ def parse_condition(name: str, table: str = "I") -> Condition:
         else:
             raise ValueError(f"{name!r}: unknown token {token!r}.")
     kinds = {s.kind for s in shifts} | ({"task"} if task_tokens else set())
-    if table == "II":
+    if table == "II" or (table == "extra" and len(kinds) > 1):
         kind = "compound"
     elif len(kinds) > 1:
         raise ValueError(f"{name!r} mixes {sorted(kinds)}: register it in table II.")
     else:
         kind = kinds.pop() if kinds else "none"
-    group = "compound" if table == "II" else task_name
+    group = "compound" if kind == "compound" else task_name
     return Condition(name, task_name, task.model, table, group, kind, base_kwargs, tuple(shifts))
 
 
@@ -338,6 +341,12 @@ _ON_DEMAND = {"cube": "envs.cube:register_cube"}
 def _register_on_demand(name: str) -> None:
     family = name.partition("/")[0]
     target = _ON_DEMAND.get(family)
+    if target is None and name not in _CONDITIONS and family in _TASKS and not any(c in name for c in "*?["):
+        try:  # a name of the registry's tokens outside the paper's tables, e.g. "medium_maze/blur0.57"
+            _CONDITIONS[name] = parse_condition(name, table="extra")
+        except ValueError:
+            pass  # not a condition: get_condition names the close matches
+        return
     if target is not None:
         del _ON_DEMAND[family]  # first, since the registering function names its own conditions
         try:

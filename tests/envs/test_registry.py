@@ -232,3 +232,16 @@ def test_a_family_that_fails_to_register_is_tried_again(monkeypatch):
         with pytest.raises(ModuleNotFoundError, match="no_such_module"):
             registry.get_condition("fake/none")
     assert registry._ON_DEMAND == {"fake": "envs.no_such_module:register"}
+
+
+def test_a_name_of_known_tokens_outside_the_tables_is_registered_on_demand():
+    from envs import get_condition, list_conditions
+
+    blur = get_condition("medium_maze/blur0.57")  # the paper's 2 px at 224 px, on 64 px frames
+    assert (blur.table, blur.kind, blur.shifts[0].args) == ("extra", "appearance", (0.57, 5))
+    both = get_condition("medium_maze/blur0.57+damping50x")
+    assert (both.kind, both.group) == ("compound", "compound")
+    assert list_conditions("medium_maze/blur0.57") == ["medium_maze/blur0.57"]
+    assert len(list_conditions("primary")) == 21 and len(list_conditions("compound")) == 7  # the tables unchanged
+    with pytest.raises(KeyError, match="Did you mean 'medium_maze/blur2'"):
+        get_condition("medium_maze/blurr2")  # a typo is not a condition
