@@ -108,7 +108,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
     ckpt = Path(checkpoints) / condition.model
     wm = JEPAWorldModel.from_checkpoint(ckpt)
     store.require_checkpoint(condition_name, wm.checkpoint_hash, ckpt)
-    arm = make_arm(arm_name, wm)
+    arm = make_arm(arm_name, wm, update_schedule=settings.update_schedule)
     if settings.init_params is not None and arm.adapts:
         load_arm_parameters(arm, settings.init_params)
         arm.set_initial_state()  # the per-episode reset returns to the loaded values
@@ -127,13 +127,15 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
     def finish(episode: int, measured: dict) -> None:
         record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
         record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version,
-                      planning_dtype=settings.planning_dtype)
+                      planning_dtype=settings.planning_dtype,
+                      **({"update_schedule": arm.update_schedule} if arm.adapts else {}))
         store.write(record)
         if on_episode is not None:
             on_episode(record)
 
     filmed = [e for e in todo if e < video]
-    batched = batch_episodes > 1 and ARM_SPECS[arm_name].batchable and settings.reset == "episode"
+    batched = (batch_episodes > 1 and ARM_SPECS[arm_name].batchable and not arm.fresh_optimizer
+               and settings.reset == "episode")
     if filmed or not batched:
         env = cell_env()
         for episode in filmed if batched else todo:

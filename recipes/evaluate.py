@@ -45,7 +45,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
-from sandwich_rl import ARMS, CheckpointError, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
+from sandwich_rl import ARM_SPECS, ARMS, UPDATE_SCHEDULES, CheckpointError, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, RecordStore  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
@@ -74,6 +74,10 @@ def parse_args(argv=None):
                    help='JSON planner arguments over the task\'s own, e.g. \'{"proprio_weight": 10}\'')
     p.add_argument("--planning-dtype", choices=PLANNING_DTYPES,
                    help="dtype of the planner's imagined rollouts (default float32; recorded in every record)")
+    p.add_argument("--update-schedule", choices=UPDATE_SCHEDULES,
+                   help="how the Sandwich arms step: adajepa (default, the paper's: a fresh Adam every step, "
+                        "the predictor in train mode, as AdaJEPA's arms) or episode (one Adam per episode, eval "
+                        "mode; the schedule of the grids recorded before this option); recorded in every record")
     p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--backend", choices=["inprocess", "process", "ray"], default="inprocess")
@@ -184,7 +188,7 @@ def main(argv=None):
     settings = EVAL_PRESETS[args.preset]
     overrides = {"seeds": tuple(args.seeds) if args.seeds else None, "episodes": args.episodes,
                  "cycles": args.cycles, "reset": args.reset, "threads": args.threads,
-                 "planning_dtype": args.planning_dtype,
+                 "planning_dtype": args.planning_dtype, "update_schedule": args.update_schedule,
                  "init_params": str(args.init_params) if args.init_params else None}
     settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None},
                        early_stop=not args.no_early_stop, online=not args.no_online,
@@ -203,7 +207,10 @@ def main(argv=None):
     except KeyError as e:
         raise SystemExit(f"--conditions: {e.args[0]}") from None
     grid = [(c, a, s) for c in conditions for a in args.arms for s in settings.seeds]
-    spec = {"conditions": conditions, "arms": list(args.arms), "settings": settings.to_dict(),
+    pinned = settings.to_dict()
+    if not any(ARM_SPECS[a].follows_schedule for a in args.arms):
+        pinned.pop("update_schedule", None)  # no arm of this grid follows it: frozen and AdaJEPA grids resume as before
+    spec = {"conditions": conditions, "arms": list(args.arms), "settings": pinned,
             "checkpoints": str(args.checkpoints)}
     with command_lock(args.out, "evaluation", min_free_mb=20):
         _run_grid(args, settings, conditions, grid, spec, argv)

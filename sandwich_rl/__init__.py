@@ -1,6 +1,6 @@
 """sandwich-rl: TorchRL-native test-time adaptation of latent world models with Sandwich-Residuals."""
 from sandwich_rl.adapter import TestTimeAdapter, latent_prediction_errors
-from sandwich_rl.arms import ARM_SPECS, ARMS, Arm, ArmSpec, LoRALinear, make_arm
+from sandwich_rl.arms import ARM_SPECS, ARMS, UPDATE_SCHEDULES, Arm, ArmSpec, LoRALinear, make_arm
 from sandwich_rl.batched import EpisodeAdam, StackedResiduals, play_episodes
 from sandwich_rl.buffer import AdaptationBuffer
 from sandwich_rl.config import WorldModelConfig
@@ -14,6 +14,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ARMS",
+    "UPDATE_SCHEDULES",
     "ARM_SPECS",
     "AdaptationBuffer",
     "AdaptivePlanningPolicy",

@@ -26,6 +26,7 @@ rank and learning rate are not given by the paper: rank 8 (alpha 16) and 1e-3 ar
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -60,6 +61,9 @@ class ArmSpec:
         batchable: the arm's episodes can share one predictor batch (the pretrained weights stay
             the same in every episode: :func:`sandwich_rl.batched.play_episodes`).
         ablation: a Sandwich ablation (the report's ablation table, not the main ones).
+        follows_schedule: the arm's update schedule is set by :func:`make_arm`'s
+            ``update_schedule`` (the Sandwich family; an AdaJEPA arm and ``sandwich-adajepa``
+            always step in AdaJEPA's loop).
         options: the builder's arguments (``block``: ``"first"``/``"last"``; Sandwich: which
             residuals are kept, as :class:`~sandwich_rl.SandwichResiduals` flags).
 
@@ -81,11 +85,18 @@ class ArmSpec:
     batchable: bool = False
     ablation: bool = False
     options: tuple[tuple[str, object], ...] = ()
+    follows_schedule: bool = False
+
+
+UPDATE_SCHEDULES = ("adajepa", "episode")
+"""How a Sandwich arm steps: ``"adajepa"``, AdaJEPA's loop (a fresh Adam every step, the predictor
+in train mode: the paper's, whose Sandwich arm was added to AdaJEPA's code), or ``"episode"``, one
+Adam per episode with the frozen model in eval mode."""
 
 
 def _sandwich(name: str, label: str, adapts: str, **flags) -> ArmSpec:
     return ArmSpec(name, label, "sandwich", adapts, (LINEAR_LR, MLP_LR), batchable=True,
-                   ablation=bool(flags), options=tuple(sorted(flags.items())))
+                   ablation=bool(flags), options=tuple(sorted(flags.items())), follows_schedule=True)
 
 
 _ADAJEPA = dict(fresh_optimizer=True, train_mode=True)  # AdaJEPA's update loop (the module docstring)
@@ -104,7 +115,7 @@ _SPECS = (
             (LINEAR_LR, MLP_LR), **_ADAJEPA),
     # The paper's N(0, 1e-4) for the MLP residuals' last layer read as a variance (std 1e-2), not a std.
     ArmSpec("sandwich-init1e-2", "Ours (σ=1e-2)", "sandwich", "Sandwich-Residuals, MLP last layers at std 1e-2",
-            (LINEAR_LR, MLP_LR), batchable=True, options=(("init_std", 1e-2),)),
+            (LINEAR_LR, MLP_LR), batchable=True, options=(("init_std", 1e-2),), follows_schedule=True),
     _sandwich("sandwich-no-action", "−r_a", "Sandwich without r_a", action=False),
     _sandwich("sandwich-no-out", "−r_out", "Sandwich without r_v_out, r_p_out", outputs=False),
     _sandwich("sandwich-no-in", "−r_in", "Sandwich without r_a, r_v_in", inputs=False),
@@ -159,6 +170,14 @@ class Arm:
     @property
     def adapts(self) -> bool:
         return bool(self.param_groups)
+
+    @property
+    def update_schedule(self) -> str | None:
+        """``"adajepa"`` (a fresh Adam every step, the predictor in train mode), ``"episode"``
+        (one Adam per episode, eval mode), or ``None`` for an arm that adapts nothing."""
+        if not self.adapts:
+            return None
+        return "adajepa" if self.fresh_optimizer else "episode"
 
     def reset(self) -> None:
         """Restores every trainable parameter to its value when the arm was built (bitwise)."""
@@ -227,7 +246,8 @@ def _inject_lora(module: nn.Module) -> list[nn.Parameter]:
     return params
 
 
-def make_arm(name: str, world_model: JEPAWorldModel, *, init_seed: int = 0, **residual_kwargs) -> Arm:
+def make_arm(name: str, world_model: JEPAWorldModel, *, init_seed: int = 0, update_schedule: str | None = None,
+             **residual_kwargs) -> Arm:
     """Builds an adaptation arm around a pretrained world model.
 
     The world model's own parameters are frozen (``requires_grad_(False)``).
@@ -237,6 +257,9 @@ def make_arm(name: str, world_model: JEPAWorldModel, *, init_seed: int = 0, **re
         world_model: the pretrained model.
         init_seed: seed of the new parameters' random init (residual MLPs, LoRA ``A``), drawn
             without touching the global RNG, so an arm is the same whatever ran before it.
+        update_schedule: one of :data:`UPDATE_SCHEDULES` for the arms that follow one
+            (:attr:`ArmSpec.follows_schedule`); ``None``: the spec's own (``"episode"`` for the
+            Sandwich family). The benchmark's recipes play ``"adajepa"``, the paper's.
         **residual_kwargs: extra :class:`SandwichResiduals` arguments for Sandwich arms.
 
     Examples:
@@ -246,17 +269,26 @@ def make_arm(name: str, world_model: JEPAWorldModel, *, init_seed: int = 0, **re
         99520
         >>> make_arm("frozen", wm).num_trainable
         0
+        >>> arm = make_arm("sandwich", wm, update_schedule="adajepa")
+        >>> arm.fresh_optimizer, arm.update_schedule
+        (True, 'adajepa')
     """
     if name not in ARMS:
         raise ValueError(f"unknown arm {name!r}; choose from {list(ARMS)}")
+    if update_schedule is not None and update_schedule not in UPDATE_SCHEDULES:
+        raise ValueError(f"update_schedule must be one of {UPDATE_SCHEDULES}, got {update_schedule!r}")
+    spec = ARM_SPECS[name]
+    if spec.follows_schedule and update_schedule is not None:
+        adajepa = update_schedule == "adajepa"
+        spec = dataclasses.replace(spec, fresh_optimizer=adajepa, train_mode=adajepa)
     world_model.requires_grad_(False)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(init_seed)
-        return _build_arm(name, world_model, residual_kwargs)
+        return _build_arm(spec, world_model, residual_kwargs)
 
 
-def _build_arm(name: str, world_model: JEPAWorldModel, residual_kwargs: dict) -> Arm:
-    spec = ARM_SPECS[name]
+def _build_arm(spec: ArmSpec, world_model: JEPAWorldModel, residual_kwargs: dict) -> Arm:
+    name = spec.name
     options = dict(spec.options)
     if spec.kind == "frozen":
         return Arm(name, world_model)

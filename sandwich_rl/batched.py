@@ -224,10 +224,11 @@ class EpisodeBatchPlanner:
 def _batched_model(arm: Arm, copies: int):
     """The arm's model with its residuals stacked ``copies`` times (the model itself if frozen)."""
     spec = ARM_SPECS[arm.name]
-    if not spec.batchable or spec.fresh_optimizer:
+    if not spec.batchable or arm.fresh_optimizer:
         raise NotImplementedError(
-            f"arm {arm.name!r} adapts the predictor itself, which differs per episode: "
-            f"play its episodes one at a time (episode batching supports {BATCHABLE_ARMS})"
+            f"arm {arm.name!r} adapts the predictor itself or steps in AdaJEPA's loop (a fresh Adam every "
+            f"step, the predictor in train mode): play its episodes one at a time (episode batching "
+            f"supports {BATCHABLE_ARMS} with update_schedule='episode')"
         )
     if not arm.adapts:
         return arm.model, None, None

@@ -67,6 +67,10 @@ class EvalSettings:
         planning_dtype: ``"float32"`` or ``"bfloat16"``: the dtype of the planner's imagined
             rollouts (:class:`~sandwich_rl.LatentCEMPlanner` ``autocast_dtype``; costs are
             compared in fp32). Every record carries it, and a grid does not resume in another.
+        update_schedule: how the Sandwich arms step (:data:`~sandwich_rl.arms.UPDATE_SCHEDULES`):
+            ``"adajepa"``, the paper's (AdaJEPA's loop), or ``"episode"`` (one Adam per episode,
+            eval mode: the schedule of every grid pinned before this option existed). The
+            records of adapting arms carry the schedule they stepped with.
 
     Examples:
         >>> settings = EVAL_PRESETS["cpu"]
@@ -91,10 +95,15 @@ class EvalSettings:
     online: bool = True
     planning: tuple[tuple[str, Any], ...] = ()
     planning_dtype: str = "float32"
+    update_schedule: str = "adajepa"
 
     def __post_init__(self):
+        from sandwich_rl.arms import UPDATE_SCHEDULES
+
         if self.planning_dtype not in PLANNING_DTYPES:
             raise ValueError(f"planning_dtype must be one of {PLANNING_DTYPES}, got {self.planning_dtype!r}")
+        if self.update_schedule not in UPDATE_SCHEDULES:
+            raise ValueError(f"update_schedule must be one of {UPDATE_SCHEDULES}, got {self.update_schedule!r}")
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
@@ -104,8 +113,10 @@ class EvalSettings:
         out = asdict(self)
         out["seeds"] = list(self.seeds)
         out["planning"] = dict(self.planning)
-        # Left out at their defaults, so grids pinned before these options existed still resume.
-        for key, default in (("init_params", None), ("online", True), ("planning", {}), ("planning_dtype", "float32")):
+        # Left out at the values grids pinned before these options existed were played with, so
+        # those still resume (and only with those values).
+        for key, default in (("init_params", None), ("online", True), ("planning", {}), ("planning_dtype", "float32"),
+                             ("update_schedule", "episode")):
             if out[key] == default:
                 del out[key]
         return out
@@ -121,7 +132,7 @@ RECORD_FIELDS = (
     "condition", "arm", "seed", "episode", "success", "cycles_used", "final_distance",
     "adapt_loss", "prediction_error", "wall_time", "num_trainable", "skipped_steps",
     "checkpoint_hash", "code_version", "start_state", "goal_state", "states", "planning_dtype",
-    "plan_cost",
+    "plan_cost", "update_schedule",
 )
 
 

@@ -150,14 +150,21 @@ def test_each_arm_is_built_as_its_spec_says(wm, name):
     assert arm.adapts == (spec.kind != "frozen")
 
 
-def test_sandwich_in_adajepas_loop_steps_with_a_fresh_adam_and_dropout_on(wm):
-    """The same residuals as ``sandwich``; AdaJEPA's schedule: a new Adam per step, predictor in train mode."""
-    assert make_arm("sandwich-adajepa", wm).num_trainable == make_arm("sandwich", wm).num_trainable
+@pytest.mark.parametrize("name, schedule, adajepa", [
+    ("sandwich", None, False), ("sandwich-adajepa", None, True),
+    ("sandwich", "adajepa", True), ("sandwich", "episode", False), ("sandwich-no-in", "adajepa", True),
+    ("sandwich-adajepa", "episode", True),  # pinned to AdaJEPA's loop whatever the schedule
+])
+def test_the_update_schedule_sets_a_fresh_adam_per_step_and_dropout_on(wm, name, schedule, adajepa):
+    """AdaJEPA's schedule (the paper's): a new Adam per step, predictor in train mode; "episode":
+    one Adam per episode, eval mode. The same residuals either way."""
+    assert make_arm(name, wm, update_schedule=schedule).num_trainable == make_arm(name, wm).num_trainable
+    assert make_arm(name, wm, update_schedule=schedule).update_schedule == ("adajepa" if adajepa else "episode")
     modes = []
     hook = wm.predictor.register_forward_pre_hook(lambda m, _: modes.append(m.training))
     try:
-        for name in ("sandwich", "sandwich-adajepa"):
-            adapter = TestTimeAdapter(make_arm(name, wm))
+        for _ in (0,):
+            adapter = TestTimeAdapter(make_arm(name, wm, update_schedule=schedule))
             optimizers = []  # the objects themselves: a freed one's id can be reused
             g = torch.Generator().manual_seed(0)
             o = obs(wm.config, g)
@@ -169,8 +176,13 @@ def test_sandwich_in_adajepas_loop_steps_with_a_fresh_adam_and_dropout_on(wm):
                 if not any(adapter.optimizer is seen for seen in optimizers):
                     optimizers.append(adapter.optimizer)
                 o = nxt
-            assert len(optimizers) == (3 if name == "sandwich-adajepa" else 1)
-            assert set(modes) == {name == "sandwich-adajepa"}
+            assert len(optimizers) == (3 if adajepa else 1)
+            assert set(modes) == {adajepa}
     finally:
         hook.remove()
     assert not wm.predictor.training  # the step restores eval mode
+
+
+def test_an_unknown_update_schedule_is_refused(wm):
+    with pytest.raises(ValueError, match="update_schedule must be one of"):
+        make_arm("sandwich", wm, update_schedule="paper")

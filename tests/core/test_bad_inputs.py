@@ -133,7 +133,7 @@ def test_unknown_names_list_the_choices():
     with pytest.raises(ValueError, match="unknown arm 'sandwhich'; choose from"):
         make_arm("sandwhich", JEPAWorldModel("tiny"))
     with pytest.raises(KeyError, match="Did you mean 'pusht/kv2x'"):
-        envs.make_env("pusht/kv3x")
+        envs.make_env("pusht/kv2")  # not a token (pusht/kv3x would be a condition: k_v x 3)
     with pytest.raises(KeyError, match="unknown preset 'cpu-maz'"):
         JEPAWorldModel("cpu-maz")
     with pytest.raises(ValueError, match="capacity must be at least 1, got 0"):
@@ -144,11 +144,11 @@ RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
 
 @pytest.mark.parametrize("recipe, argv, message", [
-    ("evaluate.py", ["--conditions", "pusht/kv3x", "--arms", "frozen"], "--conditions: unknown condition 'pusht/kv3x'"),
+    ("evaluate.py", ["--conditions", "pusht/kv2", "--arms", "frozen"], "--conditions: unknown condition 'pusht/kv2'"),
     ("evaluate.py", ["--conditions", "pusht/kv2x", "--arms", "frozen", "--checkpoints", "{tmp}/none"],
      "pusht/kv2x is played on the checkpoint .*/none/pusht: .* is not a checkpoint"),
     ("pretrain.py", ["--data", "{tmp}/nodata", "--run-dir", "{tmp}/run"], "nodata holds no buffer written by recipes/collect.py"),
-    ("collect.py", ["--condition", "pusht/kv3x"], None),  # argparse's usage error: exit status 2
+    ("collect.py", ["--condition", "pusht/kv2"], None),  # argparse's usage error: exit status 2
 ])
 def test_recipes_exit_with_a_message_not_a_traceback(tmp_path, monkeypatch, recipe, argv, message):
     argv = [a.format(tmp=tmp_path) for a in argv] + ["--out", str(tmp_path / "out")]

@@ -340,3 +340,20 @@ def test_killing_a_process_backend_run_ends_its_workers(tmp_path, checkpoints):
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def test_sandwich_steps_in_the_papers_schedule_by_default_and_records_name_it(monkeypatch, tmp_path, checkpoints):
+    base = ["--conditions", "medium_maze/damping50x", "--preset", "smoke", "--episodes", 1,
+            "--checkpoints", checkpoints]
+    evaluate(monkeypatch, *base, "--arms", "frozen", "sandwich", "predfirst", "--out", tmp_path / "paper")
+    schedule = {r["arm"]: r.get("update_schedule") for r in RecordStore(tmp_path / "paper").load()}
+    assert schedule == {"frozen": None, "sandwich": "adajepa", "predfirst": "adajepa"}
+    assert json.loads((tmp_path / "paper" / "grid.json").read_text())["settings"]["update_schedule"] == "adajepa"
+    evaluate(monkeypatch, *base, "--arms", "sandwich", "--update-schedule", "episode", "--out", tmp_path / "ep")
+    assert [r["update_schedule"] for r in RecordStore(tmp_path / "ep").load()] == ["episode"]
+    # a grid pinned without the option was played one Adam per episode: it resumes only so
+    assert "update_schedule" not in json.loads((tmp_path / "ep" / "grid.json").read_text())["settings"]
+    with pytest.raises(SystemExit, match=r"settings\.update_schedule"):
+        evaluate(monkeypatch, *base, "--arms", "sandwich", "--out", tmp_path / "ep")
+    evaluate(monkeypatch, *base, "--arms", "frozen", "--out", tmp_path / "frozen")  # no arm follows it: not pinned
+    assert "update_schedule" not in json.loads((tmp_path / "frozen" / "grid.json").read_text())["settings"]
