@@ -467,12 +467,11 @@ def register_cube() -> list[str]:
         >>> register_cube()  # doctest: +SKIP
         ['cube/none', 'cube/light0.3', 'cube/camera10', 'cube/armgain0.5']
     """
-    from envs.registry import Condition, ShiftSpec, get_condition, register_condition  # the task is registered there
+    from envs.registry import Condition, ShiftSpec, list_conditions, register_condition  # the task is registered there
+    registered = set(list_conditions("all"))  # (get_condition would register a name of known tokens itself)
     for name, (kind, transform, args) in CUBE_CONDITIONS.items():
         spec_kind = "dynamics" if kind == "dynamics" else "appearance"
         shifts = () if transform is None else (ShiftSpec(transform, args, spec_kind),)
-        try:
-            get_condition(name)
-        except KeyError:
+        if name not in registered:
             register_condition(Condition(name, "cube", "cube", "IV", "cube", kind, {}, shifts))
     return list(CUBE_CONDITIONS)
