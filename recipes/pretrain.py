@@ -114,8 +114,8 @@ def parse_args(argv=None):
     p.add_argument("--logger", default="csv", choices=LOGGERS,
                    help="TorchRL logger of losses, held-out error, learning rate and step time (csv: RUN_DIR/logs/scalars)")
     p.add_argument("--autocast", choices=["none", "bfloat16"], default="none",
-                   help="run the training forward passes under autocast in this dtype (the loss, the "
-                        "optimiser and the held-out error stay fp32); recorded in the checkpoint's card")
+                   help="run the training forward passes and the loss under autocast in this dtype (the "
+                        "weights, AdamW and the held-out error stay fp32); recorded in the checkpoint's card")
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -367,11 +367,11 @@ def _pretrain(args, argv):
         with autocast():
             loss, parts = pretraining_loss(
                 model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
-            visual_variance_weight=args.visual_variance_weight,
-            visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
-            decoder=decoder, reconstruction_weight=args.reconstruction_weight,
-            straightening_weight=args.straightening_weight, rollout_steps=args.rollout_steps,
-        )
+                visual_variance_weight=args.visual_variance_weight,
+                visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
+                decoder=decoder, reconstruction_weight=args.reconstruction_weight,
+                straightening_weight=args.straightening_weight, rollout_steps=args.rollout_steps,
+            )
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite pretraining loss at step {step}: {parts}")
         optimizer.zero_grad(set_to_none=True)
