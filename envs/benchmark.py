@@ -20,8 +20,8 @@ from torchrl.envs import InitTracker
 
 from envs.push import SHAPES, ExploratoryGoalSource
 from envs.registry import get_condition, get_task, make_env, resolve
-from sandwich_rl.arms import ARM_SPECS, make_arm
-from sandwich_rl.batched import play_episodes
+from sandwich_rl.arms import make_arm
+from sandwich_rl.batched import can_batch, play_episodes
 from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, code_version, episode_seed,
                                     run_episode)
 from sandwich_rl.offline import load_arm_parameters
@@ -134,8 +134,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
             on_episode(record)
 
     filmed = [e for e in todo if e < video]
-    batched = (batch_episodes > 1 and ARM_SPECS[arm_name].batchable and not arm.fresh_optimizer
-               and settings.reset == "episode")
+    batched = batch_episodes > 1 and can_batch(arm) and settings.reset == "episode"
     if filmed or not batched:
         env = cell_env()
         for episode in filmed if batched else todo:

@@ -40,7 +40,7 @@ from sandwich_rl.policy import context_history
 from sandwich_rl.residuals import SandwichResiduals
 from sandwich_rl.world_model import device_of
 
-__all__ = ["StackedResiduals", "EpisodeAdam", "EpisodeBatchPlanner", "play_episodes", "BATCHABLE_ARMS"]
+__all__ = ["StackedResiduals", "EpisodeAdam", "EpisodeBatchPlanner", "play_episodes", "can_batch", "BATCHABLE_ARMS"]
 
 
 class _StackedLinear(nn.Module):
@@ -209,10 +209,7 @@ class EpisodeBatchPlanner:
         blocks ``past_actions (e, T - 1, frameskip, action_in)``, goals ``goal_v (e, ...)``.
         """
         pl = self.planner
-        e, shape = len(rows), pl.action_spec.shape
-        mean = torch.zeros(e, pl.horizon, *shape, device=z_v.device)
-        if pl.warm_start and self.plans is not None:
-            mean = pl.warm_start_mean(self.plans[rows])
+        mean = pl.initial_means(None if self.plans is None else self.plans[rows], len(rows), z_v.device)
         plans = pl.cem(z_v, z_p, past_actions, goal_v, goal_p, mean, [self.generators[int(i)] for i in rows])
         if self.plans is None:
             self.plans = torch.zeros(self.copies, *plans.shape[1:], device=plans.device)
@@ -221,10 +218,15 @@ class EpisodeBatchPlanner:
         return plans.clone()
 
 
+def can_batch(arm: Arm) -> bool:
+    """Whether :func:`play_episodes` can play ``arm``: its spec is batchable (the pretrained
+    weights are the same in every episode) and it keeps one Adam per episode."""
+    return ARM_SPECS[arm.name].batchable and not arm.fresh_optimizer
+
+
 def _batched_model(arm: Arm, copies: int):
     """The arm's model with its residuals stacked ``copies`` times (the model itself if frozen)."""
-    spec = ARM_SPECS[arm.name]
-    if not spec.batchable or arm.fresh_optimizer:
+    if not can_batch(arm):
         raise NotImplementedError(
             f"arm {arm.name!r} adapts the predictor itself or steps in AdaJEPA's loop (a fresh Adam every "
             f"step, the predictor in train mode): play its episodes one at a time (episode batching "

@@ -249,19 +249,18 @@ class LatentCEMPlanner(MPCPlannerBase):
         Runs under :func:`torch.inference_mode`; the plan it returns is an ordinary tensor, so it
         can enter the adaptation buffer and a backward pass later.
         """
-        device = z_v.device
-        shape = self.action_spec.shape
-        mean = torch.zeros(1, self.horizon, *shape, device=device)  # in planning units: the data's mean block
-        if self.warm_start and self._plan is not None:
-            mean = self.warm_start_mean(self._plan.unsqueeze(0))
+        mean = self.initial_means(None if self._plan is None else self._plan.unsqueeze(0), 1, z_v.device)
         plan = self.cem(z_v, z_p, past_actions.unsqueeze(0), goal_v, goal_p, mean, [self.generator])
         self._plan = plan[0].clone()
         self.cycle += 1
         return self._plan
 
-    def warm_start_mean(self, plans: torch.Tensor) -> torch.Tensor:
-        """Previous plans ``(E, horizon, frameskip, action_in)`` → the next call's initial means in
-        planning units: shifted by one block and padded with the data's mean block (zeros)."""
+    def initial_means(self, plans: torch.Tensor | None, count: int, device) -> torch.Tensor:
+        """The CEM means ``(count, horizon, frameskip, action_in)`` in planning units that ``count``
+        episodes start a call from: with a warm start, their previous ``plans`` shifted by one
+        block and padded with the data's mean block (zeros); otherwise (or without plans) zeros."""
+        if not self.warm_start or plans is None:
+            return torch.zeros(count, self.horizon, *self.action_spec.shape, device=device)
         pad = torch.zeros(plans.shape[0], 1, *plans.shape[2:], device=plans.device)
         return torch.cat([self.to_planning_units(plans[:, 1:]), pad], 1)
 

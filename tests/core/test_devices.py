@@ -43,7 +43,7 @@ def test_cem_makes_its_tensors_on_the_models_device():
     assert plan.device.type == "meta" and plan.shape == (planner.horizon, wm.config.frameskip, wm.config.action_in)
     assert planner.optimize(z_v, None, past, goal, None).device.type == "meta"  # the warm start too
     two = planner.cem(z_v.expand(2, -1, -1), None, past.expand(2, -1, -1, -1), goal.expand(2, -1), None,
-                      planner.warm_start_mean(torch.stack([plan, plan])), [torch.Generator(), torch.Generator()])
+                      planner.initial_means(torch.stack([plan, plan]), 2, "meta"), [torch.Generator(), torch.Generator()])
     assert two.device.type == "meta" and two.shape == (2, *plan.shape)  # several episodes at once
 
 
