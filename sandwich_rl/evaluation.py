@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from sandwich_rl.adapter import TestTimeAdapter
+from sandwich_rl.arms import UPDATE_SCHEDULES
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy, episode_seed
 
@@ -98,8 +99,6 @@ class EvalSettings:
     update_schedule: str = "adajepa"
 
     def __post_init__(self):
-        from sandwich_rl.arms import UPDATE_SCHEDULES
-
         if self.planning_dtype not in PLANNING_DTYPES:
             raise ValueError(f"planning_dtype must be one of {PLANNING_DTYPES}, got {self.planning_dtype!r}")
         if self.update_schedule not in UPDATE_SCHEDULES:

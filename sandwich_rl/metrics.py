@@ -11,7 +11,7 @@ import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 
-__all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "mean_std"]
+__all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "mean_std", "mean_se"]
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -23,6 +23,17 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     if n == 1:
         return mean, 0.0
     return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+
+
+def mean_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (NaN for fewer than two values: undefined).
+
+    Examples:
+        >>> mean_se([10.0, 0.0])
+        (5.0, 5.0)
+    """
+    mean, std = mean_std(values)
+    return mean, std / math.sqrt(len(values)) if len(values) > 1 else math.nan
 
 
 def seed_rates(records: Iterable[dict]) -> dict[tuple[str, str, int], float]:
@@ -95,6 +106,4 @@ def paired_difference(
         (50.0, 50.0, 2)
     """
     diffs = paired_differences(records, arm, baseline, conditions)
-    mean, std = mean_std(diffs)
-    se = std / math.sqrt(len(diffs)) if len(diffs) > 1 else math.nan  # undefined for one pair
-    return mean, se, len(diffs)
+    return (*mean_se(diffs), len(diffs))

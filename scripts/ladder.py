@@ -20,8 +20,8 @@ scored on the same episodes (same conditions, seeds, start/goal pairs and planne
 rungs compare pair by pair: the table gives each rung's success, its paired wins and losses
 against another rung on the episodes both played (same seed and episode: the same start/goal
 pair and planner noise) with the exact McNemar p-value, ``--first N`` the same on the first ``N``
-episodes (over several seeds also the per-seed paired difference of success rates, mean ±
-s.e.), the mean final distance to the goal (the task's units: px of the block for the push
+episodes (over several seeds also each seed's success rate and the per-seed paired difference,
+mean ± s.e.), the mean final distance to the goal (the task's units: px of the block for the push
 tasks, cells for the mazes) and the seconds one failing episode took.
 """
 from __future__ import annotations
@@ -35,12 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import mcnemar_exact, mean_std  # noqa: E402
-
-
-def mean_se(xs: list[float]) -> tuple[float, float]:
-    mean, std = mean_std(xs)
-    return mean, std / len(xs) ** 0.5
+from sandwich_rl.metrics import mcnemar_exact, mean_se  # noqa: E402
 
 
 def rung_dir(directory: Path, rung: dict) -> Path:
@@ -89,6 +84,11 @@ def markdown(rows: list[dict]) -> str:
     for row in rows:
         out = row["outcomes"]
         wins = f"{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
+        seeds = sorted({seed for seed, _ in out})
+        if len(seeds) > 1:
+            per_seed = (100 * sum(v for (s, _), v in out.items() if s == seed) / sum(s == seed for s, _ in out)
+                        for seed in seeds)
+            wins += "; per seed " + ", ".join(f"{r:.0f}" for r in per_seed)
         paired = "–"
         base = None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
         if base is not None:
