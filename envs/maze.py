@@ -471,6 +471,27 @@ class PointMazeEnv(EnvBase):
         self._maze.renderer.update_scene(self._maze.data, camera="top")
         return self._maze.renderer.render()
 
+    def proprio_pixels(self, proprio) -> np.ndarray:
+        """Where proprio readings ``(..., 4)`` put the agent in the rendered frame: ``(..., 2)``
+        image coordinates ``(column, row)``, the frame spanning ``[0, image_size]`` (pixel ``(i, j)``
+        has its centre at ``(j + 0.5, i + 0.5)``), through the top camera's orthographic projection.
+
+        Examples:
+            >>> env = PointMazeEnv("medium", image_size=64)
+            >>> env.proprio_pixels(np.array([3.5, 3.5, 0.0, 0.0])).round(1).tolist()  # the maze's centre
+            [32.0, 32.0]
+        """
+        maze = self._maze
+        camera = maze.model.camera("top").id
+        position = np.zeros(np.shape(proprio)[:-1] + (3,))
+        position[..., :2] = np.asarray(proprio, dtype=np.float64)[..., :2]
+        rotation = maze.data.cam_xmat[camera].reshape(3, 3)  # columns: the camera's axes in the world
+        local = (position - maze.data.cam_xpos[camera]) @ rotation  # camera frame; it looks along -z
+        extent = float(maze.model.cam_fovy[camera])  # orthographic: the visible height in metres
+        column = (local[..., 0] / extent + 0.5) * self.image_size
+        row = (0.5 - local[..., 1] / extent) * self.image_size
+        return np.stack([column, row], -1)
+
     def proprio(self) -> np.ndarray:
         """``(qpos x, qpos y, qvel x, qvel y)``: for the point mass proprio is the full state."""
         return self.get_state()

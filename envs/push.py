@@ -419,6 +419,17 @@ class PushEnv(EnvBase):
         self._block.velocity = (0.0, 0.0)
         self._block.angular_velocity = 0.0
 
+    def proprio_pixels(self, proprio) -> np.ndarray:
+        """Where proprio readings ``(..., 4)`` put the agent in the rendered frame: ``(..., 2)``
+        image coordinates ``(column, row)``, the frame spanning ``[0, image_size]``.
+
+        Examples:
+            >>> env = PushEnv(image_size=64)
+            >>> env.proprio_pixels(np.array([256.0, 128.0, 0.0, 0.0])).tolist()
+            [32.0, 16.0]
+        """
+        return np.asarray(proprio, dtype=np.float64)[..., :2] * (self.image_size / CANVAS)
+
     def proprio(self) -> np.ndarray:
         """Agent (x, y, vx, vy) in px and px/s."""
         return self.get_state()[[0, 1, 5, 6]]

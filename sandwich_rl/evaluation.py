@@ -303,19 +303,27 @@ def run_episode(env, policy: AdaptivePlanningPolicy, seed: int, settings: EvalSe
     """Plays one episode from ``env.set_seed(seed)``; returns the measured part of its record.
 
     The global torch RNG is seeded too: AdaJEPA arms adapt with dropout on. With ``video``, the
-    episode is also written there as a GIF (:mod:`sandwich_rl.video`, captioned ``title``).
+    episode is also written there as a GIF (:mod:`sandwich_rl.video`, captioned ``title``); where
+    the env maps proprio to the frame (``proprio_pixels``, the maze and pushing envs) and the model
+    has proprio, each frame shows the path the model imagines along its plan. Filming changes
+    nothing in the record but its wall time.
     """
     torch.manual_seed(seed)
     env.set_seed(seed)
     policy.reset(seed=seed)
     skipped = policy.adapter.skipped_steps
+    to_pixels = getattr(getattr(env, "base_env", env), "proprio_pixels", None) if video is not None else None
+    policy.imagine = to_pixels is not None
     t0 = time.perf_counter()
-    rollout = env.rollout(settings.cycles, policy, break_when_any_done=settings.early_stop)
+    try:
+        rollout = env.rollout(settings.cycles, policy, break_when_any_done=settings.early_stop)
+    finally:
+        policy.imagine = False
     wall = time.perf_counter() - t0
     if video is not None:
         from sandwich_rl.video import episode_frames, write_gif
 
-        write_gif(video, episode_frames(rollout, title))
+        write_gif(video, episode_frames(rollout, title, to_pixels=to_pixels))
     return episode_record(
         rollout["next", "success"].reshape(-1).tolist(),
         float(rollout["next", "distance"][-1]),

@@ -52,7 +52,10 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
     produced and takes one adaptation step (with gradients enabled even under a collector's
     ``no_grad``); (2) plans from the last ``K`` frames with :class:`LatentCEMPlanner`; (3) writes
     the first action block, the adaptation loss, the one-step prediction error and the plan's
-    cost (``plan_cost``: the planner's :attr:`~LatentCEMPlanner.last_cost`).
+    cost (``plan_cost``: the planner's :attr:`~LatentCEMPlanner.last_cost`). With :attr:`imagine`
+    set (a model with proprio), it also writes ``imagined_proprio`` ``(horizon, proprio_in)``: the
+    proprio the model predicts along the whole plan, decoded
+    (:meth:`~sandwich_rl.JEPAWorldModel.decode_proprio`); it changes nothing the episode does.
 
     The env must carry an ``is_init`` key: add :class:`torchrl.envs.InitTracker` to it. An env
     that gives the frames before the start (``context_pixels``/``context_action``) has them put in
@@ -102,6 +105,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         self.in_keys = list(planner.in_keys) + ["is_init"]
         self.out_keys = [action_key, "adapt_loss", "prediction_error", "plan_cost"]
         self.episode = -1
+        self.imagine = False
         self._history: deque = deque(maxlen=planner.model.config.history - 1)
         self._last: tuple[TensorDictBase, torch.Tensor] | None = None
         self._fresh = False
@@ -161,4 +165,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         tensordict.set("adapt_loss", torch.tensor([loss], dtype=torch.float32))
         tensordict.set("prediction_error", torch.tensor([error], dtype=torch.float32))
         tensordict.set("plan_cost", torch.tensor([self.planner.last_cost], dtype=torch.float32))
+        if self.imagine and self.planner.model.config.has_proprio:
+            _, pred_p = self.planner.predict_sequences(plan_td, self.planner.plan.unsqueeze(0))
+            tensordict.set("imagined_proprio", self.planner.model.decode_proprio(pred_p[0]).to(action.device))
         return tensordict

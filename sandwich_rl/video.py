@@ -5,7 +5,11 @@ beside the records (``OUT/videos/<condition>/<arm>/seed<s>/ep<e>.gif``). Each fr
 frame (left) and the goal frame (right), enlarged, under a line with the cycle and the cost of
 the plan made from it (the latent distance the model expects the plan to leave to the goal), and a
 line with the adaptation loss of the step taken after that cycle's block and the one-step
-prediction error; a frame bordered green is a success. :func:`side_by_side` puts two arms' videos of the same episode next to each
+prediction error; a frame bordered green is a success. Where the rollout carries the proprio the
+model imagines along its plan (``imagined_proprio``, see
+:class:`~sandwich_rl.AdaptivePlanningPolicy`) and a map from proprio to the frame is given
+(``to_pixels``, e.g. ``PointMazeEnv.proprio_pixels``), the observed frame shows that imagined path
+in magenta, a dot at the end of each planned block, from the agent's measured position. :func:`side_by_side` puts two arms' videos of the same episode next to each
 other (``docs/medium_maze_damping50x.gif``).
 
 Examples:
@@ -33,6 +37,7 @@ __all__ = ["count_frames", "episode_frames", "side_by_side", "write_gif"]
 SCALE = 4
 TEXT_H = 14
 _SUCCESS = (40, 200, 60)
+_PATH = (230, 0, 200)
 
 
 def _image(pixels) -> Image.Image:
@@ -41,13 +46,31 @@ def _image(pixels) -> Image.Image:
 
 
 def _fmt(x: float) -> str:
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3g}"
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3g}"
 
 
-def episode_frames(rollout, title: str = "") -> list[Image.Image]:
+def _draw_path(view: Image.Image, points: np.ndarray) -> None:
+    """Draws ``points`` ``(n, 2)`` (frame coordinates, the first one the agent) on an enlarged frame."""
+    xy = [tuple(p) for p in (np.asarray(points, dtype=np.float64) * SCALE).tolist()]
+    draw = ImageDraw.Draw(view)
+    draw.line(xy, fill=_PATH, width=2)
+    for x, y in xy[1:]:
+        draw.ellipse([x - 2.5, y - 2.5, x + 2.5, y + 2.5], fill=_PATH)
+
+
+def episode_frames(rollout, title: str = "", to_pixels=None) -> list[Image.Image]:
     """One image per observation of an episode ``rollout`` (``env.rollout`` of the planning
-    policy): its ``T`` observed frames and the last next frame, each beside the goal frame."""
+    policy): its ``T`` observed frames and the last next frame, each beside the goal frame.
+
+    ``to_pixels`` maps proprio readings ``(n, proprio_in)`` to frame coordinates ``(n, 2)``
+    (column, row; the frame spans ``[0, size]``): with it and a rollout holding
+    ``imagined_proprio`` ``(T, horizon, proprio_in)``, each planning frame shows the imagined path.
+    """
     pixels = list(rollout["pixels"]) + [rollout["next", "pixels"][-1]]
+    paths = []
+    if to_pixels is not None and "imagined_proprio" in rollout.keys():
+        measured, imagined = rollout["proprio"].cpu().numpy(), rollout["imagined_proprio"].cpu().numpy()
+        paths = [to_pixels(np.concatenate([measured[t][None], imagined[t]])) for t in range(len(imagined))]
     goal = _image(rollout["goal_pixels"][0])
     losses = rollout["adapt_loss"].reshape(-1).tolist() if "adapt_loss" in rollout.keys() else []
     errors = rollout["prediction_error"].reshape(-1).tolist() if "prediction_error" in rollout.keys() else []
@@ -56,6 +79,8 @@ def episode_frames(rollout, title: str = "") -> list[Image.Image]:
     frames = []
     for t, obs in enumerate(pixels):
         view = _image(obs)
+        if t < len(paths):
+            _draw_path(view, paths[t])
         canvas = Image.new("RGB", (view.width + goal.width + 6, view.height + 2 * TEXT_H + 6), "white")
         canvas.paste(view, (2, 2 * TEXT_H + 4))
         canvas.paste(goal, (view.width + 4, 2 * TEXT_H + 4))
@@ -66,7 +91,8 @@ def episode_frames(rollout, title: str = "") -> list[Image.Image]:
             line = f"adapt loss {_fmt(losses[t])}  pred err {_fmt(errors[t] if t < len(errors) else None)}"
         else:
             line = "end of episode"
-        draw.text((2, TEXT_H + 1), line + "   (observed | goal)", fill="black")
+        legend = "   (observed, imagined path | goal)" if t < len(paths) else "   (observed | goal)"
+        draw.text((2, TEXT_H + 1), line + legend, fill="black")
         if t > 0 and success[t - 1]:
             draw.rectangle([0, 2 * TEXT_H + 2, view.width + 3, canvas.height - 1], outline=_SUCCESS, width=2)
         frames.append(canvas)

@@ -204,6 +204,26 @@ class _VectorEncoder(nn.Module):
         return self.norm(self.proj((x - self.mean) / self.std))
 
     @torch.no_grad()
+    def invert(self, z: torch.Tensor) -> torch.Tensor:
+        """The raw input ``(..., *in_shape)`` whose encoding is nearest ``z (..., out_dim)``.
+
+        LayerNorm drops its input's mean ``m`` and scale ``s``, but with ``u = (z - beta) / gamma``
+        the pre-norm features are ``s u + m``, and ``proj(x) = s u + m`` is linear in
+        ``(x, s, m)``: one least-squares solve per vector. It is exact for an encoding
+        (``out_dim >= n + 2``) and the nearest reading for a predicted latent, which need not be
+        an encoding of anything.
+        """
+        w, b = self.proj.weight.float(), self.proj.bias.float()  # (D, n), (D,)
+        d, n = w.shape
+        if d < n + 2:
+            raise ValueError(f"{self.name} encoder of width {d} cannot be inverted for {n} inputs (needs {n + 2})")
+        lead = z.shape[:-1]
+        u = ((z.float() - self.norm.bias) / self.norm.weight).reshape(-1, d, 1)
+        a = torch.cat([w.expand(u.shape[0], d, n), -u, -torch.ones_like(u)], -1)  # (B, D, n + 2)
+        sol = torch.linalg.lstsq(a, (-b).expand(u.shape[0], d).unsqueeze(-1)).solution[..., :n, 0]
+        return (sol * self.std + self.mean).reshape(*lead, *self.in_shape)
+
+    @torch.no_grad()
     def restandardise(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         """Sets new ``mean``/``std`` buffers and refolds ``proj`` so the encoder's output is unchanged.
 
@@ -487,6 +507,22 @@ class JEPAWorldModel(TensorDictSequential):
                 raise ValueError("this world model needs proprio observations")
             z_p = self.proprio_encoder(proprio)
         return z_v, z_p
+
+    def decode_proprio(self, z_p: torch.Tensor) -> torch.Tensor:
+        """The proprio readings ``(..., proprio_in)`` nearest to latents ``z_p (..., proprio_dim)``
+        (the frozen proprio encoder inverted by least squares): what the model imagines the
+        agent's position and velocity to be, e.g. along a plan (episode videos draw it).
+
+        Examples:
+            >>> import torch
+            >>> wm = JEPAWorldModel("tiny").eval()
+            >>> proprio = torch.tensor([[1.0, 2.0, -0.5, 0.25]])
+            >>> torch.allclose(wm.decode_proprio(wm.proprio_encoder(proprio)), proprio, atol=1e-3)
+            True
+        """
+        if not self.config.has_proprio:
+            raise ValueError("this world model has no proprio encoder (proprio_in = 0)")
+        return self.proprio_encoder.invert(z_p)
 
     @property
     def action_statistics(self) -> tuple[torch.Tensor, torch.Tensor]:

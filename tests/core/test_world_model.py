@@ -141,3 +141,22 @@ def test_spatial_head_keeps_the_grid_in_one_token(tmp_path):
     assert JEPAWorldModel.from_checkpoint(tmp_path).config.head == "spatial"
     with pytest.raises(ValueError, match="divisible"):
         WorldModelConfig.preset("cpu-push", image_size=64, encoder_channels=(32, 64, 128), head="spatial", visual_dim=100)
+
+
+def test_decode_proprio_inverts_the_proprio_encoder_and_refuses_what_it_cannot():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+    with torch.no_grad():  # a trained-looking encoder: nontrivial statistics and LayerNorm affine
+        wm.proprio_encoder.norm.weight.uniform_(0.5, 2.0)
+        wm.proprio_encoder.norm.bias.normal_()
+        wm.proprio_encoder.restandardise(torch.tensor([3.0, 4.0, 0.0, 0.1]), torch.tensor([2.0, 1.5, 1.9, 0.5]))
+    proprio = torch.randn(7, 3, 4) * 3
+    with torch.no_grad():
+        decoded = wm.decode_proprio(wm.proprio_encoder(proprio))
+    assert decoded.shape == proprio.shape
+    assert torch.allclose(decoded, proprio, atol=1e-3)
+    with pytest.raises(ValueError, match="no proprio encoder"):
+        JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).decode_proprio(torch.zeros(10))
+    narrow = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_dim=5))
+    with pytest.raises(ValueError, match="width 5 cannot be inverted for 4 inputs"):
+        narrow.decode_proprio(torch.zeros(5))

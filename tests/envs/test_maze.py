@@ -200,3 +200,22 @@ def test_recolouring_agent_changes_only_agent_pixels(env):
     assert np.all(np.linalg.norm(changed + 0.5 - centre, axis=1) <= radius_px + 1.0)
     assert np.all(after[tuple(changed.T)][:, 0] > after[tuple(changed.T)][:, 2])
     np.testing.assert_array_equal(env.render_frame(), before)
+
+
+def _agent_centroid(frame: np.ndarray, rgb) -> tuple[float, float]:
+    """(column, row) of the agent's pixels' centres, the frame spanning [0, size]."""
+    rows, cols = np.nonzero(np.abs(frame.astype(int) - np.array(rgb)).sum(-1) < 60)
+    assert len(rows) > 0
+    return cols.mean() + 0.5, rows.mean() + 0.5
+
+
+@pytest.mark.parametrize("layout", ["medium", "diverse_test"])
+def test_proprio_pixels_is_where_the_agent_is_drawn(layout):
+    env = PointMazeEnv(layout, image_size=64, seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        env.set_state(env.sample_random_start(rng))
+        centroid = _agent_centroid(env.render_frame(), env.render_colors["agent"])
+        assert np.abs(env.proprio_pixels(env.proprio()) - centroid).max() < 0.75
+    batch = np.stack([env.proprio(), env.proprio() + 1.0])
+    assert env.proprio_pixels(batch).shape == (2, 2)

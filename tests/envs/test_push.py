@@ -281,3 +281,14 @@ def test_action_noise_jitters_the_blocks_and_the_pusher_still_pushes():
     assert moved1 > 0.6 * moved0
     with pytest.raises(ValueError, match="action_noise"):
         ExploratoryPusher(action_noise=-0.1)
+
+
+def test_proprio_pixels_is_where_the_agent_is_drawn(env):
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        state = env.random_state(rng)
+        env.set_state(state)
+        frame = env.render_frame().astype(int)
+        rows, cols = np.nonzero(np.abs(frame - np.array(env.render_colors["agent"])).sum(-1) < 60)
+        centroid = (cols.mean() + 0.5, rows.mean() + 0.5)
+        assert np.abs(env.proprio_pixels(env.proprio()) - centroid).max() < 0.75

@@ -191,6 +191,24 @@ def test_video_writes_a_decodable_gif_per_filmed_episode(monkeypatch, tmp_path, 
     assert count_frames(tmp_path / "both.gif") == EVAL_PRESETS["smoke"].cycles + 1
 
 
+def test_a_filmed_episode_shows_the_imagined_path_and_records_what_an_unfilmed_one_does(tmp_path, checkpoints):
+    from PIL import Image
+
+    from envs.benchmark import video_path
+    from sandwich_rl.video import _PATH
+
+    settings = EVAL_PRESETS["smoke"]
+    for arm in ("frozen", "sandwich"):
+        for film in (0, 1):
+            run_cell("medium_maze/none", arm, 0, settings, checkpoints, tmp_path / f"film{film}", video=film)
+        filmed, plain = (stable(RecordStore(tmp_path / f"film{f}").load()) for f in (1, 0))
+        assert filmed == plain  # decoding the imagined path consumes no noise and changes no state
+        with Image.open(video_path(tmp_path / "film1", "medium_maze/none", arm, 0, 0)) as gif:
+            first = np.asarray(gif.convert("RGB"))
+        magenta = (np.abs(first.astype(int) - np.array(_PATH)).sum(-1) < 60).sum()
+        assert magenta > 20  # the path is drawn on the first planning frame
+
+
 def test_paired_design_same_starts_and_goals_across_arms(tmp_path, checkpoints):
     settings = EVAL_PRESETS["smoke"]
     for arm in ("frozen", "sandwich", "predfirst"):
