@@ -1,16 +1,20 @@
 """One CEM planning cycle, four ways, on one thread: TorchRL's CEMPlanner, a plain rollout, ours fp32/bf16.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_planner.py [--paper-iters 2] [--paper-candidates 200]
+    OMP_NUM_THREADS=1 python benchmarks/bench_planner.py [--paper-iters 2] [--paper-candidates 200] [--compile]
 
 (a) ``torchrl.modules.planners.CEMPlanner`` over an EnvBase whose state is the K-frame latent
 window (one predictor call per step, reward = -MSE to the goal latent, the (5, 2) action block
 flattened to 10); (b) CEM re-implemented with every window rebuilt and run through the full
 predictor; (c) :class:`LatentCEMPlanner` fp32; (d) the same under bf16 autocast. All times are
-from this run; ratios are to (a).
+from this run; ratios are to (a). The CPU's model and its fp32 and bf16 matrix-product peaks head
+the output; each predictor call's rate is read against the peak of its own dtype. ``--compile``
+adds eager against ``torch.compile`` for the rollout call, timed alternately.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import statistics
 import time
 from pathlib import Path
 
@@ -133,6 +137,61 @@ def time_breakdown(fn) -> dict:
     return shares
 
 
+def cpu_model() -> str:
+    """The CPU's model name and its bf16 matrix instructions, as /proc/cpuinfo gives them."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown CPU"
+    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
+    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
+    isa = [f for f in ("avx512_bf16", "amx_bf16") if f in flags]
+    return f"{name} ({', '.join(isa) or 'no bf16 matrix instructions'})"
+
+
+def matmul_peaks() -> dict:
+    """GFLOP/s of one 2048^2 square product per dtype, on the current threads."""
+    peaks = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        a = torch.randn(2048, 2048).to(dtype)
+        peaks[dtype] = 2 * 2048**3 / timed(lambda: a @ a, 3) / 1e9
+    return peaks
+
+
+def compile_section(wm, n=200, horizon=5, repeats=15):
+    """Eager against ``torch.compile`` (fixed shapes) for the planner's rollout call, fp32 and bf16.
+
+    The two are timed alternately in one run, so load on the machine falls on both alike; the
+    compile time is the first call's.
+    """
+    cfg = wm.config
+    g = torch.Generator().manual_seed(0)
+    z_v, z_p = torch.randn(1, cfg.history, cfg.visual_dim, generator=g), torch.randn(1, cfg.history, cfg.proprio_dim, generator=g)
+    z_a = torch.randn(n, cfg.history + horizon - 1, cfg.action_dim, generator=g)
+    print(f"\n== torch.compile of the rollout ({n} candidates, a full {cfg.history}-frame context, horizon {horizon})")
+    for dtype in (torch.float32, torch.bfloat16):
+        compiled = torch.compile(wm.rollout, dynamic=False)
+
+        def call(fn):
+            ctx = torch.autocast("cpu", dtype) if dtype != torch.float32 else contextlib.nullcontext()
+            with torch.inference_mode(), ctx:
+                return fn(z_v, z_p, z_a, horizon)
+
+        t0 = time.perf_counter()
+        call(compiled)
+        compile_s = time.perf_counter() - t0
+        times = {"eager": [], "compiled": []}
+        for _ in range(repeats):
+            for name, fn in (("eager", wm.rollout), ("compiled", compiled)):
+                t0 = time.perf_counter()
+                call(fn)
+                times[name].append(time.perf_counter() - t0)
+        eager, comp = (statistics.median(times[k]) for k in ("eager", "compiled"))
+        diff = float((call(wm.rollout)[0].float() - call(compiled)[0].float()).abs().max())
+        print(f"  {str(dtype).split('.')[-1]:9s} eager {eager * 1e3:7.1f} ms   compiled {comp * 1e3:7.1f} ms   "
+              f"x{eager / comp:.2f}   (compiling: {compile_s:.0f} s; max |difference| of the predicted latents {diff:.1e})")
+
+
 def section(name, wm, iters, n, peak):
     z_v, z_p, past, goal_v = inputs(wm)
     cfg = wm.config
@@ -155,7 +214,13 @@ def section(name, wm, iters, n, peak):
         t = timed(calls) / 5
     rate = predictor_flops(cfg, n, cfg.history) / t / 1e9
     print(f"  predictor, full {cfg.history}-frame window: {t * 1e3:.1f} ms/call, "
-          f"{rate:.0f} GFLOP/s achieved ({100 * rate / peak:.0f}% of the fp32 matmul peak)")
+          f"{rate:.0f} GFLOP/s achieved ({100 * rate / peak[torch.float32]:.0f}% of the fp32 matmul peak)")
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
+        t16 = timed(calls) / 5
+    rate16 = predictor_flops(cfg, n, cfg.history) / t16 / 1e9
+    print(f"  the same under bf16 autocast: {t16 * 1e3:.1f} ms/call, {rate16:.0f} GFLOP/s "
+          f"({100 * rate16 / peak[torch.bfloat16]:.0f}% of the bf16 matmul peak)")
+    peak = peak[torch.float32]
     with torch.inference_mode():
         shares = time_breakdown(calls)
     print("  where a predictor call's time goes: " + ", ".join(f"{g} {100 * f:.0f}%" for g, f in shares.items()))
@@ -168,11 +233,15 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--paper-iters", type=int, default=2, help="CEM iterations for paper-push (paper: 10)")
     parser.add_argument("--paper-candidates", type=int, default=200)
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile of the rollout against eager (minutes of compiling)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    a = torch.randn(2048, 2048)
-    peak = 2 * 2048**3 / timed(lambda: a @ a, 3) / 1e9
-    print(f"threads: {torch.get_num_threads()}; fp32 matmul peak (2048^2 square): {peak:.0f} GFLOP/s")
+    peaks = matmul_peaks()
+    print(f"CPU: {cpu_model()}; threads: {torch.get_num_threads()}; matmul peak (2048^2 square): "
+          f"fp32 {peaks[torch.float32]:.0f}, bf16 {peaks[torch.bfloat16]:.0f} GFLOP/s "
+          f"(bf16/fp32 {peaks[torch.bfloat16] / peaks[torch.float32]:.1f}x)")
+    peak = peaks
     maze = JEPAWorldModel.from_checkpoint(CKPT) if CKPT.is_dir() else JEPAWorldModel("cpu-maze").eval()
     section(f"cpu-maze ({'checkpoint' if CKPT.is_dir() else 'random weights'})", maze, 10, 200, peak)
     section("paper-push (random weights)", JEPAWorldModel("paper-push").eval(), args.paper_iters, args.paper_candidates, peak)
@@ -187,6 +256,8 @@ def main():
         fp32 = timed(ours(wm, None, n, iters, h), 1)
         bf16 = timed(ours(wm, torch.bfloat16, n, iters, h), 1)
         print(f"  {label:28s} {fp32 * 1e3:9.1f} {bf16 * 1e3:9.1f}")
+    if args.compile:
+        compile_section(maze)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,10 @@ by the steps that run had trained), so a continued run reads as one curve; one s
 saved checkpoint is drawn after the run its checkpoint names (``--run-dir`` of its recipe), when
 that run directory is here. The errors of runs
 on different data are each on their own held-out split: compare shapes, not levels, across data.
+
+It also prints the curves as a table (held-out MSE per logged step, one column per run) and each
+run's mean wall time per training step (its last logged ``time`` over its steps, validation
+included), e.g. to compare fp32 and ``--autocast bfloat16`` runs on the same data and seed.
 """
 from __future__ import annotations
 
@@ -38,6 +42,23 @@ def val_curve(run_dir: Path) -> tuple[list[int], list[float]]:
     return steps, errors
 
 
+def seconds_per_step(run_dir: Path) -> float:
+    """Mean wall time per step of one run (no continuation): its last logged time over its steps."""
+    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    return rows[-1]["time"] / rows[-1]["step"] if rows else float("nan")
+
+
+def table(runs: list[Path], curves: dict) -> str:
+    """The held-out curves side by side as a markdown table, with each run's seconds per step."""
+    steps = sorted({s for c in curves.values() for s in c})
+    lines = ["| step | " + " | ".join(r.name for r in runs) + " |", "|---" * (len(runs) + 1) + "|"]
+    for step in steps:
+        cells = [f"{curves[r][step]:.4f}" if step in curves[r] else "" for r in runs]
+        lines.append(f"| {step} | " + " | ".join(cells) + " |")
+    lines.append("| s / step | " + " | ".join(f"{seconds_per_step(r):.3f}" for r in runs) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
@@ -49,9 +70,12 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
+    curves = {}
     for run in args.runs:
         steps, errors = val_curve(run)
+        curves[run] = dict(zip(steps, errors))
         ax.plot(steps, errors, "o-", ms=3, label=run.name)
+    print(table(args.runs, curves))
     ax.set(xlabel="training step (continued runs after their parent)", ylabel="held-out latent prediction MSE",
            yscale="log", title="pretraining runs")
     ax.legend(fontsize=8)
