@@ -9,9 +9,9 @@ as one batch of ``E * 200``, while everything that belongs to an episode stays i
   episode) is corrected row block by row block with its episode's weights.
 - :class:`EpisodeAdam` is Adam over those stacked weights with one optimiser state per episode
   (moments and step count per row block), so E episodes adapt exactly as E separate Adams.
-- :class:`EpisodeBatchPlanner` keeps E episodes' noise generators (seeded as the sequential
-  planner's would be) and warm starts, and plans them in one call of the planner's own CEM
-  (:meth:`~sandwich_rl.LatentCEMPlanner.cem`, the one CEM of the library).
+- the planner itself keeps E episodes' noise generators (seeded as the sequential planner's
+  would be) and warm starts, and plans them in one call of its CEM
+  (:meth:`~sandwich_rl.LatentCEMPlanner.optimize_episodes`, the one CEM of the library).
 - :func:`play_episodes` plays E environments with all of the above and returns the same
   measurements as :func:`sandwich_rl.evaluation.run_episode` does for each one.
 
@@ -40,7 +40,7 @@ from sandwich_rl.policy import context_history
 from sandwich_rl.residuals import SandwichResiduals
 from sandwich_rl.world_model import device_of
 
-__all__ = ["StackedResiduals", "EpisodeAdam", "EpisodeBatchPlanner", "play_episodes", "can_batch", "BATCHABLE_ARMS"]
+__all__ = ["StackedResiduals", "EpisodeAdam", "play_episodes", "can_batch", "BATCHABLE_ARMS"]
 
 
 class _StackedLinear(nn.Module):
@@ -180,44 +180,6 @@ class EpisodeAdam:
             p[rows] = p[rows] - step_size * m_r / denom
 
 
-class EpisodeBatchPlanner:
-    """CEM for ``E`` episodes at once, with the settings and cost of a :class:`LatentCEMPlanner`.
-
-    The template planner gives the settings (candidates, elites, iterations, horizon, cost,
-    autocast) and must be built on the batched model; episode ``i`` draws its noise from its own
-    generator, seeded by :meth:`reset` as the sequential planner is, and warm-starts from its
-    own previous plan.
-    """
-
-    def __init__(self, planner: LatentCEMPlanner, copies: int):
-        self.planner = planner
-        self.copies = copies
-        self.generators = [torch.Generator() for _ in range(copies)]
-        self.plans: torch.Tensor | None = None
-
-    def reset(self, seeds: list[int]) -> None:
-        self.planner.reset()
-        for g, s in zip(self.generators, seeds):
-            g.manual_seed(s)
-        self.plans = None
-
-    def optimize(self, z_v, z_p, past_actions, goal_v, goal_p, rows: torch.Tensor) -> torch.Tensor:
-        """Plans ``(e, horizon, frameskip, action_in)`` for the episodes ``rows``
-        (:meth:`LatentCEMPlanner.cem` with their generators and warm starts).
-
-        Inputs are per active episode: context ``z_v (e, T, ...)``, ``z_p (e, T, Dp)``, executed
-        blocks ``past_actions (e, T - 1, frameskip, action_in)``, goals ``goal_v (e, ...)``.
-        """
-        pl = self.planner
-        mean = pl.initial_means(None if self.plans is None else self.plans[rows], len(rows), z_v.device)
-        plans = pl.cem(z_v, z_p, past_actions, goal_v, goal_p, mean, [self.generators[int(i)] for i in rows])
-        if self.plans is None:
-            self.plans = torch.zeros(self.copies, *plans.shape[1:], device=plans.device)
-        self.plans[rows] = plans
-        pl.cycle += 1
-        return plans.clone()
-
-
 def can_batch(arm: Arm) -> bool:
     """Whether :func:`play_episodes` can play ``arm``: its spec is batchable (the pretrained
     weights are the same in every episode) and it keeps one Adam per episode."""
@@ -275,8 +237,8 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
     device = device_of(model)
     kw = {k: getattr(planner, k) for k in ("num_candidates", "top_k", "optim_steps", "horizon", "cost",
                                              "proprio_weight", "terminal_cycles", "warm_start", "autocast_dtype")}
-    batch_planner = EpisodeBatchPlanner(LatentCEMPlanner(model, **kw), copies)
-    batch_planner.reset(seeds)
+    batch_planner = LatentCEMPlanner(model, **kw)
+    batch_planner.reset(seeds=seeds)
     cfg = model.config
     k, has_p = cfg.history, cfg.has_proprio
     obs_keys = ["pixels"] + (["proprio"] if has_p else [])
@@ -324,8 +286,8 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
                                               torch.stack([tds[i]["goal_proprio"] for i in active]).to(device) if has_p else None)
         past = torch.stack([torch.stack([h[1] for h in history[i]]) if history[i] else
                             torch.zeros(0, *planner.action_spec.shape) for i in active]).to(device)
-        plans = batch_planner.optimize(z_v, z_p, past, goal_v, goal_p, rows).cpu()  # the envs step on the CPU
-        costs = batch_planner.planner.last_costs.tolist()  # (e,) on the CPU for the records
+        plans = batch_planner.optimize_episodes(z_v, z_p, past, goal_v, goal_p, rows).cpu()  # the envs step on the CPU
+        costs = batch_planner.last_costs.tolist()  # (e,) on the CPU for the records
         # (3) act
         still = []
         for j, i in enumerate(active):

@@ -132,17 +132,31 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.warm_start = warm_start
         self.autocast_dtype = autocast_dtype
         self.context_key = context_key
-        self.generator = torch.Generator().manual_seed(seed)
-        self._plan: torch.Tensor | None = None
+        self.generators = [torch.Generator().manual_seed(seed)]  # one per episode planned together
+        self._plans: torch.Tensor | None = None  # (E, horizon, frameskip, action_in): the warm starts
         self.cycle = 0
         self.last_costs = torch.full((1,), math.nan)  # per episode of the last cem() call: see last_cost
 
-    def reset(self, seed: int | None = None) -> None:
-        """Starts an episode: clears the warm start and the cycle count; reseeds if given."""
-        self._plan = None
+    def reset(self, seed: int | None = None, *, seeds: list[int] | None = None) -> None:
+        """Starts an episode: clears the warm start and the cycle count; reseeds if given.
+
+        With ``seeds``, starts ``len(seeds)`` episodes planned together (:meth:`optimize_episodes`),
+        episode ``i`` drawing its noise from its own generator seeded ``seeds[i]``: the noise the
+        sequential planner reset with that seed draws.
+        """
+        self._plans = None
         self.cycle = 0
-        if seed is not None:
-            self.generator.manual_seed(seed)
+        if seeds is not None:
+            self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        elif seed is not None:
+            self.generators = [self.generators[0].manual_seed(seed)]
+        else:
+            self.generators = self.generators[:1]
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The noise generator of the (first) episode."""
+        return self.generators[0]
 
     @property
     def last_cost(self) -> float:
@@ -152,8 +166,8 @@ class LatentCEMPlanner(MPCPlannerBase):
 
     @property
     def plan(self) -> torch.Tensor | None:
-        """The last full plan, ``(horizon, frameskip, action_in)``."""
-        return self._plan
+        """The last full plan of the (first) episode, ``(horizon, frameskip, action_in)``."""
+        return None if self._plans is None else self._plans[0]
 
     def step_weights(self) -> torch.Tensor:
         """The per-step cost weights ``(horizon,)`` used by the current call."""
@@ -249,11 +263,24 @@ class LatentCEMPlanner(MPCPlannerBase):
         Runs under :func:`torch.inference_mode`; the plan it returns is an ordinary tensor, so it
         can enter the adaptation buffer and a backward pass later.
         """
-        mean = self.initial_means(None if self._plan is None else self._plan.unsqueeze(0), 1, z_v.device)
-        plan = self.cem(z_v, z_p, past_actions.unsqueeze(0), goal_v, goal_p, mean, [self.generator])
-        self._plan = plan[0].clone()
+        return self.optimize_episodes(z_v, z_p, past_actions.unsqueeze(0), goal_v, goal_p, torch.zeros(1, dtype=torch.long))[0]
+
+    def optimize_episodes(self, z_v, z_p, past_actions, goal_v, goal_p, rows: torch.Tensor) -> torch.Tensor:
+        """CEM for the episodes ``rows`` of those :meth:`reset` started (each with its own noise
+        generator and warm start), in one call of :meth:`cem`; returns their plans
+        ``(e, horizon, frameskip, action_in)`` and keeps them as the next warm starts.
+
+        Inputs are per episode in ``rows``: context ``z_v (e, T, ...)``, ``z_p (e, T, Dp)``, executed
+        blocks ``past_actions (e, T - 1, frameskip, action_in)``, goals ``goal_v (e, ...)``.
+        Episodes that ended are simply left out of ``rows``.
+        """
+        mean = self.initial_means(None if self._plans is None else self._plans[rows], len(rows), z_v.device)
+        plans = self.cem(z_v, z_p, past_actions, goal_v, goal_p, mean, [self.generators[int(i)] for i in rows])
+        if self._plans is None:
+            self._plans = torch.zeros(len(self.generators), *plans.shape[1:], device=plans.device)
+        self._plans[rows] = plans
         self.cycle += 1
-        return self._plan
+        return plans.clone()
 
     def initial_means(self, plans: torch.Tensor | None, count: int, device) -> torch.Tensor:
         """The CEM means ``(count, horizon, frameskip, action_in)`` in planning units that ``count``
@@ -280,8 +307,8 @@ class LatentCEMPlanner(MPCPlannerBase):
         Returns:
             The plans ``(E, horizon, frameskip, action_in)``, de-normalised and clipped; the cost
             of each episode's cheapest candidate of the last iteration is left in
-            :attr:`last_costs` ``(E,)``. Updates neither the warm start nor the cycle count (:meth:`optimize` does, for one episode;
-            :class:`~sandwich_rl.batched.EpisodeBatchPlanner` for several).
+            :attr:`last_costs` ``(E,)``. Updates neither the warm start nor the cycle count
+            (:meth:`optimize_episodes` does).
         """
         with torch.inference_mode(), self._low_precision_weights():
             return self._cem(z_v, z_p, past_actions, goal_v, goal_p, mean, generators)

@@ -70,6 +70,34 @@ def test_warm_start_shifts_the_plan_and_reset_clears_it():
     torch.testing.assert_close(model.seen[4][0], torch.zeros(3, 10))
 
 
+def test_episodes_planned_together_plan_as_each_alone_and_keep_their_own_warm_starts():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+    cfg, kw = wm.config, dict(num_candidates=16, top_k=4, optim_steps=2, horizon=3)
+    z_v, z_p = torch.randn(3, 2, cfg.visual_dim), torch.randn(3, 2, cfg.proprio_dim)
+    past, goal_v, goal_p = torch.rand(3, 1, 5, 2) * 2 - 1, torch.randn(3, cfg.visual_dim), torch.randn(3, cfg.proprio_dim)
+    seeds = [11, 12, 13]
+    together = LatentCEMPlanner(wm, **kw)
+    together.reset(seeds=seeds)
+    first = together.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(3))
+    second = together.optimize_episodes(z_v[[0, 2]], z_p[[0, 2]], past[[0, 2]], goal_v[[0, 2]], goal_p[[0, 2]],
+                                        torch.tensor([0, 2]))  # episode 1 ended
+    alone = []
+    for i, seed in enumerate(seeds):
+        planner = LatentCEMPlanner(wm, **kw)
+        planner.reset(seed=seed)
+        plans = [planner.optimize(z_v[i : i + 1], z_p[i : i + 1], past[i], goal_v[i : i + 1], goal_p[i : i + 1])]
+        if i != 1:
+            plans.append(planner.optimize(z_v[i : i + 1], z_p[i : i + 1], past[i], goal_v[i : i + 1], goal_p[i : i + 1]))
+        alone.append(plans)
+    for i in range(3):
+        torch.testing.assert_close(first[i], alone[i][0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(second, torch.stack([alone[0][1], alone[2][1]]), atol=1e-5, rtol=0)
+    assert together.plan is not None and torch.equal(together.plan, second[0])
+    together.reset(seed=11)  # back to one episode
+    assert len(together.generators) == 1 and together.plan is None
+
+
 def test_cost_weights():
     planner = LatentCEMPlanner(ToyLatentModel(), horizon=5, cost="all")
     torch.testing.assert_close(planner.step_weights(), torch.tensor([1, 2, 4, 8, 16.0]) / 31)
