@@ -1,7 +1,8 @@
 """sandwich-rl: TorchRL-native test-time adaptation of latent world models with Sandwich-Residuals."""
 from sandwich_rl.adapter import TestTimeAdapter, latent_prediction_errors
 from sandwich_rl.arms import ARM_SPECS, ARMS, UPDATE_SCHEDULES, Arm, ArmSpec, LoRALinear, make_arm
-from sandwich_rl.batched import EpisodeAdam, StackedResiduals, play_episodes
+from sandwich_rl.batched import play_episodes
+from sandwich_rl.stacked import EpisodeAdam, StackedResiduals
 from sandwich_rl.buffer import AdaptationBuffer
 from sandwich_rl.config import WorldModelConfig
 from sandwich_rl.patch_model import PatchWorldModel, load_dinov2

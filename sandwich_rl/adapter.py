@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 
 from sandwich_rl.arms import Arm
 from sandwich_rl.buffer import ADAPTATION_BUFFER_SIZE, AdaptationBuffer
+from sandwich_rl.stacked import stacked_model
 from sandwich_rl.world_model import check_finite, device_of
 
 __all__ = ["TestTimeAdapter", "finite_backward", "latent_prediction_errors"]
@@ -26,7 +27,7 @@ def finite_backward(loss: torch.Tensor, params, rows: torch.Tensor | None = None
     against a non-finite loss or gradient (online, batched and offline adaptation all use it).
 
     ``loss`` is a scalar, or one loss per episode ``(E,)`` when ``params`` are stacked per episode
-    (their rows ``rows`` belong to those losses: :class:`~sandwich_rl.batched.StackedResiduals`).
+    (their rows ``rows`` belong to those losses: :class:`~sandwich_rl.stacked.StackedResiduals`).
     Non-finite losses are not backpropagated. Returns a bool tensor shaped like ``loss``: True
     where the loss and every gradient of its parameters are finite. Gradients are accumulated
     into ``p.grad``; the caller zeroes them and steps only what is True.
@@ -103,9 +104,15 @@ class TestTimeAdapter:
             sets :attr:`last_prediction_error`) without changing any parameter or switching
             ``arm.train_modules`` to train mode: the arm is a fixed correction, e.g. parameters
             fitted offline.
+        episodes: adapt this many episodes together (they share every predictor call): each has
+            its own buffer, its own copy of the arm's parameters
+            (:class:`~sandwich_rl.stacked.StackedResiduals`, starting from the arm's values) and its
+            own Adam state (:class:`~sandwich_rl.stacked.EpisodeAdam`); plan with :attr:`model`.
+            Only for arms :func:`~sandwich_rl.stacked.can_batch` accepts, with ``reset="episode"``.
+            With 1 (the default) the arm itself is adapted.
 
     A loss or gradient that is not finite skips the step: the parameters stay as they were,
-    :attr:`skipped_steps` counts it and a warning is logged.
+    :attr:`skipped_steps` counts it (per episode in :attr:`episode_skips`) and a warning is logged.
 
     Examples:
         >>> import torch
@@ -119,37 +126,72 @@ class TestTimeAdapter:
         >>> loss = adapter.step()
         >>> loss > 0
         True
+
+        Two episodes at once, each adapting its own copy:
+
+        >>> two = TestTimeAdapter(make_arm("sandwich", wm), episodes=2)
+        >>> for i in range(2):
+        ...     two.observe(obs(), torch.zeros(5, 2), obs(), episode=i)
+        >>> len(two.step_episodes(torch.arange(2)))
+        2
     """
 
     __test__ = False  # not a pytest class, whatever its name says
 
-    def __init__(self, arm: Arm, buffer: AdaptationBuffer | None = None, reset: str = "episode", update: bool = True):
+    def __init__(self, arm: Arm, buffer: AdaptationBuffer | None = None, reset: str = "episode", update: bool = True,
+                 *, episodes: int = 1):
         if reset not in ("episode", "never"):
             raise ValueError(f"reset must be 'episode' or 'never', got {reset!r}")
+        if episodes < 1:
+            raise ValueError(f"episodes must be at least 1, got {episodes}")
+        if episodes > 1 and reset != "episode":
+            raise ValueError("episodes adapted together start from the arm's values: they need reset='episode'")
+        if episodes > 1 and buffer is not None:
+            raise ValueError("episodes adapted together each get their own buffer: do not pass one")
         self.arm = arm
-        self.buffer = buffer if buffer is not None else AdaptationBuffer(ADAPTATION_BUFFER_SIZE, arm.model.config.history)
+        self.episodes = episodes
+        size, k = ADAPTATION_BUFFER_SIZE, arm.model.config.history
+        self.buffers = [buffer if buffer is not None else AdaptationBuffer(size, k)] + [
+            AdaptationBuffer(size, k) for _ in range(episodes - 1)]
+        if episodes > 1:
+            self.model, self.stacked, self._episode_adam = stacked_model(arm, episodes)
+        else:
+            self.model, self.stacked, self._episode_adam = arm.model, None, None
         self.reset_mode = reset
         self.update = update
         self.optimizer: torch.optim.Optimizer | None = None
         self.skipped_steps = 0
+        self.episode_skips = [0] * episodes
         self.steps = 0
         self.last_prediction_error = math.nan
+        self.last_prediction_errors = [math.nan] * episodes
         self._episode = 0
-        self._step_in_episode = 0
+        self._step_in_episode = [0] * episodes
+
+    @property
+    def buffer(self) -> AdaptationBuffer:
+        """The (first) episode's buffer."""
+        return self.buffers[0]
 
     def reset(self) -> None:
-        """Starts a new episode: clears the buffer; with ``reset="episode"`` also restores the
-        arm's parameters exactly and drops the optimiser state."""
-        self.buffer.empty()
+        """Starts a new episode (or batch of episodes): clears the buffers; with ``reset="episode"``
+        also restores the arm's parameters exactly (every copy of them) and drops the optimiser state."""
+        for b in self.buffers:
+            b.empty()
         if self.reset_mode == "episode":
             self.arm.reset()
             self.optimizer = None
+            if self.stacked is not None:
+                self.stacked.reset_from(self.arm.model.residuals)
+                self._episode_adam.reset()
         self._episode += 1
-        self._step_in_episode = 0
+        self._step_in_episode = [0] * self.episodes
+        self.episode_skips = [0] * self.episodes
         self.last_prediction_error = math.nan
+        self.last_prediction_errors = [math.nan] * self.episodes
 
-    def observe(self, obs: TensorDictBase, action: torch.Tensor, next_obs: TensorDictBase) -> None:
-        """Pushes one executed transition into the buffer.
+    def observe(self, obs: TensorDictBase, action: torch.Tensor, next_obs: TensorDictBase, episode: int = 0) -> None:
+        """Pushes one executed transition into the buffer (of episode ``episode`` of those adapted together).
 
         Raises ``ValueError`` for an action block or a frame of another shape than the model's,
         or NaN/inf in the action or a proprio reading: they would reach the loss silently.
@@ -165,8 +207,9 @@ class TestTimeAdapter:
                 raise ValueError(f"{name}['pixels'] must have shape {frame}, got {tuple(o['pixels'].shape)}")
             if "proprio" in o.keys():
                 check_finite(f"{name}['proprio']", o["proprio"])
-        self.buffer.add_transition(obs, action, next_obs, episode=self._episode, step=self._step_in_episode)
-        self._step_in_episode += 1
+        self.buffers[episode].add_transition(obs, action, next_obs, episode=self._episode,
+                                             step=self._step_in_episode[episode])
+        self._step_in_episode[episode] += 1
 
     def _optimizer(self) -> torch.optim.Optimizer:
         if self.optimizer is None or self.arm.fresh_optimizer:
@@ -182,37 +225,76 @@ class TestTimeAdapter:
         Also sets :attr:`last_prediction_error`: the error of the prediction of the newest frame
         from its full context, before this step.
         """
-        if len(self.buffer) == 0:
+        if self.episodes > 1:
+            raise RuntimeError(f"this adapter adapts {self.episodes} episodes together: use step_episodes(rows)")
+        return self.step_episodes(torch.zeros(1, dtype=torch.long))[0]
+
+    def step_episodes(self, rows: torch.Tensor) -> list[float]:
+        """One adaptation step for each of the episodes ``rows`` (indices among :attr:`episodes`),
+        their losses in one batch; returns each one's loss before its step (NaN if skipped) and
+        sets :attr:`last_prediction_errors` for them (:attr:`last_prediction_error` for the first).
+
+        The episodes' buffers must hold as many transitions each (they step in lockstep).
+        """
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        buffers = [self.buffers[int(i)] for i in rows]
+        if any(len(b) == 0 for b in buffers):
             raise RuntimeError("nothing to adapt on: observe() a transition first")
-        frames, windows = self.buffer.windows()
-        model = self.arm.model
+        parts = [b.windows() for b in buffers]
+        n_frames = parts[0][0].shape[0]
+        if any(f.shape[0] != n_frames for f, _ in parts):
+            raise ValueError("episodes adapted together must hold as many transitions each")
+        if len(parts) == 1:
+            frames, windows = parts[0]
+        else:  # episode-major: episode j's frames are rows [j F, (j + 1) F), its windows index them
+            frames = torch.cat([f for f, _ in parts])
+            windows = torch.cat([w.clone().set("index", w["index"] + j * n_frames) for j, (_, w) in enumerate(parts)])
+        if self.stacked is not None:
+            self.stacked.active = rows
+        e = len(rows)
         train_modules = self.arm.train_modules if self.update else ()
         with torch.enable_grad() if self.update else torch.no_grad():
             modes = [m.training for m in train_modules]
             for m in train_modules:
                 m.train()
             try:
-                errors = latent_prediction_errors(model, frames, windows)  # (W, K)
+                errors = latent_prediction_errors(self.model, frames, windows)  # (e W, K)
             finally:
                 for m, mode in zip(train_modules, modes):
                     m.train(mode)
-            mask = windows["mask"]
-            newest = (windows["index"] + 1 == frames.shape[0] - 1) & mask
-            self.last_prediction_error = float(errors[newest][0].detach()) if newest.any() else math.nan
-            loss = errors[mask].mean()
+            err, mask = errors.reshape(e, -1, errors.shape[-1]), windows["mask"].reshape(e, -1, errors.shape[-1])
+            offset = torch.arange(e, device=mask.device)[:, None, None] * n_frames
+            newest = (windows["index"].reshape(mask.shape) - offset + 1 == n_frames - 1) & mask
+            per_episode = [err[j][mask[j]].mean() for j in range(e)]
+            losses = [float(loss.detach()) for loss in per_episode]
+            for j, i in enumerate(rows.tolist()):
+                self.last_prediction_errors[i] = float(err[j][newest[j]][0].detach()) if newest[j].any() else math.nan
+            self.last_prediction_error = self.last_prediction_errors[int(rows[0])]
             if not self.arm.adapts or not self.update:
-                return float(loss.detach())
-            optimizer = self._optimizer()
-            optimizer.zero_grad(set_to_none=True)
-            if not finite_backward(loss, self.arm.parameters()):
+                return losses
+            if self.stacked is None:  # the arm itself, with torch's Adam
+                optimizer = self._optimizer()
                 optimizer.zero_grad(set_to_none=True)
-                return self._skip(f"non-finite loss or gradient (loss {float(loss.detach())})")
-            optimizer.step()
-            optimizer.zero_grad(set_to_none=True)
-        self.steps += 1
-        return float(loss.detach())
+                ok = [bool(finite_backward(per_episode[0], self.arm.parameters()))]
+                if ok[0]:
+                    optimizer.step()
+                optimizer.zero_grad(set_to_none=True)
+            else:  # each episode's copy, with its own Adam state
+                adam = self._episode_adam
+                adam.zero_grad()
+                finite = finite_backward(torch.stack(per_episode), [p for p, *_ in adam.params], rows).cpu()
+                adam.step(rows[finite])
+                adam.zero_grad()
+                ok = finite.tolist()
+        for j, i in enumerate(rows.tolist()):
+            if ok[j]:
+                self.steps += 1
+            else:
+                losses[j] = self._skip(i, f"non-finite loss or gradient (loss {losses[j]})")
+        return losses
 
-    def _skip(self, why: str) -> float:
+    def _skip(self, episode: int, why: str) -> float:
         self.skipped_steps += 1
+        self.episode_skips[episode] += 1
         log.warning("adaptation step skipped (%s); %d skipped so far", why, self.skipped_steps)
         return math.nan

@@ -186,3 +186,50 @@ def test_the_update_schedule_sets_a_fresh_adam_per_step_and_dropout_on(wm, name,
 def test_an_unknown_update_schedule_is_refused(wm):
     with pytest.raises(ValueError, match="update_schedule must be one of"):
         make_arm("sandwich", wm, update_schedule="paper")
+
+
+def test_episodes_adapted_together_each_adapt_as_their_own_adapter_would(wm):
+    """E episodes in one adapter (stacked copies, one Adam state each) against E sequential adapters:
+    equal to float rounding (the stacked products round differently; Adam divides by small gradients)."""
+    streams = []  # each episode's transitions, and episode 1 stops after two steps (it ended)
+    for seed in range(3):
+        g = torch.Generator().manual_seed(seed)
+        o = obs(wm.config, g)
+        steps = []
+        for _ in range(4):
+            nxt = obs(wm.config, g)
+            steps.append((o, torch.rand(5, 2, generator=g) * 2 - 1, nxt))
+            o = nxt
+        streams.append(steps)
+    together = TestTimeAdapter(make_arm("sandwich", wm), episodes=3)
+    losses_together = {i: [] for i in range(3)}
+    for t in range(4):
+        rows = [0, 1, 2] if t < 2 else [0, 2]
+        for i in rows:
+            together.observe(*streams[i][t], episode=i)
+        for i, loss in zip(rows, together.step_episodes(torch.tensor(rows))):
+            losses_together[i].append(loss)
+    for i in range(3):
+        arm = make_arm("sandwich", wm)
+        alone = TestTimeAdapter(arm)
+        losses = []
+        for o, a, nxt in streams[i][: 2 if i == 1 else 4]:
+            alone.observe(o, a, nxt)
+            losses.append(alone.step())
+        assert losses_together[i] == pytest.approx(losses, rel=1e-4)
+        for name, p in together.stacked.episode_state(i).items():
+            torch.testing.assert_close(p, dict(arm.model.residuals.named_parameters())[name].detach(), rtol=0, atol=2e-5)
+    together.reset()  # every copy back to the arm's values, fresh Adam states
+    fresh = dict(make_arm("sandwich", wm).model.residuals.named_parameters())
+    for i in range(3):
+        assert all(torch.equal(p, fresh[n].detach()) for n, p in together.stacked.episode_state(i).items())
+    assert not together._episode_adam.steps.any()
+
+
+def test_episodes_together_refuse_what_they_cannot_do(wm):
+    with pytest.raises(RuntimeError, match="use step_episodes"):
+        TestTimeAdapter(make_arm("sandwich", wm), episodes=2).step()
+    with pytest.raises(ValueError, match="reset='episode'"):
+        TestTimeAdapter(make_arm("sandwich", wm), reset="never", episodes=2)
+    with pytest.raises(NotImplementedError, match="adapts the predictor itself"):
+        TestTimeAdapter(make_arm("predlast", wm), episodes=2)

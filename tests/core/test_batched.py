@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from sandwich_rl import JEPAWorldModel, WorldModelConfig
-from sandwich_rl.batched import EpisodeAdam, StackedResiduals
+from sandwich_rl.stacked import EpisodeAdam, StackedResiduals
 from envs.benchmark import run_cell
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore
 from sandwich_rl.residuals import SandwichResiduals
