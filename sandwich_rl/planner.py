@@ -192,6 +192,27 @@ class LatentCEMPlanner(MPCPlannerBase):
         plan = self.optimize(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p)
         return plan[0].to(tensordict.get(self.keys["pixels"]).device)  # the env's device, whatever the model's
 
+    def plan_episodes(self, pixels, proprio, past_actions, goal_pixels, goal_proprio, rows: torch.Tensor) -> torch.Tensor:
+        """Plans the episodes ``rows`` (of those :meth:`reset` started) from their observations:
+        the last ``T <= K`` frames ``pixels (e, T, H, W, 3)`` (and ``proprio (e, T, proprio_in)``),
+        the ``T - 1`` blocks executed from them ``(e, T - 1, frameskip, action_in)`` and the goals
+        ``goal_pixels (e, H, W, 3)``, ``goal_proprio (e, proprio_in)``; returns the plans
+        ``(e, horizon, frameskip, action_in)`` on the model's device (:meth:`optimize_episodes`).
+        :meth:`planning` is one episode of it.
+        """
+        has_p = self.model.config.has_proprio
+        checks = {"pixels": pixels, "goal_pixels": goal_pixels, **({"proprio": proprio, "goal_proprio": goal_proprio} if has_p else {})}
+        for key, value in checks.items():
+            check_finite(f"the planner's {self.keys[key]!r}", value)
+        device = device_of(self.model)  # the env's observations go to the model's device
+        e, t = pixels.shape[:2]
+        with torch.inference_mode():
+            z_v, z_p = self.model.encode_obs(pixels.flatten(0, 1).to(device), proprio.flatten(0, 1).to(device) if has_p else None)
+            goal_v, goal_p = self.model.encode_obs(goal_pixels.to(device), goal_proprio.to(device) if has_p else None)
+        z_v = z_v.reshape(e, t, *z_v.shape[1:])
+        z_p = z_p.reshape(e, t, -1) if z_p is not None else None
+        return self.optimize_episodes(z_v, z_p, past_actions.to(device), goal_v, goal_p, rows)
+
     def sequence_cost(self, tensordict: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """The cost ``(M,)`` this planner gives action sequences ``(M, horizon, frameskip, action_in)``
         from the observation, context and goal in ``tensordict`` (with the current call's step

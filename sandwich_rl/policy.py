@@ -57,6 +57,12 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
     proprio the model predicts along the whole plan, decoded
     (:meth:`~sandwich_rl.JEPAWorldModel.decode_proprio`); it changes nothing the episode does.
 
+    Several episodes can share every predictor call: give it an adapter built with
+    ``episodes=E`` (and the planner on that adapter's :attr:`~TestTimeAdapter.model`), start them
+    with :meth:`reset` ``(seeds=[...])`` and call it on the active episodes' stacked tensordicts,
+    with an ``episode_row`` entry naming each row's episode (:func:`sandwich_rl.batched.play_episodes`
+    does). One episode is the same code with ``E = 1``.
+
     The env must carry an ``is_init`` key: add :class:`torchrl.envs.InitTracker` to it. An env
     that gives the frames before the start (``context_pixels``/``context_action``) has them put in
     the planning history at the episode start (the first adaptation step still waits for an
@@ -102,70 +108,125 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         self.seed = seed
         self.action_key = action_key
         self.obs_keys = [pixels_key] + ([proprio_key] if planner.model.config.has_proprio else [])
+        self._names = [k if isinstance(k, str) else k[-1] for k in self.obs_keys]  # the observations' keys
         self.in_keys = list(planner.in_keys) + ["is_init"]
         self.out_keys = [action_key, "adapt_loss", "prediction_error", "plan_cost"]
         self.episode = -1
         self.imagine = False
-        self._history: deque = deque(maxlen=planner.model.config.history - 1)
-        self._last: tuple[TensorDictBase, torch.Tensor] | None = None
+        self.episodes = adapter.episodes if adapter is not None else 1
+        self._histories = [deque(maxlen=planner.model.config.history - 1) for _ in range(self.episodes)]
+        self._last: list[tuple[TensorDictBase, torch.Tensor] | None] = [None] * self.episodes
         self._fresh = False
 
-    def reset(self, seed: int | None = None) -> None:
+    @property
+    def _history(self) -> deque:
+        return self._histories[0]
+
+    def reset(self, seed: int | None = None, *, seeds: list[int] | None = None) -> None:
         """Starts a new episode; called by the policy itself when ``is_init`` is set.
 
         Call it explicitly (e.g. with the episode's own ``seed``, so that a resumed evaluation
         reproduces the noise of an uninterrupted one) right before the episode's first step:
-        the ``is_init`` that follows then does not reset again.
+        the ``is_init`` that follows then does not reset again. With ``seeds``, starts the
+        :attr:`episodes` episodes played together (one seed each; see :meth:`forward`).
         """
+        if seeds is not None and len(seeds) != self.episodes:
+            raise ValueError(f"this policy plays {self.episodes} episodes together, got {len(seeds)} seeds")
         self._fresh = True
-        self.episode += 1
+        self.episode += 1 if seeds is None else len(seeds)
         if self.adapter is not None:
             self.adapter.reset()
-        self.planner.reset(seed=episode_seed(self.seed, self.episode) if seed is None else seed)
-        self._history.clear()
-        self._last = None
+        if seeds is not None:
+            self.planner.reset(seeds=seeds)
+        else:
+            self.planner.reset(seed=episode_seed(self.seed, self.episode) if seed is None else seed)
+        for history in self._histories:
+            history.clear()
+        self._last = [None] * self.episodes
 
     def _observation(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.select(*self.obs_keys).clone()
-        return TensorDict({k if isinstance(k, str) else k[-1]: obs.get(k) for k in self.obs_keys}, [])
-
-    def _seed_history(self, tensordict: TensorDictBase) -> None:
-        if not self._history:
-            self._history.extend(context_history(tensordict, self.planner.model.config.has_proprio))
+        return TensorDict({name: obs.get(k) for name, k in zip(self._names, self.obs_keys)}, [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """One cycle for one episode (a tensordict without batch dimensions, e.g. from
+        ``env.rollout``), or for several played together: a tensordict of batch size ``[e]`` with
+        an ``episode_row`` entry ``(e,)`` naming which of the :attr:`episodes` each row is (those
+        :meth:`reset` ``(seeds=...)`` started; rows whose episode ended are left out). Both run
+        the same code: the adapter steps the rows' episodes in one batch and the planner plans
+        them in one CEM call."""
         is_init = tensordict.get("is_init", None)
-        if is_init is None:
+        batched = tensordict.batch_dims > 0
+        if is_init is None and not batched:
             raise KeyError(
                 "AdaptivePlanningPolicy needs an 'is_init' entry to detect episode starts; "
                 "append torchrl.envs.InitTracker() to the environment's transforms"
             )
-        obs = self._observation(tensordict)
-        loss = error = math.nan
-        if bool(is_init.any()) or self._last is None:
-            if not self._fresh:
-                self.reset()
-            self._seed_history(tensordict)
-        elif self.adapter is not None:
-            prev_obs, prev_action = self._last
-            self.adapter.observe(prev_obs, prev_action, obs)
-            loss = self.adapter.step()
-            error = self.adapter.last_prediction_error
+        if batched:
+            if "episode_row" not in tensordict.keys():
+                raise KeyError("a batched tensordict needs an 'episode_row' entry: which episode each row is")
+            rows = [int(i) for i in tensordict.get("episode_row").reshape(-1)]
+            parts = list(tensordict.unbind(0))
+        else:
+            rows, parts = [0], [tensordict]
+            if bool(is_init.any()) or self._last[0] is None:
+                if not self._fresh:
+                    self.reset()
+                self._last[0] = None
+        observations = [self._observation(td) for td in parts]
+        losses, errors = [math.nan] * len(rows), [math.nan] * len(rows)
+        adapting = [j for j, i in enumerate(rows) if self._last[i] is not None]
+        for j, i in enumerate(rows):
+            if self._last[i] is None and not self._histories[i]:  # an episode's first cycle
+                self._histories[i].extend(context_history(parts[j], self.planner.model.config.has_proprio))
+        if self.adapter is not None and adapting:
+            for j in adapting:
+                prev_obs, prev_action = self._last[rows[j]]
+                self.adapter.observe(prev_obs, prev_action, observations[j], episode=rows[j])
+            stepped = self.adapter.step_episodes(torch.tensor([rows[j] for j in adapting]))
+            for j, loss in zip(adapting, stepped):
+                losses[j], errors[j] = loss, self.adapter.last_prediction_errors[rows[j]]
+        plans = self._plan(rows, parts, observations).to(parts[0].get(self.obs_keys[0]).device)
+        actions = torch.stack([self.planner.action_spec.project(block) for block in plans])
+        imagined = (self._imagined_proprio(tensordict) if self.imagine and not batched
+                    and self.planner.model.config.has_proprio else None)
+        for j, i in enumerate(rows):
+            self._histories[i].append((observations[j], actions[j]))
+            self._last[i] = (observations[j], actions[j])
+        self._fresh = False
+        costs = self.planner.last_costs.float().cpu()
+        if batched:
+            tensordict.set(self.action_key, actions)
+            tensordict.set("adapt_loss", torch.tensor(losses, dtype=torch.float32)[:, None])
+            tensordict.set("prediction_error", torch.tensor(errors, dtype=torch.float32)[:, None])
+            tensordict.set("plan_cost", costs[:, None])
+            return tensordict
+        tensordict.set(self.action_key, actions[0])
+        tensordict.set("adapt_loss", torch.tensor([losses[0]], dtype=torch.float32))
+        tensordict.set("prediction_error", torch.tensor([errors[0]], dtype=torch.float32))
+        tensordict.set("plan_cost", torch.tensor([self.planner.last_cost], dtype=torch.float32))
+        if imagined is not None:
+            tensordict.set("imagined_proprio", imagined.to(actions.device))
+        return tensordict
+
+    def _plan(self, rows: list[int], parts: list[TensorDictBase], observations: list[TensorDictBase]) -> torch.Tensor:
+        """Plans ``rows`` from their last ``K`` frames (history, then the current observation)."""
+        has_p, planner = self.planner.model.config.has_proprio, self.planner
+        keys = planner.keys
+        pix, prop = self._names[0], self._names[-1]
+        frames = [[h for h, _ in self._histories[i]] + [o] for i, o in zip(rows, observations)]
+        pixels = torch.stack([torch.stack([f[pix] for f in fs]) for fs in frames])
+        proprio = torch.stack([torch.stack([f[prop] for f in fs]) for fs in frames]) if has_p else None
+        past = torch.stack([torch.stack([a for _, a in self._histories[i]]) if self._histories[i]
+                            else torch.zeros(0, *planner.action_spec.shape) for i in rows])
+        goal_pixels = torch.stack([td.get(keys["goal_pixels"]) for td in parts])
+        goal_proprio = torch.stack([td.get(keys["goal_proprio"]) for td in parts]) if has_p else None
+        return planner.plan_episodes(pixels, proprio, past, goal_pixels, goal_proprio, torch.tensor(rows))[:, 0]
+
+    def _imagined_proprio(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The proprio the model predicts along the plan just made, decoded (one episode)."""
         plan_td = tensordict.select(*self.planner.in_keys).clone(False)
         if self._history:
-            plan_td["context"] = torch.stack(
-                [h.clone().set("action", a) for h, a in self._history]
-            )
-        with torch.no_grad():
-            action = self.planner.action_spec.project(self.planner.planning(plan_td))
-        self._history.append((obs, action))
-        self._last = (obs, action)
-        self._fresh = False
-        tensordict.set(self.action_key, action)
-        tensordict.set("adapt_loss", torch.tensor([loss], dtype=torch.float32))
-        tensordict.set("prediction_error", torch.tensor([error], dtype=torch.float32))
-        tensordict.set("plan_cost", torch.tensor([self.planner.last_cost], dtype=torch.float32))
-        if self.imagine and self.planner.model.config.has_proprio:
-            _, pred_p = self.planner.predict_sequences(plan_td, self.planner.plan.unsqueeze(0))
-            tensordict.set("imagined_proprio", self.planner.model.decode_proprio(pred_p[0]).to(action.device))
-        return tensordict
+            plan_td["context"] = torch.stack([h.clone().set("action", a) for h, a in self._history])
+        _, pred_p = self.planner.predict_sequences(plan_td, self.planner.plan.unsqueeze(0))
+        return self.planner.model.decode_proprio(pred_p[0])

@@ -61,6 +61,55 @@ def test_paired_episodes_get_the_same_planner_noise_across_arms():
     torch.testing.assert_close(actions[0], actions[1], atol=1e-2, rtol=0)
 
 
+def test_episodes_played_together_follow_the_episodes_played_alone():
+    """The same policy code on a batch of episodes (``episode_row``) plans and adapts each one
+    as a policy of its own would, to float rounding; an episode that ends leaves the batch."""
+    from torchrl.envs.utils import step_mdp
+
+    wm = JEPAWorldModel("tiny").eval()
+    seeds, cycles = [5, 6], [4, 2]  # episode 1 ends after two cycles
+
+    def alone(i):
+        policy, _ = make_policy("sandwich", wm=wm)
+        env = make_env(max_steps=10)
+        env.set_seed(i + 1)
+        policy.reset(seed=seeds[i])
+        td, out = env.reset(), []
+        for _ in range(cycles[i]):
+            td = policy(td)
+            out.append((td["action"].clone(), float(td["adapt_loss"])))
+            td = step_mdp(env.step(td))
+        return out
+
+    arm = make_arm("sandwich", wm)
+    adapter = TestTimeAdapter(arm, episodes=2)
+    policy = AdaptivePlanningPolicy(LatentCEMPlanner(adapter.model, num_candidates=8, top_k=2, optim_steps=2, horizon=3),
+                                    adapter)
+    policy.reset(seeds=seeds)
+    envs = [make_env(max_steps=10) for _ in range(2)]
+    tds = []
+    for i, env in enumerate(envs):
+        env.set_seed(i + 1)
+        tds.append(env.reset())
+    together = {0: [], 1: []}
+    for t in range(4):
+        active = [0, 1] if t < 2 else [0]
+        batch = policy(torch.stack([tds[i] for i in active]).set("episode_row", torch.tensor(active)))
+        for j, i in enumerate(active):
+            together[i].append((batch["action"][j].clone(), float(batch["adapt_loss"][j])))
+            tds[i] = step_mdp(envs[i].step(tds[i].set("action", batch["action"][j])))
+    for i in range(2):
+        expected = alone(i)
+        assert len(together[i]) == len(expected)
+        for (a, loss), (a_alone, loss_alone) in zip(together[i], expected):
+            torch.testing.assert_close(a, a_alone, atol=1e-4, rtol=0)
+            assert loss == pytest.approx(loss_alone, rel=1e-4, nan_ok=True)
+    with pytest.raises(KeyError, match="episode_row"):
+        policy(torch.stack(tds))
+    with pytest.raises(ValueError, match="2 episodes together, got 3 seeds"):
+        policy.reset(seeds=[1, 2, 3])
+
+
 def test_missing_is_init_has_a_clear_error():
     policy, _ = make_policy()
     env = MockGoalEnv()

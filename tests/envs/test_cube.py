@@ -171,8 +171,8 @@ def test_policy_plans_its_first_cycle_from_the_context():
                                     TestTimeAdapter(arm))
     env = TransformedEnv(CubeEnv(image_size=16, seed=1), InitTracker())
     seen = []
-    real = policy.planner.optimize
-    policy.planner.optimize = lambda z_v, *a: seen.append(z_v.shape[1]) or real(z_v, *a)
+    real = policy.planner.optimize_episodes  # every plan goes through it
+    policy.planner.optimize_episodes = lambda z_v, *a: seen.append(z_v.shape[1]) or real(z_v, *a)
     env.rollout(2, policy)
     assert seen == [3, 3]  # a full K = 3 window from the first cycle
 
