@@ -129,7 +129,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version,
                       planning_dtype=settings.planning_dtype,
                       **({"update_schedule": arm.update_schedule} if arm.adapts else {}))
-        store.write(record)
+        record = store.write(record)  # as stored: loggers and progress bars see what the records hold
         if on_episode is not None:
             on_episode(record)
 

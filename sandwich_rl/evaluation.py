@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from sandwich_rl.adapter import TestTimeAdapter
@@ -148,11 +149,36 @@ def code_version() -> str:
         return __version__
 
 
+def _shortest(x):
+    """Floats as the shortest decimal that reads back as the same float32 (the precision every
+    measured value of a record has: env states, distances, losses are float32 tensors)."""
+    if type(x) is float:
+        return float(str(np.float32(x))) if math.isfinite(x) else x
+    if isinstance(x, dict):
+        return {k: _shortest(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_shortest(v) for v in x]
+    return x
+
+
+def record_line(record: dict) -> str:
+    """A record as the JSON line :class:`RecordStore` writes: every float as the shortest decimal
+    of its float32 value (``0.10000000149011612``, the double of float32 ``0.1``, is written
+    ``0.1``), which halves the files and loses nothing measured in float32.
+
+    Examples:
+        >>> record_line({"final_distance": 0.10000000149011612, "cycles_used": 3, "success": True})
+        '{"final_distance": 0.1, "cycles_used": 3, "success": true}'
+    """
+    return json.dumps(_shortest(record))
+
+
 class RecordStore:
     """Episode records, one JSON line per episode in one file per cell:
     ``root/records/<condition>/<arm>/seed<s>.jsonl``.
 
-    A record is appended whole and fsync'd before :meth:`write` returns, so a run killed at any
+    Floats are written at float32 precision (:func:`record_line`). A record is appended whole
+    and fsync'd before :meth:`write` returns, so a run killed at any
     moment leaves at most a torn last line: :meth:`load` skips it and the next :meth:`write` cuts
     it off, and the interrupted episode is played again. One process writes a cell at a time (a
     run directory is locked: :class:`~sandwich_rl.locking.RunLock`). Directories written before
@@ -162,7 +188,7 @@ class RecordStore:
     Examples:
         >>> import tempfile
         >>> store = RecordStore(tempfile.mkdtemp())
-        >>> store.write({"condition": "pusht/kv2x", "arm": "sandwich", "seed": 0, "episode": 3,
+        >>> _ = store.write({"condition": "pusht/kv2x", "arm": "sandwich", "seed": 0, "episode": 3,
         ...              "success": True, "checkpoint_hash": "abc"})
         >>> store.cell_file("pusht/kv2x", "sandwich", 0).relative_to(store.root).as_posix()
         'records/pusht__kv2x/sandwich/seed0.jsonl'
@@ -212,7 +238,9 @@ class RecordStore:
     def exists(self, condition, arm, seed, episode) -> bool:
         return episode in self.cell(condition, arm, seed)
 
-    def write(self, record: dict) -> None:
+    def write(self, record: dict) -> dict:
+        """Appends ``record``; returns it as stored (floats at float32 precision, :func:`record_line`)."""
+        record = _shortest(record)
         file = self.cell_file(record["condition"], record["arm"], record["seed"])
         file.parent.mkdir(parents=True, exist_ok=True)
         with open(file, "a+b") as f:
@@ -226,6 +254,7 @@ class RecordStore:
             f.write((json.dumps(record) + "\n").encode())
             f.flush()
             os.fsync(f.fileno())
+        return record
 
     def _cells(self) -> list[tuple[str, str, int]]:
         """``(condition dir, arm, seed)`` of every cell, packed or legacy, in the order the

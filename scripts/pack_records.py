@@ -4,14 +4,18 @@ into one JSON-lines file per cell (``records/<condition>/<arm>/seed<s>.jsonl``, 
     python -m scripts.pack_records results/cpu/medium_maze results/frozen/pusht ...
 
 Each cell is checked before its episode files are removed: the packed file must read back as
-exactly the records it replaces, in the same order.
+exactly the records it replaces, in the same order. Every cell file is also rewritten with the
+floats at float32 precision (:func:`sandwich_rl.evaluation.record_line`, as new records are
+written), checked to read back as the same records with every float equal in float32.
 """
 import argparse
 import json
 import os
 from pathlib import Path
 
-from sandwich_rl.evaluation import RecordStore
+import numpy as np
+
+from sandwich_rl.evaluation import RecordStore, record_line
 
 
 def pack(root: Path) -> int:
@@ -42,6 +46,33 @@ def pack(root: Path) -> int:
     return replaced
 
 
+def _same_in_float32(a, b) -> bool:
+    if type(a) is float or type(b) is float:
+        return a == b or bool(np.float32(a) == np.float32(b)) or (a != a and b != b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same_in_float32(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_same_in_float32(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def compact(root: Path) -> int:
+    """Rewrites every cell file under ``root`` with float32-precision floats; returns the bytes saved."""
+    saved = 0
+    for file in sorted((root / "records").glob("*/*/seed*.jsonl")):
+        records = RecordStore.read_cell(file)
+        text = "".join(record_line(r) + "\n" for r in records)
+        if text.encode() == file.read_bytes():
+            continue
+        if not all(_same_in_float32(a, b) for a, b in zip(records, [json.loads(line) for line in text.splitlines()])):
+            raise SystemExit(f"{file}: a value would change beyond float32 precision")
+        tmp = file.with_name(file.name + ".tmp")
+        tmp.write_text(text)
+        saved += file.stat().st_size - tmp.stat().st_size
+        tmp.replace(file)
+    return saved
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", type=Path, nargs="+", help="run directories (holding records/)")
@@ -49,7 +80,7 @@ def main(argv=None):
     for root in args.runs:
         if not (root / "records").is_dir():
             raise SystemExit(f"{root} holds no records/ directory")
-        print(f"{root}: {pack(root)} episode files packed")
+        print(f"{root}: {pack(root)} episode files packed, {compact(root) / 1e6:.2f} MB saved at float32 precision")
 
 
 if __name__ == "__main__":
