@@ -113,9 +113,11 @@ def parse_args(argv=None):
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--logger", default="csv", choices=LOGGERS,
                    help="TorchRL logger of losses, held-out error, learning rate and step time (csv: RUN_DIR/logs/scalars)")
-    p.add_argument("--autocast", choices=["none", "bfloat16"], default="none",
+    p.add_argument("--autocast", choices=["none", "bfloat16"], default="bfloat16",
                    help="run the training forward passes and the loss under autocast in this dtype (the "
-                        "weights, AdamW and the held-out error stay fp32); recorded in the checkpoint's card")
+                        "weights, AdamW and the held-out error stay fp32; 1.6x faster per step on this CPU with "
+                        "the same held-out curve, docs/results.md); recorded in the checkpoint's card. The "
+                        "shipped checkpoints were trained with 'none' (their commands say so)")
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -257,11 +259,15 @@ def _pretrain(args, argv):
     arg_record = {k: str(v) for k, v in vars(args).items() if k not in ("threads", "logger")}
     args_file = run_dir / "args.json"
     defaults = {k: str(v) for k, v in vars(parse_args(["--data", "-", "--run-dir", "-", "--out", "-"])).items()}
-    # a run recorded before an option existed ran with that option's default
+    # a run recorded before an option existed ran with what that option does when it is off
+    # (--autocast defaulted to none until bf16 was shown to train alike)
+    defaults.update(autocast="none")
     previous = {**{k: defaults[k] for k in arg_record}, **json.loads(args_file.read_text())} if args_file.exists() else None
     if previous is not None and previous != arg_record:
+        changed = ", ".join(f"--{k.replace('_', '-')} {previous.get(k)} (now {v})" for k, v in arg_record.items()
+                            if previous.get(k) != v)
         raise SystemExit(
-            f"{run_dir} holds a run with other arguments ({args_file}); use another --run-dir or the same arguments"
+            f"{run_dir} holds a run with other arguments ({args_file}: {changed}); use another --run-dir or the same arguments"
         )
     args_file.write_text(json.dumps(arg_record, indent=2))
     config = WorldModelConfig.preset(args.preset, **json.loads(args.config_override))

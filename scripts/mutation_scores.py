@@ -29,6 +29,7 @@ TESTS = {  # module → the fast tests that exercise it
     "metrics": ["tests/core/test_metrics.py"],
     "buffer": ["tests/core/test_buffer.py"],
     "residuals": ["tests/core/test_residuals.py"],
+    "stacked": ["tests/core/test_batched.py", "tests/core/test_arms.py"],
     "arms": ["tests/core/test_arms.py"],
     "adapter": ["tests/core/test_policy.py", "tests/core/test_arms.py", "tests/core/test_bad_inputs.py"],
     "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py"],

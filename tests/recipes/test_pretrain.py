@@ -31,10 +31,10 @@ def data(tmp_path_factory):
     return out
 
 
-def pretrain(monkeypatch, data, run_dir, out, steps):
+def pretrain(monkeypatch, data, run_dir, out, steps, *extra):
     run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
         "--steps", steps, "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--ckpt-every", "2",
-        "--warmup", "2", "--threads", "1", "--run-dir", run_dir, "--out", out)
+        "--warmup", "2", "--threads", "1", "--run-dir", run_dir, "--out", out, *extra)
 
 
 def killed_after_first_checkpoint(monkeypatch, train):
@@ -157,15 +157,15 @@ def test_bf16_autocast_trains_is_recorded_and_is_not_resumed_in_fp32(monkeypatch
     run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
         "--steps", 2, "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--warmup", "2",
         "--threads", "1", "--autocast", "bfloat16", "--run-dir", tmp_path / "r", "--out", tmp_path / "bf16")
-    pretrain(monkeypatch, data, tmp_path / "fp32", tmp_path / "fp32_ckpt", 2)
+    pretrain(monkeypatch, data, tmp_path / "fp32", tmp_path / "fp32_ckpt", 2, "--autocast", "none")
     card = lambda name: json.loads((tmp_path / name / "config.json").read_text())["metadata"]  # noqa: E731
     assert card("bf16")["autocast"] == "bfloat16" and "autocast" not in card("fp32_ckpt")
     bf16, fp32 = (JEPAWorldModel.from_checkpoint(tmp_path / name) for name in ("bf16", "fp32_ckpt"))
     a, b = bf16.state_dict(), fp32.state_dict()
     assert all(a[k].dtype == b[k].dtype for k in a)  # weights stay fp32
     assert not all(torch.equal(a[k], b[k]) for k in a)  # the products were bf16
-    with pytest.raises(SystemExit, match="other arguments"):
-        pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
+    with pytest.raises(SystemExit, match="other arguments .*--autocast bfloat16 \\(now none\\)"):
+        pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2, "--autocast", "none")
 
 
 def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkeypatch, tmp_path, data):
@@ -175,6 +175,11 @@ def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkey
     del old["reconstruction_weight"]
     args_file.write_text(json.dumps(old))
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)  # no refusal
+    del old["autocast"]  # a run from before bf16 training: it trained in fp32
+    args_file.write_text(json.dumps(old))
+    pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2, "--autocast", "none")  # no refusal
+    with pytest.raises(SystemExit, match="--autocast none \\(now bfloat16\\)"):
+        pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
 
 
 def test_patch_token_model_pretrains_from_a_cube_buffer(monkeypatch, tmp_path):
