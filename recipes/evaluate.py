@@ -73,7 +73,9 @@ def parse_args(argv=None):
     p.add_argument("--planning", type=json.loads, default={},
                    help='JSON planner arguments over the task\'s own, e.g. \'{"proprio_weight": 10}\'')
     p.add_argument("--planning-dtype", choices=PLANNING_DTYPES,
-                   help="dtype of the planner's imagined rollouts (default float32; recorded in every record)")
+                   help="dtype of the planner's imagined rollouts (default: the preset's, bfloat16 for cpu, float32 "
+                        "for smoke and paper; the grids recorded before bf16 was the cpu default resume only with "
+                        "float32); recorded in every record")
     p.add_argument("--update-schedule", choices=UPDATE_SCHEDULES,
                    help="how the Sandwich arms step: adajepa (default, the paper's: a fresh Adam every step, "
                         "the predictor in train mode, as AdaJEPA's arms) or episode (one Adam per episode, eval "

@@ -245,7 +245,8 @@ def _study(args):
         raise SystemExit(f"--eval-size {args.eval_size} must be one of --sizes {args.sizes}")
     if "sandwich" not in args.arms and set(args.variants) & {"offline", "offline_online"}:
         raise SystemExit("the offline planning variants need the sandwich arm in --arms")
-    settings = EVAL_PRESETS[args.preset]
+    # the study plans in fp32 whatever the preset's dtype: its committed records were played so
+    settings = replace(EVAL_PRESETS[args.preset], planning_dtype="float32")
     settings = replace(settings, threads=args.threads, **{k: v for k, v in {
         "episodes": args.episodes, "seeds": tuple(args.seeds) if args.seeds else None}.items() if v is not None})
     spec = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("threads", "out")}

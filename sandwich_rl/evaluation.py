@@ -69,6 +69,7 @@ class EvalSettings:
         planning_dtype: ``"float32"`` or ``"bfloat16"``: the dtype of the planner's imagined
             rollouts (:class:`~sandwich_rl.LatentCEMPlanner` ``autocast_dtype``; costs are
             compared in fp32). Every record carries it, and a grid does not resume in another.
+            The ``cpu`` preset plans in bf16 (the grids recorded before it in fp32).
         update_schedule: how the Sandwich arms step (:data:`~sandwich_rl.arms.UPDATE_SCHEDULES`):
             ``"adajepa"``, the paper's (AdaJEPA's loop), or ``"episode"`` (one Adam per episode,
             eval mode: the schedule of every grid pinned before this option existed). The
@@ -124,7 +125,8 @@ class EvalSettings:
 
 EVAL_PRESETS = {
     "smoke": EvalSettings(episodes=2, seeds=(0,), cycles=3, num_candidates=16, top_k=4, optim_steps=2, horizon=3),
-    "cpu": EvalSettings(episodes=10, seeds=(0, 1)),
+    # bf16 planned as well as fp32 on 400 paired episodes of four families (docs/results.md)
+    "cpu": EvalSettings(episodes=10, seeds=(0, 1), planning_dtype="bfloat16"),
     "paper": EvalSettings(episodes=50, seeds=(0, 1, 2, 3, 4)),
 }
 
