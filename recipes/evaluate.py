@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl import ARM_SPECS, ARMS, UPDATE_SCHEDULES, CheckpointError, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
-from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, RecordStore  # noqa: E402
+from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, SETTINGS_BEFORE_OPTIONS, RecordStore  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.loggers import EXPERIMENT, LOGGERS, make_logger  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
@@ -224,12 +224,15 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
     if grid_file.exists():
         stored = json.loads(grid_file.read_text())
         grown = grow_grid(stored, spec)
-        if grown is None:
-            changed = sorted(k for k in spec if stored.get(k) != spec[k])
-            settings_keys = set(stored.get("settings", {})) | set(spec["settings"])
-            changed += sorted(f"settings.{k}" for k in settings_keys - {"episodes", "seeds"}
-                              if stored.get("settings", {}).get(k) != spec["settings"].get(k))
-            raise SystemExit(f"{args.out} holds another grid (differs in {changed}); see {grid_file}. "
+        if grown is None:  # conditions, arms, episodes and seeds may grow: name what may not
+            old_settings = stored.get("settings", {})
+            changed = [f"checkpoints {stored.get('checkpoints')!r} -> {spec['checkpoints']!r}"
+                       ] if stored.get("checkpoints") != spec["checkpoints"] else []
+            value = lambda d, k: d.get(k, SETTINGS_BEFORE_OPTIONS.get(k))  # noqa: E731  (left out: the old value)
+            changed += [f"settings.{k} {value(old_settings, k)!r} -> {value(spec['settings'], k)!r}"
+                        for k in sorted((set(old_settings) | set(spec["settings"])) - {"episodes", "seeds"})
+                        if value(old_settings, k) != value(spec["settings"], k)]
+            raise SystemExit(f"{args.out} holds another grid (differs in {'; '.join(changed)}); see {grid_file}. "
                              "Use another --out, or the same arguments to resume.")
         spec = grown
     grid_file.write_text(json.dumps(spec, indent=2))

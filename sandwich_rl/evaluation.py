@@ -116,11 +116,15 @@ class EvalSettings:
         out["planning"] = dict(self.planning)
         # Left out at the values grids pinned before these options existed were played with, so
         # those still resume (and only with those values).
-        for key, default in (("init_params", None), ("online", True), ("planning", {}), ("planning_dtype", "float32"),
-                             ("update_schedule", "episode")):
+        for key, default in SETTINGS_BEFORE_OPTIONS.items():
             if out[key] == default:
                 del out[key]
         return out
+
+
+SETTINGS_BEFORE_OPTIONS = {  # what a grid pinned before each of these options existed was played with
+    "init_params": None, "online": True, "planning": {}, "planning_dtype": "float32", "update_schedule": "episode",
+}
 
 
 EVAL_PRESETS = {

@@ -147,8 +147,8 @@ def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypat
     base = ["--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke", "--episodes", 1,
             "--checkpoints", checkpoints, "--out", tmp_path]
     evaluate(monkeypatch, *base)
-    with pytest.raises(SystemExit, match=r"settings\.planning_dtype"):
-        evaluate(monkeypatch, *base, "--planning-dtype", "bfloat16")
+    with pytest.raises(SystemExit, match=r"differs in settings\.planning_dtype 'float32' -> 'bfloat16'\)"):
+        evaluate(monkeypatch, *base, "--planning-dtype", "bfloat16")  # only what may not grow is named
     evaluate(monkeypatch, *base[:-1], tmp_path / "bf16", "--planning-dtype", "bfloat16")
     assert [r["planning_dtype"] for r in RecordStore(tmp_path).load()] == ["float32"]
     assert [r["planning_dtype"] for r in RecordStore(tmp_path / "bf16").load()] == ["bfloat16"]
