@@ -25,7 +25,7 @@ from sandwich_rl.arms import BATCHABLE_ARMS, Arm
 from sandwich_rl.evaluation import episode_record
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy
-from sandwich_rl.stacked import EpisodeAdam, StackedResiduals, can_batch, stacked_model
+from sandwich_rl.stacked import EpisodeAdam, StackedResiduals, can_batch, require_batchable
 
 __all__ = ["StackedResiduals", "EpisodeAdam", "play_episodes", "can_batch", "BATCHABLE_ARMS"]
 
@@ -56,8 +56,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
     copies = len(envs)
     if len(seeds) != copies:
         raise ValueError(f"{copies} envs but {len(seeds)} seeds")
-    if not can_batch(arm):
-        stacked_model(arm, copies)  # raises, naming the arms that can
+    require_batchable(arm)
     adapter = TestTimeAdapter(arm, update=online, episodes=copies)  # E copies of the arm's parameters
     kw = {k: getattr(planner, k) for k in ("num_candidates", "top_k", "optim_steps", "horizon", "cost",
                                              "proprio_weight", "terminal_cycles", "warm_start", "autocast_dtype")}

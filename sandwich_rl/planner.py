@@ -200,18 +200,8 @@ class LatentCEMPlanner(MPCPlannerBase):
         ``(e, horizon, frameskip, action_in)`` on the model's device (:meth:`optimize_episodes`).
         :meth:`planning` is one episode of it.
         """
-        has_p = self.model.config.has_proprio
-        checks = {"pixels": pixels, "goal_pixels": goal_pixels, **({"proprio": proprio, "goal_proprio": goal_proprio} if has_p else {})}
-        for key, value in checks.items():
-            check_finite(f"the planner's {self.keys[key]!r}", value)
-        device = device_of(self.model)  # the env's observations go to the model's device
-        e, t = pixels.shape[:2]
-        with torch.inference_mode():
-            z_v, z_p = self.model.encode_obs(pixels.flatten(0, 1).to(device), proprio.flatten(0, 1).to(device) if has_p else None)
-            goal_v, goal_p = self.model.encode_obs(goal_pixels.to(device), goal_proprio.to(device) if has_p else None)
-        z_v = z_v.reshape(e, t, *z_v.shape[1:])
-        z_p = z_p.reshape(e, t, -1) if z_p is not None else None
-        return self.optimize_episodes(z_v, z_p, past_actions.to(device), goal_v, goal_p, rows)
+        z_v, z_p, goal_v, goal_p = self._encode_episodes(pixels, proprio, goal_pixels, goal_proprio)
+        return self.optimize_episodes(z_v, z_p, past_actions.to(z_v.device), goal_v, goal_p, rows)
 
     def sequence_cost(self, tensordict: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """The cost ``(M,)`` this planner gives action sequences ``(M, horizon, frameskip, action_in)``
@@ -253,27 +243,36 @@ class LatentCEMPlanner(MPCPlannerBase):
             raise ValueError(f"LatentCEMPlanner plans one episode at a time, got batch size {tensordict.batch_size}")
         keys = self.keys
         has_p = self.model.config.has_proprio
-        for key in ("pixels", "goal_pixels") + (("proprio", "goal_proprio") if has_p else ()):
-            check_finite(f"the planner's {keys[key]!r}", tensordict.get(keys[key]))
-        device = device_of(self.model)  # the env's observations go to the model's device
-        pixels = tensordict.get(keys["pixels"]).unsqueeze(0).to(device)
-        proprio = tensordict.get(keys["proprio"]).unsqueeze(0).to(device) if has_p else None
+        pixels = tensordict.get(keys["pixels"]).unsqueeze(0)
+        proprio = tensordict.get(keys["proprio"]).unsqueeze(0) if has_p else None
         context = tensordict.get(self.context_key, None)
-        actions = torch.zeros(0, *self.action_spec.shape, device=device)
+        actions = torch.zeros(0, *self.action_spec.shape)
         if context is not None and context.batch_size[0] > 0:
-            pixels = torch.cat([context.get("pixels").to(device), pixels])
-            proprio = torch.cat([context.get("proprio").to(device), proprio]) if has_p else None
-            actions = context.get("action").to(device)
+            pixels = torch.cat([context.get("pixels").to(pixels.device), pixels])
+            proprio = torch.cat([context.get("proprio").to(proprio.device), proprio]) if has_p else None
+            actions = context.get("action")
         k = self.model.config.history
         pixels, actions = pixels[-k:], actions[-(k - 1):] if k > 1 else actions[:0]
         proprio = proprio[-k:] if proprio is not None else None
+        z_v, z_p, goal_v, goal_p = self._encode_episodes(
+            pixels[None], proprio[None] if has_p else None, tensordict.get(keys["goal_pixels"]).unsqueeze(0),
+            tensordict.get(keys["goal_proprio"]).unsqueeze(0) if has_p else None)
+        return z_v[0], z_p[0] if z_p is not None else None, actions.to(z_v.device), goal_v, goal_p
+
+    def _encode_episodes(self, pixels, proprio, goal_pixels, goal_proprio):
+        """Checked and encoded observations of ``e`` episodes: frames ``(e, T, H, W, 3)`` (and
+        proprio ``(e, T, proprio_in)``) → ``z_v (e, T, ...)``, ``z_p (e, T, Dp)``; goals
+        ``(e, H, W, 3)`` → ``goal_v (e, ...)``, ``goal_p (e, Dp)``, on the model's device."""
+        has_p = self.model.config.has_proprio
+        checks = {"pixels": pixels, "goal_pixels": goal_pixels, **({"proprio": proprio, "goal_proprio": goal_proprio} if has_p else {})}
+        for key, value in checks.items():
+            check_finite(f"the planner's {self.keys[key]!r}", value)
+        device = device_of(self.model)  # the env's observations go to the model's device
+        e, t = pixels.shape[:2]
         with torch.inference_mode():
-            z_v, z_p = self.model.encode_obs(pixels, proprio)  # (T, ...)
-            goal_v, goal_p = self.model.encode_obs(
-                tensordict.get(keys["goal_pixels"]).unsqueeze(0).to(device),
-                tensordict.get(keys["goal_proprio"]).unsqueeze(0).to(device) if has_p else None,
-            )
-        return z_v, z_p, actions, goal_v, goal_p
+            z_v, z_p = self.model.encode_obs(pixels.flatten(0, 1).to(device), proprio.flatten(0, 1).to(device) if has_p else None)
+            goal_v, goal_p = self.model.encode_obs(goal_pixels.to(device), goal_proprio.to(device) if has_p else None)
+        return z_v.reshape(e, t, *z_v.shape[1:]), z_p.reshape(e, t, -1) if z_p is not None else None, goal_v, goal_p
 
     def optimize(self, z_v, z_p, past_actions, goal_v, goal_p) -> torch.Tensor:
         """CEM over action sequences from encoded context ``(1, T, ...)`` and goal ``(1, ...)``.

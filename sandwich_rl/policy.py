@@ -194,7 +194,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
             self._histories[i].append((observations[j], actions[j]))
             self._last[i] = (observations[j], actions[j])
         self._fresh = False
-        costs = self.planner.last_costs.float().cpu()
+        costs = self.planner.last_costs.float().cpu().clone()  # (e,), not a view of the planner's state
         if batched:
             tensordict.set(self.action_key, actions)
             tensordict.set("adapt_loss", torch.tensor(losses, dtype=torch.float32)[:, None])
@@ -204,7 +204,7 @@ class AdaptivePlanningPolicy(TensorDictModuleBase):
         tensordict.set(self.action_key, actions[0])
         tensordict.set("adapt_loss", torch.tensor([losses[0]], dtype=torch.float32))
         tensordict.set("prediction_error", torch.tensor([errors[0]], dtype=torch.float32))
-        tensordict.set("plan_cost", torch.tensor([self.planner.last_cost], dtype=torch.float32))
+        tensordict.set("plan_cost", costs[:1])
         if imagined is not None:
             tensordict.set("imagined_proprio", imagined.to(actions.device))
         return tensordict

@@ -22,7 +22,7 @@ from torch.nn import functional as F
 from sandwich_rl.arms import ARM_SPECS, BATCHABLE_ARMS, Arm
 from sandwich_rl.residuals import SandwichResiduals
 
-__all__ = ["EpisodeAdam", "StackedResiduals", "can_batch", "stacked_model"]
+__all__ = ["EpisodeAdam", "StackedResiduals", "can_batch", "require_batchable", "stacked_model"]
 
 
 class _StackedLinear(nn.Module):
@@ -182,16 +182,21 @@ def can_batch(arm: Arm) -> bool:
     return ARM_SPECS[arm.name].batchable and not arm.fresh_optimizer
 
 
-def stacked_model(arm: Arm, copies: int):
-    """``(model, stacked, optimizer)``: the arm's model with its residuals stacked ``copies`` times,
-    the :class:`StackedResiduals` and their :class:`EpisodeAdam` (the arm's model and two ``None``
-    for an arm that adapts nothing)."""
+def require_batchable(arm: Arm) -> None:
+    """Raises ``NotImplementedError``, naming the arms that can, unless :func:`can_batch` ``(arm)``."""
     if not can_batch(arm):
         raise NotImplementedError(
             f"arm {arm.name!r} adapts the predictor itself or steps in AdaJEPA's loop (a fresh Adam every "
             f"step, the predictor in train mode): play its episodes one at a time (episode batching "
             f"supports {BATCHABLE_ARMS} with update_schedule='episode')"
         )
+
+
+def stacked_model(arm: Arm, copies: int):
+    """``(model, stacked, optimizer)``: the arm's model with its residuals stacked ``copies`` times,
+    the :class:`StackedResiduals` and their :class:`EpisodeAdam` (the arm's model and two ``None``
+    for an arm that adapts nothing)."""
+    require_batchable(arm)
     if not arm.adapts:
         return arm.model, None, None
     stacked = StackedResiduals(arm.model.residuals, copies)
