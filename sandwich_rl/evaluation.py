@@ -129,7 +129,7 @@ SETTINGS_BEFORE_OPTIONS = {  # what a grid pinned before each of these options e
 
 EVAL_PRESETS = {
     "smoke": EvalSettings(episodes=2, seeds=(0,), cycles=3, num_candidates=16, top_k=4, optim_steps=2, horizon=3),
-    # bf16 planned as well as fp32 on 400 paired episodes of four families (docs/results.md)
+    # bf16 planned as well as fp32 on 400 paired episodes: two maze models, Frozen and Sandwich (docs/results.md)
     "cpu": EvalSettings(episodes=10, seeds=(0, 1), planning_dtype="bfloat16"),
     "paper": EvalSettings(episodes=50, seeds=(0, 1, 2, 3, 4)),
 }
