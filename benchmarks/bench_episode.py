@@ -16,14 +16,18 @@ timers around:
 - **simulation + rendering**: the base environment's ``_reset``/``_step`` (physics and the frame);
 - **bookkeeping**: the rest (shift transforms, tensordict traffic, records).
 
-Shares are of the episode's wall time; "× fp32" is the episode's wall time relative to the same
-arm's fp32 episodes in this run. Run it on an otherwise idle machine.
+Shares are of the episode's wall time; "× fp32" is the wall time per episode, and per cycle,
+relative to the same arm's fp32 episodes in this run (per cycle is the cleaner ratio: an episode that
+reaches its goal early plays fewer cycles). Run it on an otherwise idle machine; the load average
+before and after is printed with the table. With ``--json`` each finished row is written at once and
+a rerun with the same arguments and file resumes after the rows already there.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
 import json
+import os
 import platform
 import tempfile
 import time
@@ -108,19 +112,29 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    rows = [measure(c, a, d, args.episodes) for c in args.conditions for a in args.arms for d in args.dtypes]
-    print(f"{cpu_model()}; torch {torch.__version__}; 1 thread; {args.episodes} paired episodes per row (seed 0)")
-    head = ["condition", "arm", "dtype", "s/episode", "ms/cycle", "× fp32", "success"] + list(rows[0]["shares"])
+    done = []
+    if args.json and args.json.exists():
+        done = [r for r in json.loads(args.json.read_text())["rows"] if r["episodes"] == args.episodes]
+    load_before = os.getloadavg()
+    rows = []
+    for key in [(c, a, d) for c in args.conditions for a in args.arms for d in args.dtypes]:
+        row = next((r for r in done if (r["condition"], r["arm"], r["dtype"]) == key), None)
+        rows.append(row or measure(*key, args.episodes))
+        if args.json:
+            args.json.write_text(json.dumps({"cpu": cpu_model(), "torch": torch.__version__, "rows": rows}, indent=1))
+    load_after = os.getloadavg()
+    print(f"{cpu_model()}; torch {torch.__version__}; 1 thread; {args.episodes} paired episodes per row (seed 0); "
+          f"1-min load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
+    head = ["condition", "arm", "dtype", "s/episode", "ms/cycle", "× fp32 (episode)", "× fp32 (cycle)",
+            "success"] + list(rows[0]["shares"])
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:
         base = next((b for b in rows if (b["condition"], b["arm"], b["dtype"]) == (r["condition"], r["arm"], "float32")), None)
-        ratio = f"{r['s_per_episode'] / base['s_per_episode']:.2f}" if base else "–"
-        cells = [r["condition"], r["arm"], r["dtype"], f"{r['s_per_episode']:.1f}", f"{r['ms_per_cycle']:.0f}", ratio,
+        ratios = [f"{r[k] / base[k]:.2f}" if base else "–" for k in ("s_per_episode", "ms_per_cycle")]
+        cells = [r["condition"], r["arm"], r["dtype"], f"{r['s_per_episode']:.1f}", f"{r['ms_per_cycle']:.0f}", *ratios,
                  f"{r['success']}/{r['episodes']}"] + [f"{100 * v:.0f}%" for v in r["shares"].values()]
         print("| " + " | ".join(cells) + " |")
-    if args.json:
-        args.json.write_text(json.dumps({"cpu": cpu_model(), "torch": torch.__version__, "rows": rows}, indent=1))
     return rows
 
 
