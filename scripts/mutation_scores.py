@@ -9,6 +9,11 @@ behaviour. For each module this copies the tracked tree to a scratch directory, 
 counts the outcomes: killed (a test failed, or the mutant timed out), survived, and "no tests"
 (no listed test calls the mutated function). The score is killed / all mutants. Nothing is written
 to the repository.
+
+A mutant's tests get ``--timeout-multiplier`` × 2 × (their measured time + 1 s) of CPU time before
+it counts as timed out (mutmut's default multiplier is 15; most of a module's run was then spent
+waiting on mutants that loop or stall the planner). With ``--workdir`` the scratch copies are kept
+there, one per module, and a rerun after an interruption tests only the mutants not yet tested.
 """
 from __future__ import annotations
 
@@ -39,29 +44,39 @@ TESTS = {  # module → the fast tests that exercise it
 KILLED = {"killed", "timeout", "segfault"}
 
 
-def score(module: str, children: int) -> Counter:
+def score(module: str, children: int, timeout_multiplier: float = 5.0, workdir: Path | None = None) -> Counter:
     """Runs mutmut on ``sandwich_rl/<module>.py`` in a scratch copy; the outcome counts."""
+    if workdir is None:
+        with tempfile.TemporaryDirectory(prefix=f"mutmut-{module}-") as scratch:
+            return _score_in(Path(scratch), module, children, timeout_multiplier)
+    scratch = workdir / module
+    return _score_in(scratch, module, children, timeout_multiplier, keep=(scratch / "mutants").is_dir())
+
+
+def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: float, keep: bool = False) -> Counter:
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
-    with tempfile.TemporaryDirectory(prefix=f"mutmut-{module}-") as scratch:
+    if not keep:  # a fresh copy; a kept one resumes with the mutants it has already tested
+        scratch.mkdir(parents=True, exist_ok=True)
         for f in files:
             if (ROOT / f).is_file() and not f.startswith("results/"):
-                (Path(scratch) / f).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(ROOT / f, Path(scratch) / f)
+                (scratch / f).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(ROOT / f, scratch / f)
         others = sorted(f'"{p}"' for p in files if re.fullmatch(r"sandwich_rl/\w+\.py", p)
                         and p != f"sandwich_rl/{module}.py")
         tests = ", ".join(f'"{t}"' for t in TESTS[module])
-        with open(Path(scratch) / "pyproject.toml", "a") as f:
+        with open(scratch / "pyproject.toml", "a") as f:
             f.write(f'\n[tool.mutmut]\nsource_paths = ["sandwich_rl/"]\ndo_not_mutate = [{", ".join(others)}]\n'
                     f'pytest_add_cli_args_test_selection = [{tests}]\n'
-                    f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts"]\n')
-        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-        mutmut = [sys.executable, "-m", "mutmut"]
-        run = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=scratch, env=env,
-                             capture_output=True, text=True)
-        if run.returncode:
-            raise SystemExit(f"mutmut failed on {module}:\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}")
-        listing = subprocess.run([*mutmut, "results", "--all", "true"], cwd=scratch, env=env,
-                                 capture_output=True, text=True, check=True).stdout
+                    f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts"]\n'
+                    f'timeout_multiplier = {timeout_multiplier}\n')
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    mutmut = [sys.executable, "-m", "mutmut"]
+    run = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=scratch, env=env,
+                         capture_output=True, text=True)
+    if run.returncode:
+        raise SystemExit(f"mutmut failed on {module}:\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}")
+    listing = subprocess.run([*mutmut, "results", "--all", "true"], cwd=scratch, env=env,
+                             capture_output=True, text=True, check=True).stdout
     return Counter(line.rsplit(":", 1)[1].strip() for line in listing.splitlines() if "__mutmut_" in line)
 
 
@@ -69,6 +84,9 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--modules", nargs="+", default=list(TESTS), choices=list(TESTS))
     p.add_argument("--children", type=int, default=1, help="mutants tested in parallel")
+    p.add_argument("--timeout-multiplier", type=float, default=5.0,
+                   help="CPU time a mutant's tests get, in units of 2 x (their measured time + 1 s)")
+    p.add_argument("--workdir", type=Path, help="keep the scratch copies here and resume from them")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     if subprocess.run([sys.executable, "-c", "import mutmut"], capture_output=True).returncode:
@@ -76,7 +94,7 @@ def main(argv=None) -> dict:
     rows = {}
     print("| module | mutants | killed | survived | no tests | score |\n|---|---|---|---|---|---|")
     for module in args.modules:
-        counts = score(module, args.children)
+        counts = score(module, args.children, args.timeout_multiplier, args.workdir)
         total, killed = sum(counts.values()), sum(counts[k] for k in KILLED)
         rows[module] = {"mutants": total, "killed": killed, "survived": counts["survived"],
                         "no_tests": counts["no tests"], "score": killed / total if total else float("nan")}

@@ -233,3 +233,63 @@ def test_episodes_together_refuse_what_they_cannot_do(wm):
         TestTimeAdapter(make_arm("sandwich", wm), reset="never", episodes=2)
     with pytest.raises(NotImplementedError, match="adapts the predictor itself"):
         TestTimeAdapter(make_arm("predlast", wm), episodes=2)
+
+
+def test_a_sandwich_spec_keeps_the_residuals_its_flags_name():
+    from sandwich_rl.arms import LINEAR_LR, MLP_LR, ArmSpec, _sandwich
+
+    full = _sandwich("s", "S", "all four")
+    assert full == ArmSpec("s", "S", "sandwich", "all four", (LINEAR_LR, MLP_LR), batchable=True,
+                           ablation=False, options=(), follows_schedule=True)
+    ablated = _sandwich("s-", "S-", "two", outputs=False, action=True)
+    assert ablated.ablation and ablated.options == (("action", True), ("outputs", False))
+    assert ablated.kind == "sandwich" and ablated.batchable and ablated.follows_schedule
+    assert ARM_SPECS["sandwich-no-out"].options == (("outputs", False),)
+
+
+@pytest.mark.parametrize("name", ["sandwich", "predfirst", "lora"])
+def test_an_arms_state_dict_round_trips_its_trainable_parameters_only(wm, name):
+    arm = make_arm(name, wm)
+    with torch.no_grad():
+        for i, p in enumerate(arm.parameters()):
+            p.add_(0.01 * (i + 1))
+    state = arm.state_dict()
+    names = {n for n, p in arm.model.named_parameters() if any(p is q for q in arm.parameters())}
+    assert set(state) == names and len(state) == len(arm.parameters())
+    assert all(torch.equal(state[n], p) for n, p in arm.model.named_parameters() if n in names)
+    saved = {n: v.clone() for n, v in state.items()}
+    with torch.no_grad():
+        for p in arm.parameters():
+            p.zero_()
+    assert all(torch.equal(state[n], saved[n]) for n in saved), "the state dict is a view of the parameters"
+    arm.load_state_dict(saved)
+    assert all(torch.equal(p, saved[n]) for n, p in arm.model.named_parameters() if n in names)
+
+
+def test_loading_another_arms_state_is_refused_naming_keys_and_shapes(wm):
+    arm = make_arm("sandwich", wm)
+    state = arm.state_dict()
+    first, *_ = sorted(state)
+    with pytest.raises(ValueError, match=r"arm 'sandwich' parameters do not match: missing \['" + first.replace(".", r"\.")
+                       + r"'\], unexpected \['extra'\]"):
+        arm.load_state_dict({**{k: v for k, v in state.items() if k != first}, "extra": torch.zeros(1)})
+    expected = str(tuple(state[first].shape)).replace("(", r"\(").replace(")", r"\)")
+    with pytest.raises(ValueError, match=rf"{first}: expected shape {expected}, got \(3,\)"):
+        arm.load_state_dict({**state, first: torch.zeros(3)})
+    assert all(torch.equal(v, state[k]) for k, v in arm.state_dict().items()), "a refused load changed parameters"
+
+
+def test_set_initial_state_is_what_reset_restores(wm):
+    arm = make_arm("sandwich", wm)
+    original = [p.detach().clone() for p in arm.parameters()]
+    with torch.no_grad():
+        for p in arm.parameters():
+            p.add_(1.0)
+    moved = [p.detach().clone() for p in arm.parameters()]
+    arm.set_initial_state()
+    with torch.no_grad():
+        for p in arm.parameters():
+            p.mul_(0.0)
+    arm.reset()
+    assert all(torch.equal(p, m) for p, m in zip(arm.parameters(), moved))
+    assert not any(torch.equal(p, o) for p, o in zip(arm.parameters(), original))
