@@ -128,6 +128,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
         record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version,
                       planning_dtype=settings.planning_dtype,
+                      **({"planning_compile": True} if settings.planning_compile else {}),
                       **({"update_schedule": arm.update_schedule} if arm.adapts else {}))
         record = store.write(record)  # as stored: loggers and progress bars see what the records hold
         if on_episode is not None:

@@ -76,6 +76,10 @@ def parse_args(argv=None):
                    help="dtype of the planner's imagined rollouts (default: the preset's, bfloat16 for cpu, float32 "
                         "for smoke and paper; the grids recorded before bf16 was the cpu default resume only with "
                         "float32); recorded in every record")
+    p.add_argument("--compile-planner", action=argparse.BooleanOptionalAction, default=None,
+                   help="run the planner's imagined rollouts through torch.compile (default: the preset's, off; "
+                        "tens of seconds of compiling per context length in each worker, then ~1.25x faster "
+                        "cycles in bf16, ~1.1x in fp32: docs/results.md); recorded and pinned like the dtype")
     p.add_argument("--update-schedule", choices=UPDATE_SCHEDULES,
                    help="how the Sandwich arms step: adajepa (default, the paper's: a fresh Adam every step, "
                         "the predictor in train mode, as AdaJEPA's arms) or episode (one Adam per episode, eval "
@@ -191,6 +195,7 @@ def main(argv=None):
     overrides = {"seeds": tuple(args.seeds) if args.seeds else None, "episodes": args.episodes,
                  "cycles": args.cycles, "reset": args.reset, "threads": args.threads,
                  "planning_dtype": args.planning_dtype, "update_schedule": args.update_schedule,
+                 "planning_compile": args.compile_planner,
                  "init_params": str(args.init_params) if args.init_params else None}
     settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None},
                        early_stop=not args.no_early_stop, online=not args.no_online,

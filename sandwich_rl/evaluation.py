@@ -70,6 +70,10 @@ class EvalSettings:
             rollouts (:class:`~sandwich_rl.LatentCEMPlanner` ``autocast_dtype``; costs are
             compared in fp32). Every record carries it, and a grid does not resume in another.
             The ``cpu`` preset plans in bf16 (the grids recorded before it in fp32).
+        planning_compile: run the planner's imagined rollouts through :func:`torch.compile`
+            (:class:`~sandwich_rl.LatentCEMPlanner` ``compile``; tens of seconds of compiling per
+            context length in each worker process). Recorded and pinned like the dtype: a compiled
+            bf16 rollout rounds differently from the eager one.
         update_schedule: how the Sandwich arms step (:data:`~sandwich_rl.arms.UPDATE_SCHEDULES`):
             ``"adajepa"``, the paper's (AdaJEPA's loop), or ``"episode"`` (one Adam per episode,
             eval mode: the schedule of every grid pinned before this option existed). The
@@ -98,6 +102,7 @@ class EvalSettings:
     online: bool = True
     planning: tuple[tuple[str, Any], ...] = ()
     planning_dtype: str = "float32"
+    planning_compile: bool = False
     update_schedule: str = "adajepa"
 
     def __post_init__(self):
@@ -124,6 +129,7 @@ class EvalSettings:
 
 SETTINGS_BEFORE_OPTIONS = {  # what a grid pinned before each of these options existed was played with
     "init_params": None, "online": True, "planning": {}, "planning_dtype": "float32", "update_schedule": "episode",
+    "planning_compile": False,
 }
 
 
@@ -138,7 +144,7 @@ RECORD_FIELDS = (
     "condition", "arm", "seed", "episode", "success", "cycles_used", "final_distance",
     "adapt_loss", "prediction_error", "wall_time", "num_trainable", "skipped_steps",
     "checkpoint_hash", "code_version", "start_state", "goal_state", "states", "planning_dtype",
-    "plan_cost", "update_schedule",
+    "plan_cost", "update_schedule", "planning_compile",
 )
 
 
@@ -327,6 +333,7 @@ def build_policy(arm, settings: EvalSettings, seed: int, planning: dict | None =
         optim_steps=settings.optim_steps,
         horizon=settings.horizon,
         autocast_dtype=settings.autocast_dtype,
+        compile=settings.planning_compile,
         **{**(planning or {}), **dict(settings.planning)},
     )
     adapter = TestTimeAdapter(arm, reset=settings.reset, update=settings.online)

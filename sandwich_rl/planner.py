@@ -80,6 +80,9 @@ class LatentCEMPlanner(MPCPlannerBase):
         warm_start: reuse the previous plan as the initial mean.
         autocast_dtype: run the imagined rollouts under CPU autocast in this dtype (e.g.
             ``torch.bfloat16``; ``None``: full precision). Costs are compared in fp32.
+        compile: run the imagined rollouts through :func:`torch.compile` (fixed shapes: one
+            compilation per context length and batch, tens of seconds each, the first time a
+            process plans with them). Equal to the eager rollout to float rounding, not bitwise.
         seed: seed of the planner's own noise generator (see :meth:`reset`).
         action_key, pixels_key, proprio_key, goal_pixels_key, goal_proprio_key, context_key:
             tensordict keys.
@@ -110,6 +113,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         terminal_cycles: int = 5,
         warm_start: bool = True,
         autocast_dtype: torch.dtype | None = None,
+        compile: bool = False,
         seed: int = 0,
         action_key: NestedKey = "action",
         pixels_key: NestedKey = "pixels",
@@ -131,6 +135,8 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.cost, self.proprio_weight, self.terminal_cycles = cost, proprio_weight, terminal_cycles
         self.warm_start = warm_start
         self.autocast_dtype = autocast_dtype
+        self.compile = compile
+        self._compiled = None  # (model, its compiled rollout)
         self.context_key = context_key
         self.generators = [torch.Generator().manual_seed(seed)]  # one per episode planned together
         self._plans: torch.Tensor | None = None  # (E, horizon, frameskip, action_in): the warm starts
@@ -347,6 +353,14 @@ class LatentCEMPlanner(MPCPlannerBase):
         matrices = TensorDict.from_module(predictor).apply(lambda w: w.to(dtype) if w.dim() == 2 else w)
         return matrices.to_module(predictor)
 
+    def _rollout(self):
+        """The model's rollout, compiled once per model when :attr:`compile` is set."""
+        if not self.compile:
+            return self.model.rollout
+        if self._compiled is None or self._compiled[0] is not self.model:
+            self._compiled = (self.model, torch.compile(self.model.rollout, dynamic=False))
+        return self._compiled[1]
+
     def _action_units(self):
         # a model without action statistics (any object with the rollout interface) plans in raw units
         stats = getattr(self.model, "action_statistics", None)
@@ -392,6 +406,7 @@ class LatentCEMPlanner(MPCPlannerBase):
             z_v, z_p, goal_v, goal_p, past = rep(z_v), rep(z_p), rep(goal_v), rep(goal_p), rep(past)
         grouped = {"groups": e} if e > 1 else {}  # a one-episode model needs only rollout(z_v, z_p, z_a, h)
         pick = torch.arange(e, device=device)[:, None]
+        rollout = self._rollout()
         for _ in range(self.optim_steps):
             noise = torch.stack([torch.randn(n, h, *shape, generator=g) for g in generators]).to(device)
             candidates = mean[:, None] + std[:, None] * noise  # (E, N, H, fs, ad); sample 0 is the mean
@@ -399,7 +414,7 @@ class LatentCEMPlanner(MPCPlannerBase):
             candidates, actions = self.to_actions(candidates)
             z_a = torch.cat([past, self.model.encode_action_raw(actions.flatten(0, 1))], dim=1)  # (E N, T-1+H, Da)
             with autocast:
-                pred_v, pred_p = self.model.rollout(z_v, z_p, z_a, h, **grouped)
+                pred_v, pred_p = rollout(z_v, z_p, z_a, h, **grouped)
             cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
             best = torch.topk(cost.reshape(e, n), self.top_k, largest=False)
             elites = candidates[pick, best.indices]

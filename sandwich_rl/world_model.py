@@ -394,6 +394,13 @@ class _TDPredictor(nn.Module):
         return pred_v
 
 
+@torch.compiler.disable
+def _all_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``a == b`` everywhere: a data-dependent branch, so a compiled rollout calls it eagerly
+    (the one break in its graph) instead of warning about ``Tensor.item``."""
+    return bool((a == b).all())
+
+
 class JEPAWorldModel(TensorDictSequential):
     """AdaJEPA-style latent world model (SPEC §1) as a TensorDictSequential.
 
@@ -623,7 +630,7 @@ class JEPAWorldModel(TensorDictSequential):
         # Frames whose action was executed are the same for every candidate of a block (checked,
         # not assumed).
         ref = ctx[::per, : t - 1].repeat_interleave(per, 0) if groups > 1 else ctx[:1, : t - 1]
-        shared = t - 1 if t > 1 and bool((ctx[:, : t - 1] == ref).all()) else 0
+        shared = t - 1 if t > 1 and _all_equal(ctx[:, : t - 1], ref) else 0
         out_v = z_v.new_empty(b, horizon, *z_v.shape[2:])
         out_p = z_p.new_empty(b, horizon, z_p.shape[-1]) if z_p is not None else None
         cache, first = None, -1  # keys/values of window frames [first, end) from the last step

@@ -134,3 +134,36 @@ def test_inference_mode_planning_then_adaptation(arm_name, dtype):
     assert not planner.plan.is_inference() and not out["action"].is_inference()
     assert policy.adapter.steps == 3 and policy.adapter.skipped_steps == 0
     assert torch.isfinite(out["adapt_loss"][1:]).all()
+
+
+def test_a_compiled_planner_plans_as_the_eager_one_and_follows_the_arms_updates():
+    """torch.compile of the rollout: the same plans as eager in fp32 (to rounding), the residuals'
+    new values used after an adaptation step (weights are inputs of the graph, not constants),
+    and a swapped-in model compiled anew."""
+    torch.manual_seed(0)
+    arm = make_arm("sandwich", JEPAWorldModel(WorldModelConfig.preset("tiny", depth=1)).eval())
+    cfg = arm.model.config
+    kwargs = dict(num_candidates=16, top_k=4, optim_steps=2, horizon=2)
+    eager, compiled = LatentCEMPlanner(arm.model, **kwargs), LatentCEMPlanner(arm.model, compile=True, **kwargs)
+    z_v, z_p = torch.randn(1, 2, cfg.visual_dim), torch.randn(1, 2, cfg.proprio_dim)
+    goal_v, goal_p, past = torch.randn(1, cfg.visual_dim), torch.randn(1, cfg.proprio_dim), torch.rand(1, 5, 2) * 2 - 1
+
+    def plans():
+        for planner in (eager, compiled):
+            planner.reset(seed=3)
+        return [p.optimize(z_v, z_p, past, goal_v, goal_p) for p in (eager, compiled)]
+
+    first = plans()
+    torch.testing.assert_close(first[1], first[0], atol=1e-4, rtol=0)
+    assert compiled._compiled[0] is arm.model
+    with torch.no_grad():  # what an adaptation step does: the residuals change in place
+        for p in arm.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    second = plans()
+    torch.testing.assert_close(second[1], second[0], atol=1e-4, rtol=0)
+    assert not torch.allclose(second[0], first[0], atol=1e-3), "the residuals' update did not change the plan"
+    other = JEPAWorldModel(WorldModelConfig.preset("tiny", depth=1)).eval()
+    compiled.model = other
+    compiled.reset(seed=3)
+    compiled.optimize(z_v, z_p, past, goal_v, goal_p)
+    assert compiled._compiled[0] is other

@@ -154,6 +154,30 @@ def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypat
     assert [r["planning_dtype"] for r in RecordStore(tmp_path / "bf16").load()] == ["bfloat16"]
 
 
+def test_a_compiled_planner_is_asked_for_recorded_and_pinned(monkeypatch, tmp_path, checkpoints):
+    import torch
+
+    compiled = []
+
+    def fake_compile(fn, **kwargs):  # compiling is tested in tests/core/test_fast_planning.py
+        compiled.append(kwargs)
+        return fn
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    assert "planning_compile" not in EVAL_PRESETS["smoke"].to_dict()  # grids pinned before it existed resume
+    base = ["--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke", "--episodes", 1,
+            "--checkpoints", checkpoints, "--out", tmp_path]
+    evaluate(monkeypatch, *base)
+    assert not compiled and "planning_compile" not in RecordStore(tmp_path).load()[0]
+    with pytest.raises(SystemExit, match=r"differs in settings\.planning_compile False -> True\)"):
+        evaluate(monkeypatch, *base, "--compile-planner")
+    evaluate(monkeypatch, *base[:-1], tmp_path / "compiled", "--compile-planner")
+    assert compiled and all(kw == {"dynamic": False} for kw in compiled)
+    assert [r["planning_compile"] for r in RecordStore(tmp_path / "compiled").load()] == [True]
+    evaluate(monkeypatch, *base[:-1], tmp_path / "compiled", "--compile-planner", "--episodes", 2)  # resumes
+    assert len(RecordStore(tmp_path / "compiled").load()) == 2
+
+
 def test_the_csv_logger_holds_every_episode_once_after_a_resume(monkeypatch, tmp_path, checkpoints):
     from sandwich_rl.loggers import read_csv
 
