@@ -2,7 +2,7 @@
 and bookkeeping, for each task, arm and planning dtype, measured in one run.
 
     PYTHONPATH=. python benchmarks/bench_episode.py [--episodes 3] [--conditions medium_maze/damping50x pusht/none]
-        [--arms frozen sandwich] [--dtypes float32 bfloat16] [--json OUT.json]
+        [--arms frozen sandwich] [--dtypes float32 bfloat16 bfloat16+compile] [--json OUT.json]
 
 Each (condition, arm, dtype) plays the same paired episodes (seed 0, episodes 0..N-1, the ``cpu``
 protocol, the shipped checkpoints, one torch thread) through ``envs.benchmark.run_cell``, with
@@ -15,6 +15,11 @@ timers around:
   the loss on re-encoded frames, backward and Adam; nothing for Frozen);
 - **simulation + rendering**: the base environment's ``_reset``/``_step`` (physics and the frame);
 - **bookkeeping**: the rest (shift transforms, tensordict traffic, records).
+
+A ``+compile`` variant plans through :func:`torch.compile` (``evaluate.py --compile-planner``): it
+first plays one untimed episode into a scratch directory, which compiles the rollout for every
+context length (what each worker process pays once per model type and dtype; its wall time is
+printed as "compiling"), then the timed episodes.
 
 Shares are of the episode's wall time; "× fp32" is the wall time per episode, and per cycle,
 relative to the same arm's fp32 episodes in this run (per cycle is the cleaner ratio: an episode that
@@ -84,11 +89,22 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def measure(condition: str, arm: str, dtype: str, episodes: int) -> dict:
+VARIANTS = ("float32", "bfloat16", "float32+compile", "bfloat16+compile")
+
+
+def measure(condition: str, arm: str, variant: str, episodes: int) -> dict:
     from envs.benchmark import run_cell
     from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore
 
-    settings = replace(EVAL_PRESETS["cpu"], episodes=episodes, seeds=(0,), threads=1, planning_dtype=dtype)
+    dtype, compiled = variant.split("+")[0], variant.endswith("+compile")
+    settings = replace(EVAL_PRESETS["cpu"], episodes=episodes, seeds=(0,), threads=1, planning_dtype=dtype,
+                       planning_compile=compiled)
+    compiling = None
+    if compiled:  # the first episode compiles; a grid's worker pays it once per model type and dtype
+        with tempfile.TemporaryDirectory() as out:
+            t0 = time.perf_counter()
+            run_cell(condition, arm, 0, replace(settings, episodes=1), ROOT / "checkpoints", out)
+            compiling = time.perf_counter() - t0
     totals: dict = defaultdict(float)
     with tempfile.TemporaryDirectory() as out, timers(totals, [condition]):
         t0 = time.perf_counter()
@@ -98,7 +114,8 @@ def measure(condition: str, arm: str, dtype: str, episodes: int) -> dict:
     cycles = sum(len(r["states"]) - 1 for r in records)
     parts = {p: totals[p] for p in PARTS}
     parts["bookkeeping"] = wall - sum(parts.values())  # includes loading the checkpoint once per cell
-    return {"condition": condition, "arm": arm, "dtype": dtype, "episodes": len(records), "cycles": cycles,
+    return {"condition": condition, "arm": arm, "dtype": variant, "episodes": len(records), "cycles": cycles,
+            "compiling_s": compiling,
             "success": sum(r["success"] for r in records), "s_per_episode": wall / len(records),
             "ms_per_cycle": 1e3 * wall / cycles, "shares": {p: v / wall for p, v in parts.items()}}
 
@@ -108,7 +125,8 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--conditions", nargs="+", default=["medium_maze/damping50x", "pusht/none"])
     parser.add_argument("--arms", nargs="+", default=["frozen", "sandwich"])
-    parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=VARIANTS,
+                        help="planning dtypes, each eager or with +compile")
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -135,6 +153,10 @@ def main(argv=None) -> list[dict]:
         cells = [r["condition"], r["arm"], r["dtype"], f"{r['s_per_episode']:.1f}", f"{r['ms_per_cycle']:.0f}", *ratios,
                  f"{r['success']}/{r['episodes']}"] + [f"{100 * v:.0f}%" for v in r["shares"].values()]
         print("| " + " | ".join(cells) + " |")
+    for r in rows:
+        if r.get("compiling_s") is not None:
+            print(f"{r['condition']} {r['arm']} {r['dtype']}: the untimed first episode, compiling included, "
+                  f"took {r['compiling_s']:.0f} s")
     return rows
 
 
