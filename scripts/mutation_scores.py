@@ -6,7 +6,7 @@ A mutant is a copy of the code with one small change (``<`` for ``<=``, a consta
 string altered, an argument dropped); a test suite that still passes on it has not pinned that
 behaviour. For each module this copies the tracked tree to a scratch directory, points
 ``mutmut`` (3.x) at the module and the test files that exercise it (:data:`TESTS`), runs it and
-counts the outcomes: killed (a test failed, or the mutant timed out), survived, and "no tests"
+counts the outcomes (for ``world_model``, the rollout path only: :data:`SCOPES`): killed (a test failed, or the mutant timed out), survived, and "no tests"
 (no listed test calls the mutated function). The score is killed / all mutants. Nothing is written
 to the repository.
 
@@ -18,6 +18,7 @@ there, one per module, and a rerun after an interruption tests only the mutants 
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import os
 import re
@@ -40,6 +41,13 @@ TESTS = {  # module → the fast tests that exercise it
     "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py"],
     "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py"],
     "pretraining": ["tests/core/test_pretraining.py"],
+}
+SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), where not the whole module
+    # the world model's rollout path: what planning and adaptation call every cycle
+    "world_model": ["*ǁJEPAWorldModelǁrollout__mutmut_*", "*ǁJEPAWorldModelǁ_correct_prediction__mutmut_*",
+                    "*ǁJEPAWorldModelǁcorrect_action__mutmut_*", "*ǁJEPAWorldModelǁencode_action_raw__mutmut_*",
+                    "*ǁJEPAWorldModelǁpredict__mutmut_*", "*ǁPredictorǁ*", "*ǁ_Attentionǁ*", "*ǁ_Blockǁ*",
+                    "*x__all_equal__mutmut_*"],
 }
 KILLED = {"killed", "timeout", "segfault"}
 
@@ -71,13 +79,23 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
                     f'timeout_multiplier = {timeout_multiplier}\n')
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     mutmut = [sys.executable, "-m", "mutmut"]
-    run = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=scratch, env=env,
-                         capture_output=True, text=True)
-    if run.returncode:
-        raise SystemExit(f"mutmut failed on {module}:\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}")
+    scope = SCOPES.get(module, [])
+    names = scope
+    meta = scratch / "mutants" / "sandwich_rl" / f"{module}.py.meta"
+    if scope and meta.exists():  # named mutants are always retested: name only the untested ones
+        results = json.loads(meta.read_text())["exit_code_by_key"]
+        names = [k for k, v in results.items() if v is None and any(fnmatch.fnmatch(k, pat) for pat in scope)]
+    if names or not scope:
+        run = subprocess.run([*mutmut, "run", "--max-children", str(children), *names], cwd=scratch, env=env,
+                             capture_output=True, text=True)
+        if run.returncode:
+            raise SystemExit(f"mutmut failed on {module}:\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}")
     listing = subprocess.run([*mutmut, "results", "--all", "true"], cwd=scratch, env=env,
                              capture_output=True, text=True, check=True).stdout
-    return Counter(line.rsplit(":", 1)[1].strip() for line in listing.splitlines() if "__mutmut_" in line)
+    lines = [line.strip() for line in listing.splitlines() if "__mutmut_" in line]
+    if scope:
+        lines = [line for line in lines if any(fnmatch.fnmatch(line.rsplit(":", 1)[0].strip(), pat) for pat in scope)]
+    return Counter(line.rsplit(":", 1)[1].strip() for line in lines)
 
 
 def main(argv=None) -> dict:
