@@ -7,7 +7,9 @@ window (one predictor call per step, reward = -MSE to the goal latent, the (5, 2
 flattened to 10); (b) CEM re-implemented with every window rebuilt and run through the full
 predictor; (c) :class:`LatentCEMPlanner` fp32; (d) the same under bf16 autocast. All times are
 from this run; ratios are to (a). The CPU's model and its fp32 and bf16 matrix-product peaks head
-the output; each predictor call's rate is read against the peak of its own dtype. ``--compile``
+the output; each predictor call's rate is read against the peak of its own dtype, and against the rate its
+own matrix products reach alone at the shapes a call gives them (small row counts: the square
+peak is not what these shapes can reach). ``--compile``
 adds eager against ``torch.compile`` for the rollout call, timed alternately.
 """
 from __future__ import annotations
@@ -192,6 +194,21 @@ def compile_section(wm, n=200, horizon=5, repeats=15):
               f"x{eager / comp:.2f}   (compiling: {compile_s:.0f} s; max |difference| of the predicted latents {diff:.1e})")
 
 
+def shape_rates(wm, n) -> dict:
+    """GFLOP/s per dtype of the predictor's own matrix products, alone, at the shapes a planning
+    call gives them (``n`` candidates x ``K`` frames x ``P`` tokens rows, each ``nn.Linear``'s
+    width): the rate its matrix work could reach, against the 2048^2 square peak."""
+    cfg = wm.config
+    rows = n * cfg.history * cfg.num_patches
+    layers = [m for m in wm.predictor.modules() if isinstance(m, torch.nn.Linear)]
+    flops = sum(2 * rows * m.in_features * m.out_features for m in layers)
+    rates = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        pairs = [(torch.randn(rows, m.in_features).to(dtype), m.weight.detach().t().contiguous().to(dtype)) for m in layers]
+        rates[dtype] = flops / timed(lambda: [a @ w for a, w in pairs], 3) / 1e9
+    return rates
+
+
 def section(name, wm, iters, n, peak):
     z_v, z_p, past, goal_v = inputs(wm)
     cfg = wm.config
@@ -220,6 +237,11 @@ def section(name, wm, iters, n, peak):
     rate16 = predictor_flops(cfg, n, cfg.history) / t16 / 1e9
     print(f"  the same under bf16 autocast: {t16 * 1e3:.1f} ms/call, {rate16:.0f} GFLOP/s "
           f"({100 * rate16 / peak[torch.bfloat16]:.0f}% of the bf16 matmul peak)")
+    for episodes in (1, 4):  # one episode's candidates per call, or four planned together (--batch-episodes 4)
+        rates = shape_rates(wm, episodes * n)
+        print(f"  its matrix products alone at their own shapes ({episodes} x {n} x {cfg.history} x {cfg.num_patches} "
+              "rows): " + ", ".join(f"{str(d).split('.')[-1]} {r:.0f} GFLOP/s ({100 * r / peak[d]:.0f}% of the square "
+                                    "peak)" for d, r in rates.items()))
     peak = peak[torch.float32]
     with torch.inference_mode():
         shares = time_breakdown(calls)
