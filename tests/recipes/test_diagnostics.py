@@ -211,3 +211,32 @@ def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, cap
     assert again[(str(tmp_path / "data"), str(tmp_path / "a"))] == got[(str(tmp_path / "data"), str(tmp_path / "a"))]
     main(["--buffers", str(tmp_path / "data"), "--checkpoints", str(tmp_path / "a"), "--horizons", "1", "5"])
     assert "| 1-block error | 5-block error |" in capsys.readouterr().out
+
+
+def test_grid_cost_prices_a_grids_cycles_at_each_variants_measured_cycle(tmp_path, capsys):
+    import json
+
+    from sandwich_rl.evaluation import RecordStore
+    from scripts.grid_cost import main
+
+    store = RecordStore(tmp_path / "grid" / "maze")
+    for e, cycles in enumerate([20, 10]):  # 30 cycles that took 3600 s: 120 s per cycle
+        store.write({"condition": "medium_maze/none", "arm": "frozen", "seed": 0, "episode": e, "success": cycles < 20,
+                     "cycles_used": cycles, "wall_time": 120.0 * cycles})
+    RecordStore(tmp_path / "grid" / "push").write({"condition": "pusht/none", "arm": "frozen", "seed": 0, "episode": 0,
+                                                   "success": False, "cycles_used": 20, "wall_time": 7200.0})
+    rows = [{"condition": "medium_maze/damping50x", "arm": a, "dtype": d, "ms_per_cycle": ms}
+            for a, d, ms in [("frozen", "float32", 100e3), ("sandwich", "float32", 140e3),
+                             ("frozen", "bfloat16", 60e3), ("sandwich", "bfloat16", 84e3)]]
+    (tmp_path / "bench.json").write_text(json.dumps({"rows": rows}))
+    totals = main([str(tmp_path / "grid"), "--bench", str(tmp_path / "bench.json")])
+    out = capsys.readouterr().out.splitlines()
+    # maze: 30 cycles at the mean of 100 and 140 s = 1 h in fp32, at 72 s = 0.6 h in bf16 (measured)
+    assert out[2] == "| medium_maze | 2 | 30 | 1.00 | 1.00 | 0.60 |"
+    # pusht was not benchmarked: its recorded 2 h at the measured ratio 0.6, marked
+    assert out[3] == "| pusht | 1 | 20 | 2.00 | 2.00* | 1.20* |"
+    assert totals == pytest.approx({"recorded": 3.0, "float32": 3.0, "bfloat16": 1.8})
+    main([str(tmp_path / "grid"), "--bench", str(tmp_path / "bench.json"), "--tasks", "pusht"])
+    assert capsys.readouterr().out.splitlines()[-1] == "| all | 1 | 20 | 2.00 | 2.00 | 1.20 |"
+    with pytest.raises(SystemExit, match=r"--tasks \['cube'\]: not in"):
+        main([str(tmp_path / "grid"), "--bench", str(tmp_path / "bench.json"), "--tasks", "cube"])
