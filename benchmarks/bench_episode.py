@@ -11,7 +11,7 @@ timers around:
 - **planning**: the CEM iterations (:meth:`sandwich_rl.LatentCEMPlanner.cem`: sampling, the
   predictor's imagined rollouts, the cost, top-k);
 - **encoding**: the planner's encoding of the observation, its context and the goal;
-- **adaptation**: :meth:`TestTimeAdapter.observe` and :meth:`TestTimeAdapter.step` (the buffer,
+- **adaptation**: :meth:`TestTimeAdapter.observe` and :meth:`TestTimeAdapter.step_episodes` (the buffer,
   the loss on re-encoded frames, backward and Adam; nothing for Frozen);
 - **simulation + rendering**: the base environment's ``_reset``/``_step`` (physics and the frame);
 - **bookkeeping**: the rest (shift transforms, tensordict traffic, records).
@@ -47,23 +47,28 @@ PARTS = ("planning", "encoding", "adaptation", "simulation + rendering")
 
 
 @contextlib.contextmanager
-def timers(totals: dict, conditions):
-    """Wraps the methods that make up a cycle so that their wall time adds up in ``totals``."""
+def timers(totals: dict, conditions, calls: dict | None = None):
+    """Wraps the methods that make up a cycle so that their wall time adds up in ``totals`` (and
+    their call counts in ``calls``, keyed ``Class.method``, when given)."""
     from envs.registry import get_condition, get_task, resolve
     from sandwich_rl import LatentCEMPlanner, TestTimeAdapter
 
     env_classes = {resolve(get_task(get_condition(c).task).env) for c in conditions}
 
-    targets = [(LatentCEMPlanner, "cem", "planning"), (LatentCEMPlanner, "_encode", "encoding"),
-               (TestTimeAdapter, "observe", "adaptation"), (TestTimeAdapter, "step", "adaptation")]
+    # the innermost method of each path, so that nothing counts twice (step() is step_episodes()
+    # for one episode, _encode() goes through _encode_episodes())
+    targets = [(LatentCEMPlanner, "cem", "planning"), (LatentCEMPlanner, "_encode_episodes", "encoding"),
+               (TestTimeAdapter, "observe", "adaptation"), (TestTimeAdapter, "step_episodes", "adaptation")]
     targets += [(cls, name, "simulation + rendering") for cls in env_classes for name in ("_reset", "_step")]
     saved = []
     for cls, name, part in targets:
         original = cls.__dict__.get(name)
-        if original is None:
-            continue
+        if original is None:  # renamed or moved: a part would silently read zero
+            raise AttributeError(f"bench_episode times {cls.__name__}.{name}, which no longer exists")
 
-        def timed(*args, _original=original, _part=part, **kwargs):
+        def timed(*args, _original=original, _part=part, _key=f"{cls.__name__}.{name}", **kwargs):
+            if calls is not None:
+                calls[_key] = calls.get(_key, 0) + 1
             t0 = time.perf_counter()
             try:
                 return _original(*args, **kwargs)

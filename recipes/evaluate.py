@@ -6,9 +6,10 @@ Usage::
     python recipes/evaluate.py --conditions medium_maze/damping50x --arms frozen sandwich \\
         --episodes 4 --seeds 0 --out runs/quickstart
 
-    # the cpu grid over all 28 conditions, two worker processes
+    # the cpu grid over all 28 conditions, two worker processes of one thread, the rollouts
+    # compiled (worth it for a long grid: ~40 s of compiling per worker and model type)
     python recipes/evaluate.py --conditions all --arms frozen predlast predfirst sandwich \\
-        --preset cpu --backend process --workers 2 --out results/cpu
+        --preset cpu --backend process --workers 2 --threads 1 --compile-planner --out runs/cpu
 
     # Sandwich fitted offline (recipes/offline_adapt.py), as a fixed correction or adapted further
     python recipes/evaluate.py --conditions pusht/kv2x --arms sandwich --init-params runs/offline/pusht_kv2x \\

@@ -240,3 +240,29 @@ def test_grid_cost_prices_a_grids_cycles_at_each_variants_measured_cycle(tmp_pat
     assert capsys.readouterr().out.splitlines()[-1] == "| all | 1 | 20 | 2.00 | 2.00 | 1.20 |"
     with pytest.raises(SystemExit, match=r"--tasks \['cube'\]: not in"):
         main([str(tmp_path / "grid"), "--bench", str(tmp_path / "bench.json"), "--tasks", "cube"])
+
+
+def test_the_episode_benchmarks_timers_see_every_part_of_a_cycle():
+    """bench_episode.py splits an episode by wrapping the methods a cycle runs through: each part
+    must be reached by the policy's path (a refactor that reroutes a call must not leave a part
+    silently at zero), and nothing may count twice."""
+    from collections import defaultdict
+
+    from torchrl.envs import InitTracker, StepCounter, TransformedEnv
+
+    from benchmarks.bench_episode import timers
+    from sandwich_rl import AdaptivePlanningPolicy, JEPAWorldModel, LatentCEMPlanner, TestTimeAdapter, make_arm
+    from tests.core.mock_env import MockGoalEnv
+
+    arm = make_arm("sandwich", JEPAWorldModel("tiny").eval())
+    policy = AdaptivePlanningPolicy(LatentCEMPlanner(arm.model, num_candidates=8, top_k=2, optim_steps=2, horizon=3),
+                                    TestTimeAdapter(arm), seed=0)
+    env = TransformedEnv(MockGoalEnv(), StepCounter(max_steps=4)).append_transform(InitTracker())
+    totals, calls = defaultdict(float), {}
+    with timers(totals, ["medium_maze/none"], calls):
+        env.rollout(4, policy)
+    assert {k for k, v in totals.items() if v > 0} == {"planning", "encoding", "adaptation"}
+    # four cycles: four plans (one cem call each); three transitions observed and stepped on
+    assert calls == {"LatentCEMPlanner.cem": 4, "LatentCEMPlanner._encode_episodes": 4,
+                     "TestTimeAdapter.observe": 3, "TestTimeAdapter.step_episodes": 3}
+    assert LatentCEMPlanner.cem.__name__ == "cem"  # unwrapped again
