@@ -77,7 +77,10 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
                     f'pytest_add_cli_args_test_selection = [{tests}]\n'
                     f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts"]\n'
                     f'timeout_multiplier = {timeout_multiplier}\n')
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    # One torch thread: mutmut forks each mutant's worker from a process whose OpenMP pool is
+    # running, and a forked child that enters a parallel region can deadlock. Such a hang ran to
+    # the time limit and counted as a kill: a mutant that survives was scored as killed.
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     mutmut = [sys.executable, "-m", "mutmut"]
     scope = SCOPES.get(module, [])
     names = scope
