@@ -293,3 +293,71 @@ def test_set_initial_state_is_what_reset_restores(wm):
     arm.reset()
     assert all(torch.equal(p, m) for p, m in zip(arm.parameters(), moved))
     assert not any(torch.equal(p, o) for p, o in zip(arm.parameters(), original))
+
+
+def trainable(arm):
+    return {id(p) for p in arm.parameters()}
+
+
+def ids(*modules):
+    return {id(p) for m in modules for p in m.parameters()}
+
+
+def test_each_arm_adapts_exactly_the_parameters_its_description_names():
+    from sandwich_rl import WorldModelConfig
+    from sandwich_rl.arms import LoRALinear
+
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", depth=3)).eval()  # first, middle and last blocks differ
+    wm.checkpoint_hash = "0123abcd"
+    for name, expected in {
+        "predlast": lambda m: ids(m.predictor.blocks[-1], m.predictor.norm, m.image_encoder.head),
+        "predfirst": lambda m: ids(m.predictor.blocks[0], m.image_encoder.head),
+        "sandwich": lambda m: ids(m.residuals),
+        "lora": lambda m: {id(p) for mod in m.modules() if isinstance(mod, LoRALinear) for p in (mod.lora_a, mod.lora_b)},
+    }.items():
+        arm = make_arm(name, wm)
+        assert trainable(arm) == expected(arm.model), name
+        for p in arm.model.parameters():  # the rest of the model stays frozen: no gradients computed for it
+            assert p.requires_grad == (id(p) in trainable(arm)), name
+        assert arm.name == name and arm.model.checkpoint_hash == "0123abcd"
+    assert make_arm("frozen", wm).name == "frozen"
+    assert not any(p.requires_grad for p in wm.parameters()), "the caller's model is left trainable"
+
+
+def test_lora_wraps_every_linear_of_the_predictor_and_the_encoder_head():
+    from sandwich_rl.arms import LORA_ALPHA, LORA_RANK, LoRALinear
+
+    wm = JEPAWorldModel("tiny").eval()
+    linears = sum(isinstance(m, torch.nn.Linear) for part in (wm.predictor, wm.image_encoder.head) for m in part.modules())
+    arm = make_arm("lora", wm)
+    loras = [m for part in (arm.model.predictor, arm.model.image_encoder.head) for m in part.modules()
+             if isinstance(m, LoRALinear)]
+    assert len(loras) == linears and arm.num_trainable == sum(m.lora_a.numel() + m.lora_b.numel() for m in loras)
+    layer = loras[0]
+    assert not layer.base.weight.requires_grad and layer.scale == LORA_ALPHA / LORA_RANK
+    bound = 1 / layer.base.in_features ** 0.5  # kaiming_uniform with a = sqrt(5): U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+    assert 0.95 * bound < float(layer.lora_a.detach().abs().max()) <= bound
+    with torch.no_grad():
+        layer.lora_b.normal_()
+    x = torch.randn(3, layer.base.in_features)
+    torch.testing.assert_close(layer(x), layer.base(x) + layer.scale * (x @ layer.lora_a.t() @ layer.lora_b.t()))
+
+
+def test_a_sandwich_arm_sizes_its_residuals_from_the_model_and_keeps_its_ablation():
+    from sandwich_rl import WorldModelConfig
+
+    wm = JEPAWorldModel("tiny").eval()
+    cfg = wm.config
+    res = make_arm("sandwich", wm).model.residuals
+    assert (res.r_a.in_features, res.r_a.out_features) == (cfg.action_dim + cfg.proprio_dim, cfg.action_dim)
+    assert res.r_v_in.fc1.in_features == cfg.visual_dim and res.r_p_out.in_features == cfg.proprio_dim
+    blind = make_arm("sandwich", JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).eval()).model.residuals
+    assert blind.r_a.in_features == cfg.action_dim and blind.r_p_out is None
+    ablated = make_arm("sandwich-no-out", wm).model.residuals
+    assert ablated.r_v_out is None and ablated.r_p_out is None and ablated.r_v_in is not None
+
+
+def test_the_default_init_seed_is_zero_and_another_seed_draws_other_values(wm):
+    default, zero, one = (make_arm("sandwich", wm, **kw).parameters() for kw in ({}, {"init_seed": 0}, {"init_seed": 1}))
+    assert all(torch.equal(a, b) for a, b in zip(default, zero))
+    assert not all(torch.equal(a, b) for a, b in zip(default, one))
