@@ -50,6 +50,7 @@ SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), wher
                     "*x__all_equal__mutmut_*"],
 }
 KILLED = {"killed", "timeout", "segfault"}
+TIMEOUT_CODES = {-24, 24, 36, 152, 255}  # mutmut's exit codes read as "timeout" (stats.status_by_exit_code)
 
 
 def score(module: str, children: int, timeout_multiplier: float = 5.0, workdir: Path | None = None) -> Counter:
@@ -88,11 +89,32 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     if scope and meta.exists():  # named mutants are always retested: name only the untested ones
         results = json.loads(meta.read_text())["exit_code_by_key"]
         names = [k for k, v in results.items() if v is None and any(fnmatch.fnmatch(k, pat) for pat in scope)]
+    if not meta.exists():  # collect the coverage in a process of its own (see the retry below)
+        first = subprocess.run([*mutmut, "run", "--max-children", str(children), f"sandwich_rl.{module}.*__mutmut_1"],
+                               cwd=scratch, env=env, capture_output=True, text=True)
+        if first.returncode:
+            raise SystemExit(f"mutmut failed on {module}:\n{first.stdout[-2000:]}\n{first.stderr[-2000:]}")
+        if scope:
+            results = json.loads(meta.read_text())["exit_code_by_key"]
+            names = [k for k, v in results.items() if v is None and any(fnmatch.fnmatch(k, pat) for pat in scope)]
     if names or not scope:
         run = subprocess.run([*mutmut, "run", "--max-children", str(children), *names], cwd=scratch, env=env,
                              capture_output=True, text=True)
         if run.returncode:
             raise SystemExit(f"mutmut failed on {module}:\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}")
+        # Timeouts are retried once in a fresh mutmut process. The run that collects the tests'
+        # coverage forks its workers after running every test in-process, threads and all (a
+        # recipe's progress bar, a process pool): a worker forked while such a thread held a lock
+        # (logging's, say) hung on it and timed out, whatever the mutant. That run tests only each
+        # function's first mutant; a process that reuses the coverage forks cleanly, so what
+        # still times out there is the mutant's doing.
+        results = json.loads(meta.read_text())["exit_code_by_key"]
+        timed_out = [k for k, v in results.items() if v in TIMEOUT_CODES]
+        if timed_out:
+            retry = subprocess.run([*mutmut, "run", "--max-children", str(children), *timed_out], cwd=scratch, env=env,
+                                   capture_output=True, text=True)
+            if retry.returncode:
+                raise SystemExit(f"mutmut failed on {module}:\n{retry.stdout[-2000:]}\n{retry.stderr[-2000:]}")
     listing = subprocess.run([*mutmut, "results", "--all", "true"], cwd=scratch, env=env,
                              capture_output=True, text=True, check=True).stdout
     lines = [line.strip() for line in listing.splitlines() if "__mutmut_" in line]
