@@ -1,3 +1,4 @@
+import math
 import pytest
 import torch
 from tensordict import TensorDict
@@ -361,3 +362,37 @@ def test_the_default_init_seed_is_zero_and_another_seed_draws_other_values(wm):
     default, zero, one = (make_arm("sandwich", wm, **kw).parameters() for kw in ({}, {"init_seed": 0}, {"init_seed": 1}))
     assert all(torch.equal(a, b) for a, b in zip(default, zero))
     assert not all(torch.equal(a, b) for a, b in zip(default, one))
+
+
+def test_the_adapter_numbers_its_transitions_by_episode_and_step(wm):
+    adapter = TestTimeAdapter(make_arm("sandwich", wm))
+    g = torch.Generator().manual_seed(0)
+
+    def play(n):
+        o = obs(wm.config, g)
+        for _ in range(n):
+            nxt = obs(wm.config, g)
+            adapter.observe(o, torch.zeros(5, 2), nxt)
+            o = nxt
+        t = adapter.buffer.transitions()
+        return t["episode"].tolist(), t["step"].tolist()
+
+    assert play(3) == ([0, 0, 0], [0, 1, 2])
+    for episode in (1, 2):
+        adapter.reset()
+        assert play(2) == ([episode] * 2, [0, 1])
+
+
+def test_skipped_steps_are_counted_per_episode_and_logged_with_their_reason(wm, caplog):
+    adapter = TestTimeAdapter(make_arm("sandwich", wm))
+    g = torch.Generator().manual_seed(0)
+    bad = obs(wm.config, g)
+    bad["proprio"][0] = float("nan")
+    for step in range(2):  # two non-finite losses (the transitions pushed past observe's check)
+        adapter.buffer.add_transition(obs(wm.config, g), torch.zeros(5, 2), bad, episode=0, step=step)
+        assert math.isnan(adapter.step())
+    assert adapter.skipped_steps == 2 and adapter.episode_skips == [2]
+    assert "adaptation step skipped (non-finite loss or gradient (loss nan)); 2 skipped so far" in caplog.text
+    adapter.reset()
+    assert adapter.episode_skips == [0] and adapter.skipped_steps == 2  # per episode, and in all
+    assert math.isnan(adapter.last_prediction_error) and all(math.isnan(e) for e in adapter.last_prediction_errors)
