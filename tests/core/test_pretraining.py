@@ -100,3 +100,54 @@ def test_rollout_error_scores_the_models_own_open_loop_predictions(model_and_win
     loss, parts = pretraining_loss(wm, windows, rollout_steps=h, rollout_weight=2.0)
     base, _ = pretraining_loss(wm, windows)
     assert loss.item() == pytest.approx(base.item() + 2.0 * parts["rollout"], rel=1e-5)
+
+
+def test_the_total_loss_is_its_parts_at_their_weights(model_and_windows):
+    """pred + w_var (var_v + var_p) + w_cov (cov_v + cov_p), the optional terms each at its weight."""
+    from sandwich_rl.pretraining import PixelDecoder, reconstruction_loss
+
+    wm, windows = model_and_windows
+    wm.eval()
+    base, parts = pretraining_loss(wm, windows, variance_weight=2.0, covariance_weight=3.0)
+    assert set(parts) == {"pred", "var", "cov"}
+    assert base.item() == pytest.approx(parts["pred"] + 2.0 * parts["var"] + 3.0 * parts["cov"], rel=1e-5)
+    _, default = pretraining_loss(wm, windows)
+    assert pretraining_loss(wm, windows)[0].item() == pytest.approx(
+        default["pred"] + 10.0 * default["var"] + 1.0 * default["cov"], rel=1e-5)
+    # the visual weights replace the shared ones for z_v only: zero them and only z_p's terms stay
+    z_v, z_p = wm.encode_obs(*[window_frames(windows, wm.config.history)[0][k] for k in ("pixels", "proprio")])
+    var_p, cov_p = vcreg(z_p)
+    only_p, _ = pretraining_loss(wm, windows, visual_variance_weight=0.0, visual_covariance_weight=0.0)
+    assert only_p.item() == pytest.approx(parts["pred"] + 10.0 * var_p.item() + cov_p.item(), rel=1e-4)
+
+    torch.manual_seed(1)
+    decoder = PixelDecoder(wm.config.visual_dim, wm.config.image_size, channels=(8, 8, 8))
+    with_recon, rparts = pretraining_loss(wm, windows, variance_weight=2.0, covariance_weight=3.0, decoder=decoder,
+                                          reconstruction_weight=0.5, reconstruction_frames=5)
+    assert with_recon.item() == pytest.approx(base.item() + 0.5 * rparts["recon"], rel=1e-5)
+    frames, _ = window_frames(windows, wm.config.history)
+    pick = torch.linspace(0, frames.shape[0] - 1, 5).long()  # five frames spread over the batch
+    expected = reconstruction_loss(decoder, z_v[pick], frames["pixels"][pick])
+    assert rparts["recon"] == pytest.approx(expected.item(), rel=1e-5)
+    straight, sparts = pretraining_loss(wm, windows, variance_weight=2.0, covariance_weight=3.0,
+                                        straightening_weight=0.25)
+    assert straight.item() == pytest.approx(base.item() + 0.25 * sparts["straight"], rel=1e-5)
+
+
+def test_the_pixel_decoder_reconstructs_frames_in_the_unit_range_and_its_loss_is_the_pixel_mse():
+    from sandwich_rl.pretraining import PixelDecoder, reconstruction_loss
+
+    torch.manual_seed(0)
+    decoder = PixelDecoder(12, 16, channels=(6, 5, 4))
+    assert decoder.grid == 2 and decoder.inp.out_features == 6 * 2 * 2
+    convs = [m for m in decoder.net if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels, c.padding) for c in convs] == [(6, 5, (1, 1)), (5, 4, (1, 1)), (4, 3, (1, 1))]
+    out = decoder(torch.randn(3, 12))
+    assert out.shape == (3, 3, 16, 16) and out.min() >= 0 and out.max() <= 1
+    pixels = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)
+    z = torch.randn(3, 12)
+    expected = (decoder(z) - pixels.permute(0, 3, 1, 2).float() / 255).pow(2).mean()
+    assert reconstruction_loss(decoder, z, pixels).item() == pytest.approx(expected.item(), rel=1e-6)
+    with pytest.raises(ValueError, match="multiple of 8, got 12"):
+        PixelDecoder(12, 12)
+    assert PixelDecoder(12, 16).inp.out_features == 128 * 4  # default widths (128, 64, 32)
