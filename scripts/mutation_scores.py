@@ -39,7 +39,7 @@ TESTS = {  # module → the fast tests that exercise it
     "arms": ["tests/core/test_arms.py"],
     "adapter": ["tests/core/test_policy.py", "tests/core/test_arms.py", "tests/core/test_bad_inputs.py"],
     "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py"],
-    "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py"],
+    "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
     "pretraining": ["tests/core/test_pretraining.py"],
 }
 SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), where not the whole module
