@@ -11,8 +11,8 @@ counts the outcomes (for ``world_model``, the rollout path only: :data:`SCOPES`)
 to the repository.
 
 A mutant's tests get ``--timeout-multiplier`` × 2 × (their measured time + 1 s) of CPU time before
-it counts as timed out (mutmut's default multiplier is 15; most of a module's run was then spent
-waiting on mutants that loop or stall the planner). With ``--workdir`` the scratch copies are kept
+it counts as timed out (mutmut's default multiplier is 15; a mutant that really hangs then costs
+three times as long). With ``--workdir`` the scratch copies are kept
 there, one per module, and a rerun after an interruption tests only the mutants not yet tested.
 """
 from __future__ import annotations
@@ -83,38 +83,33 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     # the time limit and counted as a kill: a mutant that survives was scored as killed.
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     mutmut = [sys.executable, "-m", "mutmut"]
+
+    def run(*names: str) -> None:
+        done = subprocess.run([*mutmut, "run", "--max-children", str(children), *names], cwd=scratch, env=env,
+                              capture_output=True, text=True)
+        if done.returncode:
+            raise SystemExit(f"mutmut failed on {module}:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+
+    def results() -> dict:
+        return json.loads(meta.read_text())["exit_code_by_key"]
+
     scope = SCOPES.get(module, [])
-    names = scope
     meta = scratch / "mutants" / "sandwich_rl" / f"{module}.py.meta"
-    if scope and meta.exists():  # named mutants are always retested: name only the untested ones
-        results = json.loads(meta.read_text())["exit_code_by_key"]
-        names = [k for k, v in results.items() if v is None and any(fnmatch.fnmatch(k, pat) for pat in scope)]
     if not meta.exists():  # collect the coverage in a process of its own (see the retry below)
-        first = subprocess.run([*mutmut, "run", "--max-children", str(children), f"sandwich_rl.{module}.*__mutmut_1"],
-                               cwd=scratch, env=env, capture_output=True, text=True)
-        if first.returncode:
-            raise SystemExit(f"mutmut failed on {module}:\n{first.stdout[-2000:]}\n{first.stderr[-2000:]}")
-        if scope:
-            results = json.loads(meta.read_text())["exit_code_by_key"]
-            names = [k for k, v in results.items() if v is None and any(fnmatch.fnmatch(k, pat) for pat in scope)]
+        run(f"sandwich_rl.{module}.*__mutmut_1")
+    # named mutants are always retested: a scoped module names only its untested ones
+    names = [k for k, v in results().items() if v is None and any(fnmatch.fnmatch(k, pat) for pat in scope)]
     if names or not scope:
-        run = subprocess.run([*mutmut, "run", "--max-children", str(children), *names], cwd=scratch, env=env,
-                             capture_output=True, text=True)
-        if run.returncode:
-            raise SystemExit(f"mutmut failed on {module}:\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}")
+        run(*names)
         # Timeouts are retried once in a fresh mutmut process. The run that collects the tests'
         # coverage forks its workers after running every test in-process, threads and all (a
         # recipe's progress bar, a process pool): a worker forked while such a thread held a lock
         # (logging's, say) hung on it and timed out, whatever the mutant. That run tests only each
         # function's first mutant; a process that reuses the coverage forks cleanly, so what
         # still times out there is the mutant's doing.
-        results = json.loads(meta.read_text())["exit_code_by_key"]
-        timed_out = [k for k, v in results.items() if v in TIMEOUT_CODES]
+        timed_out = [k for k, v in results().items() if v in TIMEOUT_CODES]
         if timed_out:
-            retry = subprocess.run([*mutmut, "run", "--max-children", str(children), *timed_out], cwd=scratch, env=env,
-                                   capture_output=True, text=True)
-            if retry.returncode:
-                raise SystemExit(f"mutmut failed on {module}:\n{retry.stdout[-2000:]}\n{retry.stderr[-2000:]}")
+            run(*timed_out)
     listing = subprocess.run([*mutmut, "results", "--all", "true"], cwd=scratch, env=env,
                              capture_output=True, text=True, check=True).stdout
     lines = [line.strip() for line in listing.splitlines() if "__mutmut_" in line]
