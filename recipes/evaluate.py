@@ -7,7 +7,7 @@ Usage::
         --episodes 4 --seeds 0 --out runs/quickstart
 
     # the cpu grid over all 28 conditions, two worker processes of one thread, the rollouts
-    # compiled (worth it for a long grid: ~40 s of compiling per worker and model type)
+    # compiled (worth it for a long grid: 40-110 s of compiling per worker and model type)
     python recipes/evaluate.py --conditions all --arms frozen predlast predfirst sandwich \\
         --preset cpu --backend process --workers 2 --threads 1 --compile-planner --out runs/cpu
 
@@ -79,8 +79,8 @@ def parse_args(argv=None):
                         "float32); recorded in every record")
     p.add_argument("--compile-planner", action=argparse.BooleanOptionalAction, default=None,
                    help="run the planner's imagined rollouts through torch.compile (default: the preset's, off; "
-                        "tens of seconds of compiling per context length in each worker, then ~1.25x faster "
-                        "cycles in bf16, ~1.1x in fp32: docs/results.md); recorded and pinned like the dtype")
+                        "40-110 s of compiling per worker and model type, then 1.1-1.3x faster bf16 cycles, "
+                        "1.1x fp32 rollouts: docs/results.md); recorded and pinned like the dtype")
     p.add_argument("--update-schedule", choices=UPDATE_SCHEDULES,
                    help="how the Sandwich arms step: adajepa (default, the paper's: a fresh Adam every step, "
                         "the predictor in train mode, as AdaJEPA's arms) or episode (one Adam per episode, eval "
