@@ -125,6 +125,31 @@ def test_is_an_mpc_planner_and_plans_with_a_world_model_and_context():
         planner.planning(td.expand(2))
 
 
+def test_the_context_frames_and_executed_blocks_reach_the_model():
+    """The last ``history`` frames (context, then the current one) are encoded and the executed
+    blocks between them condition the rollout; a longer context is cut to the model's window."""
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()  # history 3
+    planner = LatentCEMPlanner(wm, num_candidates=8, top_k=2, optim_steps=2, proprio_weight=1.0)
+    frames = torch.randint(0, 256, (4, 16, 16, 3), dtype=torch.uint8)  # three context frames, then the current one
+    proprio, blocks = torch.randn(4, 4), torch.rand(3, 5, 2) * 2 - 1
+    td = task()
+    td["pixels"], td["proprio"], td["goal_proprio"] = frames[-1], proprio[-1], torch.ones(4)
+    td["context"] = TensorDict({"pixels": frames[:3], "proprio": proprio[:3], "action": blocks}, [3])
+    z_v, z_p, past, _, _ = planner._encode(td)
+    with torch.inference_mode():
+        want_v, want_p = wm.encode_obs(frames[1:], proprio[1:])
+    torch.testing.assert_close(z_v, want_v)
+    torch.testing.assert_close(z_p, want_p)
+    torch.testing.assert_close(past, blocks[1:])
+    # and the plan depends on it: the same noise without the context plans something else
+    planner.reset(seed=3)
+    with_context = planner(td.clone())["action"]
+    del td["context"]
+    planner.reset(seed=3)
+    assert not torch.equal(planner(td)["action"], with_context)
+
+
 class UnitsToyModel(ToyLatentModel):
     """The toy model with action statistics: the planner samples in their units."""
 

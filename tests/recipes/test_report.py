@@ -8,10 +8,10 @@ from sandwich_rl.evaluation import RecordStore
 SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "report.py"
 
 
-def fake_record(condition, arm, seed, episode, success):
+def fake_record(condition, arm, seed, episode, success, final_distance=0.1):
     states = [[0.0, 0.0, 1.0, 1.0, 0, 0, 0], [1.0, 1.0, 2.0, 2.0, 0, 0, 0]]
     return {"condition": condition, "arm": arm, "seed": seed, "episode": episode, "success": success,
-            "cycles_used": 2, "final_distance": 0.1, "adapt_loss": [None, 0.5], "prediction_error": [None, 0.4],
+            "cycles_used": 2, "final_distance": final_distance, "adapt_loss": [None, 0.5], "prediction_error": [None, 0.4],
             "wall_time": 1.0, "num_trainable": {"frozen": 0, "sandwich": 99_520, "predfirst": 3_660_000}[arm],
             "skipped_steps": 0, "checkpoint_hash": "x", "code_version": "y", "start_state": states[0],
             "goal_state": states[1], "states": states}
@@ -24,7 +24,7 @@ def test_report_writes_tables_and_figures_with_hand_computed_numbers(tmp_path, m
     for arm, seeds in outcomes.items():
         for seed, eps in enumerate(seeds):
             for e, ok in enumerate(eps):
-                store.write(fake_record("pusht/kv2x", arm, seed, e, ok))
+                store.write(fake_record("pusht/kv2x", arm, seed, e, ok, final_distance=0.2 if ok else 1.0))
     monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
     runpy.run_path(str(SCRIPT), run_name="__main__")
     report = (tmp_path / "report" / "report.md").read_text()
@@ -35,7 +35,8 @@ def test_report_writes_tables_and_figures_with_hand_computed_numbers(tmp_path, m
     # by shift type: kv2x is a dynamics condition; Ours − pf per seed = 100, 50 -> +75.0 ± 25.0, two wins
     assert "| dynamics (1) | +25.0 ± 25.0 (1 / 1 / 0) | +75.0 ± 25.0 (2 / 0 / 0) | 2 | +0.5 ± 1.3 |" in report
     assert "(2.7%)" in report
-    assert "| pusht/kv2x | 0.1 | 0.1 | 0.1 |" in report  # final distance, every fake episode at 0.1
+    # final distance, 0.2 on a success and 1.0 on a failure: frozen (3 x 0.2 + 1) / 4, predfirst (0.2 + 3) / 4
+    assert "| pusht/kv2x | 0.4 | 0.8 | 0.2 |" in report
     for fig in ("success.png", "prediction_error.png", "trajectories.png", "benchmark.png"):
         assert (tmp_path / "report" / fig).stat().st_size > 1000
     assert "tabular" in (tmp_path / "report" / "tables.tex").read_text()
