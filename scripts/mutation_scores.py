@@ -38,7 +38,8 @@ TESTS = {  # module → the fast tests that exercise it
     "stacked": ["tests/core/test_batched.py", "tests/core/test_arms.py"],
     "arms": ["tests/core/test_arms.py"],
     "adapter": ["tests/core/test_policy.py", "tests/core/test_arms.py", "tests/core/test_bad_inputs.py"],
-    "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py"],
+    "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py", "tests/core/test_devices.py",
+                "tests/core/test_bad_inputs.py"],
     "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
     "pretraining": ["tests/core/test_pretraining.py"],
 }

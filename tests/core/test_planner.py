@@ -125,29 +125,127 @@ def test_is_an_mpc_planner_and_plans_with_a_world_model_and_context():
         planner.planning(td.expand(2))
 
 
-def test_the_context_frames_and_executed_blocks_reach_the_model():
+@pytest.mark.parametrize("history", [1, 2, 3])
+@pytest.mark.parametrize("context_len", [1, 3])
+@pytest.mark.parametrize("proprio", [True, False])
+def test_the_context_frames_and_executed_blocks_reach_the_model(history, context_len, proprio):
     """The last ``history`` frames (context, then the current one) are encoded and the executed
-    blocks between them condition the rollout; a longer context is cut to the model's window."""
+    blocks between them condition the rollout; a longer context is cut to the model's window, and
+    a one-frame model plans from the current frame alone."""
     torch.manual_seed(0)
-    wm = JEPAWorldModel("tiny").eval()  # history 3
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", history=history, proprio_in=4 if proprio else 0)).eval()
     planner = LatentCEMPlanner(wm, num_candidates=8, top_k=2, optim_steps=2, proprio_weight=1.0)
-    frames = torch.randint(0, 256, (4, 16, 16, 3), dtype=torch.uint8)  # three context frames, then the current one
-    proprio, blocks = torch.randn(4, 4), torch.rand(3, 5, 2) * 2 - 1
+    frames = torch.randint(0, 256, (context_len + 1, 16, 16, 3), dtype=torch.uint8)  # the context, then the current frame
+    states, blocks = torch.randn(context_len + 1, 4), torch.rand(context_len, 5, 2) * 2 - 1
     td = task()
-    td["pixels"], td["proprio"], td["goal_proprio"] = frames[-1], proprio[-1], torch.ones(4)
-    td["context"] = TensorDict({"pixels": frames[:3], "proprio": proprio[:3], "action": blocks}, [3])
+    td["pixels"] = frames[-1]
+    context = {"pixels": frames[:-1], "action": blocks}
+    if proprio:
+        td["proprio"], td["goal_proprio"], context["proprio"] = states[-1], torch.ones(4), states[:-1]
+    td["context"] = TensorDict(context, [context_len])
     z_v, z_p, past, _, _ = planner._encode(td)
+    n = min(history, context_len + 1)  # frames in the window
     with torch.inference_mode():
-        want_v, want_p = wm.encode_obs(frames[1:], proprio[1:])
+        want_v, want_p = wm.encode_obs(frames[-n:], states[-n:] if proprio else None)
     torch.testing.assert_close(z_v, want_v)
-    torch.testing.assert_close(z_p, want_p)
-    torch.testing.assert_close(past, blocks[1:])
-    # and the plan depends on it: the same noise without the context plans something else
+    if proprio:
+        torch.testing.assert_close(z_p, want_p)
+    else:
+        assert z_p is None
+    torch.testing.assert_close(past, blocks[context_len - (n - 1):])  # the blocks executed between them
+    # the plan's cost depends on the context exactly when the window holds more than the current frame
     planner.reset(seed=3)
-    with_context = planner(td.clone())["action"]
+    planner(td.clone())
+    with_context = planner.last_cost
     del td["context"]
     planner.reset(seed=3)
-    assert not torch.equal(planner(td)["action"], with_context)
+    planner(td)
+    assert (planner.last_cost == with_context) == (history == 1)
+
+
+def test_the_cost_is_the_step_weighted_visual_and_proprio_distance():
+    """By hand: every predicted coordinate of step h is off by a[n, h] (visual) and b[n, h]
+    (proprio), so the step's cost is a² + w · b²; the steps weigh 1, 2, 4 / 7."""
+    planner = LatentCEMPlanner(ToyLatentModel(), horizon=3, proprio_weight=0.5)
+    a = torch.tensor([[1.0, 2.0, 3.0], [0.0, 1.0, -1.0]])
+    b = torch.tensor([[2.0, 0.0, 1.0], [3.0, -2.0, 0.5]])
+    goal_v, goal_p = torch.full((2, 4), 0.25), torch.full((2, 2), -1.5)
+    pred_v = goal_v[:, None] + a[..., None].expand(2, 3, 4)
+    pred_p = goal_p[:, None] + b[..., None].expand(2, 3, 2)
+    weights = torch.tensor([1.0, 2.0, 4.0]) / 7
+    want = ((a**2 + 0.5 * b**2) * weights).sum(-1)  # [(1+2)/7 + 2*4/7 + 4*(9+0.5)/7, ...]
+    torch.testing.assert_close(planner.rollout_cost(pred_v, pred_p, goal_v, goal_p), want)
+    visual = (a**2 * weights).sum(-1)
+    torch.testing.assert_close(planner.rollout_cost(pred_v, None, goal_v, None), visual)  # a model without proprio
+    planner.proprio_weight = 0.0
+    torch.testing.assert_close(planner.rollout_cost(pred_v, pred_p, goal_v, goal_p), visual)
+
+
+def test_predicted_sequences_are_the_models_rollout_after_the_context():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    planner = LatentCEMPlanner(wm, horizon=2, proprio_weight=1.0)
+    frames, states = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8), torch.randn(3, 4)
+    blocks, goal = torch.rand(2, 5, 2) * 2 - 1, torch.randint(0, 256, (16, 16, 3), dtype=torch.uint8)
+    td = TensorDict({"pixels": frames[-1], "proprio": states[-1], "goal_pixels": goal, "goal_proprio": torch.ones(4),
+                     "context": TensorDict({"pixels": frames[:2], "proprio": states[:2], "action": blocks}, [2])}, [])
+    actions = torch.rand(3, 2, 5, 2) * 2 - 1  # three sequences of two blocks
+    pred_v, pred_p = planner.predict_sequences(td, actions)
+    assert pred_v.shape == (3, 2, wm.config.visual_dim) and pred_p.shape == (3, 2, wm.config.proprio_dim)
+    with torch.inference_mode():
+        z_v, z_p = wm.encode_obs(frames, states)
+        goal_v, goal_p = wm.encode_obs(goal[None], torch.ones(1, 4))
+        for m in range(3):
+            z_a = wm.encode_action_raw(torch.cat([blocks, actions[m]])[None])
+            want_v, want_p = wm.rollout(z_v[None], z_p[None], z_a, 2)
+            torch.testing.assert_close(pred_v[m], want_v[0], atol=1e-5, rtol=0)
+            torch.testing.assert_close(pred_p[m], want_p[0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(planner.sequence_cost(td, actions), planner.rollout_cost(pred_v, pred_p, goal_v, goal_p))
+
+
+def test_episodes_planned_from_observations_together_plan_as_each_alone():
+    """:meth:`plan_episodes` with proprio goals (cost weight 1) gives each episode the first block
+    the single-episode call plans with the same seed."""
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    kw = dict(num_candidates=16, top_k=4, optim_steps=2, proprio_weight=1.0)
+    frames, states = torch.randint(0, 256, (2, 2, 16, 16, 3), dtype=torch.uint8), torch.randn(2, 2, 4)
+    past, goals = torch.rand(2, 1, 5, 2) * 2 - 1, torch.randint(0, 256, (2, 16, 16, 3), dtype=torch.uint8)
+    goal_p = torch.randn(2, 4)
+    together = LatentCEMPlanner(wm, **kw)
+    together.reset(seeds=[4, 5])
+    plans = together.plan_episodes(frames, states, past, goals, goal_p, torch.arange(2))
+    for i, seed in enumerate([4, 5]):
+        alone = LatentCEMPlanner(wm, **kw)
+        alone.reset(seed=seed)
+        td = TensorDict({"pixels": frames[i, 1], "proprio": states[i, 1], "goal_pixels": goals[i], "goal_proprio": goal_p[i],
+                         "context": TensorDict({"pixels": frames[i, :1], "proprio": states[i, :1], "action": past[i]}, [1])}, [])
+        torch.testing.assert_close(alone(td)["action"], plans[i, 0], atol=1e-5, rtol=0)
+
+
+def test_cycles_are_counted_per_call_and_reset_starts_one_episode_at_cycle_zero():
+    planner = LatentCEMPlanner(ToyLatentModel(), num_candidates=8, top_k=2, optim_steps=1, horizon=3)
+    assert (planner.num_candidates, planner.top_k, planner.optim_steps) == (8, 2, 1)
+    assert planner.cycle == 0
+    planner(task())
+    planner(task())
+    assert planner.cycle == 2  # the staged cost reads it
+    planner.reset(seeds=[1, 2, 3])
+    assert planner.cycle == 0 and len(planner.generators) == 3
+    planner.cycle = 4
+    planner.reset()  # back to one episode, its generator kept
+    assert planner.cycle == 0 and planner.generators == planner.generators[:1] and len(planner.generators) == 1
+    default = LatentCEMPlanner(ToyLatentModel())  # the paper's CEM: 200 candidates, 30 elites, 10 iterations, 5 blocks
+    assert (default.num_candidates, default.top_k, default.optim_steps, default.horizon) == (200, 30, 10, 5)
+
+
+def test_bf16_planning_casts_the_predictors_matrices_for_the_call_only():
+    wm = JEPAWorldModel("tiny").eval()
+    planner = LatentCEMPlanner(wm, autocast_dtype=torch.bfloat16)
+    with planner._low_precision_weights():
+        dtypes = {p.dtype for p in wm.predictor.parameters() if p.dim() == 2}
+    assert dtypes == {torch.bfloat16}
+    assert {p.dtype for p in wm.predictor.parameters()} == {torch.float32}
 
 
 class UnitsToyModel(ToyLatentModel):
