@@ -104,12 +104,15 @@ def test_the_planner_refuses_non_finite_observations(key):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"top_k": 9, "num_candidates": 8}, "need 0 < top_k <= num_candidates"),
+    ({"top_k": 9, "num_candidates": 8}, r"need 0 < top_k <= num_candidates, got top_k=9, num_candidates=8"),
+    ({"top_k": 0, "num_candidates": 8}, r"need 0 < top_k <= num_candidates, got top_k=0"),
     ({"cost": "cheapest"}, "cost must be one of"),
 ])
 def test_bad_planner_settings_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         LatentCEMPlanner(JEPAWorldModel("tiny"), **kwargs)
+    for top_k in (1, 8):  # the bounds themselves are fine
+        assert LatentCEMPlanner(JEPAWorldModel("tiny"), top_k=top_k, num_candidates=8).top_k == top_k
 
 
 @pytest.mark.parametrize("action, obs, message", [

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -246,6 +248,116 @@ def test_bf16_planning_casts_the_predictors_matrices_for_the_call_only():
         dtypes = {p.dtype for p in wm.predictor.parameters() if p.dim() == 2}
     assert dtypes == {torch.bfloat16}
     assert {p.dtype for p in wm.predictor.parameters()} == {torch.float32}
+
+
+class RecordingToyModel(ToyLatentModel):
+    """The toy model, noting each rollout's keyword arguments and autocast state; with
+    ``proprio``, its proprio prediction is the blocks' mean action and its visual one constant."""
+
+    def __init__(self, proprio=False):
+        super().__init__()
+        self.proprio, self.calls = proprio, []
+        if proprio:  # an instance attribute: the class's config stays without proprio
+            self.config = WorldModelConfig.preset("tiny", proprio_in=2)
+
+    def encode_obs(self, pixels, proprio=None):
+        z_v, _ = super().encode_obs(pixels)
+        return (torch.zeros_like(z_v), z_v) if self.proprio else (z_v, None)
+
+    def rollout(self, z_v, z_p, z_a_raw, horizon, **kwargs):
+        enabled = torch.is_autocast_enabled("cpu")
+        self.calls.append((kwargs, enabled, torch.get_autocast_dtype("cpu") if enabled else None))
+        pred_v, _ = super().rollout(z_v, z_p, z_a_raw, horizon)
+        if not self.proprio:
+            return pred_v, None
+        return torch.zeros_like(pred_v), pred_v
+
+
+def test_the_planners_env_has_the_models_specs_and_no_dynamics():
+    wm = JEPAWorldModel("tiny")
+    env = LatentCEMPlanner(wm).env
+    for key in ("pixels", "goal_pixels"):
+        assert env.observation_spec[key].shape == (16, 16, 3) and env.observation_spec[key].dtype == torch.uint8
+    for key in ("proprio", "goal_proprio"):
+        assert env.observation_spec[key].shape == (4,)
+    assert env.action_spec.shape == (5, 2) and env.reward_spec.shape == (1,)
+    with pytest.raises(NotImplementedError, match="imagines rollouts with JEPAWorldModel.rollout"):
+        env.reset()
+    assert "proprio" not in LatentCEMPlanner(JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0))).env.observation_spec.keys()
+
+
+def test_the_defaults_and_the_first_candidates_drawn_from_the_seed():
+    """Default: seed 0, the all-step cost, warm starts, no proprio term, fp32, no compilation;
+    the first call's candidates are the mean (0) and then the seed's unit noise, clipped to [-1, 1]."""
+    model = RecordingToyModel()
+    planner = LatentCEMPlanner(model, num_candidates=6, top_k=2, optim_steps=1, horizon=2)
+    assert (planner.cost, planner.warm_start, planner.proprio_weight, planner.terminal_cycles) == ("all", True, 0.0, 5)
+    assert planner.autocast_dtype is None and planner.compile is False and math.isnan(planner.last_cost)
+    planner(task())
+    noise = torch.randn(6, 2, 5, 2, generator=torch.Generator().manual_seed(0)).clamp(-1, 1)
+    noise[0] = 0
+    torch.testing.assert_close(model.seen[0].unflatten(-1, (5, 2)), noise)
+    assert model.calls == [({}, False, None)]  # one episode: no groups; fp32: no autocast
+
+
+def test_the_last_cost_is_the_cheapest_candidate_of_the_last_iteration():
+    model = ToyLatentModel()
+    planner = LatentCEMPlanner(model, num_candidates=16, top_k=4, optim_steps=3, horizon=3)
+    planner(task())
+    pred_v, _ = ToyLatentModel.rollout(ToyLatentModel(), None, None, model.seen[-1], 3)
+    costs = planner.rollout_cost(pred_v, None, GOAL[None], None)
+    assert planner.last_cost == pytest.approx(float(costs.min()))
+
+
+def test_a_weighted_proprio_goal_steers_the_plan():
+    """The proprio prediction is the only thing that moves: CEM finds its goal when it is weighted."""
+    planner = LatentCEMPlanner(RecordingToyModel(proprio=True), num_candidates=200, top_k=30, optim_steps=10,
+                               horizon=3, proprio_weight=1.0)
+    td = task()
+    td["proprio"], td["goal_proprio"] = torch.zeros(2), torch.zeros(2)  # the toy encodes every proprio as GOAL
+    action = planner(td)["action"]
+    torch.testing.assert_close(action.mean(0), GOAL, atol=0.05, rtol=0)
+
+
+def test_episodes_planned_together_share_the_rollout_as_groups():
+    """Several episodes go to the model as one batch with ``groups`` (its shared-context cache),
+    one episode without; a model without proprio plans several too."""
+    model = RecordingToyModel()
+    planner = LatentCEMPlanner(model, num_candidates=8, top_k=2, optim_steps=1, horizon=2)
+    planner.reset(seeds=[0, 1])
+    z = GOAL.expand(2, 1, 2)
+    plans = planner.optimize_episodes(z, None, torch.zeros(2, 0, 5, 2), GOAL.expand(2, 2), None, torch.arange(2))
+    assert plans.shape == (2, 2, 5, 2) and model.calls[-1][0] == {"groups": 2}
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_the_rollout_runs_under_autocast_in_the_planning_dtype(dtype):
+    model = RecordingToyModel()
+    planner = LatentCEMPlanner(model, num_candidates=8, top_k=2, optim_steps=1, horizon=2, autocast_dtype=dtype)
+    planner(task())
+    assert model.calls == [({}, True, dtype)]
+
+
+def test_a_compiled_rollout_is_made_once_per_model():
+    """(Compilation itself happens at the first call: this only builds the wrappers.)"""
+    planner = LatentCEMPlanner(JEPAWorldModel("tiny").eval(), compile=True)
+    first = planner._rollout()
+    assert planner._rollout() is first
+    planner.model = JEPAWorldModel("tiny").eval()
+    assert planner._rollout() is not first
+    assert LatentCEMPlanner(planner.model)._rollout() == planner.model.rollout  # eager by default
+
+
+def test_steps_weigh_the_last_block_only_with_the_terminal_cost():
+    planner = LatentCEMPlanner(ToyLatentModel(), horizon=4, cost="terminal")
+    assert planner.step_weights().tolist() == [0, 0, 0, 1]
+    planner.cycle = 10
+    assert planner.step_weights().tolist() == [0, 0, 0, 1]
+
+
+def test_the_plan_is_written_under_the_action_key_given():
+    out = LatentCEMPlanner(ToyLatentModel(), num_candidates=8, top_k=2, optim_steps=1, action_key="block")(task())
+    assert out["block"].shape == (5, 2) and "action" not in out.keys()
 
 
 class UnitsToyModel(ToyLatentModel):
