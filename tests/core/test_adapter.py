@@ -2,10 +2,11 @@
 import logging
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 
-from sandwich_rl import JEPAWorldModel, TestTimeAdapter, make_arm
+from sandwich_rl import AdaptationBuffer, JEPAWorldModel, TestTimeAdapter, WorldModelConfig, make_arm
 from sandwich_rl.adapter import encode_frames, finite_backward, latent_prediction_errors
 
 
@@ -80,3 +81,123 @@ def test_a_skipped_step_logs_its_reason_and_count(caplog):
     with caplog.at_level(logging.WARNING, logger="sandwich_rl.adapter"):
         assert math.isnan(adapter._skip(0, "why"))
     assert caplog.messages == ["adaptation step skipped (why); 1 skipped so far"]
+
+
+def test_a_parameter_without_gradient_is_skipped_and_every_other_one_is_checked():
+    unused, bad, fine = (torch.ones(2, requires_grad=True) for _ in range(3))
+    bad.data.zero_()
+    loss = bad.sqrt().sum() + fine.sum()  # finite; bad's gradient is infinite, fine's is not
+    assert not bool(finite_backward(loss, [unused, bad, fine]))
+    assert unused.grad is None
+
+
+def reference_errors(wm, frames, windows):
+    """The loss by its definition: at each window position, the squared error of the predicted
+    next latents against the encoded next frame, averaged over the visual and proprio features."""
+    z_v, z_p = wm.encode_obs(frames["pixels"], frames.get("proprio", None))
+    errors = torch.zeros(windows.batch_size)
+    for w in range(windows.batch_size[0]):
+        idx = windows["index"][w]
+        z_a = wm.encode_action_raw(frames["action"][idx])[None]
+        pred_v, pred_p = wm.predict(z_v[idx][None], z_p[idx][None] if z_p is not None else None, z_a)
+        for k in range(windows.batch_size[1]):
+            t = min(int(idx[k]) + 1, len(z_v) - 1)
+            sq, n = (pred_v[0, k] - z_v[t]).pow(2).sum(), z_v[t].numel()
+            if z_p is not None:
+                sq, n = sq + (pred_p[0, k] - z_p[t]).pow(2).sum(), n + z_p[t].numel()
+            errors[w, k] = sq / n
+    return errors, (z_v, z_p)
+
+
+@pytest.mark.parametrize("proprio", [True, False])
+def test_the_prediction_errors_are_the_mean_squared_latent_error_of_each_position(proprio):
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=4 if proprio else 0)).eval()
+    frames = frames_of(wm, 5, torch.Generator().manual_seed(3))
+    if not proprio:
+        frames = frames.exclude("proprio")
+    windows = TensorDict({"index": torch.tensor([[0, 1, 2], [1, 2, 3]]), "mask": torch.ones(2, 3, dtype=torch.bool)}, [2, 3])
+    with torch.no_grad():
+        errors, (z_v, z_p) = latent_prediction_errors(wm, frames, windows, return_latents=True)
+        want, (want_v, want_p) = reference_errors(wm, frames, windows)
+    torch.testing.assert_close(errors, want)
+    torch.testing.assert_close(z_v, want_v)
+    assert (z_p is None) == (not proprio)
+    assert torch.is_tensor(latent_prediction_errors(wm, frames, windows))  # without the latents: the errors alone
+
+
+def test_the_last_prediction_error_is_the_newest_frames_from_its_full_context():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    adapter = TestTimeAdapter(make_arm("frozen", wm))
+    g = torch.Generator().manual_seed(4)
+    frames = frames_of(wm, 5, g)
+    for t in range(4):
+        adapter.observe(frames[t].exclude("action"), frames["action"][t], frames[t + 1].exclude("action"))
+        adapter.step()
+    # the newest frame (4) predicted from the model's three frames before it and the blocks after them
+    windows = TensorDict({"index": torch.tensor([[1, 2, 3]]), "mask": torch.ones(1, 3, dtype=torch.bool)}, [1, 3])
+    with torch.no_grad():
+        want = reference_errors(wm, frames, windows)[0][0, 2]
+    assert adapter.last_prediction_error == pytest.approx(float(want), rel=1e-5)
+    assert adapter.last_prediction_errors == [adapter.last_prediction_error]
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(reset="sometimes"), ValueError, "reset must be 'episode' or 'never', got 'sometimes'"),
+    (dict(episodes=0), ValueError, "episodes must be at least 1, got 0"),
+    (dict(episodes=2, reset="never"), ValueError,
+     "episodes adapted together start from the arm's values: they need reset='episode'"),
+    (dict(episodes=2, buffer=AdaptationBuffer()), ValueError,
+     "episodes adapted together each get their own buffer: do not pass one"),
+])
+def test_adapter_settings_that_cannot_work_are_refused_with_their_reason(kwargs, error, message):
+    with pytest.raises(error) as info:
+        TestTimeAdapter(make_arm("sandwich", JEPAWorldModel("tiny").eval()), **kwargs)
+    assert str(info.value) == message
+
+
+def test_one_episode_uses_the_buffer_given_and_several_get_one_each_of_the_models_history():
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", history=2)).eval()
+    mine = AdaptationBuffer(history=2)
+    adapter = TestTimeAdapter(make_arm("sandwich", wm), buffer=mine)
+    assert adapter.buffer is mine and adapter.buffers == [mine] and math.isnan(adapter.last_prediction_error)
+    together = TestTimeAdapter(make_arm("sandwich", wm), episodes=2)
+    assert len(together.buffers) == 2 and together.buffers[0] is not together.buffers[1]
+    assert [b.history for b in together.buffers] == [2, 2]
+    assert TestTimeAdapter(make_arm("sandwich", wm)).buffer.history == 2
+
+
+def test_stepping_without_transitions_or_with_unequal_ones_says_why():
+    wm = JEPAWorldModel("tiny").eval()
+    with pytest.raises(RuntimeError) as info:
+        TestTimeAdapter(make_arm("sandwich", wm)).step()
+    assert str(info.value) == "nothing to adapt on: observe() a transition first"
+    together = TestTimeAdapter(make_arm("sandwich", wm), episodes=2)
+    frames = frames_of(wm, 3, torch.Generator().manual_seed(5))
+    together.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"), episode=0)
+    together.observe(frames[1].exclude("action"), frames["action"][1], frames[2].exclude("action"), episode=0)
+    together.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"), episode=1)
+    with pytest.raises(ValueError) as info:
+        together.step_episodes(torch.tensor([0, 1]))
+    assert str(info.value) == "episodes adapted together must hold as many transitions each"
+
+
+def test_measuring_only_keeps_the_modules_mode_and_builds_no_graph():
+    """``update=False``: the error is computed in the arm's eval mode, without gradients (an arm
+    that trains in train mode: AdaJEPA's predictor)."""
+    wm = JEPAWorldModel("tiny").eval()
+    arm = make_arm("predlast", wm)
+    assert arm.train_modules
+    seen = []
+    hooks = [m.register_forward_pre_hook(lambda m, _: seen.append((m.training, torch.is_grad_enabled())))
+             for m in arm.train_modules]
+    frames = frames_of(wm, 2, torch.Generator().manual_seed(6))
+    for update in (False, True):
+        adapter = TestTimeAdapter(arm, update=update)
+        adapter.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"))
+        seen.clear()
+        adapter.step()
+        assert seen and set(seen) == {(update, update)}
+    for h in hooks:
+        h.remove()

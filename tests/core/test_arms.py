@@ -209,14 +209,14 @@ def test_episodes_adapted_together_each_adapt_as_their_own_adapter_would(wm):
         for i in rows:
             together.observe(*streams[i][t], episode=i)
         for i, loss in zip(rows, together.step_episodes(torch.tensor(rows))):
-            losses_together[i].append(loss)
+            losses_together[i] += [loss, together.last_prediction_errors[i]]
     for i in range(3):
         arm = make_arm("sandwich", wm)
         alone = TestTimeAdapter(arm)
         losses = []
         for o, a, nxt in streams[i][: 2 if i == 1 else 4]:
             alone.observe(o, a, nxt)
-            losses.append(alone.step())
+            losses += [alone.step(), alone.last_prediction_error]  # and each one's newest-frame error
         assert losses_together[i] == pytest.approx(losses, rel=1e-4)
         for name, p in together.stacked.episode_state(i).items():
             torch.testing.assert_close(p, dict(arm.model.residuals.named_parameters())[name].detach(), rtol=0, atol=2e-5)
