@@ -281,8 +281,9 @@ def test_the_planners_env_has_the_models_specs_and_no_dynamics():
     for key in ("proprio", "goal_proprio"):
         assert env.observation_spec[key].shape == (4,)
     assert env.action_spec.shape == (5, 2) and env.reward_spec.shape == (1,)
-    with pytest.raises(NotImplementedError, match="imagines rollouts with JEPAWorldModel.rollout"):
+    with pytest.raises(NotImplementedError) as info:
         env.reset()
+    assert str(info.value) == "the latent planner imagines rollouts with JEPAWorldModel.rollout"
     assert "proprio" not in LatentCEMPlanner(JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0))).env.observation_spec.keys()
 
 
