@@ -201,3 +201,28 @@ def test_measuring_only_keeps_the_modules_mode_and_builds_no_graph():
         assert seen and set(seen) == {(update, update)}
     for h in hooks:
         h.remove()
+
+
+def test_one_episodes_non_finite_gradient_skips_only_its_step():
+    """Episodes adapted together: a finite loss whose gradient is infinite in episode 1's copy of
+    the residuals (injected by a hook) skips that episode's step and takes episode 0's."""
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    together = TestTimeAdapter(make_arm("sandwich", wm), episodes=2)
+    params = [p for p, *_ in together._episode_adam.params]
+
+    def poison(grad):
+        grad = grad.clone()
+        grad[1] = math.inf
+        return grad
+
+    handle = params[0].register_hook(poison)
+    frames = frames_of(wm, 2, torch.Generator().manual_seed(7))
+    for i in range(2):
+        together.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"), episode=i)
+    before = [p.detach().clone() for p in params]
+    losses = together.step_episodes(torch.tensor([0, 1]))
+    handle.remove()
+    assert not math.isnan(losses[0]) and math.isnan(losses[1])
+    assert together.episode_skips == [0, 1] and together.steps == 1
+    assert not torch.equal(params[0][0], before[0][0]) and torch.equal(params[0][1], before[0][1])
