@@ -6,6 +6,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import InitTracker, StepCounter, TransformedEnv
 
 from sandwich_rl import AdaptivePlanningPolicy, JEPAWorldModel, LatentCEMPlanner, TestTimeAdapter, make_arm
+from sandwich_rl.policy import episode_seed
 from tests.core.mock_env import MockGoalEnv
 
 
@@ -59,6 +60,24 @@ def test_paired_episodes_get_the_same_planner_noise_across_arms():
         actions.append(env.rollout(1, policy)["action"])
     # Without an adaptation step yet (first block), the arms plan identically.
     torch.testing.assert_close(actions[0], actions[1], atol=1e-2, rtol=0)
+
+
+def test_the_base_seed_and_the_episode_number_seed_the_planner_noise():
+    """Episode ``e`` of a policy seeded ``s`` draws its noise from ``episode_seed(s, e)``: another
+    base seed plans other first actions in the same env, an explicit seed overrides both."""
+    wm = JEPAWorldModel("tiny").eval()
+    actions = {}
+    for seed in (0, 7):
+        policy, _ = make_policy("frozen", seed=seed, wm=wm)
+        for e in range(2):
+            policy.reset()
+            assert policy.planner.generator.initial_seed() == episode_seed(seed, e)
+        env = make_env(max_steps=1)
+        env.set_seed(3)
+        actions[seed] = env.rollout(1, policy)["action"]
+        policy.reset(seed=123)
+        assert policy.planner.generator.initial_seed() == 123
+    assert not torch.equal(actions[0], actions[7])
 
 
 def test_episodes_played_together_follow_the_episodes_played_alone():

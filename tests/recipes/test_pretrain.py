@@ -73,6 +73,18 @@ def test_collect_train_save_load_plan(monkeypatch, tmp_path, data):
     assert action.shape == (5, 2)
 
 
+def test_training_lowers_the_loss_and_moves_the_weights(monkeypatch, tmp_path, data):
+    """Eight steps against two from the same seed: the logged training loss and held-out
+    prediction error end below their first readings, and the weights are not the same."""
+    pretrain(monkeypatch, data, tmp_path / "r8", tmp_path / "c8", 8)
+    pretrain(monkeypatch, data, tmp_path / "r2", tmp_path / "c2", 2)
+    rows = [json.loads(line) for line in (tmp_path / "r8" / "log.jsonl").read_text().splitlines() if "val_pred" in line]
+    assert rows[-1]["step"] == 8 and rows[-1]["loss"] < rows[0]["loss"] and rows[-1]["val_pred"] < rows[0]["val_pred"]
+    a, b = (JEPAWorldModel.from_checkpoint(tmp_path / c) for c in ("c8", "c2"))
+    for part in ("image_encoder", "predictor"):
+        assert all(not torch.equal(p, q) for p, q in zip(getattr(a, part).parameters(), getattr(b, part).parameters()))
+
+
 def test_resumed_training_equals_an_uninterrupted_run(monkeypatch, tmp_path, data):
     pretrain(monkeypatch, data, tmp_path / "a", tmp_path / "a_ckpt", 4)
     # The same command, killed right after its first checkpoint (step 2), then started again.
