@@ -38,6 +38,31 @@ def test_stacked_residuals_apply_each_episodes_own_weights():
     torch.testing.assert_close(stacked.visual_in(z_v[:8])[4:], copies[0].visual_in(z_v[4:8]))
 
 
+@pytest.mark.parametrize("flags", [dict(action=False), dict(inputs=False), dict(outputs=False)])
+@pytest.mark.parametrize("proprio_dim", [10, 0])
+def test_stacked_ablations_and_models_without_proprio_correct_as_their_template(flags, proprio_dim):
+    """The ablation arms batch too: a residual the template lacks is absent from the copies and
+    the identity there; without proprio, ``r_a`` reads the action latent alone."""
+    template = _randomised(SandwichResiduals(32, proprio_dim, 10, hidden=8, **flags), 0)
+    stacked = StackedResiduals(template, 2)
+    for name in ("r_a", "r_v_in", "r_v_out", "r_p_out"):
+        assert (getattr(stacked, name) is None) == (getattr(template, name) is None)
+    z_v, z_a = torch.randn(2 * 3, 32), torch.randn(2 * 3, 10)
+    z_p = torch.randn(2 * 3, proprio_dim) if proprio_dim else None
+    torch.testing.assert_close(stacked.visual_in(z_v), template.visual_in(z_v))
+    torch.testing.assert_close(stacked.visual_out(z_v), template.visual_out(z_v))
+    torch.testing.assert_close(stacked.action_in(z_a, z_p), template.action_in(z_a, z_p))
+    if proprio_dim:
+        torch.testing.assert_close(stacked.proprio_out(z_p), template.proprio_out(z_p))
+
+
+def test_rows_that_do_not_divide_among_the_active_episodes_are_refused():
+    stacked = StackedResiduals(SandwichResiduals(32, 10, 10, hidden=8), 3)
+    with pytest.raises(ValueError) as info:
+        stacked.visual_in(torch.randn(7, 32))
+    assert str(info.value) == "leading dimension 7 is not a multiple of the 3 active episodes"
+
+
 def test_episode_adam_equals_one_torch_adam_per_episode():
     torch.manual_seed(0)
     init = [torch.randn(3, 5, 4), torch.randn(3, 5)]
