@@ -160,3 +160,86 @@ def test_decode_proprio_inverts_the_proprio_encoder_and_refuses_what_it_cannot()
     narrow = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_dim=5))
     with pytest.raises(ValueError, match="width 5 cannot be inverted for 4 inputs"):
         narrow.decode_proprio(torch.zeros(5))
+
+
+def recorded_attention(wm):
+    """Wraps the predictor's ``attend`` to note each call's (rows, frames)."""
+    calls, attend = [], wm.predictor.attend
+
+    def noted(tok, past=None, last_only=False):
+        calls.append((tok.shape[0], tok.shape[1]))
+        return attend(tok, past, last_only=last_only)
+
+    wm.predictor.attend = noted
+    return calls
+
+
+@pytest.mark.parametrize("t, groups, want", [
+    # T=3 frames, K=3: frames 0-1 were executed, shared by all 8 candidates (one row per episode)
+    (3, 1, [(1, 2), (8, 1), (1, 1), (8, 2)]),
+    (3, 2, [(2, 2), (8, 1), (2, 1), (8, 2)]),
+    # T=2: frame 0 shared once; the window then grows by one frame and reuses the cache
+    (2, 1, [(1, 1), (8, 1), (8, 1)]),
+])
+def test_the_rollout_runs_the_shared_executed_frames_once_per_episode(t, groups, want):
+    """What makes a CEM call cheap: the executed context frames, identical for every candidate
+    of an episode, go through the predictor once per episode; the candidates' own frames once each."""
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    cfg = wm.config
+    z_v = torch.randn(groups, 1, t, cfg.visual_dim).expand(groups, 8 // groups, t, -1).reshape(8, t, -1)
+    z_p = torch.randn(groups, 1, t, cfg.proprio_dim).expand(groups, 8 // groups, t, -1).reshape(8, t, -1)
+    executed = torch.randn(groups, 1, t - 1, cfg.action_dim).expand(groups, 8 // groups, -1, -1).reshape(8, t - 1, -1)
+    z_a = torch.cat([executed, torch.randn(8, 2, cfg.action_dim)], 1)  # then each candidate's 2 blocks
+    calls = recorded_attention(wm)
+    with torch.no_grad():
+        wm.rollout(z_v, z_p, z_a, 2, **({"groups": groups} if groups > 1 else {}))  # one block by default
+    assert calls == want  # (that the predictions equal the full window's: test_fast_planning.py)
+
+
+def test_candidates_with_their_own_contexts_share_nothing():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    cfg = wm.config
+    calls = recorded_attention(wm)
+    with torch.no_grad():
+        wm.rollout(torch.randn(8, 3, cfg.visual_dim), torch.randn(8, 3, cfg.proprio_dim), torch.randn(8, 4, cfg.action_dim), 2)
+    assert calls == [(8, 3), (8, 3)]
+
+
+def test_prediction_returns_every_position_unless_asked_for_the_last():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    cfg = wm.config
+    z_v, z_p, z_a = torch.randn(2, 3, cfg.visual_dim), torch.randn(2, 3, cfg.proprio_dim), torch.randn(2, 3, cfg.action_dim)
+    with torch.no_grad():
+        all_v, all_p = wm.predict(z_v, z_p, z_a)
+        last_v, last_p = wm.predict(z_v, z_p, z_a, last_only=True)
+    assert all_v.shape == (2, 3, cfg.visual_dim) and last_v.shape == (2, 1, cfg.visual_dim)
+    torch.testing.assert_close(last_v, all_v[:, -1:], atol=1e-6, rtol=0)
+    torch.testing.assert_close(last_p, all_p[:, -1:], atol=1e-6, rtol=0)
+
+
+def test_a_model_without_proprio_predicts_through_its_residuals():
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).eval()
+    model = make_arm("sandwich", wm).model
+    cfg = wm.config
+    pred_v, pred_p = model.predict(torch.randn(2, 3, cfg.visual_dim), None, torch.randn(2, 3, cfg.action_dim))
+    assert pred_v.shape == (2, 3, cfg.visual_dim) and pred_p is None
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda wm, c: wm.rollout(torch.zeros(1, 2, c.visual_dim), torch.zeros(1, 2, c.proprio_dim), torch.zeros(4, 4, c.action_dim), 2),
+     "z_a_raw must hold 3 actions (T=2 context + horizon=2 - 1), got 4"),
+    (lambda wm, c: wm.rollout(torch.zeros(1, 4, c.visual_dim), torch.zeros(1, 4, c.proprio_dim), torch.zeros(4, 5, c.action_dim), 2),
+     "predictor context is at most 3 frames, got 4"),
+    (lambda wm, c: wm.rollout(torch.zeros(1, 2, c.visual_dim), torch.zeros(1, 2, c.proprio_dim), torch.zeros(7, 3, c.action_dim), 2, groups=2),
+     "batch 7 is not 2 equal blocks"),
+    (lambda wm, c: wm.predict(torch.zeros(1, 4, c.visual_dim), torch.zeros(1, 4, c.proprio_dim), torch.zeros(1, 4, c.action_dim)),
+     "predictor context is at most 3 frames, got 4"),
+])
+def test_rollouts_and_predictions_the_model_cannot_make_say_why(call, message):
+    wm = JEPAWorldModel("tiny").eval()
+    with pytest.raises(ValueError) as info:
+        call(wm, wm.config)
+    assert str(info.value) == message
