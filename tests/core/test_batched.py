@@ -63,6 +63,21 @@ def test_rows_that_do_not_divide_among_the_active_episodes_are_refused():
     assert str(info.value) == "leading dimension 7 is not a multiple of the 3 active episodes"
 
 
+def test_episode_adam_counts_each_episodes_steps_in_double_and_takes_no_parameters_too():
+    """Step counts per episode, in float64 as ``torch.optim.Adam``'s bias correction is computed;
+    an optimiser over nothing (an arm without parameters) steps nothing."""
+    w = torch.zeros(2, 3)
+    opt = EpisodeAdam([([w], 0.1)], copies=2)
+    assert opt.steps.dtype == torch.float64
+    w.grad = torch.ones(2, 3)
+    opt.step(torch.tensor([0]))
+    opt.step(torch.tensor([0, 1]))
+    assert opt.steps.tolist() == [2.0, 1.0]
+    empty = EpisodeAdam([], copies=2)
+    empty.step(torch.tensor([0]))
+    assert empty.steps.tolist() == [1.0, 0.0]
+
+
 def test_episode_adam_equals_one_torch_adam_per_episode():
     torch.manual_seed(0)
     init = [torch.randn(3, 5, 4), torch.randn(3, 5)]
