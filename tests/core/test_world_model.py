@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -243,3 +245,24 @@ def test_rollouts_and_predictions_the_model_cannot_make_say_why(call, message):
     with pytest.raises(ValueError) as info:
         call(wm, wm.config)
     assert str(info.value) == message
+
+
+def test_the_shipped_maze_model_predicts_what_it_predicted_when_its_records_were_made():
+    """A pin on the forward pass's arithmetic (blocks, attention, position embedding, tokens):
+    the committed Medium Maze records were made with these predictions, and a change of the
+    model's math that a fresh random model cannot reveal (a residual's sign, say) shows here.
+    Numbers printed by this rollout on the shipped checkpoint; update them only together with
+    the checkpoint."""
+    wm = JEPAWorldModel.from_checkpoint(Path(__file__).resolve().parents[2] / "checkpoints" / "medium_maze").eval()
+    c = wm.config
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (1, 3, c.image_size, c.image_size, 3), generator=g, dtype=torch.uint8)
+    proprio = torch.randn(1, 3, c.proprio_in, generator=g)
+    actions = torch.rand(1, 4, c.frameskip, c.action_in, generator=g) * 2 - 1  # 2 executed, 2 to predict
+    with torch.no_grad():
+        z_v, z_p = wm.encode_obs(frames, proprio)
+        pred_v, pred_p = wm.rollout(z_v, z_p, wm.encode_action_raw(actions), 2)
+    torch.testing.assert_close(pred_v[0, :, :4], torch.tensor(
+        [[0.28979, 0.25618, -0.40834, -0.18840], [0.37850, 0.66280, -0.88070, 0.03541]]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(pred_p[0, :, :4], torch.tensor(
+        [[-0.02574, -0.48472, -2.42841, -0.99926], [1.12794, -1.13680, -2.15397, -1.05452]]), atol=1e-4, rtol=0)
