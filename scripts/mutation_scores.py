@@ -52,7 +52,6 @@ SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), wher
                     "*x__all_equal__mutmut_*"],
 }
 KILLED = {"killed", "timeout", "segfault"}
-TIMEOUT_CODES = {-24, 24, 36, 152, 255}  # mutmut's exit codes read as "timeout" (stats.status_by_exit_code)
 
 
 def score(module: str, children: int, timeout_multiplier: float = 5.0, workdir: Path | None = None) -> Counter:
@@ -109,7 +108,9 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
         # (logging's, say) hung on it and timed out, whatever the mutant. That run tests only each
         # function's first mutant; a process that reuses the coverage forks cleanly, so what
         # still times out there is the mutant's doing.
-        timed_out = [k for k, v in results().items() if v in TIMEOUT_CODES]
+        from mutmut.stats import status_by_exit_code  # mutmut's reading of its workers' exit codes
+
+        timed_out = [k for k, v in results().items() if status_by_exit_code[v] == "timeout"]
         if timed_out:
             run(*timed_out)
     listing = subprocess.run([*mutmut, "results", "--all", "true"], cwd=scratch, env=env,

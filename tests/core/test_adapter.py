@@ -37,6 +37,11 @@ def frames_of(wm, n, g):
                        "proprio": torch.randn(n, 4, generator=g), "action": torch.rand(n, 5, 2, generator=g) * 2 - 1}, [n])
 
 
+def observe(adapter, frames, t, episode=0):
+    """Pushes the transition from frame ``t`` to ``t + 1`` (with block ``t``) of ``frames_of``."""
+    adapter.observe(frames[t].exclude("action"), frames["action"][t], frames[t + 1].exclude("action"), episode=episode)
+
+
 def test_frames_encoded_beforehand_give_the_latents_of_their_pixels():
     torch.manual_seed(0)
     wm = JEPAWorldModel("tiny").eval()
@@ -133,7 +138,7 @@ def test_the_last_prediction_error_is_the_newest_frames_from_its_full_context():
     g = torch.Generator().manual_seed(4)
     frames = frames_of(wm, 5, g)
     for t in range(4):
-        adapter.observe(frames[t].exclude("action"), frames["action"][t], frames[t + 1].exclude("action"))
+        observe(adapter, frames, t)
         adapter.step()
     # the newest frame (4) predicted from the model's three frames before it and the blocks after them
     windows = TensorDict({"index": torch.tensor([[1, 2, 3]]), "mask": torch.ones(1, 3, dtype=torch.bool)}, [1, 3])
@@ -175,9 +180,9 @@ def test_stepping_without_transitions_or_with_unequal_ones_says_why():
     assert str(info.value) == "nothing to adapt on: observe() a transition first"
     together = TestTimeAdapter(make_arm("sandwich", wm), episodes=2)
     frames = frames_of(wm, 3, torch.Generator().manual_seed(5))
-    together.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"), episode=0)
-    together.observe(frames[1].exclude("action"), frames["action"][1], frames[2].exclude("action"), episode=0)
-    together.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"), episode=1)
+    observe(together, frames, 0, episode=0)
+    observe(together, frames, 1, episode=0)
+    observe(together, frames, 0, episode=1)
     with pytest.raises(ValueError) as info:
         together.step_episodes(torch.tensor([0, 1]))
     assert str(info.value) == "episodes adapted together must hold as many transitions each"
@@ -195,7 +200,7 @@ def test_measuring_only_keeps_the_modules_mode_and_builds_no_graph():
     frames = frames_of(wm, 2, torch.Generator().manual_seed(6))
     for update in (False, True):
         adapter = TestTimeAdapter(arm, update=update)
-        adapter.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"))
+        observe(adapter, frames, 0)
         seen.clear()
         adapter.step()
         assert seen and set(seen) == {(update, update)}
@@ -219,7 +224,7 @@ def test_one_episodes_non_finite_gradient_skips_only_its_step():
     handle = params[0].register_hook(poison)
     frames = frames_of(wm, 2, torch.Generator().manual_seed(7))
     for i in range(2):
-        together.observe(frames[0].exclude("action"), frames["action"][0], frames[1].exclude("action"), episode=i)
+        observe(together, frames, 0, episode=i)
     before = [p.detach().clone() for p in params]
     losses = together.step_episodes(torch.tensor([0, 1]))
     handle.remove()
