@@ -27,11 +27,55 @@ from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, cod
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.world_model import JEPAWorldModel
 
-__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_source", "push_goals", "run_cell", "video_path"]
+__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_source", "push_goals", "run_cell", "scored", "success_tests",
+           "video_path"]
 
 log = logging.getLogger(__name__)
 
 GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push or cube checkpoint
+
+
+def success_tests(task: str, states, goal_state) -> dict[str, bool]:
+    """The task's other success tests (``Task.success_tests``) on an episode's states after each
+    block (``states[1:]`` of a record), each sticky as the benchmark's own: reached once counts.
+
+    Examples:
+        >>> goal = [0, 0, 100, 100, 0, 0, 0]
+        >>> success_tests("pusht", [goal, [300, 0, 100, 100, 0, 0, 0]], goal)  # block there, agent not
+        {'block': True}
+        >>> success_tests("medium_maze", [[0.0] * 4, [1.0] * 4], [1.0] * 4)
+        {}
+    """
+    after = np.asarray(states, np.float64)[1:]
+    return {name: bool(np.any(resolve(fn)(after, np.asarray(goal_state, np.float64))))
+            for name, fn in get_task(task).success_tests.items()}
+
+
+def scored(record: dict) -> dict:
+    """A record with its task's current success tests: the benchmark's as ``success``, the others
+    in ``success_tests``.
+
+    Push records written while the benchmark's test was the block-only one (they have no
+    ``success_tests``) held that test as ``success``: it moves to ``success_tests["block"]``, and
+    ``success`` becomes AdaJEPA's joint agent + block test scored on the recorded states, marked
+    ``success_rescored``. Those episodes stopped at their first block-only success, so the
+    rescored rate is a lower bound of what the episodes would have reached. Other records are
+    returned as they are.
+
+    Examples:
+        >>> goal = [0, 0, 100, 100, 0, 0, 0]
+        >>> old = {"condition": "pusht/none", "success": True, "goal_state": goal,
+        ...        "states": [goal, [300, 0, 100, 100, 0, 0, 0]]}
+        >>> r = scored(old)
+        >>> r["success"], r["success_tests"], r["success_rescored"]
+        (False, {'block': True}, True)
+    """
+    task = get_task(get_condition(record["condition"]).task)
+    if not task.success or "success_tests" in record or "states" not in record:
+        return record
+    test = resolve(task.success)
+    now = bool(np.any(test(np.asarray(record["states"], np.float64)[1:], np.asarray(record["goal_state"], np.float64))))
+    return {**record, "success": now, "success_tests": {"block": bool(record["success"])}, "success_rescored": True}
 
 
 def _goal_file(checkpoint: Path):
@@ -126,6 +170,9 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
 
     def finish(episode: int, measured: dict) -> None:
         record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
+        tests = success_tests(condition.task, measured["states"], measured["goal_state"])
+        if tests:
+            record["success_tests"] = tests
         record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version,
                       planning_dtype=settings.planning_dtype,
                       **({"planning_compile": True} if settings.planning_compile else {}),

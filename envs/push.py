@@ -153,34 +153,78 @@ class BlockGeometry:
         return np.array([pose[0] + c * x - s * y, pose[1] + s * x + c * y])
 
 
+def _angle_gap(state: np.ndarray, goal_state: np.ndarray) -> np.ndarray:
+    dangle = state[..., 4] - goal_state[..., 4]
+    return np.abs(np.arctan2(np.sin(dangle), np.cos(dangle)))
+
+
 def push_success(
     state: np.ndarray,
     goal_state: np.ndarray,
     pos_tol: float = SUCCESS_POS_TOL,
     angle_tol: float = SUCCESS_ANGLE_TOL,
 ) -> np.ndarray:
-    """Success predicate: block within ``pos_tol`` px and ``angle_tol`` rad of the goal pose.
+    """The benchmark's success test (AdaJEPA's, which is DINO-WM's ``eval_state``): the distance
+    between (agent x, agent y, block x, block y) and the goal's, the four numbers taken jointly, is
+    below ``pos_tol`` px, and the block's angle is within ``angle_tol`` rad of the goal's.
 
     Angles are compared on the circle, so 0.05 and 2π − 0.05 are 0.1 apart. Broadcasts over
-    leading dimensions.
+    leading dimensions. :func:`block_success` is the block-only test, more lenient.
 
     Args:
         state (np.ndarray): ``(..., 7)`` push states.
         goal_state (np.ndarray): ``(..., 7)`` goal states.
-        pos_tol (float, optional): position tolerance in px. Defaults to 20.
+        pos_tol (float, optional): tolerance of the joint position distance in px. Defaults to 20.
         angle_tol (float, optional): angle tolerance in rad. Defaults to π/9.
 
     Examples:
         >>> s = np.array([0, 0, 100, 100, 0.05, 0, 0])
         >>> g = np.array([0, 0, 119, 100, 2 * np.pi - 0.05, 0, 0])
-        >>> bool(push_success(s, g))
-        True
+        >>> bool(push_success(s, g)), bool(push_success(s + [15, 0, 0, 0, 0, 0, 0], g))
+        (True, False)
+    """
+    state, goal_state = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
+    dist = np.linalg.norm(state[..., 0:4] - goal_state[..., 0:4], axis=-1)
+    return (dist < pos_tol) & (_angle_gap(state, goal_state) < angle_tol)
+
+
+def block_success(
+    state: np.ndarray,
+    goal_state: np.ndarray,
+    pos_tol: float = SUCCESS_POS_TOL,
+    angle_tol: float = SUCCESS_ANGLE_TOL,
+) -> np.ndarray:
+    """The block-only test: block within ``pos_tol`` px and ``angle_tol`` rad of the goal pose,
+    wherever the agent is. Every episode records it beside :func:`push_success` (the benchmark's);
+    push records written before that test was the benchmark's hold this one as ``success``.
+
+    Examples:
+        >>> s = np.array([0, 0, 100, 100, 0.05, 0, 0])
+        >>> g = np.array([300, 0, 119, 100, 2 * np.pi - 0.05, 0, 0])
+        >>> bool(block_success(s, g)), bool(push_success(s, g))
+        (True, False)
     """
     state, goal_state = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
     dist = np.linalg.norm(state[..., 2:4] - goal_state[..., 2:4], axis=-1)
-    dangle = state[..., 4] - goal_state[..., 4]
-    dangle = np.abs(np.arctan2(np.sin(dangle), np.cos(dangle)))
-    return (dist < pos_tol) & (dangle < angle_tol)
+    return (dist < pos_tol) & (_angle_gap(state, goal_state) < angle_tol)
+
+
+OBJECT_SCALE_PX = 100.0  # px per unit of the object features' position
+
+
+def object_features(state):
+    """The block's pose as a world model's object block holds it: ``(..., 7)`` states →
+    ``(..., 4)`` = ((x − 256) / 100, (y − 256) / 100, cos θ, sin θ), position in units of 100 px
+    about the canvas centre, so each feature spans about ±1.5.
+
+    Examples:
+        >>> object_features(torch.tensor([0.0, 0.0, 356.0, 256.0, 0.0, 0.0, 0.0])).tolist()
+        [1.0, 0.0, 1.0, 0.0]
+    """
+    state = torch.as_tensor(state)
+    centre = CANVAS / 2
+    return torch.stack([(state[..., 2] - centre) / OBJECT_SCALE_PX, (state[..., 3] - centre) / OBJECT_SCALE_PX,
+                        torch.cos(state[..., 4]), torch.sin(state[..., 4])], -1)
 
 
 def _pd_low_level_step(

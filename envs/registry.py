@@ -148,6 +148,15 @@ class Task:
             ``"cube"``): scripts that read states (``scripts/push_motion.py``) select by it.
         table_group (bool): the family is a row group of Tables I-II (the report's groups, in
             registration order).
+        success (str): ``"module:function"``, the benchmark's success test on states,
+            ``f(states, goal_state) -> bool array``, where records must be re-scored with it
+            (the push tasks, whose test changed: :func:`envs.benchmark.scored`); empty: none.
+        success_tests (Mapping): other success tests every record keeps beside the benchmark's,
+            ``{name: "module:function"}``, each ``f(states, goal_state) -> bool array`` (the push
+            tasks: ``"block"``, the block-only test); see :func:`envs.benchmark.scored`.
+        object_features (str): ``"module:function"`` mapping simulator states ``(..., S)`` to the
+            object features a world model's object block is grounded in
+            (``recipes/pretrain.py --object-weight``); empty: the task has none.
 
     Examples:
         >>> from envs import get_task
@@ -169,6 +178,9 @@ class Task:
     goal_source: str | None = None
     simulator: str = ""
     table_group: bool = True
+    success: str = ""
+    success_tests: Mapping[str, str] = field(default_factory=dict, hash=False)
+    object_features: str = ""
 
     def __post_init__(self):
         if not self.model:
@@ -434,6 +446,7 @@ def make_env(name: str, seed: int | None = None, **env_kwargs):
 
 
 _PUSH_PLANNING = {"cost": "staged", "proprio_weight": 1.0}  # the paper gives PushObj's; PushT uses the same
+_PUSH_TESTS = {"block": "envs.push:block_success"}  # the benchmark's own is AdaJEPA's joint agent + block test
 for _task in (
     Task("medium_maze", "envs.maze:PointMazeEnv", env_kwargs={"layout": "medium"},
          explorer="envs.maze:maze_explorer", planning={"cost": "all", "proprio_weight": 0.0}, simulator="maze"),
@@ -443,9 +456,12 @@ for _task in (
     Task("pushobj", "envs.push:PushEnv", env_kwargs={"shape": "T"},
          variants={shape: {"shape": shape} for shape in PUSH_SHAPES}, train_variants=TRAIN_SHAPES,
          explorer="envs.push:push_explorer", planning=_PUSH_PLANNING,
-         goal_source="envs.benchmark:push_goals", simulator="push"),
+         goal_source="envs.benchmark:push_goals", simulator="push",
+         success="envs.push:push_success", success_tests=_PUSH_TESTS,
+         object_features="envs.push:object_features"),
     Task("pusht", "envs.push:PushEnv", env_kwargs={"shape": "T"}, explorer="envs.push:push_explorer",
-         planning=_PUSH_PLANNING, goal_source="envs.benchmark:push_goals", simulator="push"),
+         planning=_PUSH_PLANNING, goal_source="envs.benchmark:push_goals", simulator="push",
+         success="envs.push:push_success", success_tests=_PUSH_TESTS, object_features="envs.push:object_features"),
     # OGBench-Cube (Table IV): DINO-WM's objective, the last predicted frame. Its conditions are
     # registered on demand (below), so that "all" stays Tables I and II.
     Task("cube", "envs.cube:CubeEnv", explorer="envs.cube:cube_explorer",

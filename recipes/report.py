@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
+from envs.benchmark import scored  # noqa: E402
 from sandwich_rl.arms import ARM_SPECS  # noqa: E402
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
 from sandwich_rl.metrics import condition_stats, mean_std, paired_difference, paired_differences  # noqa: E402
@@ -124,6 +125,28 @@ def average_row(stats, conditions, arms, paper, label, mark):
     delta = (f"{mark}{avgs['sandwich'] - avgs['frozen']:+.1f}{mark}"
              if avgs.get("sandwich") is not None and avgs.get("frozen") is not None else "–")
     return "| " + " | ".join([label, *cells, delta]) + f" | {paper_average(paper, conditions)} |"
+
+
+def block_only_table(records, conditions, arms):
+    """The push conditions' success under the block-only test beside the benchmark's (AdaJEPA's
+    joint agent + block test, the tables above), and a note where records were re-scored."""
+    tested = [r for r in records if "block" in r.get("success_tests", {})]
+    conds = [c for c in conditions if any(r["condition"] == c for r in tested)]
+    if not conds:
+        return []
+    block = condition_stats([{**r, "success": r["success_tests"]["block"]} for r in tested])
+    lines = ["### Push conditions under the block-only test", "",
+             "The tables above score push episodes with AdaJEPA's test (agent and block jointly within 20 px, "
+             "block angle within 20°), the paper's; the block-only test ignores the agent.", ""]
+    rescored = sum(r.get("success_rescored", False) for r in tested)
+    if rescored:
+        lines += [f"{rescored} of these {len(tested)} episodes were recorded while the block-only test was the "
+                  f"benchmark's and stopped at its first success: their AdaJEPA-test success is re-scored from the "
+                  f"recorded states, a lower bound of what they would have reached.", ""]
+    header = ["Condition"] + [SHORT.get(a, a) for a in arms]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join([c] + [fmt(block.get((c, a))) for a in arms]) + " |" for c in conds]
+    return lines
 
 
 def table(stats, conditions_by_group, arms, paper, title, partial=None):
@@ -359,7 +382,8 @@ def main(argv=None):
     matplotlib.use("Agg")
 
     # ---- aggregate ----
-    records = [r for run in args.runs for r in RecordStore(run).load()]
+    # push records hold AdaJEPA's test as success; those written before it are re-scored from their states
+    records = [scored(r) for run in args.runs for r in RecordStore(run).load()]
     if not records:
         raise SystemExit(f"no episode records under {[str(r) for r in args.runs]}")
     present = {r["condition"] for r in records}
@@ -401,6 +425,7 @@ def main(argv=None):
         lines += paired_table(records, subsets, arms) + [""]
         if primary:
             lines += shift_type_table(records, primary, arms) + [""]
+    lines += block_only_table(records, primary + compound + others, arms) + [""]
     ablation_arms = [a for a in ABLATIONS if a in arms_present]
     if len(ablation_arms) > 1:
         conds = sorted({r["condition"] for r in records if r["arm"] in ABLATIONS[1:]})

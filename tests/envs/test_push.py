@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from envs.push import GOAL_OFFSET, SHAPES, ExploratoryPusher, PushEnv, push_success
+from envs.push import GOAL_OFFSET, SHAPES, ExploratoryPusher, PushEnv, block_success, object_features, push_success
 
 KEYS = {
     "pixels": ((64, 64, 3), torch.uint8),
@@ -98,15 +98,37 @@ def test_success_predicate_on_hand_built_states(env):
     assert batch.tolist() == [False, True]
 
 
+def test_success_is_adajepas_joint_agent_and_block_test():
+    goal = _state(agent=(100.0, 100.0), block=(300.0, 300.0, 1.0))
+    # the four positions jointly: agent and block 15 px off each is 21.2 px off together
+    both_off = _state(agent=(115.0, 100.0), block=(315.0, 300.0, 1.0))
+    assert not push_success(both_off, goal) and block_success(both_off, goal)
+    assert push_success(_state(agent=(110.0, 100.0), block=(310.0, 300.0, 1.0)), goal)  # 14.1 px
+    far_agent = _state(agent=(400.0, 100.0), block=(300.0, 300.0, 1.0))
+    assert not push_success(far_agent, goal) and block_success(far_agent, goal)
+    assert bool(PushEnv(seed=0).is_success(far_agent, goal)) is False  # the env reports the benchmark's test
+    turned = _state(block=(300.0, 300.0, 1.0 + math.pi / 9 + 0.01))
+    assert not push_success(turned, goal) and not block_success(turned, goal)
+    # velocities do not count (DINO-WM's eval_state compares the first four numbers)
+    assert push_success(_state(block=(300.0, 300.0, 1.0), vel=(50.0, -50.0)), goal)
+
+
+def test_object_features_are_the_block_pose_about_the_centre():
+    feats = object_features(torch.tensor([_state(block=(456.0, 156.0, math.pi / 2))]))
+    assert torch.allclose(feats, torch.tensor([[2.0, -1.0, 0.0, 1.0]], dtype=feats.dtype), atol=1e-6)
+
+
 def test_success_and_termination_in_the_tensordict():
     env = PushEnv(seed=0, terminate_on_success=True)
     start = _state(block=(300.0, 300.0, 0.5))
-    goal = _state(agent=(400.0, 100.0), block=(310.0, 300.0, 0.6))
+    goal = _state(block=(310.0, 300.0, 0.6))
     td = env.reset(TensorDict({"start_state": start, "goal_state": goal}, []))
     assert td["success"].item() and td["distance"].item() == pytest.approx(10.0, abs=1e-3)
     td = env.step(td.set("action", torch.zeros(5, 2)))
     assert td["next", "terminated"].item() and td["next", "done"].item()
     assert td["next", "reward"].item() == 1.0
+    far = env.reset(TensorDict({"start_state": start, "goal_state": _state(agent=(400.0, 100.0), block=(310.0, 300.0, 0.6))}, []))
+    assert not far["success"].item()  # the block is there, the agent 300 px off
 
 
 def test_k_v_scaling_is_exact_and_never_compounds(env):

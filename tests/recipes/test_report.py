@@ -14,7 +14,8 @@ def fake_record(condition, arm, seed, episode, success, final_distance=0.1):
             "cycles_used": 2, "final_distance": final_distance, "adapt_loss": [None, 0.5], "prediction_error": [None, 0.4],
             "wall_time": 1.0, "num_trainable": {"frozen": 0, "sandwich": 99_520, "predfirst": 3_660_000}[arm],
             "skipped_steps": 0, "checkpoint_hash": "x", "code_version": "y", "start_state": states[0],
-            "goal_state": states[1], "states": states}
+            "goal_state": states[1], "states": states,
+            **({"success_tests": {"block": success}} if condition.startswith("push") else {})}
 
 
 def test_report_writes_tables_and_figures_with_hand_computed_numbers(tmp_path, monkeypatch, capsys):
@@ -77,3 +78,22 @@ def test_an_interim_report_marks_the_cells_still_running(tmp_path, monkeypatch):
     report = (tmp_path / "report" / "report.md").read_text()
     assert "**Interim:** 5 of the 8 episodes the grids plan." in report
     assert "| pusht/kv2x | **100.0 ± 0.0** | 0.0 (1/4) | -100.0 |" in report  # finished cells carry no mark
+
+
+def test_push_records_of_the_old_block_only_test_are_rescored_and_shown_under_both(tmp_path, monkeypatch):
+    store = RecordStore(tmp_path)
+    for e, ok in enumerate([True, True, False, False]):
+        old = fake_record("pusht/none", "frozen", 0, e, ok)
+        del old["success_tests"]
+        if e == 0:  # agent and block both on the goal after the first block
+            old["states"] = [old["states"][0], old["goal_state"]]
+        else:  # the block on the goal, the agent 100 px away
+            old["states"] = [old["states"][0], [101.0, 1.0, *old["goal_state"][2:]]]
+        store.write(old)
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "| pusht/none | **25.0** |" in report  # AdaJEPA's test re-scored: only episode 0
+    assert "4 of these 4 episodes were recorded while the block-only test" in report and "lower bound" in report
+    block = report.split("### Push conditions under the block-only test")[1]
+    assert "| pusht/none | 50.0 |" in block  # the block-only test, as recorded
