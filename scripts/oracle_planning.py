@@ -1,7 +1,9 @@
-"""The planning protocol's ceiling on a push task: CEM with the simulator as its model.
+"""The planning protocol's ceiling on a push task: CEM with the simulator, or a model of its states.
 
     python -m scripts.oracle_planning --pairs CELL --cost state [--episodes 20]
     python -m scripts.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
+    python -m scripts.oracle_planning --pairs CELL --cost reference --data data/pusht_mix \
+        [--agent-weight 1] [--schedule staged] [--episodes 50] [--json OUT.json]
 
 Replays the start/goal pairs of an evaluation cell (``CELL``: one arm's records of
 ``recipes/evaluate.py``, e.g. ``results/frozen/pusht/records/pusht__none/frozen/seed0.jsonl``)
@@ -15,6 +17,20 @@ rolled out in a copy of the simulator instead of the world model. Two costs:
 - ``latent``: the world model's cost, MSE of ``z_v`` + ``--proprio-weight`` × MSE of ``z_p``
   between the frame rendered where a candidate ends and the goal frame. True dynamics, learned
   cost: whether the latent distance ranks outcomes well enough to plan with.
+
+- ``reference``: *the state reference*. Dynamics learned on the simulator states of a collected
+  buffer (``--data``; :class:`StateDynamics`, a 3-layer MLP, a few minutes), the candidates
+  rolled out in that model instead of the simulator, the cost on the predicted states: the
+  block's pose error (``(px / 20)² + (angle / 20°)²``) plus ``--agent-weight`` × the agent's
+  ``(px / 20)²``, with the evaluation's ``--schedule`` (``staged``: the last block only for the
+  first 5 cycles, then every block ∝ 2^t, as the push tasks plan; ``all``; ``terminal``). It
+  bounds what a world model whose latent carried the state could reach with this data and this
+  planner; the chosen block is executed in the simulator and the next cycle starts from its
+  true state.
+
+Every episode is scored with both tests: the benchmark's (AdaJEPA's joint agent + block test,
+:func:`envs.push.push_success`; the episode stops there) and the block-only one
+(:func:`envs.push.block_success`, sticky as well).
 
 With the CEM of the evaluation these separate three failures: the protocol's (``state`` fails),
 the cost's (``latent`` fails), and the model's dynamics (both succeed but the evaluation fails).
@@ -33,18 +49,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs.push import PushEnv, push_success
+from envs.push import CANVAS, PushEnv, block_success, push_success
+from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
 
 HORIZON, BLOCK = 5, 5
+TERMINAL_CYCLES = 5  # the staged cost's cycles on the last block alone (LatentCEMPlanner)
 
 
 def _angle_error(a, b):
     return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
 
 
-def state_costs(sim: PushEnv, start: np.ndarray, goal: np.ndarray, plans: np.ndarray) -> np.ndarray:
-    """``state`` cost of each plan ``(N, H, 5, 2)`` rolled out from ``start``."""
+def state_costs(sim: PushEnv, start: np.ndarray, goal: np.ndarray, plans: np.ndarray, cycle: int = 1) -> np.ndarray:
+    """``state`` cost of each plan ``(N, H, 5, 2)`` rolled out from ``start`` (any cycle alike)."""
     weights = 2.0 ** np.arange(plans.shape[1])
     weights /= weights.sum()
     costs = np.zeros(len(plans))
@@ -58,6 +76,105 @@ def state_costs(sim: PushEnv, start: np.ndarray, goal: np.ndarray, plans: np.nda
                                       + (_angle_error(s[4], goal[4]) / (math.pi / 9)) ** 2
                                       + 0.1 * (np.linalg.norm(s[0:2] - goal[0:2]) / 100.0) ** 2)
     return costs
+
+
+def state_features(states: torch.Tensor) -> torch.Tensor:
+    """Push states ``(..., 7)`` → the reference's features ``(..., 8)``: agent x, y, block x, y
+    (per 100 px about the centre), cos θ, sin θ, agent vx, vy (per 100 px/s)."""
+    c = CANVAS / 2
+    return torch.stack([(states[..., 0] - c) / 100, (states[..., 1] - c) / 100, (states[..., 2] - c) / 100,
+                        (states[..., 3] - c) / 100, torch.cos(states[..., 4]), torch.sin(states[..., 4]),
+                        states[..., 5] / 100, states[..., 6] / 100], -1)
+
+
+class StateDynamics(torch.nn.Module):
+    """The state reference's dynamics: features of a state and one action block ``(5, 2)`` → the
+    change of the features over that block (an MLP, 3 hidden layers of ``width``).
+
+    Examples:
+        >>> model = StateDynamics(width=16)
+        >>> model(torch.zeros(4, 8), torch.zeros(4, 5, 2)).shape
+        torch.Size([4, 8])
+    """
+
+    def __init__(self, width: int = 512):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(8 + 2 * BLOCK, width), torch.nn.GELU(),
+                                       torch.nn.Linear(width, width), torch.nn.GELU(),
+                                       torch.nn.Linear(width, width), torch.nn.GELU(), torch.nn.Linear(width, 8))
+
+    def forward(self, feats: torch.Tensor, block: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([feats, block.flatten(-2)], -1))
+
+    def rollout(self, feats: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
+        """``feats (N, 8)``, ``plans (N, H, 5, 2)`` → predicted features after each block ``(N, H, 8)``."""
+        out = []
+        for h in range(plans.shape[1]):
+            feats = feats + self(feats, plans[:, h])
+            out.append(feats)
+        return torch.stack(out, 1)
+
+
+def block_transitions(buffer_dir) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every (state, action block, next state) of a collected push buffer, as features."""
+    rb = load_buffer(buffer_dir)
+    rows = read_rows(rb, ["state", "action", "action_valid", "episode"])
+    ok = rows["action_valid"][:-1] & (rows["episode"][:-1] == rows["episode"][1:])
+    states = rows["state"].double()
+    return (state_features(states[:-1][ok]).float(), rows["action"][:-1][ok].float(),
+            state_features(states[1:][ok]).float())
+
+
+def fit_state_dynamics(buffer_dir, steps: int = 6000, batch: int = 512, seed: int = 0,
+                       width: int = 512) -> StateDynamics:
+    """Trains :class:`StateDynamics` on a collected buffer's block transitions (AdamW 1e-3, cosine)."""
+    torch.manual_seed(seed)
+    x, a, y = block_transitions(buffer_dir)
+    model = StateDynamics(width)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(steps):
+        i = torch.randint(len(x), (batch,))
+        loss = (model(x[i], a[i]) - (y[i] - x[i])).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return model.eval()
+
+
+def block_pose_errors(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Block position (px) and angle (degrees) errors between feature tensors ``(..., 8)``."""
+    px = (pred[..., 2:4] - true[..., 2:4]).norm(dim=-1) * 100
+    ang = torch.atan2(pred[..., 5], pred[..., 4]) - torch.atan2(true[..., 5], true[..., 4])
+    return px, torch.rad2deg(torch.atan2(torch.sin(ang), torch.cos(ang)).abs())
+
+
+class ReferenceCost:
+    """``reference`` cost: the candidates rolled out in :class:`StateDynamics` from the true state,
+    each predicted state's pose error to the goal (and the agent's, weighted), over the blocks
+    the ``schedule`` weighs."""
+
+    def __init__(self, model: StateDynamics, agent_weight: float = 1.0, schedule: str = "staged"):
+        if schedule not in ("staged", "all", "terminal"):
+            raise ValueError(f"schedule must be staged, all or terminal, got {schedule!r}")
+        self.model, self.agent_weight, self.schedule = model, agent_weight, schedule
+
+    def __call__(self, sim, start, goal, plans, cycle: int = 1) -> np.ndarray:
+        with torch.no_grad():
+            feats = state_features(torch.as_tensor(np.asarray(start), dtype=torch.float64)).float()
+            pred = self.model.rollout(feats.expand(len(plans), -1), torch.as_tensor(plans, dtype=torch.float32))
+            g = state_features(torch.as_tensor(np.asarray(goal), dtype=torch.float64)).float()
+            px, deg = block_pose_errors(pred, g.expand_as(pred))
+            agent = (pred[..., 0:2] - g[0:2]).norm(dim=-1) * 100
+            per_block = (px / 20) ** 2 + (deg / 20) ** 2 + self.agent_weight * (agent / 20) ** 2  # (N, H)
+        h = per_block.shape[1]
+        if self.schedule == "terminal" or (self.schedule == "staged" and cycle <= TERMINAL_CYCLES):
+            weights = torch.zeros(h).index_fill_(0, torch.tensor([h - 1]), 1.0)
+        else:
+            weights = 2.0 ** torch.arange(h, dtype=torch.float32)
+            weights /= weights.sum()
+        return (per_block * weights).sum(-1).numpy()
 
 
 def encode_states(wm, env: PushEnv, states) -> tuple[torch.Tensor, torch.Tensor]:
@@ -76,7 +193,7 @@ class LatentCost:
         self.wm, self.sim, self.proprio_weight = wm, sim, proprio_weight
         self.goal_v, self.goal_p = encode_states(wm, sim, [goal])
 
-    def __call__(self, sim: PushEnv, start, goal, plans) -> np.ndarray:
+    def __call__(self, sim: PushEnv, start, goal, plans, cycle: int = 1) -> np.ndarray:
         ends = []
         for plan in plans:
             sim.set_state(start)
@@ -104,33 +221,46 @@ def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30
     rng = np.random.default_rng(seed)
     env.set_state(start)
     mean = np.zeros((HORIZON, BLOCK, 2))
+    block_ok = False
     for cycle in range(1, cycles + 1):
         state, std = env.get_state(), np.ones_like(mean)
         for _ in range(iterations):
             plans = np.clip(mean + std * rng.normal(size=(candidates, *mean.shape)), -1.0, 1.0)
             plans[0] = np.clip(mean, -1.0, 1.0)
-            elite = plans[np.argsort(cost_fn(sim, state, goal, plans))[:elites]]
+            elite = plans[np.argsort(cost_fn(sim, state, goal, plans, cycle))[:elites]]
             mean, std = elite.mean(0), elite.std(0)
         for action in mean[0]:
             env.step_low_level(action)
+        block_ok |= bool(block_success(env.get_state(), goal))
         if push_success(env.get_state(), goal):
             break
         mean = np.concatenate([mean[1:], np.zeros((1, BLOCK, 2))])  # warm start
     final = env.get_state()
-    return {"success": bool(push_success(final, goal)), "cycles": cycle,
-            "block_err_px": float(np.linalg.norm(final[2:4] - goal[2:4]))}
+    return {"success": bool(push_success(final, goal)), "block_success": block_ok or bool(block_success(final, goal)),
+            "cycles": cycle, "block_err_px": float(np.linalg.norm(final[2:4] - goal[2:4])),
+            "agent_err_px": float(np.linalg.norm(final[0:2] - goal[0:2]))}
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--pairs", type=Path, required=True, help="one cell's records (records/<condition>/<arm>/seed<s>.jsonl)")
-    parser.add_argument("--cost", choices=["state", "latent"], required=True)
+    parser.add_argument("--cost", choices=["state", "latent", "reference"], required=True)
     parser.add_argument("--checkpoint", help="the world model whose latent cost is used (--cost latent)")
+    parser.add_argument("--data", type=Path, help="the collected buffer the state reference learns from (--cost reference)")
+    parser.add_argument("--model-steps", type=int, default=6000, help="the state reference's training steps")
+    parser.add_argument("--agent-weight", type=float, nargs="+", default=[1.0],
+                        help="--cost reference: weights of the agent's position error (the push tasks' proprio "
+                             "weight is 1); several: one run over the pairs each, the model trained once")
+    parser.add_argument("--schedule", choices=["staged", "all", "terminal"], nargs="+", default=["staged"],
+                        help="--cost reference: which predicted blocks the cost weighs (the push tasks': staged)")
     parser.add_argument("--proprio-weight", type=float, default=1.0)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--shape", default="T")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, help="write the per-episode outcomes and the totals here")
     args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
     torch.set_num_threads(1)
     if args.pairs.is_dir():  # a cell of the per-episode layout
         found = [json.loads(p.read_text()) for p in sorted(args.pairs.glob("ep*.json"))]
@@ -139,26 +269,53 @@ def main(argv=None):
     records = sorted(found, key=lambda r: r["episode"])[: args.episodes]
     if not records:
         raise SystemExit(f"{args.pairs}: no episode records of recipes/evaluate.py")
-    wm = None
+    wm, dynamics = None, None
     if args.cost == "latent":
         if args.checkpoint is None:
             raise SystemExit("--cost latent needs --checkpoint")
         from sandwich_rl import JEPAWorldModel
 
         wm = JEPAWorldModel.from_checkpoint(args.checkpoint).eval()
-    solved, model_solved = 0, 0
+    if args.cost == "reference":
+        if args.data is None:
+            raise SystemExit("--cost reference needs --data (a buffer of recipes/collect.py)")
+        t0 = time.time()
+        dynamics = fit_state_dynamics(args.data, steps=args.model_steps, seed=args.seed)
+        print(f"state reference trained on {args.data} in {time.time() - t0:.0f} s", flush=True)
+    variants = ([(w, s) for s in args.schedule for w in args.agent_weight] if dynamics is not None else [(None, None)])
+    results = [run_pairs(records, args, wm, dynamics, w, s) for w, s in variants]
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "runs": results}, indent=1) + "\n")
+
+
+def run_pairs(records, args, wm, dynamics, agent_weight, schedule) -> dict:
+    """Plays every pair with one cost; prints each episode and the totals, returns them."""
+    reference = ReferenceCost(dynamics, agent_weight, schedule) if dynamics is not None else None
+    outcomes = []
     for record in records:
         start, goal = np.asarray(record["start_state"]), np.asarray(record["goal_state"])
-        cost_fn = state_costs if wm is None else LatentCost(wm, goal, PushEnv(shape=args.shape), args.proprio_weight)
+        cost_fn = (reference if reference is not None else
+                   state_costs if wm is None else LatentCost(wm, goal, PushEnv(shape=args.shape), args.proprio_weight))
         t0 = time.time()
         out = oracle_episode(start, goal, cost_fn, shape=args.shape, seed=args.seed + record["episode"])
-        solved += out["success"]
-        model_solved += bool(record["success"])
-        print(f"episode {record['episode']}: oracle {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
-              f"(block {out['block_err_px']:.1f} px off), the recorded episode "
-              f"{'solved' if record['success'] else 'failed'}; {time.time() - t0:.0f} s", flush=True)
-    print(f"oracle ({args.cost} cost{'' if wm is None else ' of ' + args.checkpoint}): {solved}/{len(records)} "
-          f"solved; the recorded episodes: {model_solved}/{len(records)}")
+        out.update(episode=record["episode"], seconds=time.time() - t0)
+        outcomes.append(out)
+        print(f"episode {record['episode']}: {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
+              f"(block-only test {'met' if out['block_success'] else 'not met'}; block {out['block_err_px']:.1f} px, "
+              f"agent {out['agent_err_px']:.1f} px off); {out['seconds']:.0f} s", flush=True)
+    n = len(outcomes)
+    failing = [o["seconds"] for o in outcomes if not o["success"]]
+    totals = {"episodes": n, "success": sum(o["success"] for o in outcomes),
+              "block_success": sum(o["block_success"] for o in outcomes),
+              "seconds_per_failing_episode": float(np.mean(failing)) if failing else None,
+              "cpu": torch.backends.cpu.get_cpu_capability()}
+    label = {"state": "simulator, state cost", "latent": f"simulator, latent cost of {args.checkpoint}",
+             "reference": f"state reference of {args.data}, agent weight {agent_weight}, {schedule}"}[args.cost]
+    recorded = sum(bool(r["success"]) for r in records)
+    print(f"{label}: {totals['success']}/{n} solved (AdaJEPA's test), {totals['block_success']}/{n} block-only; "
+          f"the recorded episodes: {recorded}/{n}", flush=True)
+    return {"cost": label, "agent_weight": agent_weight, "schedule": schedule, "totals": totals, "episodes": outcomes}
 
 
 if __name__ == "__main__":

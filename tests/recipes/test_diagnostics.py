@@ -1,5 +1,7 @@
 """The diagnostic scripts of scripts/: what a planning failure is made of."""
 import json
+import runpy
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +10,8 @@ import torch
 
 from envs.push import ExploratoryPusher, PushEnv
 from sandwich_rl import JEPAWorldModel, WorldModelConfig
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
 
 def expert_pair(seed=0):
@@ -52,7 +56,7 @@ def test_oracle_replays_recorded_pairs(tmp_path, capsys):
     cell.write_text(json.dumps(
         {"episode": 0, "success": False, "start_state": start.tolist(), "goal_state": goal.tolist()}) + "\n")
     main(["--pairs", str(cell), "--cost", "state", "--episodes", "1"])
-    assert "1/1 solved; the recorded episodes: 0/1" in capsys.readouterr().out
+    assert "1/1 block-only; the recorded episodes: 0/1" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no episode records"):
         main(["--pairs", str(tmp_path / "none.jsonl"), "--cost", "state"])
     with pytest.raises(SystemExit, match="needs --checkpoint"):
@@ -266,3 +270,53 @@ def test_the_episode_benchmarks_timers_see_every_part_of_a_cycle():
     assert calls == {"LatentCEMPlanner.cem": 4, "LatentCEMPlanner._encode_episodes": 4,
                      "TestTimeAdapter.observe": 3, "TestTimeAdapter.step_episodes": 3}
     assert LatentCEMPlanner.cem.__name__ == "cem"  # unwrapped again
+
+
+def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_schedule(tmp_path):
+    from scripts.oracle_planning import ReferenceCost, StateDynamics, block_pose_errors, fit_state_dynamics, state_features
+
+    out = tmp_path / "pusht"
+    sys_argv = ["--task", "pusht", "--episodes", "4", "--blocks-per-episode", "5", "--image-size", "16", "--out", out]
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sys, "argv", ["collect.py", *map(str, sys_argv)])
+    runpy.run_path(str(RECIPES / "collect.py"), run_name="__main__")
+    mp.undo()
+    model = fit_state_dynamics(out, steps=200, batch=32, width=32)
+    start, plan, goal = expert_pair(3)
+    feats = state_features(torch.tensor(np.stack([start, goal])))
+    assert feats.shape == (2, 8) and torch.allclose(feats[0, 4:6].norm(), torch.tensor(1.0, dtype=feats.dtype))
+    px, deg = block_pose_errors(feats[:1].float(), feats[1:].float())
+    assert px.item() == pytest.approx(np.linalg.norm(goal[2:4] - start[2:4]), rel=1e-4)
+    # a cost that sees only the last block in its first cycles (staged), every block after them
+    zero = StateDynamics(width=4)
+    for p in zero.parameters():
+        torch.nn.init.zeros_(p)
+    plans = np.zeros((2, 5, 5, 2))
+    staged = ReferenceCost(zero, agent_weight=0.0, schedule="staged")
+    here = staged(None, goal, goal, plans, cycle=1)
+    assert np.allclose(here, 0.0)  # a model that predicts no change, from the goal itself
+    there = staged(None, start, goal, plans, cycle=1)
+    expected = (np.linalg.norm(goal[2:4] - start[2:4]) / 20) ** 2 + (deg.item() / 20) ** 2
+    assert there == pytest.approx(np.full(2, expected), rel=1e-4)
+    assert ReferenceCost(zero, 0.0, "all")(None, start, goal, plans) == pytest.approx(there, rel=1e-4)
+    agent = ReferenceCost(zero, agent_weight=1.0, schedule="terminal")(None, start, goal, plans)
+    assert agent[0] == pytest.approx(expected + (np.linalg.norm(goal[0:2] - start[0:2]) / 20) ** 2, rel=1e-4)
+    assert model.rollout(feats[:1].float(), torch.tensor(plan[None], dtype=torch.float32)).shape == (1, 5, 8)
+    with pytest.raises(ValueError, match="schedule must be"):
+        ReferenceCost(zero, 1.0, "sometimes")
+
+
+def test_the_pose_probe_reads_a_latent_that_is_the_pose():
+    from scripts.pose_probe import fit_ridge, pose_errors, pose_share, pose_targets, predict_ridge
+
+    rng = np.random.default_rng(0)
+    env = PushEnv(seed=0)
+    states = np.stack([env.random_state(rng) for _ in range(300)])
+    y = pose_targets(states)
+    z = np.c_[y, rng.normal(size=(300, 20)) * 0.01]  # the pose itself plus small noise features
+    lin = fit_ridge(z[:250], y[:250], alpha=1e-6)
+    err = pose_errors(predict_ridge(lin, z[250:]), y[250:])
+    assert err["block_px"] < 1e-2 and err["angle_deg"] < 1e-2 and err["agent_px"] < 1e-2
+    # the block's probe directions are the first four axes here: its share is their energy's
+    zc = z - z.mean(0)
+    assert pose_share(z, lin[0]) == pytest.approx((zc[:, :4] ** 2).sum() / (zc**2).sum(), rel=1e-3)

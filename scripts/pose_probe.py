@@ -1,0 +1,164 @@
+"""What a push model's latent holds of the block, and what its predictor carries: a linear probe
+and the pose-dynamics diagnostic.
+
+    python -m scripts.pose_probe checkpoints/pusht --buffer data/pusht_mix/heldout \
+        [--reference data/pusht_mix] [--states 7000] [--windows 512] [--json OUT.json]
+
+**The probe.** Ridge regression from ``z_v`` of frames rendered at ``--states`` random states
+(:meth:`envs.push.PushEnv.random_state`; 6/7 to fit, 1/7 to score) to block x, y, cos θ, sin θ
+and agent x, y; median errors on the held-out states in px and degrees. CEM's cost is a squared
+distance in ``z_v``, so it sees what a linear read sees. Also the pose's share of ``z_v``'s
+variance: the energy of the centred latents in the probe's 4-D block subspace over their total,
+which is how much the prediction loss and the planner's distance weigh the block.
+
+**The diagnostic.** On ``--windows`` held-out 6-frame windows of ``--buffer`` whose block moves,
+the block's position read by the probe (a) from the encoder's latent of the last frame, (b) from
+the predictor's 5-block open-loop rollout from the first frame with the executed actions (the
+model's own predictions fed back, as the planner imagines), against (c) "the block stays"
+(the first frame's true position); with ``--reference``, (d) the state reference's own 5-block
+error (:func:`scripts.oracle_planning.fit_state_dynamics`), the accuracy a model that plans
+reaches. Medians in px. The success tolerance is 20 px.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.data.replay_buffers import SliceSampler
+
+from envs.push import PushEnv
+from sandwich_rl import JEPAWorldModel
+from sandwich_rl.data import collect_config, load_buffer
+
+HORIZON = 5
+NAMES = ("block x", "block y", "cos θ", "sin θ", "agent x", "agent y")
+
+
+def pose_targets(states: np.ndarray) -> np.ndarray:
+    """Push states ``(N, 7)`` → the probe's targets ``(N, 6)``: block x, y, cos θ, sin θ, agent x, y."""
+    return np.c_[states[:, 2:4], np.cos(states[:, 4]), np.sin(states[:, 4]), states[:, 0:2]]
+
+
+def fit_ridge(x: np.ndarray, y: np.ndarray, alpha: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ridge ``y ≈ (x - mean) @ w + b`` on standardised targets; returns ``(w, b, mean)``.
+
+    Examples:
+        >>> x = np.random.default_rng(0).normal(size=(200, 3)); y = x @ np.array([[1.0], [2.0], [0.0]])
+        >>> w, b, m = fit_ridge(x, y, alpha=1e-6)
+        >>> np.allclose(predict_ridge((w, b, m), x), y, atol=1e-4)
+        True
+    """
+    mean = x.mean(0)
+    xc = x - mean
+    w = np.linalg.solve(xc.T @ xc + alpha * np.eye(x.shape[1]), xc.T @ (y - y.mean(0)))
+    return w, y.mean(0), mean
+
+
+def predict_ridge(probe, x: np.ndarray) -> np.ndarray:
+    w, b, mean = probe
+    return (x - mean) @ w + b
+
+
+def pose_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
+    """Median errors of probe outputs ``(N, 6)``: block and agent position (px), block angle (°)."""
+    ang = np.arctan2(pred[:, 3], pred[:, 2]) - np.arctan2(true[:, 3], true[:, 2])
+    return {"block_px": float(np.median(np.linalg.norm(pred[:, 0:2] - true[:, 0:2], axis=1))),
+            "angle_deg": float(np.median(np.degrees(np.abs(np.arctan2(np.sin(ang), np.cos(ang)))))),
+            "agent_px": float(np.median(np.linalg.norm(pred[:, 4:6] - true[:, 4:6], axis=1)))}
+
+
+def pose_share(z: np.ndarray, w: np.ndarray) -> float:
+    """Share of the centred latents' energy in the column space of the block's probe weights."""
+    q, _ = np.linalg.qr(w[:, :4])  # (D, 4): an orthonormal basis of the block directions
+    zc = z - z.mean(0)
+    return float(((zc @ q) ** 2).sum() / (zc**2).sum())
+
+
+@torch.no_grad()
+def encode(wm, pixels: torch.Tensor, proprio: torch.Tensor, chunk: int = 500) -> np.ndarray:
+    out = [wm.encode_obs(pixels[i : i + chunk], proprio[i : i + chunk] if wm.config.has_proprio else None)[0]
+           for i in range(0, len(pixels), chunk)]
+    return torch.cat(out).reshape(len(pixels), -1).numpy().astype(np.float64)
+
+
+def probe(wm, shape: str = "T", states: int = 7000, seed: int = 0):
+    """Fits and scores the ridge probe on rendered random states; returns ``(probe, result dict)``."""
+    env = PushEnv(shape=shape, image_size=wm.config.image_size)
+    rng = np.random.default_rng(seed)
+    s = np.stack([env.random_state(rng) for _ in range(states)])
+    pixels = torch.from_numpy(np.stack([env.render_frame(x) for x in s]))
+    z = encode(wm, pixels, torch.from_numpy(s[:, [0, 1, 5, 6]]).float())
+    y = pose_targets(s)
+    fit = np.arange(states) < states * 6 // 7
+    model = fit_ridge(z[fit], y[fit])
+    return model, {**pose_errors(predict_ridge(model, z[~fit]), y[~fit]), "pose_share": pose_share(z, model[0]),
+                   "fit_states": int(fit.sum()), "scored_states": int((~fit).sum())}
+
+
+@torch.no_grad()
+def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=None) -> dict:
+    """Median block-position errors after 5 blocks: encoder, predictor rollout, "stays", reference."""
+    length = HORIZON + 1
+    rb = load_buffer(buffer, SliceSampler(slice_len=length, traj_key="episode"), 2 * windows * length)
+    torch.manual_seed(seed)
+    batch = rb.sample().reshape(-1, length)
+    moved = (batch["state"][:, -1, 2:4] - batch["state"][:, 0, 2:4]).norm(dim=-1) > 1.0
+    batch = batch[moved][:windows]
+    n = batch.shape[0]
+    z_v, z_p = wm.encode_obs(batch["pixels"], batch["proprio"] if wm.config.has_proprio else None)
+    z_a = wm.encode_action_raw(batch["action"][:, :HORIZON])
+    pred_v, _ = wm.rollout(z_v[:, :1], z_p[:, :1] if z_p is not None else None, z_a, HORIZON)
+    true = batch["state"][:, -1].double().numpy()
+    err = lambda xy: float(np.median(np.linalg.norm(xy - true[:, 2:4], axis=1)))  # noqa: E731
+    out = {"windows": n,
+           "encoder_px": err(predict_ridge(lin, z_v[:, -1].reshape(n, -1).double().numpy())[:, 0:2]),
+           "rollout_px": err(predict_ridge(lin, pred_v[:, -1].reshape(n, -1).double().numpy())[:, 0:2]),
+           "stays_px": err(batch["state"][:, 0, 2:4].double().numpy())}
+    if reference is not None:
+        from scripts.oracle_planning import state_features
+
+        feats = state_features(batch["state"][:, 0].double()).float()
+        pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1]
+        out["reference_px"] = err(pred[:, 2:4].double().numpy() * 100 + 256.0)
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--buffer", type=Path, required=True, help="a held-out push buffer of recipes/collect.py")
+    parser.add_argument("--states", type=int, default=7000, help="rendered random states (6/7 fit, 1/7 scored)")
+    parser.add_argument("--windows", type=int, default=512)
+    parser.add_argument("--reference", type=Path, help="a buffer to train the state reference on (its 5-block error)")
+    parser.add_argument("--shape", help="the block (default: the buffer's collection's, else T)")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    if args.states < 7 or args.windows < 1:
+        parser.error("--states must be at least 7 and --windows at least 1")
+    torch.set_num_threads(1)
+    wm = JEPAWorldModel.from_checkpoint(args.checkpoint).eval()
+    shape = args.shape or collect_config(args.buffer).get("shape") or "T"
+    lin, result = probe(wm, shape, args.states)
+    print(f"{args.checkpoint}: ridge probe from z_v on {result['fit_states']} rendered random states, scored on "
+          f"{result['scored_states']}: block {result['block_px']:.1f} px / {result['angle_deg']:.1f}°, agent "
+          f"{result['agent_px']:.1f} px (medians); the pose spans {100 * result['pose_share']:.1f}% of z_v's variance")
+    reference = None
+    if args.reference is not None:
+        from scripts.oracle_planning import fit_state_dynamics
+
+        reference = fit_state_dynamics(args.reference)
+    dyn = pose_dynamics(wm, lin, args.buffer, args.windows, reference=reference)
+    print(f"  block position after 5 blocks on {dyn['windows']} moving held-out windows (median px): encoder "
+          f"{dyn['encoder_px']:.0f}, predictor's rollout {dyn['rollout_px']:.0f}, block stays {dyn['stays_px']:.0f}"
+          + (f", state reference {dyn['reference_px']:.0f}" if "reference_px" in dyn else ""))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"checkpoint": args.checkpoint, "probe": result, "dynamics": dyn,
+                                         "cpu": torch.backends.cpu.get_cpu_capability()}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
