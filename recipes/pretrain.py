@@ -59,6 +59,7 @@ from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
 from sandwich_rl.data import (action_statistics, collect_config, load_buffer, proprio_statistics,  # noqa: E402
                               read_rows, trajectory_arrays)
 from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
+from envs.registry import get_task, list_tasks, resolve  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.loggers import LOGGERS, make_logger, read_csv, truncate_csv  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
@@ -103,6 +104,11 @@ def parse_args(argv=None):
     p.add_argument("--rollout-steps", type=int, default=0,
                    help="add the latent error of open-loop rollouts this many blocks deep (the planner's "
                         "horizon is 5); windows then hold max(K, H) + 1 frames")
+    p.add_argument("--object-weight", type=float, default=0.0,
+                   help="ground the model's object block (config object_dims > 0) in the task's object state: this "
+                        "weight times the MSE of the block / object_scale against the task's object_features of each "
+                        "frame's simulator state (the push tasks: the block's pose). A state-grounded encoder, a "
+                        "departure from self-supervised pretraining (docs/pushing.md); planning reads no state")
     p.add_argument("--straightening-weight", type=float, default=0.0,
                    help="weight of the temporal-straightening term on z_v (1 - cos of consecutive "
                         "latent differences; 0.1 in its paper)")
@@ -148,14 +154,24 @@ def encoded_buffer(buffer, model, windows: int, length: int, extra=(), chunk: in
 
 
 @torch.no_grad()
-def validation_error(model, windows, chunk=128, rollout_steps=0):
-    """Held-out teacher-forced prediction MSE (and, with ``rollout_steps``, the open-loop rollout MSE)."""
+def validation_error(model, windows, chunk=128, rollout_steps=0, object_weight=0.0):
+    """Held-out teacher-forced prediction MSE, and the parts the run asks for: the open-loop rollout
+    MSE (``rollout_steps``) and the object block's error (``object_weight``), else None."""
     model.eval()
-    parts = [pretraining_loss(model, windows[i : i + chunk], rollout_steps=rollout_steps)[1]
+    parts = [pretraining_loss(model, windows[i : i + chunk], rollout_steps=rollout_steps, object_weight=object_weight)[1]
              for i in range(0, windows.shape[0], chunk)]
     model.train()
-    mean = lambda key: sum(p[key] for p in parts) / len(parts)  # noqa: E731
-    return mean("pred"), (mean("rollout") if rollout_steps else None)
+    mean = lambda key: sum(p[key] for p in parts) / len(parts) if key in parts[0] else None  # noqa: E731
+    return mean("pred"), mean("rollout"), mean("object")
+
+
+def object_targets(data_dir: Path):
+    """The task's ``object_features`` for the buffer at ``data_dir`` (its collection's task)."""
+    task = collect_config(data_dir).get("task")
+    features = get_task(task).object_features if task in list_tasks() else ""
+    if not features:
+        raise SystemExit(f"--object-weight: {data_dir} holds {task!r} data, a task with no object_features")
+    return resolve(features)
 
 
 def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:
@@ -299,6 +315,11 @@ def _pretrain(args, argv):
     if args.vcreg_groups is not None and args.vcreg_groups not in train_rb.storage[0].keys():
         raise SystemExit(f"--vcreg-groups {args.vcreg_groups!r}: {args.data} has no such key "
                          f"(it has {sorted(train_rb.storage[0].keys())})")
+    if args.object_weight and (args.freeze_encoder or not config.object_dims):
+        raise SystemExit("--object-weight grounds an encoder's object block: it needs config object_dims > 0 and a "
+                         "trained encoder (not --freeze-encoder)")
+    to_object = object_targets(args.data) if args.object_weight else None
+    extra_keys = ([args.vcreg_groups] if args.vcreg_groups else []) + (["state"] if to_object else [])
     if args.freeze_encoder and (args.init_from is None or args.reconstruction_weight or args.straightening_weight):
         raise SystemExit("--freeze-encoder trains on the latents of an encoder loaded with --init-from; "
                          "reconstruction and straightening terms would not change it")
@@ -335,7 +356,9 @@ def _pretrain(args, argv):
                                   weight_decay=args.weight_decay)
     g = torch.random.get_rng_state()
     torch.manual_seed(args.seed + 1)
-    val_windows = sample_windows(val_rb, length)  # a fixed validation set
+    val_windows = sample_windows(val_rb, length, extra=extra_keys)  # a fixed validation set
+    if to_object is not None:
+        val_windows["object"] = to_object(val_windows["state"])
     torch.random.set_rng_state(g)
     start, elapsed = 0, 0.0
     ckpt = run_dir / "last.pt"
@@ -369,7 +392,9 @@ def _pretrain(args, argv):
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, args)
-        windows = sample_windows(train_rb, length, extra=[args.vcreg_groups] if args.vcreg_groups else [], mix=mix_rbs)
+        windows = sample_windows(train_rb, length, extra=extra_keys, mix=mix_rbs)
+        if to_object is not None:
+            windows["object"] = to_object(windows["state"])  # (B, length, object_dims)
         with autocast():
             loss, parts = pretraining_loss(
                 model, windows, variance_weight=args.variance_weight, covariance_weight=args.covariance_weight,
@@ -377,6 +402,7 @@ def _pretrain(args, argv):
                 visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
                 decoder=decoder, reconstruction_weight=args.reconstruction_weight,
                 straightening_weight=args.straightening_weight, rollout_steps=args.rollout_steps,
+                object_weight=args.object_weight,
             )
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite pretraining loss at step {step}: {parts}")
@@ -386,17 +412,18 @@ def _pretrain(args, argv):
         optimizer.step()
         record = {"step": step + 1, "loss": float(loss.detach()), **parts, "time": time.time() - t0}
         if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
-            record["val_pred"], rollout = validation_error(model, val_windows, rollout_steps=args.rollout_steps)
-            if rollout is not None:
-                record["val_rollout"] = rollout
+            record["val_pred"], rollout, obj = validation_error(model, val_windows, rollout_steps=args.rollout_steps,
+                                                                object_weight=args.object_weight)
+            record.update({k: v for k, v in (("val_rollout", rollout), ("val_object", obj)) if v is not None})
             bar.set_postfix(pred=f"{parts['pred']:.4f}", val=f"{record['val_pred']:.4f}")
         if (step + 1) % 10 == 0 or "val_pred" in record:
             logf.write(json.dumps(record) + "\n")
             logf.flush()
             if logger is not None:
                 now = time.time()
-                scalars = {f"train/{k}": v for k, v in record.items() if k not in ("step", "time", "val_pred", "val_rollout")}
-                scalars.update({f"val/{k[4:]}": record[k] for k in ("val_pred", "val_rollout") if k in record})
+                val_keys = ("val_pred", "val_rollout", "val_object")
+                scalars = {f"train/{k}": v for k, v in record.items() if k not in ("step", "time", *val_keys)}
+                scalars.update({f"val/{k[4:]}": record[k] for k in val_keys if k in record})
                 scalars["lr"] = optimizer.param_groups[0]["lr"]
                 scalars["time/step_s"] = (now - last_logged[1]) / max(step + 1 - last_logged[0], 1)
                 for name, value in scalars.items():

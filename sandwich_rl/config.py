@@ -44,6 +44,12 @@ class WorldModelConfig:
         depth, heads, head_dim, mlp_dim, dropout: predictor transformer sizes.
         num_patches: tokens per frame (1 for the JEPA model; ``encoder_grid ** 2`` for the
             patch encoders).
+        object_dims: the last ``object_dims`` features of ``z_v`` form an *object block*: a
+            separate head (no LayerNorm) that pretraining grounds in the task's object state
+            (``recipes/pretrain.py --object-weight``; the push tasks: the block's pose), times
+            ``object_scale``. 0: none (the paper's encoder).
+        object_scale: the object block's factor. It sets the block's share of ``z_v``'s energy,
+            hence how much the prediction loss and the planner's squared distance weigh it.
 
     Examples:
         >>> cfg = WorldModelConfig.preset("paper-maze")
@@ -71,6 +77,8 @@ class WorldModelConfig:
     mlp_dim: int = 512
     dropout: float = 0.1
     num_patches: int = 1
+    object_dims: int = 0
+    object_scale: float = 1.0
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
@@ -96,6 +104,9 @@ class WorldModelConfig:
         if self.head == "spatial" and (self.encoder not in ("conv", "resnet") or self.visual_dim % self.encoder_grid**2):
             raise ValueError(f"a spatial head needs a conv/resnet encoder and visual_dim divisible by its "
                              f"{self.encoder_grid}x{self.encoder_grid} grid, got {self.encoder!r}, {self.visual_dim}")
+        if not 0 <= self.object_dims < self.visual_dim or (self.object_dims and (self.head != "mlp" or self.num_patches != 1)):
+            raise ValueError(f"object_dims must be in [0, visual_dim) and needs the one-token mlp head, got "
+                             f"{self.object_dims} with head {self.head!r}, {self.num_patches} patches")
         if self.history < 1 or self.depth < 1:
             raise ValueError("history and depth must be at least 1")
 

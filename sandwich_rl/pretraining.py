@@ -143,6 +143,8 @@ def pretraining_loss(
     straightening_weight: float = 0.0,
     rollout_steps: int = 0,
     rollout_weight: float = 1.0,
+    object_weight: float = 0.0,
+    object_key: str = "object",
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss on dense windows ``(B, K + 1)`` of ``pixels``, ``proprio``, ``action``.
 
@@ -170,7 +172,8 @@ def pretraining_loss(
     token_groups = groups
     if groups is not None and z_v.dim() == 3:  # patch tokens (F, P, Dv): every token of a frame is in its scene
         token_groups = groups.repeat_interleave(z_v.shape[1])
-    var_v, cov_v = vcreg(z_v.flatten(0, -2), groups=token_groups)
+    n_obj = model.config.object_dims
+    var_v, cov_v = vcreg(z_v.flatten(0, -2)[:, : z_v.shape[-1] - n_obj], groups=token_groups)
     wv = variance_weight if visual_variance_weight is None else visual_variance_weight
     wc = covariance_weight if visual_covariance_weight is None else visual_covariance_weight
     loss = pred + wv * var_v + wc * cov_v
@@ -180,6 +183,13 @@ def pretraining_loss(
         loss = loss + variance_weight * var_p + covariance_weight * cov_p
         var, cov = var + var_p, cov + cov_p
     parts = {"pred": float(pred.detach()), "var": float(var.detach()), "cov": float(cov.detach())}
+    if object_weight:
+        if not n_obj or object_key not in frames.keys():
+            raise ValueError(f"object_weight needs a model with an object block and {object_key!r} targets in the windows")
+        target = frames[object_key].to(z_v.dtype)  # (F, object_dims)
+        obj = (z_v[:, -n_obj:] / model.config.object_scale - target).pow(2).mean()
+        loss = loss + object_weight * obj
+        parts["object"] = float(obj.detach())
     if straightening_weight:
         straight = straightening(z_v.reshape(windows.shape[0], windows.shape[1], *z_v.shape[1:]))
         loss = loss + straightening_weight * straight

@@ -162,22 +162,44 @@ class ImageEncoder(nn.Module):
         stage = _ResBlock if config.encoder == "resnet" else _conv_stage
         self.backbone = nn.Sequential(*(stage(a, b) for a, b in zip(chans[:-1], chans[1:])))
         flat = chans[-1] * config.encoder_grid**2
-        if config.head == "spatial":  # (B, C, g, g) → (B, visual_dim / g², g, g) → (B, visual_dim)
+        self.spatial = config.head == "spatial"
+        if self.spatial:  # (B, C, g, g) → (B, visual_dim / g², g, g) → (B, visual_dim)
             cells = config.visual_dim // config.encoder_grid**2
             self.head = nn.Sequential(nn.Conv2d(chans[-1], cells, 1), nn.Flatten(1), nn.LayerNorm(config.visual_dim))
             return
-        self.head = nn.Sequential(
-            nn.Linear(flat, config.head_hidden),
-            nn.GELU(),
-            nn.Linear(config.head_hidden, config.visual_dim),
-            nn.LayerNorm(config.visual_dim),
-        )
+        mlp = lambda out: [nn.Linear(flat, config.head_hidden), nn.GELU(), nn.Linear(config.head_hidden, out)]  # noqa: E731
+        rest = config.visual_dim - config.object_dims
+        self.head = nn.Sequential(*mlp(rest), nn.LayerNorm(rest))
+        if config.object_dims:
+            self.head = ObjectBlockHead(self.head, nn.Sequential(*mlp(config.object_dims)), config.object_scale)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         x, lead = image_batch(pixels, self.image_size)
         h = self.backbone((x - 0.5) / 0.5)  # (B, C, g, g)
-        z = self.head(h if isinstance(self.head[0], nn.Conv2d) else h.flatten(1))  # (B, visual_dim)
+        z = self.head(h if self.spatial else h.flatten(1))  # (B, visual_dim)
         return z.reshape(*lead, -1)
+
+
+class ObjectBlockHead(nn.Module):
+    """A projection head whose output ends in an object block: ``[rest(h); scale * object(h)]``.
+
+    ``rest`` is the usual head (ending in LayerNorm); ``object`` a small MLP without a norm, whose
+    output pretraining grounds in the task's object state (the push block's pose), so that the
+    latent holds the object in a form the predictor's loss and the planner's distance weigh by
+    ``scale``. Both are the encoder's head: the ``enclast`` arms adapt them together.
+
+    Examples:
+        >>> head = ObjectBlockHead(nn.Linear(8, 6), nn.Linear(8, 2), scale=10.0)
+        >>> head(torch.zeros(3, 8)).shape
+        torch.Size([3, 8])
+    """
+
+    def __init__(self, rest: nn.Module, object_head: nn.Module, scale: float):
+        super().__init__()
+        self.rest, self.object, self.scale = rest, object_head, float(scale)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.rest(h), self.scale * self.object(h)], -1)  # (B, visual_dim)
 
 
 class _VectorEncoder(nn.Module):

@@ -2,7 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sandwich_rl import JEPAWorldModel
+from sandwich_rl import JEPAWorldModel, WorldModelConfig
 from sandwich_rl.pretraining import latent_prediction_errors, pretraining_loss, vcreg, window_frames
 
 
@@ -151,3 +151,24 @@ def test_the_pixel_decoder_reconstructs_frames_in_the_unit_range_and_its_loss_is
     with pytest.raises(ValueError, match="multiple of 8, got 12"):
         PixelDecoder(12, 12)
     assert PixelDecoder(12, 16).inp.out_features == 128 * 4  # default widths (128, 64, 32)
+
+
+def test_the_object_term_regresses_the_scaled_block_and_stays_out_of_vcreg(model_and_windows):
+    _, windows = model_and_windows
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2, object_scale=4.0))
+    windows["object"] = torch.randn(*windows.shape, 2)
+    loss, parts = pretraining_loss(wm, windows, object_weight=3.0)
+    base, base_parts = pretraining_loss(wm, windows)
+    z_v = wm.encode_obs(windows["pixels"].reshape(-1, *windows["pixels"].shape[2:]),
+                        windows["proprio"].reshape(-1, windows["proprio"].shape[-1]))[0]
+    expected = (z_v[:, -2:] / 4.0 - windows["object"].reshape(-1, 2)).pow(2).mean()
+    assert parts["object"] == pytest.approx(expected.item(), rel=1e-5)
+    assert loss.item() == pytest.approx(base.item() + 3.0 * expected.item(), rel=1e-5)
+    # VCReg sees the LayerNorm'd features only: the object block's spread does not enter it
+    var_rest, cov_rest = vcreg(z_v[:, :-2])
+    var_p, cov_p = vcreg(wm.encode_obs(None, windows["proprio"].reshape(-1, windows["proprio"].shape[-1]),
+                                       z_v=z_v)[1])
+    assert base_parts["var"] == pytest.approx((var_rest + var_p).item(), rel=1e-5)
+    with pytest.raises(ValueError, match="needs a model with an object block"):
+        pretraining_loss(JEPAWorldModel("tiny"), windows, object_weight=1.0)

@@ -266,3 +266,26 @@ def test_the_shipped_maze_model_predicts_what_it_predicted_when_its_records_were
         [[0.28979, 0.25618, -0.40834, -0.18840], [0.37850, 0.66280, -0.88070, 0.03541]]), atol=1e-4, rtol=0)
     torch.testing.assert_close(pred_p[0, :, :4], torch.tensor(
         [[-0.02574, -0.48472, -2.42841, -0.99926], [1.12794, -1.13680, -2.15397, -1.05452]]), atol=1e-4, rtol=0)
+
+
+def test_an_object_block_ends_z_v_scaled_and_without_layernorm(tmp_path):
+    torch.manual_seed(0)
+    cfg = WorldModelConfig.preset("tiny", object_dims=3, object_scale=7.0)
+    wm = JEPAWorldModel(cfg).eval()
+    head = wm.image_encoder.head
+    pixels = torch.randint(0, 256, (5, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8)
+    z_v, _ = wm.encode_obs(pixels, torch.randn(5, cfg.proprio_in))
+    h = wm.image_encoder.backbone((pixels.permute(0, 3, 1, 2).float() / 255 - 0.5) / 0.5).flatten(1)
+    assert torch.allclose(z_v[:, -3:], 7.0 * head.object(h), atol=1e-5)
+    rest = z_v[:, :-3]  # the LayerNorm'd part: zero mean, unit spread per frame (its affine at init)
+    assert torch.allclose(rest.mean(-1), torch.zeros(5), atol=1e-5)
+    # the enclast arms adapt the whole head, object block included; a checkpoint keeps the block
+    arm = make_arm("predlast", wm)
+    assert all(p.requires_grad for p in arm.model.image_encoder.head.object.parameters())
+    wm.save(tmp_path / "ckpt")
+    again = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")
+    assert torch.equal(again.encode_obs(pixels, torch.zeros(5, cfg.proprio_in))[0][:, -3:], z_v[:, -3:])
+    with pytest.raises(ValueError, match="object_dims must be in"):
+        WorldModelConfig.preset("tiny", object_dims=-1)
+    with pytest.raises(ValueError, match="needs the one-token mlp head"):
+        WorldModelConfig.preset("tiny-cube", object_dims=2)

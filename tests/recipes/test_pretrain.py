@@ -317,3 +317,27 @@ def test_frozen_encoder_needs_a_loaded_encoder(monkeypatch, tmp_path, data):
     with pytest.raises(SystemExit, match="another config"):
         run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", other,
             "--init-from", tmp_path / "base", "--steps", 1, "--run-dir", tmp_path / "run2", "--out", tmp_path / "c2")
+
+
+def test_an_object_block_is_grounded_in_the_tasks_object_state(monkeypatch, tmp_path, data):
+    grounded = json.dumps({**json.loads(TINY), "object_dims": 4, "object_scale": 5.0})
+    run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", grounded,
+        "--object-weight", "10", "--steps", "4", "--batch-size", "4", "--val-windows", "4", "--val-every", "2",
+        "--warmup", "2", "--threads", "1", "--autocast", "none", "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert all(r["object"] > 0 for r in rows) and "val_object" in rows[-1]
+    wm = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")
+    assert wm.config.object_dims == 4 and wm.config.object_scale == 5.0
+    with pytest.raises(SystemExit, match="needs config object_dims > 0"):
+        pretrain(monkeypatch, data, tmp_path / "run2", tmp_path / "ckpt2", 2, "--object-weight", "1")
+
+
+def test_object_weight_refuses_a_task_without_object_features(monkeypatch, tmp_path):
+    maze = tmp_path / "maze"
+    run(monkeypatch, "collect.py", "--task", "medium_maze", "--episodes", "2", "--blocks-per-episode", "3",
+        "--image-size", "16", "--heldout-fraction", "0.5", "--out", maze)
+    grounded = json.dumps({**json.loads(TINY), "object_dims": 2})
+    with pytest.raises(SystemExit, match="'medium_maze' data, a task with no object_features"):
+        run(monkeypatch, "pretrain.py", "--data", maze, "--preset", "cpu-maze", "--config-override", grounded,
+            "--object-weight", "1", "--steps", "2", "--batch-size", "2", "--val-windows", "2", "--threads", "1",
+            "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
