@@ -26,16 +26,9 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
-from sandwich_rl.config import DINOV2_PATCH, WorldModelConfig
-from sandwich_rl.world_model import (
-    CheckpointError,
-    JEPAWorldModel,
-    Predictor,
-    _conv_stage,
-    _VectorEncoder,
-    image_batch,
-    read_safetensors,
-)
+from sandwich_rl.config import DINOV2_PATCH, PATCH_ENCODERS, WorldModelConfig
+from sandwich_rl.networks import Predictor, VectorEncoder, conv_stage, image_batch
+from sandwich_rl.world_model import CheckpointError, JEPAWorldModel, read_safetensors
 
 __all__ = ["PatchWorldModel", "DINOv2ViT", "DINOv2Encoder", "ConvPatchEncoder", "load_dinov2"]
 
@@ -317,7 +310,7 @@ class ConvPatchEncoder(nn.Module):
         super().__init__()
         self.image_size = config.image_size
         chans = (3, *config.encoder_channels)
-        self.backbone = nn.Sequential(*(_conv_stage(a, b) for a, b in zip(chans[:-1], chans[1:])))
+        self.backbone = nn.Sequential(*(conv_stage(a, b) for a, b in zip(chans[:-1], chans[1:])))
         self.proj = nn.Linear(chans[-1], config.visual_dim)
         self.norm = nn.LayerNorm(config.visual_dim)
 
@@ -327,7 +320,7 @@ class ConvPatchEncoder(nn.Module):
         return self.norm(self.proj(cells)).reshape(*lead, *cells.shape[1:-1], -1)  # (..., P, Dv)
 
 
-class PatchWorldModel(JEPAWorldModel):
+class PatchWorldModel(JEPAWorldModel, encoders=PATCH_ENCODERS):
     """DINO-WM-style world model (SPEC §2): :class:`JEPAWorldModel` with a patch-token encoder.
 
     Everything but the image encoder is :class:`JEPAWorldModel`'s: the frame-causal predictor
@@ -362,7 +355,7 @@ class PatchWorldModel(JEPAWorldModel):
             raise ValueError(f"PatchWorldModel needs encoder 'dinov2' or 'patch', got {config.encoder!r}")
         return {
             "image_encoder": encoders[config.encoder](config),
-            "action_encoder": _VectorEncoder((config.frameskip, config.action_in), config.action_dim, "action"),
+            "action_encoder": VectorEncoder((config.frameskip, config.action_in), config.action_dim, "action"),
             "predictor": Predictor(config),
         }
 
