@@ -18,20 +18,49 @@ import numpy as np
 import torch
 from torchrl.envs import InitTracker
 
-from envs.push import SHAPES, ExploratoryGoalSource
-from envs.registry import get_condition, get_task, make_env, resolve
+from envs.push import DEFAULT_PUSH_SPEED, SHAPES, ExploratoryGoalSource
+from envs.registry import get_condition, get_task, list_tasks, make_env, resolve
 from sandwich_rl.arms import make_arm
 from sandwich_rl.batched import can_batch, play_episodes
+from sandwich_rl.data import collect_config, trajectory_arrays
 from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, code_version, episode_seed,
                                     run_episode)
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.world_model import JEPAWorldModel
 
-__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_source", "push_goals", "run_cell", "video_path"]
+__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_push_speed", "goal_source", "push_goals", "run_cell",
+           "save_goal_trajectories", "video_path"]
 
 log = logging.getLogger(__name__)
 
 GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push or cube checkpoint
+
+
+def save_goal_trajectories(heldout, path: Path, push_speed=None) -> None:
+    """Held-out trajectories beside the checkpoint: the push and cube tasks draw start/goal pairs
+    from them (goal 5 rows = 25 low-level steps after the start; the cube's context, the rows and
+    action blocks before the start), so evaluation needs no data set. ``push_speed``, the speed
+    range the push trajectories were collected at, is stored with them: evaluation generates
+    pairs at that speed for a shape they do not hold (:func:`push_goals`)."""
+    trajs = trajectory_arrays(heldout, ["state", "action", "layout"])
+    states, actions, shape = trajs["state"], trajs["action"], trajs["layout"][:, 0]
+    extra = {} if push_speed is None else {"push_speed": np.asarray(push_speed, dtype=np.float64)}
+    np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5), **extra)
+
+
+def goal_push_speed(goal_dir) -> tuple[float, float] | None:
+    """The push speed the trajectories of ``goal_dir`` were collected at (None: not a buffer of a
+    task on the push simulator).
+
+    Examples:
+        >>> goal_push_speed("no/such/buffer") is None
+        True
+    """
+    config = collect_config(goal_dir)
+    task = config.get("task")
+    if task not in list_tasks() or get_task(task).simulator != "push":
+        return None
+    return tuple(config.get("push_speed") or DEFAULT_PUSH_SPEED)
 
 
 def _goal_file(checkpoint: Path):

@@ -46,7 +46,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -55,10 +54,8 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
-from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
-from sandwich_rl.data import (action_statistics, collect_config, load_buffer, proprio_statistics,  # noqa: E402
-                              read_rows, trajectory_arrays)
-from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
+from sandwich_rl.data import action_statistics, load_buffer, proprio_statistics, read_rows  # noqa: E402
+from envs.benchmark import GOAL_TRAJECTORIES, goal_push_speed, save_goal_trajectories  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.loggers import LOGGERS, make_logger, read_csv, truncate_csv  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
@@ -200,26 +197,6 @@ def lr_at(step, args):
         return args.lr * (step + 1) / args.warmup
     frac = (step - args.warmup) / max(1, args.steps - args.warmup)
     return args.lr * (0.1 + 0.9 * 0.5 * (1 + torch.cos(torch.tensor(frac * torch.pi)).item()))
-
-
-def save_goal_trajectories(heldout, path: Path, push_speed=None):
-    """Held-out trajectories beside the checkpoint: the push and cube tasks draw start/goal pairs
-    from them (goal 5 rows = 25 low-level steps after the start; the cube's context, the rows and
-    action blocks before the start), so evaluation needs no data set. ``push_speed``, the speed
-    range the push trajectories were collected at, is stored with them: evaluation generates
-    pairs at that speed for a shape they do not hold."""
-    trajs = trajectory_arrays(heldout, ["state", "action", "layout"])
-    states, actions, shape = trajs["state"], trajs["action"], trajs["layout"][:, 0]
-    extra = {} if push_speed is None else {"push_speed": np.asarray(push_speed, dtype=np.float64)}
-    np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5), **extra)
-
-
-def goal_push_speed(goal_dir) -> tuple[float, float] | None:
-    """The push speed the push trajectories of ``goal_dir`` were collected at (None: not a push buffer)."""
-    config = collect_config(goal_dir)
-    if config.get("task") not in ("pusht", "pushobj"):
-        return None
-    return tuple(config.get("push_speed") or DEFAULT_PUSH_SPEED)
 
 
 def save_curves(run_dir: Path):

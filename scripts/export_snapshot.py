@@ -14,19 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import torch
 from torchrl.data.replay_buffers import SliceSampler
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-import pretrain  # noqa: E402  (recipes/pretrain.py)
-
-from sandwich_rl import JEPAWorldModel, WorldModelConfig  # noqa: E402
-from sandwich_rl.data import load_buffer  # noqa: E402
-from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
+from sandwich_rl import JEPAWorldModel, WorldModelConfig
+from sandwich_rl.data import load_buffer
+from envs.benchmark import GOAL_TRAJECTORIES, goal_push_speed, save_goal_trajectories
 
 
 def export(run_dir: Path, out: Path) -> JEPAWorldModel:
@@ -53,7 +48,7 @@ def export(run_dir: Path, out: Path) -> JEPAWorldModel:
     goal_data = args.get("goal_data", "None")  # args.json holds every value as a string
     goal_dir = data / "heldout" if goal_data == "None" else Path(goal_data)
     goal = heldout if goal_dir == data / "heldout" else load_buffer(goal_dir)
-    pretrain.save_goal_trajectories(goal, out / GOAL_TRAJECTORIES, pretrain.goal_push_speed(goal_dir))
+    save_goal_trajectories(goal, out / GOAL_TRAJECTORIES, goal_push_speed(goal_dir))
     return model
 
 

@@ -10,17 +10,12 @@ differ from the ones the checkpoint has, so it can only add what the file lacks.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-import pretrain  # noqa: E402  (recipes/pretrain.py)
-
-from sandwich_rl.data import load_buffer  # noqa: E402
-from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
+from sandwich_rl.data import load_buffer
+from envs.benchmark import GOAL_TRAJECTORIES, goal_push_speed, save_goal_trajectories
 
 
 def rewrite(checkpoint: Path, buffer: Path) -> dict:
@@ -28,7 +23,7 @@ def rewrite(checkpoint: Path, buffer: Path) -> dict:
     path = checkpoint / GOAL_TRAJECTORIES
     old = dict(np.load(path)) if path.is_file() else None
     tmp = path.with_name("goal_trajectories.tmp.npz")
-    pretrain.save_goal_trajectories(load_buffer(buffer), tmp, pretrain.goal_push_speed(buffer))
+    save_goal_trajectories(load_buffer(buffer), tmp, goal_push_speed(buffer))
     new = dict(np.load(tmp))
     if old is not None and any(not np.array_equal(old[k], new[k]) for k in old if k != "push_speed"):
         tmp.unlink()

@@ -48,3 +48,20 @@ def test_the_library_modules_import_each_other_without_a_cycle():
 
     for module in sorted(graph):
         visit(module)
+
+
+def test_nothing_imports_a_recipe():
+    """Recipes are entry points: run as ``python recipes/<name>.py``, never imported, so editing one
+    cannot break a script or a library module that nothing shows depends on it."""
+    import ast
+
+    recipes = {p.stem for p in (ROOT / "recipes").glob("*.py")} | {"recipes"}
+    found = []
+    for folder in ("sandwich_rl", "envs", "recipes", "scripts", "benchmarks", "tests"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+                if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names = [node.module]
+                found += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in recipes]
+    assert not found, found
