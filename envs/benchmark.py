@@ -19,7 +19,7 @@ import torch
 from torchrl.envs import InitTracker
 
 from envs.push import DEFAULT_PUSH_SPEED, SHAPES, ExploratoryGoalSource
-from envs.registry import get_condition, get_task, list_tasks, make_env, resolve
+from envs.registry import Condition, get_condition, get_task, list_tasks, make_env, resolve
 from sandwich_rl.arms import make_arm
 from sandwich_rl.batched import can_batch, play_episodes
 from sandwich_rl.data import collect_config, trajectory_arrays
@@ -108,12 +108,13 @@ def video_path(out: str | Path, condition: str, arm: str, seed: int, episode: in
     return Path(out) / "videos" / condition.replace("/", "__") / arm / f"seed{seed}" / f"ep{episode:04d}.gif"
 
 
-def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
+def run_cell(condition: Condition | str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
              out: str | Path, on_episode=None, batch_episodes: int = 1, video: int = 0) -> int:
     """Plays the missing episodes of one cell; returns how many it played.
 
     Args:
-        condition_name: a registered condition (``envs.list_conditions()``).
+        condition: a registered condition (``envs.get_condition``), or its name
+            (``envs.list_conditions()``).
         arm_name: an arm of :data:`sandwich_rl.ARMS`.
         seed: evaluation seed.
         settings: the protocol.
@@ -127,13 +128,15 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         video: write the first ``video`` episodes as GIFs (:func:`video_path`; played one at a
             time, so those episodes are not batched).
     """
+    if isinstance(condition, str):
+        condition = get_condition(condition)
+    condition_name = condition.name
     torch.set_num_threads(settings.threads)
     store = RecordStore(out)
     played = store.cell(condition_name, arm_name, seed)  # the cell's file read once
     todo = [e for e in range(settings.episodes) if e not in played]
     if not todo:
         return 0
-    condition = get_condition(condition_name)
     ckpt = Path(checkpoints) / condition.model
     wm = JEPAWorldModel.from_checkpoint(ckpt)
     store.require_checkpoint(condition_name, wm.checkpoint_hash, ckpt)
@@ -146,7 +149,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
 
     def cell_env():
         env = make_env(
-            condition_name, image_size=wm.config.image_size, terminate_on_success=settings.early_stop, **goal
+            condition, image_size=wm.config.image_size, terminate_on_success=settings.early_stop, **goal
         )
         env.append_transform(InitTracker())
         return env

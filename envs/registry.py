@@ -404,11 +404,12 @@ def list_conditions(pattern: str | None = None) -> list[str]:
     return names
 
 
-def make_env(name: str, seed: int | None = None, **env_kwargs):
+def make_env(condition: Condition | str, seed: int | None = None, **env_kwargs):
     """Builds the env of a condition: the task's env wrapped in its shifts.
 
     Args:
-        name (str): a registered condition name.
+        condition (Condition or str): a condition (as :func:`get_condition` gave it), or a
+            registered condition name.
         seed (int, optional): passed to ``env.set_seed`` (start/goal sampling and shift noise).
         **env_kwargs: env keyword arguments (e.g. ``image_size=32``), over the condition's own.
 
@@ -421,7 +422,8 @@ def make_env(name: str, seed: int | None = None, **env_kwargs):
         >>> env.reset()["pixels"].shape
         torch.Size([32, 32, 3])
     """
-    condition = get_condition(name)
+    if isinstance(condition, str):
+        condition = get_condition(condition)
     from torchrl.envs.transforms import Compose
 
     from envs.shifts import ShiftedEnv

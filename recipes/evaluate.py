@@ -102,13 +102,15 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def expand_conditions(patterns):
-    names = []
+def expand_conditions(patterns) -> dict[str, envs.Condition]:
+    """The conditions the patterns name, in order, each once: name -> the registry's Condition
+    (looked up here once; the cells get the Condition itself)."""
+    conditions = {}
     for pattern in patterns:
         for name in envs.list_conditions(pattern):
-            if name not in names:
-                names.append(name)
-    return names
+            if name not in conditions:
+                conditions[name] = envs.get_condition(name)
+    return conditions
 
 
 def _exit_with(parent_pid: int) -> None:
@@ -128,8 +130,8 @@ def _cell(args):
     condition, arm, seed, settings, checkpoints, out, batch, video = args
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    return condition, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out, batch_episodes=batch,
-                                          video=video)
+    return condition.name, arm, seed, run_cell(condition, arm, seed, settings, checkpoints, out, batch_episodes=batch,
+                                               video=video)
 
 
 def episode_scalars(record: dict) -> dict[str, float]:
@@ -218,7 +220,7 @@ def main(argv=None):
     pinned = settings.to_dict()
     if not any(ARM_SPECS[a].follows_schedule for a in args.arms):
         pinned.pop("update_schedule", None)  # no arm of this grid follows it: frozen and AdaJEPA grids resume as before
-    spec = {"conditions": conditions, "arms": list(args.arms), "settings": pinned,
+    spec = {"conditions": list(conditions), "arms": list(args.arms), "settings": pinned,
             "checkpoints": str(args.checkpoints)}
     with command_lock(args.out, "evaluation", min_free_mb=20):
         _run_grid(args, settings, conditions, grid, spec, argv)
@@ -250,8 +252,8 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
     # ---- run ----
     store = RecordStore(args.out)
     hashes = {}  # refuse now, not in the middle of the grid: a missing or bad checkpoint, two models' records
-    for c in conditions:
-        model = envs.get_condition(c).model
+    for c, condition in conditions.items():
+        model = condition.model
         if model not in hashes:
             try:
                 hashes[model] = JEPAWorldModel.from_checkpoint(args.checkpoints / model).checkpoint_hash
@@ -289,10 +291,11 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         bar.update(on_disk() - bar.n)
 
     log.info("%d cells x %d episodes, %d already done -> %s", len(grid), settings.episodes, done, args.out)
-    jobs = [(c, a, s, settings, args.checkpoints, args.out, args.batch_episodes, args.video) for c, a, s in grid]
+    jobs = [(conditions[c], a, s, settings, args.checkpoints, args.out, args.batch_episodes, args.video)
+            for c, a, s in grid]
     if args.backend == "inprocess":
         for c, a, s, *_ in jobs:
-            bar.set_postfix_str(f"{c} {a} seed{s}")
+            bar.set_postfix_str(f"{c.name} {a} seed{s}")
             run_cell(c, a, s, settings, args.checkpoints, args.out,
                      on_episode=lambda r: (bar.update(1), log_records([r])), batch_episodes=args.batch_episodes,
                      video=args.video)

@@ -152,7 +152,7 @@ def test_every_condition_builds_resets_and_steps(name):
     needs_env(name)
     task = envs.get_condition(name).task
     first = rollout(envs.make_env(name, image_size=SIZE))
-    again = rollout(envs.make_env(name, image_size=SIZE))
+    again = rollout(envs.make_env(envs.get_condition(name), image_size=SIZE))  # the Condition itself
     shapes = {
         "pixels": ((SIZE, SIZE, 3), torch.uint8), "goal_pixels": ((SIZE, SIZE, 3), torch.uint8),
         "proprio": ((4,), torch.float32), "goal_proprio": ((4,), torch.float32),
@@ -163,7 +163,7 @@ def test_every_condition_builds_resets_and_steps(name):
     for i, td in enumerate(first):
         expected = shapes if i == 0 else {**shapes, "reward": ((1,), torch.float32)}
         assert {k: (tuple(td[k].shape), td[k].dtype) for k in expected} == expected
-    for a, b in zip(first, again):  # same seed, same observations, through the transforms
+    for a, b in zip(first, again):  # same seed, same observations, through the transforms, by name or Condition
         assert (a.exclude("action") == b.exclude("action")).all()
 
 
