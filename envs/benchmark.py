@@ -18,7 +18,8 @@ import numpy as np
 import torch
 from torchrl.envs import InitTracker
 
-from envs.push import DEFAULT_PUSH_SPEED, SHAPES, ExploratoryGoalSource
+from envs.push import SHAPES
+from envs.push_explorer import DEFAULT_PUSH_SPEED, ExploratoryGoalSource
 from envs.registry import Condition, get_condition, get_task, list_tasks, make_env, resolve
 from sandwich_rl.arms import make_arm
 from sandwich_rl.batched import can_batch, play_episodes

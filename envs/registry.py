@@ -444,9 +444,9 @@ for _task in (
          planning={"cost": "all", "proprio_weight": 1.0}, simulator="maze"),
     Task("pushobj", "envs.push:PushEnv", env_kwargs={"shape": "T"},
          variants={shape: {"shape": shape} for shape in PUSH_SHAPES}, train_variants=TRAIN_SHAPES,
-         explorer="envs.push:push_explorer", planning=_PUSH_PLANNING,
+         explorer="envs.push_explorer:push_explorer", planning=_PUSH_PLANNING,
          goal_source="envs.benchmark:push_goals", simulator="push"),
-    Task("pusht", "envs.push:PushEnv", env_kwargs={"shape": "T"}, explorer="envs.push:push_explorer",
+    Task("pusht", "envs.push:PushEnv", env_kwargs={"shape": "T"}, explorer="envs.push_explorer:push_explorer",
          planning=_PUSH_PLANNING, goal_source="envs.benchmark:push_goals", simulator="push"),
     # OGBench-Cube (Table IV): DINO-WM's objective, the last predicted frame. Its conditions are
     # registered on demand (below), so that "all" stays Tables I and II.

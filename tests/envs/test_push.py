@@ -6,7 +6,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from envs.push import GOAL_OFFSET, SHAPES, ExploratoryPusher, PushEnv, push_success
+from envs.push import GOAL_OFFSET, SHAPES, PushEnv, push_success
+from envs.push_explorer import ExploratoryPusher
 
 KEYS = {
     "pixels": ((64, 64, 3), torch.uint8),

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from envs.push import ExploratoryPusher, PushEnv
+from envs.push import PushEnv
+from envs.push_explorer import ExploratoryPusher
 from sandwich_rl import JEPAWorldModel, WorldModelConfig
 
 

@@ -296,7 +296,7 @@ def _goal_file(path, push_speed=None):
 
 def test_an_unseen_shape_draws_its_pairs_at_the_held_out_push_speed(tmp_path, caplog):
     import envs
-    from envs.push import ExploratoryGoalSource
+    from envs.push_explorer import ExploratoryGoalSource
     from envs.benchmark import goal_source
 
     _goal_file(tmp_path, push_speed=(3.0, 8.0))
