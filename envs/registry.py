@@ -145,7 +145,7 @@ class Task:
         goal_source (str or None): ``"module:function"`` giving start/goal pairs,
             ``f(condition, checkpoint_dir) -> env kwargs``; ``None``: the env draws its own.
         simulator (str): tasks sharing a simulator and state layout (``"maze"``, ``"push"``,
-            ``"cube"``): scripts that read states (``scripts/push_motion.py``) select by it.
+            ``"cube"``): scripts that read states (``scripts/diagnostics/push_motion.py``) select by it.
         table_group (bool): the family is a row group of Tables I-II (the report's groups, in
             registration order).
 

@@ -20,7 +20,7 @@ apart from ``z_p``'s (for example covariance 0 on ``z_v``, so that reconstructio
 ``z_v`` spends its dimensions while ``z_p`` stays decorrelated). ``--vcreg-groups layout``
 measures the VCReg spread within each maze layout (Diverse Maze: across 20 layouts, features
 that only tell the layouts apart satisfy the variance term and the encoder drops the agent). How
-much of each a latent holds: ``python -m scripts.probe_latents CHECKPOINT --buffer HELDOUT``.
+much of each a latent holds: ``python -m scripts.diagnostics.probe_latents CHECKPOINT --buffer HELDOUT``.
 Patch-token presets (``cpu-cube``, ``tiny-cube``) train a :class:`~sandwich_rl.PatchWorldModel`;
 a ``dinov2`` encoder stays frozen.
 

@@ -195,7 +195,7 @@ class RecordStore:
     it off, and the interrupted episode is played again. One process writes a cell at a time (a
     run directory is locked: :class:`~sandwich_rl.locking.RunLock`). Directories written before
     this layout (one ``seed<s>/ep<e>.json`` file per episode) are read as well;
-    ``python -m scripts.pack_records DIR`` packs them.
+    ``python -m scripts.maintenance.pack_records DIR`` packs them.
 
     Examples:
         >>> import tempfile

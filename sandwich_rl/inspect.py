@@ -4,7 +4,7 @@ Prints the model's configuration, its parameter count per part and the trainable
 every adaptation arm built on it, the checkpoint hash (the one every evaluation record carries),
 the action and proprio statistics the model standardises its inputs with, the data and training
 provenance ``recipes/pretrain.py`` wrote into ``config.json``, and the success rows of the model
-card (``README.md`` beside the weights, written by ``scripts/model_card.py``) when there is one.
+card (``README.md`` beside the weights, written by ``scripts/tools/model_card.py``) when there is one.
 
 Examples:
     >>> import tempfile

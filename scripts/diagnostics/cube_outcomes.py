@@ -1,6 +1,6 @@
 """What happened to the cube in each kind of cube episode, from evaluation records.
 
-    python -m scripts.cube_outcomes results/cpu/cube
+    python -m scripts.diagnostics.cube_outcomes results/cpu/cube
 
 A start (a held-out dataset state) has the cube either resting on the table or held in the air
 by the gripper, and so does its goal 25 steps later. This splits every cube record by those two

@@ -1,6 +1,6 @@
 """Is a planning failure the search's or the model's? CEM's plan against the expert's actions.
 
-    python -m scripts.diagnose_planning checkpoints/pusht --buffer data/pusht_slow/heldout --task pusht
+    python -m scripts.diagnostics.diagnose_planning checkpoints/pusht --buffer data/pusht_slow/heldout --task pusht
 
 For ``--pairs`` held-out windows of 8 rows (2 context rows, the start, and the goal 5 blocks
 later, as the push protocol draws them), plans once with the task's CEM planner (horizon 5:

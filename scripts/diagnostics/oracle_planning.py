@@ -1,7 +1,7 @@
 """The planning protocol's ceiling on a push task: CEM with the simulator as its model.
 
-    python -m scripts.oracle_planning --pairs CELL --cost state [--episodes 20]
-    python -m scripts.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
+    python -m scripts.diagnostics.oracle_planning --pairs CELL --cost state [--episodes 20]
+    python -m scripts.diagnostics.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
 
 Replays the start/goal pairs of an evaluation cell (``CELL``: one arm's records of
 ``recipes/evaluate.py``, e.g. ``results/frozen/pusht/records/pusht__none/frozen/seed0.jsonl``)

@@ -1,6 +1,6 @@
 """What the planner's cost rewards on a push task: the latent cost of moving the pusher vs the block.
 
-    python -m scripts.probe_cost checkpoints/pusht [--shape T --goals 40 --seed 0]
+    python -m scripts.diagnostics.probe_cost checkpoints/pusht [--shape T --goals 40 --seed 0]
 
 Draws ``--goals`` random goal states (at rest), renders each goal and a perturbed copy of it,
 encodes both with the world model, and prints the median of the two terms of the planner's
@@ -21,7 +21,7 @@ import torch
 
 from envs.push import PushEnv
 from sandwich_rl import JEPAWorldModel
-from scripts.oracle_planning import encode_states
+from scripts.diagnostics.oracle_planning import encode_states
 
 PERTURBATIONS = {
     "pusher moved 30 px": ("agent", 30.0),

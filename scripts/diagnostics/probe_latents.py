@@ -1,6 +1,6 @@
 """What a world model's visual latent knows: nearest-neighbour probes of the simulator state.
 
-    python -m scripts.probe_latents checkpoints/pusht --buffer data/pusht_slow/heldout [--frames 2100]
+    python -m scripts.diagnostics.probe_latents checkpoints/pusht --buffer data/pusht_slow/heldout [--frames 2100]
 
 Encodes the first ``--frames`` held-out frames (trajectory order), splits them 70/30 by
 position (whole trajectories on each side but the one cut), and predicts state variables of

@@ -1,6 +1,6 @@
 """Open-loop rollout errors of checkpoints on buffers: how wrong a model is where a planner goes.
 
-    python -m scripts.rollout_errors --buffers data/pusht_slow/heldout data/pusht_planner_r2 \\
+    python -m scripts.diagnostics.rollout_errors --buffers data/pusht_slow/heldout data/pusht_planner_r2 \\
         --checkpoints checkpoints/pusht checkpoints_candidates/r4_planner_data2/pusht
 
 For each buffer, the same windows of ``H + 1`` frames (seeded) are rolled out ``H`` blocks from
@@ -14,18 +14,14 @@ across buffers, or models that share an encoder.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import torch
 from torchrl.data.replay_buffers import SliceSampler
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from sandwich_rl import JEPAWorldModel  # noqa: E402
-from sandwich_rl.data import load_buffer  # noqa: E402
-from sandwich_rl.pretraining import rollout_error  # noqa: E402
+from sandwich_rl import JEPAWorldModel
+from sandwich_rl.data import load_buffer
+from sandwich_rl.pretraining import rollout_error
 
 
 @torch.no_grad()

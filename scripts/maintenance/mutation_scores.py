@@ -1,6 +1,6 @@
 """Mutation scores of the core modules: the share of ``mutmut``'s mutants the fast tests kill.
 
-    pip install mutmut && python -m scripts.mutation_scores [--modules metrics buffer ...] [--json OUT]
+    pip install mutmut && python -m scripts.maintenance.mutation_scores [--modules metrics buffer ...] [--json OUT]
 
 A mutant is a copy of the code with one small change (``<`` for ``<=``, a constant off by one, a
 string altered, an argument dropped); a test suite that still passes on it has not pinned that
@@ -29,7 +29,7 @@ import tempfile
 from collections import Counter
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 TESTS = {  # module → the fast tests that exercise it
     "metrics": ["tests/core/test_metrics.py"],

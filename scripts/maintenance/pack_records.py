@@ -1,7 +1,7 @@
 """Packs run directories written in the per-episode layout (``records/<condition>/<arm>/seed<s>/ep<e>.json``)
 into one JSON-lines file per cell (``records/<condition>/<arm>/seed<s>.jsonl``, the current layout).
 
-    python -m scripts.pack_records results/cpu/medium_maze results/frozen/pusht ...
+    python -m scripts.maintenance.pack_records results/cpu/medium_maze results/frozen/pusht ...
 
 Each cell is checked before its episode files are removed: the packed file must read back as
 exactly the records it replaces, in the same order. Every cell file is also rewritten with the

@@ -4,7 +4,7 @@ Rows: the tasks (Diverse Maze on a training and an unseen layout), the PushObj s
 appearance shifts. Every frame of a row group is drawn from the same seed, so within a task the
 frames show the same state and differ only by the shift.
 
-    python -m scripts.render_conditions   # from the repository root
+    python -m scripts.maintenance.render_conditions   # from the repository root
 """
 
 import argparse

@@ -1,7 +1,7 @@
 """Copies a checkpoint with its action statistics fitted to a buffer: the same model, planned in
 the data's normalised action units.
 
-    python -m scripts.action_units checkpoints/pushobj data/pusht_mix --out checkpoints_candidates/r1/pusht
+    python -m scripts.tools.action_units checkpoints/pushobj data/pusht_mix --out checkpoints_candidates/r1/pusht
 
 The action encoder is refolded (:meth:`sandwich_rl.JEPAWorldModel.set_action_statistics`), so it
 encodes every block as before; only the planner's sampling changes: CEM's std 1 becomes the data's
@@ -14,15 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from sandwich_rl import JEPAWorldModel  # noqa: E402
-from sandwich_rl.data import action_statistics, load_buffer  # noqa: E402
-from sandwich_rl.world_model import CONFIG_FILE, WEIGHTS_FILE  # noqa: E402
+from sandwich_rl import JEPAWorldModel
+from sandwich_rl.data import action_statistics, load_buffer
+from sandwich_rl.world_model import CONFIG_FILE, WEIGHTS_FILE
 
 
 def fit(checkpoint: Path, buffer: Path, out: Path) -> JEPAWorldModel:

@@ -2,7 +2,7 @@
 
 So a run can be judged by planning while it trains, or after it was stopped::
 
-    python -m scripts.export_snapshot runs/pretrain/pusht_vc0 checkpoints_candidates/vc0_2000/pusht
+    python -m scripts.tools.export_snapshot runs/pretrain/pusht_vc0 checkpoints_candidates/vc0_2000/pusht
     python recipes/evaluate.py --conditions pusht/none --arms frozen --episodes 10 --seeds 0 \\
         --checkpoints checkpoints_candidates/vc0_2000 --out results/candidates/vc0_2000
 
@@ -42,7 +42,7 @@ def export(run_dir: Path, out: Path) -> JEPAWorldModel:
         "steps": state["step"],
         "snapshot_of": str(run_dir),
         "train_seconds": round(state["elapsed"], 1),
-        "recipe": f"python -m scripts.export_snapshot {run_dir} {out}",
+        "recipe": f"python -m scripts.tools.export_snapshot {run_dir} {out}",
     }
     model.eval().save(out, metadata=metadata)
     goal_data = args.get("goal_data", "None")  # args.json holds every value as a string

@@ -1,6 +1,6 @@
 """Rewrites a checkpoint's held-out goal trajectories from a collected buffer.
 
-    python -m scripts.goal_trajectories checkpoints/pushobj data/pushobj_slow/heldout
+    python -m scripts.tools.goal_trajectories checkpoints/pushobj data/pushobj_slow/heldout
 
 The same file ``recipes/pretrain.py`` writes at the end of training (``goal_trajectories.npz``,
 with the push speed the buffer was collected at), for a checkpoint trained before that file

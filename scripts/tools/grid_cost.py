@@ -1,7 +1,7 @@
 """What a recorded grid would cost in core-hours under another planning variant, from the cycles
 its records played and the time per cycle ``benchmarks/bench_episode.py`` measured per task.
 
-    PYTHONPATH=. python -m scripts.grid_cost results/cpu --bench results/bench/bench_episode20_maze.json results/bench/bench_episode20_push.json \
+    python -m scripts.tools.grid_cost results/cpu --bench results/bench/bench_episode20_maze.json results/bench/bench_episode20_push.json \
         [--tasks medium_maze diverse_maze pusht pushobj]
 
 For every task of the grid: the episodes, the cycles they played and the core-hours their records
@@ -17,14 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 from collections import defaultdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from sandwich_rl.evaluation import RecordStore  # noqa: E402
+from sandwich_rl.evaluation import RecordStore
 
 
 def grid_cycles(grid: Path) -> dict:

@@ -1,6 +1,6 @@
 """The table of a ladder of candidate models scored on the same episodes, from their records.
 
-    python -m scripts.ladder results/candidates/pusht_ladder
+    python -m scripts.tools.ladder results/candidates/pusht_ladder
 
 A ladder directory holds ``ladder.json``, the condition the rungs are scored on and the rungs in
 order::
@@ -28,14 +28,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from sandwich_rl.evaluation import RecordStore
+from sandwich_rl.metrics import mcnemar_exact, mean_se
 
-from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import mcnemar_exact, mean_se  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def rung_dir(directory: Path, rung: dict) -> Path:

@@ -1,6 +1,6 @@
 """Writes ``<checkpoint>/README.md``: what the model is, how it was trained, and how it plans.
 
-    python -m scripts.model_card checkpoints/medium_maze --eval runs/frozen_medium_maze
+    python -m scripts.tools.model_card checkpoints/medium_maze --eval runs/frozen_medium_maze
 
 Training facts come from the checkpoint's ``config.json`` (written by ``recipes/pretrain.py``);
 success rates from the evaluation run's records (``recipes/evaluate.py``), with that run's command.

@@ -1,6 +1,6 @@
 """Held-out prediction error of several pretraining runs on one plot, continued runs joined on.
 
-    python -m scripts.plot_curves runs/pretrain/pusht_slow runs/pretrain/pusht_mix_vc0_8k --out curves.png
+    python -m scripts.tools.plot_curves runs/pretrain/pusht_slow runs/pretrain/pusht_mix_vc0_8k --out curves.png
 
 Each run directory's ``log.jsonl`` gives its held-out latent prediction MSE against steps. A run
 started with ``--init-from OTHER/last.pt`` is drawn after the run it came from (its steps offset

@@ -1,7 +1,7 @@
 """Two or more episode videos of the same episode (``recipes/evaluate.py --video``) side by side.
 
     python recipes/evaluate.py --conditions medium_maze/damping50x --arms frozen sandwich --episodes 1 --seeds 0 --video 1 --out runs/video
-    python -m scripts.side_by_side_videos runs/video/videos/medium_maze__damping50x/{frozen,sandwich}/seed0/ep0000.gif --out docs/medium_maze_damping50x.gif
+    python -m scripts.tools.side_by_side_videos runs/video/videos/medium_maze__damping50x/{frozen,sandwich}/seed0/ep0000.gif --out docs/medium_maze_damping50x.gif
 """
 import argparse
 from pathlib import Path

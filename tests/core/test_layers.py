@@ -65,3 +65,19 @@ def test_nothing_imports_a_recipe():
                     names = [node.module]
                 found += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in recipes]
     assert not found, found
+
+
+def test_every_script_is_listed_and_imports_no_other_folder():
+    """``docs/scripts.md`` lists every script with its command; a script imports scripts of its own folder only."""
+    import ast
+
+    index = (ROOT / "docs" / "scripts.md").read_text()
+    folders = sorted(p.parent.name for p in (ROOT / "scripts").glob("*/__init__.py"))
+    assert folders == ["diagnostics", "maintenance", "tools"]
+    assert not [p.name for p in (ROOT / "scripts").glob("*.py") if p.name != "__init__.py"], "a script outside the folders"
+    for folder in folders:
+        for path in sorted((ROOT / "scripts" / folder).glob("[!_]*.py")):
+            assert f"python -m scripts.{folder}.{path.stem}" in index, f"docs/scripts.md does not list {path}"
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("scripts."):
+                    assert node.module.startswith(f"scripts.{folder}."), f"{path} imports {node.module}"

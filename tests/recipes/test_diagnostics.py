@@ -1,4 +1,4 @@
-"""The diagnostic scripts of scripts/: what a planning failure is made of."""
+"""The scripts of scripts/diagnostics and scripts/tools: what a planning failure is made of."""
 import json
 from pathlib import Path
 
@@ -25,7 +25,7 @@ def expert_pair(seed=0):
 
 
 def test_state_cost_ranks_the_experts_plan_above_standing_still():
-    from scripts.oracle_planning import state_costs
+    from scripts.diagnostics.oracle_planning import state_costs
 
     start, plan, goal = expert_pair()
     assert np.linalg.norm(goal[2:4] - start[2:4]) > 5, "the pusher moved the block"
@@ -34,7 +34,7 @@ def test_state_cost_ranks_the_experts_plan_above_standing_still():
 
 
 def test_latent_cost_is_zero_where_a_plan_ends_on_the_goal():
-    from scripts.oracle_planning import LatentCost
+    from scripts.diagnostics.oracle_planning import LatentCost
 
     start, plan, goal = expert_pair(1)
     wm = JEPAWorldModel(WorldModelConfig.preset("tiny", image_size=16)).eval()
@@ -44,7 +44,7 @@ def test_latent_cost_is_zero_where_a_plan_ends_on_the_goal():
 
 
 def test_oracle_replays_recorded_pairs(tmp_path, capsys):
-    from scripts.oracle_planning import main
+    from scripts.diagnostics.oracle_planning import main
 
     start, _, _ = expert_pair(2)
     goal = start.copy()
@@ -61,7 +61,7 @@ def test_oracle_replays_recorded_pairs(tmp_path, capsys):
 
 
 def test_probe_cost_reports_both_cost_terms_per_perturbation():
-    from scripts.probe_cost import PERTURBATIONS, cost_sensitivity
+    from scripts.diagnostics.probe_cost import PERTURBATIONS, cost_sensitivity
 
     wm = JEPAWorldModel(WorldModelConfig.preset("tiny", image_size=16)).eval()
     costs = cost_sensitivity(wm, goals=3)
@@ -77,7 +77,7 @@ def test_probe_cost_reports_both_cost_terms_per_perturbation():
 
 def test_push_motion_measures_paths_displacements_and_goal_progress(tmp_path, capsys):
     from sandwich_rl.evaluation import RecordStore
-    from scripts.push_motion import main, motion_by_arm
+    from scripts.diagnostics.push_motion import main, motion_by_arm
 
     base = {"condition": "pusht/kv2x", "seed": 0, "goal_state": [0, 0, 13, 10, 0, 0, 0]}
     records = [
@@ -103,7 +103,7 @@ def test_push_motion_measures_paths_displacements_and_goal_progress(tmp_path, ca
 
 def test_push_starts_counts_each_pair_once_per_condition(tmp_path, capsys):
     from sandwich_rl.evaluation import RecordStore
-    from scripts.push_motion import main, start_distances
+    from scripts.diagnostics.push_motion import main, start_distances
 
     pair = {"condition": "pushobj/square", "seed": 0, "episode": 0, "success": False,
             "start_state": [0, 0, 0, 0, 0, 0, 0], "goal_state": [0, 0, 30, 40, np.pi / 2, 0, 0]}
@@ -119,7 +119,7 @@ def test_push_starts_counts_each_pair_once_per_condition(tmp_path, capsys):
 
 def test_cube_outcomes_splits_episodes_by_where_the_cube_starts_and_ends(tmp_path, capsys):
     from sandwich_rl.evaluation import RecordStore
-    from scripts.cube_outcomes import main, outcomes
+    from scripts.diagnostics.cube_outcomes import main, outcomes
 
     def state(x, z):
         return [0.0] * 14 + [x, 0.0, z] + [0.0] * 31  # [qpos (21); qvel (20); ctrl (7)]
@@ -147,7 +147,7 @@ def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):
     import json
 
     from sandwich_rl.evaluation import RecordStore
-    from scripts.ladder import main
+    from scripts.tools.ladder import main
 
     def rung(name, successes, seconds, checkpoint):
         store = RecordStore(tmp_path / name)
@@ -193,7 +193,7 @@ def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, cap
     import runpy
     import sys as _sys
 
-    from scripts.rollout_errors import main, rollout_errors
+    from scripts.diagnostics.rollout_errors import main, rollout_errors
 
     collect = Path(__file__).resolve().parents[2] / "recipes" / "collect.py"
     argv = ["collect.py", "--task", "pusht", "--episodes", "2", "--blocks-per-episode", "6", "--image-size", "16",
@@ -218,7 +218,7 @@ def test_grid_cost_prices_a_grids_cycles_at_each_variants_measured_cycle(tmp_pat
     import json
 
     from sandwich_rl.evaluation import RecordStore
-    from scripts.grid_cost import main
+    from scripts.tools.grid_cost import main
 
     store = RecordStore(tmp_path / "grid" / "maze")
     for e, cycles in enumerate([20, 10]):  # 30 cycles that took 3600 s: 120 s per cycle

@@ -208,7 +208,7 @@ def test_video_writes_a_decodable_gif_per_filmed_episode(monkeypatch, tmp_path, 
         assert not video_path(tmp_path, "medium_maze/none", arm, 0, 1).exists()  # only the first episode
     records = RecordStore(tmp_path).load()
     assert len(records) == 4  # the filmed episode played alone, the other batched: all recorded
-    from scripts.side_by_side_videos import main as side_by_side
+    from scripts.tools.side_by_side_videos import main as side_by_side
 
     side_by_side([str(video_path(tmp_path, "medium_maze/none", a, 0, 0)) for a in ("frozen", "sandwich")]
                  + ["--out", str(tmp_path / "both.gif")])
@@ -311,7 +311,7 @@ def test_an_unseen_shape_draws_its_pairs_at_the_held_out_push_speed(tmp_path, ca
 
 
 def test_goal_trajectories_script_adds_the_speed_and_refuses_another_buffer(monkeypatch, tmp_path):
-    from scripts.goal_trajectories import rewrite
+    from scripts.tools.goal_trajectories import rewrite
 
     def collect(argv):
         monkeypatch.setattr(sys, "argv", ["collect.py", *argv])

@@ -105,7 +105,7 @@ def test_resumed_training_equals_an_uninterrupted_run(monkeypatch, tmp_path, dat
 
 
 def test_a_snapshot_of_the_last_checkpoint_equals_the_final_model(monkeypatch, tmp_path, data):
-    from scripts.export_snapshot import export
+    from scripts.tools.export_snapshot import export
 
     pretrain(monkeypatch, data, tmp_path / "run", tmp_path / "ckpt", 4)
     export(tmp_path / "run", tmp_path / "snap" / "pusht")  # last.pt is step 4, the final step
@@ -207,7 +207,7 @@ def test_patch_token_model_pretrains_from_a_cube_buffer(monkeypatch, tmp_path):
 
 
 def test_diagnose_planning_compares_cem_with_the_expert(monkeypatch, tmp_path, capsys):
-    from scripts.diagnose_planning import main as diagnose
+    from scripts.diagnostics.diagnose_planning import main as diagnose
 
     data = tmp_path / "pusht"
     run(monkeypatch, "collect.py", "--task", "pusht", "--episodes", "3", "--blocks-per-episode", "8",
@@ -261,7 +261,7 @@ def test_goal_data_sets_the_goal_trajectories_saved_beside_the_checkpoint(monkey
 
 
 def test_plot_curves_joins_a_continued_run_after_its_parent(monkeypatch, tmp_path, data):
-    from scripts.plot_curves import main, val_curve
+    from scripts.tools.plot_curves import main, val_curve
 
     pretrain(monkeypatch, data, tmp_path / "a", tmp_path / "a_ckpt", 4)
     run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY, "--steps", 2,

@@ -1,0 +1,1 @@
+"""Diagnostics: each answers one question about a planning failure (docs/scripts.md)."""

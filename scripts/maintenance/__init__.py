@@ -1,0 +1,1 @@
+"""Maintenance: mutation scores, the README's condition frames, packing records (docs/scripts.md)."""
