@@ -7,7 +7,7 @@ its MJCF scene, its 5-d relative end-effector action (x, y, z, yaw, gripper; nor
 ``docs/environments.md`` without proprio: one ``step`` is an action block of 5 low-level
 actions, ``pixels``/``goal_pixels`` are rendered after the block, ``success`` is the cube within
 0.04 m of the goal cube position (OGBench's and LeWorldModel's criterion), and three shift hooks
-(SPEC §3): the arm's position gain, the global light and the camera orientation.
+(paper §IV-B): the arm's position gain, the global light and the camera orientation.
 
 ``state`` is the full simulator state ``[qpos (21); qvel (20); ctrl (7)]``: the servos hold their
 ``ctrl`` targets, so a state without them would not stand still. The cube position is
@@ -447,7 +447,7 @@ class CubeEnv(EnvBase):
         return play_block(self, tensordict)
 
 
-# Table IV of the paper (SPEC §3): name -> (kind, shift transform, its arguments)
+# Table IV of the paper (its shifts: paper §IV-B): name -> (kind, shift transform, its arguments)
 # model.vis.quality fields per render quality ({}: the scene's own values)
 RENDER_QUALITY = {"fast": {"shadowsize": 0, "offsamples": 0}, "full": {}}
 

@@ -5,8 +5,9 @@ The maze is a grid of unit cells; cell ``(row, col)`` is centred at world ``(x, 
 orthographic and oriented so that the rendered frame looks like the printed layout: image rows
 follow ``x`` (layout rows) and image columns follow ``y`` (layout columns).
 
-The env contract (keys, hooks, seeding) is ``docs/environments.md``; the physics and the
-start/goal distributions are ``SPEC.md`` §3.
+The env contract (keys, hooks, seeding) is ``docs/environments.md``; the physics is
+:class:`PointMazeEnv`'s, and start/goal pairs are drawn as in AdaJEPA (paper §IV-A: cells at least
+3 apart in Medium Maze, a shortest path of 3-5 cells in Diverse Maze).
 """
 from __future__ import annotations
 
@@ -278,7 +279,7 @@ class _CompiledMaze:
 class PointMazeEnv(EnvBase):
     """D4RL-style point-mass maze whose step is one action block of 5 low-level actions.
 
-    Physics (SPEC §3): timestep 0.01, Euler, 5 MuJoCo frames per low-level step, joint damping 1,
+    Physics (AdaJEPA's maze, paper §IV-A): timestep 0.01, Euler, 5 MuJoCo frames per low-level step, joint damping 1,
     geom density 1000, motor gear 100, controls in ``[-1, 1]``, velocity clipped to ±5 after
     every low-level step. One frame is rendered at the end of each block.
 

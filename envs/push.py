@@ -1,7 +1,7 @@
 """PushT / PushObj: a pymunk pushing task as a TorchRL environment.
 
 A kinematic circular agent, driven by a PD controller toward a relative target, pushes a rigid
-polygonal block on a 512 x 512 px table (SPEC §3). One TorchRL step is one action block of 5
+polygonal block on a 512 x 512 px table (AdaJEPA's pushing env, paper §IV-A). One TorchRL step is one action block of 5
 low-level actions; the frame is rendered once, at the end of the block. The keys and hooks follow
 ``docs/environments.md``. The exploratory pusher that collects the data and draws the default
 start/goal pairs is in ``envs.push_explorer``.
@@ -199,7 +199,7 @@ def _pd_low_level_step(
 class PushEnv(EnvBase):
     """PushT / PushObj: push a polygonal block with a PD-driven disc, observed as top-down frames.
 
-    Physics (pymunk, SPEC §3): 512 x 512 px table with walls at 5 and 506 px, gravity 0 and space
+    Physics (pymunk, as AdaJEPA's pushing env): 512 x 512 px table with walls at 5 and 506 px, gravity 0 and space
     damping 0 (a block stops as soon as nothing pushes it, as in gym-pusht), 100 Hz simulation,
     10 Hz control. The agent is a kinematic disc of radius 15 whose velocity follows
     ``k_p (target - pos) - k_v vel`` with ``target = pos + 100 * action`` (relative actions in

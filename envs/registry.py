@@ -96,7 +96,8 @@ class Condition:
         table (str): the paper table it belongs to (``"I"`` primary, ``"II"`` compound), or
             ``"extra"``: a condition outside the paper's tables, registered on demand from its
             tokens the first time it is named (e.g. ``medium_maze/blur0.57``).
-        group (str): the row group of that table (``paper/tables.csv``).
+        group (str): the row group of that table: the task, or ``"compound"`` (the paper's tables
+            as numbers: ``docs/paper_tables.csv``).
         kind (str): ``none``, ``dynamics``, ``appearance``, ``task`` or ``compound``.
         base_kwargs (Mapping): keyword arguments of the task's env class.
         shifts (tuple of ShiftSpec): the transforms, in order.

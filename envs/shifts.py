@@ -1,4 +1,4 @@
-"""Test-time shifts (SPEC §4) as TorchRL transforms.
+"""Test-time shifts (paper §IV-A, "Test-time shifts"; the cube's: §IV-B) as TorchRL transforms.
 
 Two families:
 

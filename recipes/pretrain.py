@@ -8,7 +8,7 @@ Usage::
 Teacher-forced next-step latent prediction over windows of K + 1 = 4 frames (frameskip 5 is
 in the data: one frame per action block), MSE on the visual + proprio dims, plus VCReg on
 ``z_v`` and ``z_p``. VCReg rather than SIGReg: it is two hinge/covariance terms with the
-weights (10, 1) that planned the Medium Maze on this machine (SPEC §8), and it needs no
+weights (10, 1) of the first run that planned the Medium Maze on a CPU, and it needs no
 projections or extra hyper-parameters. Targets are not detached (end-to-end, as that run).
 
 ``--reconstruction-weight W`` (default 0: off) adds ``W`` times the pixel MSE of a training-only

@@ -15,7 +15,7 @@ DINOV2_PATCH = 14
 
 @dataclass(frozen=True)
 class WorldModelConfig:
-    """Sizes of a JEPA world model (SPEC §1) or a patch-token model (SPEC §2).
+    """Sizes of a JEPA world model or a patch-token (DINO-WM) model (paper §III-A).
 
     A token per frame is ``[z_v (visual_dim); z_p (proprio_dim); z_a (action_dim)]``.
 
@@ -159,7 +159,7 @@ _PAPER = dict(
 )
 # CPU defaults. A CEM cycle is 10 iterations x 5 rollout steps x 200 candidates x K=3 tokens
 # through the predictor (30k tokens), so its cost is ~2 FLOP per predictor parameter per token:
-# the 3.7M-parameter predictor that planned the maze in SPEC §8 costs ~2 s per cycle on 2 cores.
+# the 3.7M-parameter predictor of the first run that planned the maze on a CPU cost ~2 s per cycle on 2 cores.
 # 3 blocks at MLP 512 with 4 x 32 heads (1.9M) keeps the depth that planned while cutting the
 # per-token cost in half; 64 px frames and a GroupNorm conv encoder are what that run used.
 _CPU = dict(
@@ -189,9 +189,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper-push": dict(_PAPER),
     "cpu-maze": dict(_CPU),
     # The T block is ~10 px wide at 64 px and the success tolerance (20 px of 512) is 2.5 px: at
-    # 64 px PushT did not plan in SPEC §8, so the pushing default sees 96 px frames.
+    # 64 px PushT did not plan in that first run (1 of 10 episodes), so the pushing default sees 96 px frames.
     "cpu-push": dict(_CPU, image_size=96),
-    # OGBench-Cube, DINO-WM style (SPEC §2): frozen DINOv2 ViT-S/14 at 224 px (16 x 16 = 256
+    # OGBench-Cube, DINO-WM style (paper §IV-B): frozen DINOv2 ViT-S/14 at 224 px (16 x 16 = 256
     # patch tokens of 384), no proprio, action blocks of 5 x 5-d, the paper's predictor.
     "paper-cube": dict(
         _PAPER, encoder="dinov2", encoder_channels=(), num_patches=256, proprio_in=0, action_in=5

@@ -1,4 +1,4 @@
-"""The DINO-WM-style world model (SPEC §2): patch tokens per frame, no proprio, no projection head.
+"""The DINO-WM-style world model (paper §III-A): patch tokens per frame, no proprio, no projection head.
 
 :class:`PatchWorldModel` is a :class:`~sandwich_rl.JEPAWorldModel` whose image encoder returns
 ``P`` tokens of 384 per frame instead of one; the action block is encoded to 10 dims and tiled
@@ -321,7 +321,7 @@ class ConvPatchEncoder(nn.Module):
 
 
 class PatchWorldModel(JEPAWorldModel, encoders=PATCH_ENCODERS):
-    """DINO-WM-style world model (SPEC §2): :class:`JEPAWorldModel` with a patch-token encoder.
+    """DINO-WM-style world model (paper §III-A): :class:`JEPAWorldModel` with a patch-token encoder.
 
     Everything but the image encoder is :class:`JEPAWorldModel`'s: the frame-causal predictor
     over ``K x P`` tokens (a frame's tokens see all tokens of frames up to its own), the cached

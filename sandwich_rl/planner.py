@@ -1,4 +1,4 @@
-"""Warm-started latent CEM (SPEC §5) as a TorchRL :class:`~torchrl.modules.planners.MPCPlannerBase`."""
+"""Warm-started latent CEM (paper §IV-A) as a TorchRL :class:`~torchrl.modules.planners.MPCPlannerBase`."""
 from __future__ import annotations
 
 import contextlib

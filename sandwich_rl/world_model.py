@@ -116,7 +116,7 @@ def _all_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 class JEPAWorldModel(TensorDictSequential):
-    """AdaJEPA-style latent world model (SPEC §1) as a TensorDictSequential.
+    """AdaJEPA-style latent world model (paper §III-A) as a TensorDictSequential.
 
     Args:
         config: a :class:`WorldModelConfig` (or a preset name).
