@@ -18,17 +18,19 @@ import numpy as np
 import torch
 from torchrl.envs import InitTracker
 
-from envs.push import SHAPES, ExploratoryGoalSource
-from envs.registry import get_condition, get_task, make_env, resolve
+from envs.push import SHAPES
+from envs.push_explorer import DEFAULT_PUSH_SPEED, ExploratoryGoalSource
+from envs.registry import Condition, get_condition, get_task, list_tasks, make_env, resolve
 from sandwich_rl.arms import make_arm
 from sandwich_rl.batched import can_batch, play_episodes
+from sandwich_rl.data import collect_config, trajectory_arrays
 from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, code_version, episode_seed,
                                     run_episode)
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.world_model import JEPAWorldModel
 
-__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_source", "push_goals", "run_cell", "scored", "success_tests",
-           "video_path"]
+__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_push_speed", "goal_source", "push_goals", "run_cell",
+           "save_goal_trajectories", "scored", "success_tests", "video_path"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +80,33 @@ def scored(record: dict) -> dict:
     return {**record, "success": now, "success_tests": {"block": bool(record["success"])}, "success_rescored": True}
 
 
+def save_goal_trajectories(heldout, path: Path, push_speed=None) -> None:
+    """Held-out trajectories beside the checkpoint: the push and cube tasks draw start/goal pairs
+    from them (goal 5 rows = 25 low-level steps after the start; the cube's context, the rows and
+    action blocks before the start), so evaluation needs no data set. ``push_speed``, the speed
+    range the push trajectories were collected at, is stored with them: evaluation generates
+    pairs at that speed for a shape they do not hold (:func:`push_goals`)."""
+    trajs = trajectory_arrays(heldout, ["state", "action", "layout"])
+    states, actions, shape = trajs["state"], trajs["action"], trajs["layout"][:, 0]
+    extra = {} if push_speed is None else {"push_speed": np.asarray(push_speed, dtype=np.float64)}
+    np.savez_compressed(path, states=states, actions=actions, shape=shape, goal_offset=np.int64(5), **extra)
+
+
+def goal_push_speed(goal_dir) -> tuple[float, float] | None:
+    """The push speed the trajectories of ``goal_dir`` were collected at (None: not a buffer of a
+    task on the push simulator).
+
+    Examples:
+        >>> goal_push_speed("no/such/buffer") is None
+        True
+    """
+    config = collect_config(goal_dir)
+    task = config.get("task")
+    if task not in list_tasks() or get_task(task).simulator != "push":
+        return None
+    return tuple(config.get("push_speed") or DEFAULT_PUSH_SPEED)
+
+
 def _goal_file(checkpoint: Path):
     file = Path(checkpoint) / GOAL_TRAJECTORIES
     if not file.is_file():
@@ -123,12 +152,13 @@ def video_path(out: str | Path, condition: str, arm: str, seed: int, episode: in
     return Path(out) / "videos" / condition.replace("/", "__") / arm / f"seed{seed}" / f"ep{episode:04d}.gif"
 
 
-def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
+def run_cell(condition: Condition | str, arm_name: str, seed: int, settings: EvalSettings, checkpoints: str | Path,
              out: str | Path, on_episode=None, batch_episodes: int = 1, video: int = 0) -> int:
     """Plays the missing episodes of one cell; returns how many it played.
 
     Args:
-        condition_name: a registered condition (``envs.list_conditions()``).
+        condition: a registered condition (``envs.get_condition``), or its name
+            (``envs.list_conditions()``).
         arm_name: an arm of :data:`sandwich_rl.ARMS`.
         seed: evaluation seed.
         settings: the protocol.
@@ -142,13 +172,15 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
         video: write the first ``video`` episodes as GIFs (:func:`video_path`; played one at a
             time, so those episodes are not batched).
     """
+    if isinstance(condition, str):
+        condition = get_condition(condition)
+    condition_name = condition.name
     torch.set_num_threads(settings.threads)
     store = RecordStore(out)
     played = store.cell(condition_name, arm_name, seed)  # the cell's file read once
     todo = [e for e in range(settings.episodes) if e not in played]
     if not todo:
         return 0
-    condition = get_condition(condition_name)
     ckpt = Path(checkpoints) / condition.model
     wm = JEPAWorldModel.from_checkpoint(ckpt)
     store.require_checkpoint(condition_name, wm.checkpoint_hash, ckpt)
@@ -161,7 +193,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
 
     def cell_env():
         env = make_env(
-            condition_name, image_size=wm.config.image_size, terminate_on_success=settings.early_stop, **goal
+            condition, image_size=wm.config.image_size, terminate_on_success=settings.early_stop, **goal
         )
         env.append_transform(InitTracker())
         return env

@@ -96,7 +96,8 @@ class Condition:
         table (str): the paper table it belongs to (``"I"`` primary, ``"II"`` compound), or
             ``"extra"``: a condition outside the paper's tables, registered on demand from its
             tokens the first time it is named (e.g. ``medium_maze/blur0.57``).
-        group (str): the row group of that table (``paper/tables.csv``).
+        group (str): the row group of that table: the task, or ``"compound"`` (the paper's tables
+            as numbers: ``docs/paper_tables.csv``).
         kind (str): ``none``, ``dynamics``, ``appearance``, ``task`` or ``compound``.
         base_kwargs (Mapping): keyword arguments of the task's env class.
         shifts (tuple of ShiftSpec): the transforms, in order.
@@ -145,7 +146,7 @@ class Task:
         goal_source (str or None): ``"module:function"`` giving start/goal pairs,
             ``f(condition, checkpoint_dir) -> env kwargs``; ``None``: the env draws its own.
         simulator (str): tasks sharing a simulator and state layout (``"maze"``, ``"push"``,
-            ``"cube"``): scripts that read states (``scripts/push_motion.py``) select by it.
+            ``"cube"``): scripts that read states (``scripts/diagnostics/push_motion.py``) select by it.
         table_group (bool): the family is a row group of Tables I-II (the report's groups, in
             registration order).
         success (str): ``"module:function"``, the benchmark's success test on states,
@@ -416,11 +417,12 @@ def list_conditions(pattern: str | None = None) -> list[str]:
     return names
 
 
-def make_env(name: str, seed: int | None = None, **env_kwargs):
+def make_env(condition: Condition | str, seed: int | None = None, **env_kwargs):
     """Builds the env of a condition: the task's env wrapped in its shifts.
 
     Args:
-        name (str): a registered condition name.
+        condition (Condition or str): a condition (as :func:`get_condition` gave it), or a
+            registered condition name.
         seed (int, optional): passed to ``env.set_seed`` (start/goal sampling and shift noise).
         **env_kwargs: env keyword arguments (e.g. ``image_size=32``), over the condition's own.
 
@@ -433,7 +435,8 @@ def make_env(name: str, seed: int | None = None, **env_kwargs):
         >>> env.reset()["pixels"].shape
         torch.Size([32, 32, 3])
     """
-    condition = get_condition(name)
+    if isinstance(condition, str):
+        condition = get_condition(condition)
     from torchrl.envs.transforms import Compose
 
     from envs.shifts import ShiftedEnv
@@ -455,11 +458,11 @@ for _task in (
          planning={"cost": "all", "proprio_weight": 1.0}, simulator="maze"),
     Task("pushobj", "envs.push:PushEnv", env_kwargs={"shape": "T"},
          variants={shape: {"shape": shape} for shape in PUSH_SHAPES}, train_variants=TRAIN_SHAPES,
-         explorer="envs.push:push_explorer", planning=_PUSH_PLANNING,
+         explorer="envs.push_explorer:push_explorer", planning=_PUSH_PLANNING,
          goal_source="envs.benchmark:push_goals", simulator="push",
          success="envs.push:push_success", success_tests=_PUSH_TESTS,
          object_features="envs.push:object_features"),
-    Task("pusht", "envs.push:PushEnv", env_kwargs={"shape": "T"}, explorer="envs.push:push_explorer",
+    Task("pusht", "envs.push:PushEnv", env_kwargs={"shape": "T"}, explorer="envs.push_explorer:push_explorer",
          planning=_PUSH_PLANNING, goal_source="envs.benchmark:push_goals", simulator="push",
          success="envs.push:push_success", success_tests=_PUSH_TESTS, object_features="envs.push:object_features"),
     # OGBench-Cube (Table IV): DINO-WM's objective, the last predicted frame. Its conditions are

@@ -1,8 +1,8 @@
 """The planning protocol's ceiling on a push task: CEM with the simulator, or a model of its states.
 
-    python -m scripts.oracle_planning --pairs CELL --cost state [--episodes 20]
-    python -m scripts.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
-    python -m scripts.oracle_planning --pairs CELL --cost reference --data data/pusht_mix \
+    python -m scripts.diagnostics.oracle_planning --pairs CELL --cost state [--episodes 20]
+    python -m scripts.diagnostics.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
+    python -m scripts.diagnostics.oracle_planning --pairs CELL --cost reference --data data/pusht_mix \
         [--agent-weight 1] [--schedule staged] [--episodes 50] [--json OUT.json]
 
 Replays the start/goal pairs of an evaluation cell (``CELL``: one arm's records of

@@ -1,7 +1,7 @@
 """What a push model's latent holds of the block, and what its predictor carries: a linear probe
 and the pose-dynamics diagnostic.
 
-    python -m scripts.pose_probe checkpoints/pusht --buffer data/pusht_mix/heldout \
+    python -m scripts.diagnostics.pose_probe checkpoints/pusht --buffer data/pusht_mix/heldout \
         [--reference data/pusht_mix] [--states 7000] [--windows 512] [--json OUT.json]
 
 **The probe.** Ridge regression from ``z_v`` of frames rendered at ``--states`` random states
@@ -16,7 +16,7 @@ the block's position read by the probe (a) from the encoder's latent of the last
 the predictor's 5-block open-loop rollout from the first frame with the executed actions (the
 model's own predictions fed back, as the planner imagines), against (c) "the block stays"
 (the first frame's true position); with ``--reference``, (d) the state reference's own 5-block
-error (:func:`scripts.oracle_planning.fit_state_dynamics`), the accuracy a model that plans
+error (:func:`scripts.diagnostics.oracle_planning.fit_state_dynamics`), the accuracy a model that plans
 reaches. Medians in px. The success tolerance is 20 px.
 """
 from __future__ import annotations
@@ -118,7 +118,7 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
            "rollout_px": err(predict_ridge(lin, pred_v[:, -1].reshape(n, -1).double().numpy())[:, 0:2]),
            "stays_px": err(batch["state"][:, 0, 2:4].double().numpy())}
     if reference is not None:
-        from scripts.oracle_planning import state_features
+        from scripts.diagnostics.oracle_planning import state_features
 
         feats = state_features(batch["state"][:, 0].double()).float()
         pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1]
@@ -147,7 +147,7 @@ def main(argv=None):
           f"{result['agent_px']:.1f} px (medians); the pose spans {100 * result['pose_share']:.1f}% of z_v's variance")
     reference = None
     if args.reference is not None:
-        from scripts.oracle_planning import fit_state_dynamics
+        from scripts.diagnostics.oracle_planning import fit_state_dynamics
 
         reference = fit_state_dynamics(args.reference)
     dyn = pose_dynamics(wm, lin, args.buffer, args.windows, reference=reference)
