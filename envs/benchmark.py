@@ -99,6 +99,7 @@ def run_cell(condition_name: str, arm_name: str, seed: int, settings: EvalSettin
             time, so those episodes are not batched).
     """
     torch.set_num_threads(settings.threads)
+    settings = settings.resolve()  # records carry the dtype the episodes were planned in, never "auto"
     store = RecordStore(out)
     played = store.cell(condition_name, arm_name, seed)  # the cell's file read once
     todo = [e for e in range(settings.episodes) if e not in played]

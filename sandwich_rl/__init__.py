@@ -5,6 +5,7 @@ from sandwich_rl.batched import play_episodes
 from sandwich_rl.stacked import EpisodeAdam, StackedResiduals
 from sandwich_rl.buffer import AdaptationBuffer
 from sandwich_rl.config import WorldModelConfig
+from sandwich_rl.hardware import choose_dtype, default_dtype, native_bf16
 from sandwich_rl.patch_model import PatchWorldModel, load_dinov2
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy
@@ -32,8 +33,11 @@ __all__ = [
     "StackedResiduals",
     "TestTimeAdapter",
     "WorldModelConfig",
+    "choose_dtype",
+    "default_dtype",
     "latent_prediction_errors",
     "load_dinov2",
     "make_arm",
+    "native_bf16",
     "play_episodes",
 ]

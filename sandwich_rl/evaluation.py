@@ -17,7 +17,7 @@ import math
 import os
 import subprocess
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 from pathlib import Path
 
@@ -26,6 +26,7 @@ import torch
 
 from sandwich_rl.adapter import TestTimeAdapter
 from sandwich_rl.arms import UPDATE_SCHEDULES
+from sandwich_rl.hardware import DTYPE_REQUESTS, choose_dtype
 from sandwich_rl.planner import LatentCEMPlanner
 from sandwich_rl.policy import AdaptivePlanningPolicy, episode_seed
 
@@ -41,7 +42,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-PLANNING_DTYPES = ("float32", "bfloat16")
+PLANNING_DTYPES = DTYPE_REQUESTS  # "auto": the device's own (sandwich_rl.hardware), made concrete by EvalSettings.resolve
 
 
 @dataclass(frozen=True)
@@ -66,10 +67,12 @@ class EvalSettings:
         planning: planner keyword arguments over the task's planning cost (for example
             ``{"proprio_weight": 10.0}``), for studies of the planning cost; as a tuple of
             ``(key, value)`` pairs, so the settings stay hashable.
-        planning_dtype: ``"float32"`` or ``"bfloat16"``: the dtype of the planner's imagined
-            rollouts (:class:`~sandwich_rl.LatentCEMPlanner` ``autocast_dtype``; costs are
-            compared in fp32). Every record carries it, and a grid does not resume in another.
-            The ``cpu`` preset plans in bf16 (the grids recorded before it in fp32).
+        planning_dtype: ``"float32"``, ``"bfloat16"`` or ``"auto"``: the dtype of the planner's
+            imagined rollouts (:class:`~sandwich_rl.LatentCEMPlanner` ``autocast_dtype``; costs are
+            compared in fp32). ``"auto"`` (the ``cpu`` preset's) is bf16 where the CPU computes it
+            natively (AMX or AVX-512 BF16) and fp32 elsewhere (:func:`~sandwich_rl.hardware.choose_dtype`),
+            made concrete by :meth:`resolve` when a run starts. Every record carries the concrete
+            dtype, and a grid does not resume in another.
         planning_compile: run the planner's imagined rollouts through :func:`torch.compile`
             (:class:`~sandwich_rl.LatentCEMPlanner` ``compile``; tens of seconds of compiling per
             context length in each worker process). Recorded and pinned like the dtype: a compiled
@@ -113,7 +116,24 @@ class EvalSettings:
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
+        if self.planning_dtype == "auto":
+            raise ValueError('planning_dtype "auto" is made a dtype by EvalSettings.resolve() when a run starts')
         return None if self.planning_dtype == "float32" else getattr(torch, self.planning_dtype)
+
+    def resolve(self, device: str | torch.device = "cpu") -> EvalSettings:
+        """These settings with ``planning_dtype="auto"`` made the dtype ``device`` computes fastest
+        (:func:`~sandwich_rl.hardware.choose_dtype`, logged with its reason); an explicit dtype is kept.
+
+        Examples:
+            >>> EVAL_PRESETS["cpu"].resolve().planning_dtype in ("float32", "bfloat16")
+            True
+            >>> EVAL_PRESETS["smoke"].resolve() is EVAL_PRESETS["smoke"]
+            True
+        """
+        if self.planning_dtype != "auto":
+            return self
+        dtype = choose_dtype("auto", device, "planning")
+        return replace(self, planning_dtype=str(dtype).removeprefix("torch."))
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -135,8 +155,9 @@ SETTINGS_BEFORE_OPTIONS = {  # what a grid pinned before each of these options e
 
 EVAL_PRESETS = {
     "smoke": EvalSettings(episodes=2, seeds=(0,), cycles=3, num_candidates=16, top_k=4, optim_steps=2, horizon=3),
-    # bf16 planned as well as fp32 on 400 paired episodes: two maze models, Frozen and Sandwich (docs/results.md)
-    "cpu": EvalSettings(episodes=10, seeds=(0, 1), planning_dtype="bfloat16"),
+    # bf16 planned as well as fp32 on 400 paired episodes (docs/results.md), but is fast only where the CPU
+    # computes it natively: "auto" plans in it there and in fp32 elsewhere
+    "cpu": EvalSettings(episodes=10, seeds=(0, 1), planning_dtype="auto"),
     "paper": EvalSettings(episodes=50, seeds=(0, 1, 2, 3, 4)),
 }
 
@@ -326,6 +347,7 @@ def build_policy(arm, settings: EvalSettings, seed: int, planning: dict | None =
         >>> policy.planner.num_candidates, policy.planner.horizon, policy.planner.cost
         (16, 3, 'all')
     """
+    settings = settings.resolve()
     planner = LatentCEMPlanner(
         arm.model,
         num_candidates=settings.num_candidates,

@@ -26,3 +26,16 @@ def checkpoints(tmp_path_factory):
     for name in ("medium_maze", "pusht"):
         JEPAWorldModel("tiny").save(root / name)
     return root
+
+
+@pytest.fixture
+def cpu_reports(monkeypatch):
+    """Makes torch report another kind of CPU to the dtype defaults (``sandwich_rl.hardware``):
+    ``cpu_reports("AVX2")``, ``cpu_reports("AVX512", amx=True)``."""
+
+    def report(capability, amx=False, avx512_bf16=False):
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+
+    return report
