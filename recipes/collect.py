@@ -82,6 +82,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs as conditions  # noqa: E402
 from envs.push import SHAPES, STATE_DIM, PushEnv  # noqa: E402
 from envs.registry import get_task, list_tasks, resolve  # noqa: E402
+from sandwich_rl.cli import at_least  # noqa: E402
 from sandwich_rl.data import PROGRESS_FILE  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.policy import episode_seed  # noqa: E402
@@ -207,13 +208,13 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", choices=list_tasks(), help="default: medium_maze, or the condition's")
     parser.add_argument("--condition", help="collect under this registered condition's shifts")
-    parser.add_argument("--episodes", type=int, default=1600)
-    parser.add_argument("--blocks-per-episode", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episodes", type=at_least(1), default=1600)
+    parser.add_argument("--blocks-per-episode", type=at_least(1), default=20)
+    parser.add_argument("--seed", type=at_least(0), default=0)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--heldout-fraction", type=float, default=0.0)
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--checkpoint-every", type=int, default=50, help="trajectories")
+    parser.add_argument("--image-size", type=at_least(1), default=64)
+    parser.add_argument("--checkpoint-every", type=at_least(1), default=50, help="trajectories")
     parser.add_argument("--push-speed", type=float, nargs=2, metavar=("LO", "HI"),
                         help="push tasks: the pusher's speed range in px per low-level step (default 15 40)")
     parser.add_argument("--action-noise", type=float, nargs=2, metavar=("LO", "HI"),
@@ -222,7 +223,7 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
                         help="push tasks: trajectories of this checkpoint's Frozen CEM planner, not the explorer")
     parser.add_argument("--planner-goals", type=Path, metavar="BUFFER",
                         help="with --planner: the buffer whose trajectories give the start/goal pairs")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (the planner's)")
+    parser.add_argument("--threads", type=at_least(1), default=1, help="torch threads (the planner's)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.condition is not None:

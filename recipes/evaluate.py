@@ -47,8 +47,10 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl import ARM_SPECS, ARMS, UPDATE_SCHEDULES, CheckpointError, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
+from sandwich_rl.cli import at_least  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, SETTINGS_BEFORE_OPTIONS, RecordStore  # noqa: E402
+from sandwich_rl.hardware import choose_dtype  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.loggers import EXPERIMENT, LOGGERS, make_logger  # noqa: E402
 from sandwich_rl.offline import read_provenance  # noqa: E402
@@ -62,9 +64,9 @@ def parse_args(argv=None):
     p.add_argument("--conditions", nargs="+", default=["medium_maze/damping50x"])
     p.add_argument("--arms", nargs="+", default=["frozen", "sandwich"], choices=ARMS)
     p.add_argument("--preset", default="cpu", choices=sorted(EVAL_PRESETS))
-    p.add_argument("--seeds", nargs="+", type=int, help="override the preset's seeds")
-    p.add_argument("--episodes", type=int, help="override the preset's episodes per seed")
-    p.add_argument("--cycles", type=int, help="override the preset's cycle budget")
+    p.add_argument("--seeds", nargs="+", type=at_least(0), help="override the preset's seeds")
+    p.add_argument("--episodes", type=at_least(1), help="override the preset's episodes per seed")
+    p.add_argument("--cycles", type=at_least(1), help="override the preset's cycle budget")
     p.add_argument("--reset", choices=["episode", "never"], help="adapter reset mode (default: episode)")
     p.add_argument("--no-early-stop", action="store_true", help="play every cycle even after success")
     p.add_argument("--init-params", type=Path,
@@ -74,9 +76,10 @@ def parse_args(argv=None):
     p.add_argument("--planning", type=json.loads, default={},
                    help='JSON planner arguments over the task\'s own, e.g. \'{"proprio_weight": 10}\'')
     p.add_argument("--planning-dtype", choices=PLANNING_DTYPES,
-                   help="dtype of the planner's imagined rollouts (default: the preset's, bfloat16 for cpu, float32 "
-                        "for smoke and paper; the grids recorded before bf16 was the cpu default resume only with "
-                        "float32); recorded in every record")
+                   help="dtype of the planner's imagined rollouts (default: the preset's: auto for cpu, float32 for "
+                        "smoke and paper). auto is bfloat16 where the CPU computes it natively (AMX or AVX-512 "
+                        "BF16) and float32 elsewhere, where bf16 is emulated and several times slower; a grid "
+                        "resumes in the dtype its records pin. Recorded in every record")
     p.add_argument("--compile-planner", action=argparse.BooleanOptionalAction, default=None,
                    help="run the planner's imagined rollouts through torch.compile (default: the preset's, off; "
                         "40-110 s of compiling per worker and model type, then 1.1-1.3x faster bf16 cycles, "
@@ -88,13 +91,15 @@ def parse_args(argv=None):
     p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--backend", choices=["inprocess", "process", "ray"], default="inprocess")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--batch-episodes", type=int, default=1,
+    p.add_argument("--workers", type=at_least(1),
+                   help="worker processes of --backend process (default: the cores this process may use over "
+                        "--threads; the records do not depend on it)")
+    p.add_argument("--batch-episodes", type=at_least(1), default=1,
                    help="play this many episodes of a cell together (frozen and Sandwich arms): one predictor "
                         "batch for all their candidates; records equal sequential ones to float tolerance")
     p.add_argument("--ray-address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local instance)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per cell")
-    p.add_argument("--video", type=int, default=0, metavar="N",
+    p.add_argument("--threads", type=at_least(1), default=1, help="torch threads per cell")
+    p.add_argument("--video", type=at_least(0), default=0, metavar="N",
                    help="write the first N episodes of each cell as GIFs under OUT/videos (observed | goal, per cycle)")
     p.add_argument("--logger", default="csv", choices=LOGGERS,
                    help="TorchRL logger of every episode's success, final distance, cycles and adaptation loss "
@@ -201,6 +206,7 @@ def main(argv=None):
     settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None},
                        early_stop=not args.no_early_stop, online=not args.no_online,
                        planning=tuple(sorted(args.planning.items())))
+    settings = replace(settings, planning_dtype=planning_dtype(settings.planning_dtype, args.out / "grid.json"))
     try:
         LatentCEMPlanner(JEPAWorldModel("tiny"), **dict(settings.planning))  # refuse a typo now
     except (TypeError, ValueError) as e:
@@ -222,6 +228,22 @@ def main(argv=None):
             "checkpoints": str(args.checkpoints)}
     with command_lock(args.out, "evaluation", min_free_mb=20):
         _run_grid(args, settings, conditions, grid, spec, argv)
+
+
+def planning_dtype(requested: str, grid_file: Path) -> str:
+    """The dtype the grid plans in: ``auto`` is the CPU's own (:func:`sandwich_rl.hardware.choose_dtype`,
+    logged with its reason), or, resuming, the dtype the grid's records pin; bf16 where the CPU only
+    emulates it is warned about, with what to pass instead."""
+    pinned = json.loads(grid_file.read_text()).get("settings", {}).get(
+        "planning_dtype", SETTINGS_BEFORE_OPTIONS["planning_dtype"]) if grid_file.exists() else None
+    hint = "--planning-dtype float32 plans in float32"
+    if pinned == "bfloat16":
+        hint = (f"{grid_file.parent}'s records pin bfloat16, so --planning-dtype float32 starts a new grid "
+                "in another --out")
+    if requested == "auto" and pinned is not None:
+        log.info("planning in %s: the dtype %s pins", pinned, grid_file)
+        requested = pinned
+    return str(choose_dtype(requested, "cpu", "planning", hint=hint)).removeprefix("torch.")
 
 
 def _run_grid(args, settings, conditions, grid, spec, argv):
@@ -297,7 +319,9 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
                      on_episode=lambda r: (bar.update(1), log_records([r])), batch_episodes=args.batch_episodes,
                      video=args.video)
     elif args.backend == "process":
-        with ProcessPoolExecutor(args.workers, initializer=_exit_with, initargs=(os.getpid(),)) as pool:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        workers = args.workers or max(1, cores // settings.threads)
+        with ProcessPoolExecutor(workers, initializer=_exit_with, initargs=(os.getpid(),)) as pool:
             pending = {pool.submit(_cell, job) for job in jobs}
             while pending:
                 finished, pending = wait(pending, timeout=PROGRESS_POLL_S, return_when=FIRST_COMPLETED)

@@ -34,6 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import ARMS, JEPAWorldModel, make_arm  # noqa: E402
+from sandwich_rl.cli import at_least  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
 from sandwich_rl.offline import fit_arm, save_arm_parameters  # noqa: E402
 
@@ -45,13 +46,13 @@ def parse_args(argv=None):
     p.add_argument("--checkpoint", type=Path, required=True, help="world-model checkpoint directory")
     p.add_argument("--buffer", type=Path, required=True, help="buffer directory of recipes/collect.py")
     p.add_argument("--arm", default="sandwich", choices=[a for a in ARMS if a != "frozen"])
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=64, help="windows of K + 1 frames per step")
-    p.add_argument("--max-transitions", type=int, help="fit on at most this many transitions (whole trajectories)")
+    p.add_argument("--epochs", type=at_least(1), default=20)
+    p.add_argument("--batch-size", type=at_least(1), default=64, help="windows of K + 1 frames per step")
+    p.add_argument("--max-transitions", type=at_least(1), help="fit on at most this many transitions (whole trajectories)")
     p.add_argument("--val-fraction", type=float, default=0.2, help="fraction of trajectories held out")
-    p.add_argument("--patience", type=int, default=3, help="epochs without improvement before stopping")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--patience", type=at_least(0), default=3, help="epochs without improvement before stopping")
+    p.add_argument("--seed", type=at_least(0), default=0)
+    p.add_argument("--threads", type=at_least(1), default=1)
     p.add_argument("--out", type=Path, required=True)
     return p.parse_args(argv)
 

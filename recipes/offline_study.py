@@ -47,6 +47,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from sandwich_rl import JEPAWorldModel, make_arm  # noqa: E402
+from sandwich_rl.cli import at_least  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
@@ -70,25 +71,25 @@ def parse_args(argv=None):
     p.add_argument("--conditions", nargs="+", default=["pusht/kv2x", "medium_maze/damping50x"])
     p.add_argument("--checkpoints", type=Path, default=Path("checkpoints"))
     p.add_argument("--data", type=Path, default=Path("data/shifted"), help="where the shifted buffers live")
-    p.add_argument("--collect-episodes", type=int, default=200, help="trajectories per shifted buffer")
-    p.add_argument("--blocks-per-episode", type=int, default=20)
+    p.add_argument("--collect-episodes", type=at_least(1), default=200, help="trajectories per shifted buffer")
+    p.add_argument("--blocks-per-episode", type=at_least(1), default=20)
     p.add_argument("--collect-args", default="",
                    help="more recipes/collect.py options for the shifted buffers, e.g. '--push-speed 3 8' to "
                         "record pushes like the checkpoint's training data")
     p.add_argument("--arms", nargs="+", default=["sandwich", "predlast", "predfirst", "lora"])
-    p.add_argument("--sizes", nargs="+", type=int, default=[200, 400, 800, 1600, 3200],
+    p.add_argument("--sizes", nargs="+", type=at_least(1), default=[200, 400, 800, 1600, 3200],
                    help="--max-transitions of the fits")
-    p.add_argument("--eval-size", type=int, help="transitions of the Sandwich fit planned with (default: the largest)")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--eval-size", type=at_least(1), help="transitions of the Sandwich fit planned with (default: the largest)")
+    p.add_argument("--epochs", type=at_least(1), default=20)
+    p.add_argument("--batch-size", type=at_least(1), default=64)
     p.add_argument("--val-fraction", type=float, default=0.2)
-    p.add_argument("--patience", type=int, default=3)
-    p.add_argument("--seed", type=int, default=0, help="collection, split and fit seed")
+    p.add_argument("--patience", type=at_least(0), default=3)
+    p.add_argument("--seed", type=at_least(0), default=0, help="collection, split and fit seed")
     p.add_argument("--preset", default="cpu", choices=sorted(EVAL_PRESETS))
-    p.add_argument("--episodes", type=int, help="override the preset's episodes per seed")
-    p.add_argument("--seeds", nargs="+", type=int, help="override the preset's evaluation seeds")
+    p.add_argument("--episodes", type=at_least(1), help="override the preset's episodes per seed")
+    p.add_argument("--seeds", nargs="+", type=at_least(0), help="override the preset's evaluation seeds")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=at_least(1), default=1)
     p.add_argument("--out", type=Path, default=Path("results/offline/main"))
     return p.parse_args(argv)
 

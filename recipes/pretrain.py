@@ -8,7 +8,7 @@ Usage::
 Teacher-forced next-step latent prediction over windows of K + 1 = 4 frames (frameskip 5 is
 in the data: one frame per action block), MSE on the visual + proprio dims, plus VCReg on
 ``z_v`` and ``z_p``. VCReg rather than SIGReg: it is two hinge/covariance terms with the
-weights (10, 1) that planned the Medium Maze on this machine (SPEC §8), and it needs no
+weights (10, 1) that planned the Medium Maze on this machine, and it needs no
 projections or extra hyper-parameters. Targets are not detached (end-to-end, as that run).
 
 ``--reconstruction-weight W`` (default 0: off) adds ``W`` times the pixel MSE of a training-only
@@ -55,10 +55,12 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
+from sandwich_rl.cli import at_least  # noqa: E402
 from envs.push import DEFAULT_PUSH_SPEED  # noqa: E402
 from sandwich_rl.data import (action_statistics, collect_config, load_buffer, proprio_statistics,  # noqa: E402
                               read_rows, trajectory_arrays)
 from envs.benchmark import GOAL_TRAJECTORIES  # noqa: E402
+from sandwich_rl.hardware import choose_dtype  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.loggers import LOGGERS, make_logger, read_csv, truncate_csv  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
@@ -72,11 +74,11 @@ def parse_args(argv=None):
     p.add_argument("--data", type=Path, required=True, help="buffer dir of recipes/collect.py")
     p.add_argument("--preset", default="cpu-maze")
     p.add_argument("--config-override", default="{}", help="JSON dict of WorldModelConfig fields")
-    p.add_argument("--steps", type=int, default=5000)
-    p.add_argument("--batch-size", type=int, default=64, help="windows of K + 1 frames per step")
+    p.add_argument("--steps", type=at_least(1), default=5000)
+    p.add_argument("--batch-size", type=at_least(1), default=64, help="windows of K + 1 frames per step")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--warmup", type=int, default=200)
+    p.add_argument("--warmup", type=at_least(0), default=200)
     p.add_argument("--variance-weight", type=float, default=10.0)
     p.add_argument("--covariance-weight", type=float, default=1.0)
     p.add_argument("--visual-variance-weight", type=float, default=None,
@@ -100,7 +102,7 @@ def parse_args(argv=None):
     p.add_argument("--action-stats", choices=["identity", "fit"], default="identity",
                    help="fit: standardise actions with the training data's mean and std, stored in the "
                         "checkpoint; the planner samples in those units (identity: raw units)")
-    p.add_argument("--rollout-steps", type=int, default=0,
+    p.add_argument("--rollout-steps", type=at_least(0), default=0,
                    help="add the latent error of open-loop rollouts this many blocks deep (the planner's "
                         "horizon is 5); windows then hold max(K, H) + 1 frames")
     p.add_argument("--straightening-weight", type=float, default=0.0,
@@ -109,18 +111,20 @@ def parse_args(argv=None):
     p.add_argument("--goal-data", type=Path, default=None, metavar="HELDOUT_BUFFER",
                    help="held-out buffer whose trajectories evaluation draws start/goal pairs from "
                         "(default: --data/heldout); e.g. a fixed goal set shared by models trained on other data")
-    p.add_argument("--val-windows", type=int, default=512)
-    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--val-windows", type=at_least(1), default=512)
+    p.add_argument("--val-every", type=at_least(1), default=250)
     p.add_argument("--logger", default="csv", choices=LOGGERS,
                    help="TorchRL logger of losses, held-out error, learning rate and step time (csv: RUN_DIR/logs/scalars)")
-    p.add_argument("--autocast", choices=["none", "bfloat16"], default="bfloat16",
+    p.add_argument("--autocast", choices=["auto", "none", "bfloat16"], default="auto",
                    help="run the training forward passes and the loss under autocast in this dtype (the "
-                        "weights, AdamW and the held-out error stay fp32; 1.6x faster per step on this CPU with "
-                        "the same held-out curve, docs/results.md); recorded in the checkpoint's card. The "
-                        "shipped checkpoints were trained with 'none' (their commands say so)")
-    p.add_argument("--ckpt-every", type=int, default=250)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+                        "weights, AdamW and the held-out error stay fp32). auto (default): bfloat16 where the CPU "
+                        "computes it natively (AMX or AVX-512 BF16: 1.6x faster per step there, the same held-out "
+                        "curve, docs/results.md), none elsewhere (emulated bf16 is several times slower); a run "
+                        "resumes in its own. Recorded in args.json and the checkpoint's card. The shipped "
+                        "checkpoints were trained with 'none' (their commands say so)")
+    p.add_argument("--ckpt-every", type=at_least(1), default=250)
+    p.add_argument("--seed", type=at_least(0), default=0)
+    p.add_argument("--threads", type=at_least(1), default=2)
     p.add_argument("--run-dir", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True, help="where the final checkpoint goes")
     return p.parse_args(argv)
@@ -256,13 +260,25 @@ def _pretrain(args, argv):
     torch.set_num_threads(args.threads)
     run_dir = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
-    arg_record = {k: str(v) for k, v in vars(args).items() if k not in ("threads", "logger")}
     args_file = run_dir / "args.json"
+    stored = json.loads(args_file.read_text()) if args_file.exists() else None
+    requested = {"none": "float32"}.get(args.autocast, args.autocast)
+    hint = "--autocast none trains in float32"
+    if stored is not None and stored.get("autocast") == "bfloat16":
+        hint = f"{run_dir} trained in bfloat16 so far, so --autocast none starts a new run in another --run-dir"
+    if requested == "auto" and stored is not None:  # a run resumes in the dtype it trained in
+        requested = "bfloat16" if stored.get("autocast") == "bfloat16" else "float32"
+    try:
+        dtype = choose_dtype(requested, torch.get_default_device(), "training", hint=hint)
+    except ValueError as e:
+        raise SystemExit(f"--autocast: {e}") from None
+    args.autocast = "bfloat16" if dtype == torch.bfloat16 else "none"  # recorded as chosen, never "auto"
+    arg_record = {k: str(v) for k, v in vars(args).items() if k not in ("threads", "logger")}
     defaults = {k: str(v) for k, v in vars(parse_args(["--data", "-", "--run-dir", "-", "--out", "-"])).items()}
     # a run recorded before an option existed ran with what that option does when it is off
     # (--autocast defaulted to none until bf16 was shown to train alike)
     defaults.update(autocast="none")
-    previous = {**{k: defaults[k] for k in arg_record}, **json.loads(args_file.read_text())} if args_file.exists() else None
+    previous = {**{k: defaults[k] for k in arg_record}, **stored} if stored is not None else None
     if previous is not None and previous != arg_record:
         changed = ", ".join(f"--{k.replace('_', '-')} {previous.get(k)} (now {v})" for k, v in arg_record.items()
                             if previous.get(k) != v)

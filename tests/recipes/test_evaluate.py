@@ -1,5 +1,6 @@
 import importlib.util
 import json
+import logging
 import os
 import runpy
 import sys
@@ -132,8 +133,10 @@ def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_pa
         evaluate(monkeypatch, *base[:-1], tmp_path / "typo", "--planning", '{"proprio_wieght": 7.0}')
 
 
-def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypatch, tmp_path, checkpoints):
+def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypatch, tmp_path, checkpoints, cpu_reports):
     import torch
+
+    cpu_reports("AVX512", amx=True)  # bf16 without the warning of a CPU that emulates it (tested below)
     from dataclasses import replace
 
     from sandwich_rl.arms import make_arm
@@ -152,6 +155,38 @@ def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypat
     evaluate(monkeypatch, *base[:-1], tmp_path / "bf16", "--planning-dtype", "bfloat16")
     assert [r["planning_dtype"] for r in RecordStore(tmp_path).load()] == ["float32"]
     assert [r["planning_dtype"] for r in RecordStore(tmp_path / "bf16").load()] == ["bfloat16"]
+
+
+def test_the_default_dtype_follows_the_cpu_and_a_grid_resumes_in_the_one_it_pins(
+        monkeypatch, tmp_path, checkpoints, cpu_reports, caplog):
+    def grid(out, episodes=1, dtype="auto"):
+        evaluate(monkeypatch, "--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke",
+                 "--episodes", episodes, "--checkpoints", checkpoints, "--planning-dtype", dtype, "--out", tmp_path / out)
+        return [r["planning_dtype"] for r in RecordStore(tmp_path / out).load()]
+
+    caplog.set_level(logging.INFO)
+    cpu_reports("AVX512", amx=True)
+    assert grid("amx") == ["bfloat16"]
+    assert "planning in bfloat16: this CPU has native bf16 (AMX" in caplog.text
+    cpu_reports("AVX2")
+    assert grid("avx2") == ["float32"]
+    assert "planning in float32: this CPU has no native bf16 (AVX2" in caplog.text
+    # the AMX machine's grid, grown on the AVX2 one: its records pin bf16, which plans slowly here
+    with pytest.warns(UserWarning, match=r"planning in bfloat16 although this CPU has no native bf16 \(AVX2.*"
+                                         r"several times slower.*records pin bfloat16, so --planning-dtype float32 "
+                                         r"starts a new grid in another --out"):
+        assert grid("amx", episodes=2) == ["bfloat16"] * 2
+    with pytest.raises(SystemExit, match=r"differs in settings\.planning_dtype 'bfloat16' -> 'float32'"):
+        grid("amx", dtype="float32")
+
+
+@pytest.mark.parametrize("option, value", [("--episodes", 0), ("--cycles", 0), ("--workers", 0), ("--threads", 0),
+                                           ("--batch-episodes", 0), ("--video", -1), ("--seeds", -1)])
+def test_counts_that_cannot_mean_anything_are_refused_naming_the_option(monkeypatch, tmp_path, capsys, option, value):
+    with pytest.raises(SystemExit) as e:
+        evaluate(monkeypatch, option, value, "--out", tmp_path)
+    assert e.value.code == 2 and f"argument {option}" in capsys.readouterr().err
+    assert not (tmp_path / "grid.json").exists()
 
 
 def test_a_compiled_planner_is_asked_for_recorded_and_pinned(monkeypatch, tmp_path, checkpoints):

@@ -1,4 +1,5 @@
 import json
+import logging
 import runpy
 import sys
 from pathlib import Path
@@ -165,7 +166,8 @@ def test_reconstruction_term_is_logged_and_resumes_exactly(monkeypatch, tmp_path
     assert not any(k.startswith("decoder") for k in a)
 
 
-def test_bf16_autocast_trains_is_recorded_and_is_not_resumed_in_fp32(monkeypatch, tmp_path, data):
+def test_bf16_autocast_trains_is_recorded_and_is_not_resumed_in_fp32(monkeypatch, tmp_path, data, cpu_reports):
+    cpu_reports("AVX512", amx=True)  # bf16 without the warning of a CPU that emulates it (tested below)
     run(monkeypatch, "pretrain.py", "--data", data, "--preset", "cpu-push", "--config-override", TINY,
         "--steps", 2, "--batch-size", "4", "--val-windows", "4", "--val-every", "2", "--warmup", "2",
         "--threads", "1", "--autocast", "bfloat16", "--run-dir", tmp_path / "r", "--out", tmp_path / "bf16")
@@ -190,8 +192,37 @@ def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkey
     del old["autocast"]  # a run from before bf16 training: it trained in fp32
     args_file.write_text(json.dumps(old))
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2, "--autocast", "none")  # no refusal
+    args_file.write_text(json.dumps(old))
+    pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)  # the default resumes it in its own fp32
     with pytest.raises(SystemExit, match="--autocast none \\(now bfloat16\\)"):
-        pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
+        pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2, "--autocast", "bfloat16")
+
+
+def test_the_default_autocast_follows_the_cpu_and_a_run_resumes_in_its_own(monkeypatch, tmp_path, data,
+                                                                           cpu_reports, caplog):
+    recorded = lambda run: json.loads((tmp_path / run / "args.json").read_text())["autocast"]  # noqa: E731
+    caplog.set_level(logging.INFO)
+    cpu_reports("AVX512", amx=True)
+    pretrain(monkeypatch, data, tmp_path / "amx", tmp_path / "c_amx", 2)
+    assert recorded("amx") == "bfloat16" and "training in bfloat16: this CPU has native bf16 (AMX" in caplog.text
+    cpu_reports("AVX2")
+    pretrain(monkeypatch, data, tmp_path / "avx2", tmp_path / "c_avx2", 2)
+    assert recorded("avx2") == "none" and "training in float32: this CPU has no native bf16 (AVX2" in caplog.text
+    # the AMX machine's run, trained further on the AVX2 one: in its own bf16, slowly, and the warning says why
+    with pytest.warns(UserWarning, match=r"training in bfloat16 although this CPU has no native bf16 \(AVX2.*"
+                                         r"several times slower.*--autocast none starts a new run in another --run-dir"):
+        pretrain(monkeypatch, data, tmp_path / "amx", tmp_path / "c_amx", 2)
+    assert recorded("amx") == "bfloat16"
+
+
+@pytest.mark.parametrize("option, value", [("--steps", 0), ("--steps", -5), ("--batch-size", 0), ("--threads", 0),
+                                           ("--val-every", 0), ("--rollout-steps", -1)])
+def test_counts_that_cannot_mean_anything_are_refused_naming_the_option(monkeypatch, tmp_path, capsys, option, value):
+    with pytest.raises(SystemExit) as e:
+        run(monkeypatch, "pretrain.py", "--data", tmp_path, "--run-dir", tmp_path / "r", "--out", tmp_path / "c",
+            option, value)
+    assert e.value.code == 2 and f"argument {option}: must be at least" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
 
 
 def test_patch_token_model_pretrains_from_a_cube_buffer(monkeypatch, tmp_path):
