@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import time
 from pathlib import Path
 
@@ -103,6 +104,9 @@ def main():
     p.add_argument("--cycles", type=int, default=6, help="CEM cycles per process")
     p.add_argument("--steps", type=int, default=30, help="training steps per process")
     args = p.parse_args()
+    from sandwich_rl.hardware import describe
+
+    print(f"CPU: {describe('cpu')}; {os.cpu_count()} cores")
     for name, work, amount, unit in (("planning", _planning, args.cycles, "cycles/s"),
                                      ("training", _training, args.steps, "steps/s")):
         base = measure(work, amount, 1, 1)

@@ -25,7 +25,9 @@ Shares are of the episode's wall time; "× fp32" is the wall time per episode, a
 relative to the same arm's fp32 episodes in this run (per cycle is the cleaner ratio: an episode that
 reaches its goal early plays fewer cycles). Run it on an otherwise idle machine; the load average
 before and after is printed with the table. With ``--json`` each finished row is written at once and
-a rerun with the same arguments and file resumes after the rows already there.
+a rerun with the same arguments and file resumes after the rows already there. The first line names
+the CPU, its capability and whether it computes bf16 natively (where it does not, the bf16 rows are
+several times slower than fp32, not faster).
 """
 from __future__ import annotations
 
@@ -33,7 +35,6 @@ import argparse
 import contextlib
 import json
 import os
-import platform
 import tempfile
 import time
 from collections import defaultdict
@@ -41,6 +42,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
+
+from sandwich_rl.hardware import describe
 
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("planning", "encoding", "adaptation", "simulation + rendering")
@@ -82,16 +85,6 @@ def timers(totals: dict, conditions, calls: dict | None = None):
     finally:
         for cls, name, original in saved:
             setattr(cls, name, original)
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 VARIANTS = ("float32", "bfloat16", "float32+compile", "bfloat16+compile")
@@ -144,9 +137,9 @@ def main(argv=None) -> list[dict]:
         row = next((r for r in done if (r["condition"], r["arm"], r["dtype"]) == key), None)
         rows.append(row or measure(*key, args.episodes))
         if args.json:
-            args.json.write_text(json.dumps({"cpu": cpu_model(), "torch": torch.__version__, "rows": rows}, indent=1))
+            args.json.write_text(json.dumps({"cpu": describe("cpu"), "torch": torch.__version__, "rows": rows}, indent=1))
     load_after = os.getloadavg()
-    print(f"{cpu_model()}; torch {torch.__version__}; 1 thread; {args.episodes} paired episodes per row (seed 0); "
+    print(f"{describe('cpu')}; torch {torch.__version__}; 1 thread; {args.episodes} paired episodes per row (seed 0); "
           f"1-min load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
     head = ["condition", "arm", "dtype", "s/episode", "ms/cycle", "× fp32 (episode)", "× fp32 (cycle)",
             "success"] + list(rows[0]["shares"])

@@ -6,8 +6,9 @@
 window (one predictor call per step, reward = -MSE to the goal latent, the (5, 2) action block
 flattened to 10); (b) CEM re-implemented with every window rebuilt and run through the full
 predictor; (c) :class:`LatentCEMPlanner` fp32; (d) the same under bf16 autocast. All times are
-from this run; ratios are to (a). The CPU's model and its fp32 and bf16 matrix-product peaks head
-the output; each predictor call's rate is read against the peak of its own dtype, and against the rate its
+from this run; ratios are to (a). The CPU's model, its capability and whether it computes bf16
+natively (what the dtype defaults follow: ``sandwich_rl.hardware``), and its fp32 and bf16
+matrix-product peaks head the output; each predictor call's rate is read against the peak of its own dtype, and against the rate its
 own matrix products reach alone at the shapes a call gives them (small row counts: the square
 peak is not what these shapes can reach). ``--compile``
 adds eager against ``torch.compile`` for the rollout call, timed alternately.
@@ -27,6 +28,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules.planners import CEMPlanner
 
 from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
+from sandwich_rl.hardware import describe
 
 CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "medium_maze"
 
@@ -139,18 +141,6 @@ def time_breakdown(fn) -> dict:
     return shares
 
 
-def cpu_model() -> str:
-    """The CPU's model name and its bf16 matrix instructions, as /proc/cpuinfo gives them."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "unknown CPU"
-    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
-    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
-    isa = [f for f in ("avx512_bf16", "amx_bf16") if f in flags]
-    return f"{name} ({', '.join(isa) or 'no bf16 matrix instructions'})"
-
-
 def matmul_peaks() -> dict:
     """GFLOP/s of one 2048^2 square product per dtype, on the current threads."""
     peaks = {}
@@ -260,7 +250,7 @@ def main():
     args = parser.parse_args()
     torch.set_num_threads(1)
     peaks = matmul_peaks()
-    print(f"CPU: {cpu_model()}; threads: {torch.get_num_threads()}; matmul peak (2048^2 square): "
+    print(f"CPU: {describe('cpu')}; threads: {torch.get_num_threads()}; matmul peak (2048^2 square): "
           f"fp32 {peaks[torch.float32]:.0f}, bf16 {peaks[torch.bfloat16]:.0f} GFLOP/s "
           f"(bf16/fp32 {peaks[torch.bfloat16] / peaks[torch.float32]:.1f}x)")
     peak = peaks
