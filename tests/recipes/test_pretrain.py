@@ -182,7 +182,7 @@ def test_bf16_autocast_trains_is_recorded_and_is_not_resumed_in_fp32(monkeypatch
         pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2, "--autocast", "none")
 
 
-def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkeypatch, tmp_path, data):
+def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkeypatch, tmp_path, data, cpu_reports):
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)
     args_file = tmp_path / "r" / "args.json"
     old = json.loads(args_file.read_text())
@@ -194,6 +194,7 @@ def test_a_run_recorded_before_an_option_existed_resumes_with_its_default(monkey
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2, "--autocast", "none")  # no refusal
     args_file.write_text(json.dumps(old))
     pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2)  # the default resumes it in its own fp32
+    cpu_reports("AVX512", amx=True)  # bf16 without the warning of a CPU that emulates it
     with pytest.raises(SystemExit, match="--autocast none \\(now bfloat16\\)"):
         pretrain(monkeypatch, data, tmp_path / "r", tmp_path / "c", 2, "--autocast", "bfloat16")
 
