@@ -108,6 +108,10 @@ def parse_args(argv=None):
                         "weight times the MSE of the block / object_scale against the task's object_features of each "
                         "frame's simulator state (the push tasks: the block's pose). A state-grounded encoder, a "
                         "departure from self-supervised pretraining (docs/pushing.md); planning reads no state")
+    p.add_argument("--rest-scale", type=float, default=1.0,
+                   help="with --freeze-encoder on a model with an object block: multiply the rest of z_v (its "
+                        "LayerNorm's affine) by this before training, so that the object block carries the "
+                        "prediction loss and the planner's distance (0.05: the block holds ~99%% of z_v's energy)")
     p.add_argument("--straightening-weight", type=float, default=0.0,
                    help="weight of the temporal-straightening term on z_v (1 - cos of consecutive "
                         "latent differences; 0.1 in its paper)")
@@ -337,6 +341,14 @@ def _pretrain(args, argv):
             model.action_encoder.mean.copy_(a_mean.repeat(config.frameskip))
             model.action_encoder.std.copy_(a_std.repeat(config.frameskip))
         log.info("action statistics: mean %s, std %s", a_mean.tolist(), a_std.tolist())
+    if args.rest_scale != 1.0:
+        if not (args.freeze_encoder and config.object_dims):
+            raise SystemExit("--rest-scale rescales a frozen encoder's z_v around its object block: it needs "
+                             "--freeze-encoder and config object_dims > 0")
+        with torch.no_grad():  # the rest's LayerNorm: its output scales with its affine
+            norm = model.image_encoder.head.rest[-1]
+            norm.weight.mul_(args.rest_scale)
+            norm.bias.mul_(args.rest_scale)
     if args.freeze_encoder:
         model.image_encoder.requires_grad_(False)
         extra = [args.vcreg_groups] if args.vcreg_groups else []
@@ -445,6 +457,7 @@ def _pretrain(args, argv):
         **({"init_from": str(args.init_from), "init_steps": init_steps} if args.init_from is not None else {}),
         **({"mix_data": [str(d) for d in args.mix_data], "mix_fraction": args.mix_fraction} if args.mix_data else {}),
         **({"frozen_encoder": True} if args.freeze_encoder else {}),
+        **({"rest_scale": args.rest_scale} if args.rest_scale != 1.0 else {}),
         "batch_windows": args.batch_size,
         **({"autocast": args.autocast} if args.autocast != "none" else {}),
         "train_seconds": round(last_val["time"], 1),

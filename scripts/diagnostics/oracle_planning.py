@@ -207,14 +207,14 @@ class LatentCost:
 
 def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30, iterations=10,
                    cycles=20, seed=0) -> dict:
-    """One receding-horizon episode of CEM over the simulator; returns success and cycles used.
+    """One receding-horizon episode of CEM; returns both tests' success and the cycles used.
 
     Example::
 
         >>> env = PushEnv(seed=0)
         >>> start = env.random_state(np.random.default_rng(0))
         >>> goal = start.copy(); goal[2] += 15.0  # the block 15 px off: within the 20 px already
-        >>> oracle_episode(start, goal, state_costs, candidates=8, elites=2, iterations=1, cycles=1)["success"]
+        >>> oracle_episode(start, goal, state_costs, candidates=8, elites=2, iterations=1, cycles=1)["block_success"]
         True
     """
     env, sim = PushEnv(shape=shape), PushEnv(shape=shape)

@@ -21,7 +21,9 @@ rungs compare pair by pair: the table gives each rung's success, its paired wins
 against another rung on the episodes both played (same seed and episode: the same start/goal
 pair and planner noise) with the exact McNemar p-value, ``--first N`` the same on the first ``N``
 episodes (over several seeds also each seed's success rate and the per-seed paired difference,
-mean ± s.e.), the mean final distance to the goal (the task's units: px of the block for the push
+mean ± s.e.), where the task has one, the block-only test beside the benchmark's (a push rung
+recorded before AdaJEPA's test was the benchmark's shows "≥": re-scored from its states,
+:func:`envs.benchmark.scored`), the mean final distance to the goal (the task's units: px of the block for the push
 tasks, cells for the mazes) and the seconds one failing episode took.
 """
 from __future__ import annotations
@@ -30,6 +32,7 @@ import argparse
 import json
 from pathlib import Path
 
+from envs.benchmark import scored
 from sandwich_rl.evaluation import RecordStore
 from sandwich_rl.metrics import mcnemar_exact, mean_se
 
@@ -46,7 +49,7 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
     run = rung_dir(directory, rung)
     condition = rung.get("condition", condition)
     arm = rung.get("arm")
-    records = [r for r in RecordStore(run).load()
+    records = [scored(r) for r in RecordStore(run).load()
                if r["condition"] == condition and (first is None or r["episode"] < first)
                and (arm is None or r["arm"] == arm) and ("seeds" not in rung or r["seed"] in rung["seeds"])]
     if not records:
@@ -59,13 +62,19 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
         raise SystemExit(f"{run}: records of {len(hashes)} checkpoints {sorted(hashes)}: one model per rung")
     meta_files = [d / "model_config.json" for d in (directory / rung["rung"], run) if (d / "model_config.json").is_file()]
     meta = json.loads(meta_files[0].read_text())["metadata"] if meta_files else {}
-    failing = [r["wall_time"] for r in records if not r["success"]]
+    # an episode that played its whole budget (a re-scored one stopped at its block-only success)
+    failing = [r["wall_time"] for r in records
+               if not (r["success_tests"]["block"] if r.get("success_rescored") else r["success"])]
     return {
         "rung": rung["rung"], "lever": rung.get("lever", ""), "data": rung.get("data", meta.get("data", "")),
         # a rung may state its own training (e.g. none, for a re-planned model)
         "steps": rung.get("steps", meta.get("steps")),
         "minutes": rung.get("minutes", meta["train_seconds"] / 60 if "train_seconds" in meta else None),
         "outcomes": {(r["seed"], r["episode"]): bool(r["success"]) for r in records},
+        # a task's other test (the push tasks' block-only one); re-scored records bound the benchmark's from below
+        "block": ({(r["seed"], r["episode"]): bool(r["success_tests"]["block"]) for r in records}
+                  if all("block" in r.get("success_tests", {}) for r in records) else None),
+        "rescored": any(r.get("success_rescored") for r in records),
         "final_distance": sum(r["final_distance"] for r in records) / len(records),
         "failing_seconds": sum(failing) / len(failing) if failing else float("nan"),
         "val_mse": meta.get("final_val_pred_mse"),
@@ -74,14 +83,23 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
     }
 
 
+def paired_count(out: dict, base: dict) -> str:
+    common = sorted(set(out) & set(base))
+    won = sum(out[k] and not base[k] for k in common)
+    lost = sum(base[k] and not out[k] for k in common)
+    return f"+{won} / −{lost} of {len(common)} (p = {mcnemar_exact(won, lost):.2f})"
+
+
 def markdown(rows: list[dict]) -> str:
+    block = any(row["block"] is not None for row in rows)
     lines = ["| rung | lever | data | steps | training (min) | held-out pred. MSE | success "
-             "| paired against (won/lost) | final distance | s per failing episode | checkpoint |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| paired against (won/lost) | " + ("block-only test (paired) | " if block else "")
+             + "final distance | s per failing episode | checkpoint |",
+             "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if block else "")]
     previous, by_name = None, {row["rung"]: row for row in rows}
     for row in rows:
         out = row["outcomes"]
-        wins = f"{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
+        wins = f"{'≥ ' if row['rescored'] else ''}{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
         seeds = sorted({seed for seed, _ in out})
         if len(seeds) > 1:
             per_seed = (100 * sum(v for (s, _), v in out.items() if s == seed) / sum(s == seed for s, _ in out)
@@ -91,9 +109,7 @@ def markdown(rows: list[dict]) -> str:
         base = None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
         if base is not None:
             common = sorted(set(out) & set(base["outcomes"]))
-            won = sum(out[k] and not base["outcomes"][k] for k in common)
-            lost = sum(base["outcomes"][k] and not out[k] for k in common)
-            paired = f"`{base['rung']}`: +{won} / −{lost} of {len(common)} (p = {mcnemar_exact(won, lost):.2f})"
+            paired = f"`{base['rung']}`: {paired_count(out, base['outcomes'])}"
             seeds = sorted({seed for seed, _ in common})
             if len(seeds) > 1:  # the paper's reading: per-seed success rates, their paired difference
                 rate = lambda o, s: 100 * sum(o[k] for k in common if k[0] == s) / sum(k[0] == s for k in common)  # noqa: E731
@@ -102,8 +118,15 @@ def markdown(rows: list[dict]) -> str:
         steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
         minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
         val = "–" if row["val_mse"] is None else f"{row['val_mse']:.3f}"
+        block_cell = ""
+        if block:
+            b = row["block"]
+            block_cell = "– | " if b is None else f"{sum(b.values())}/{len(b)} ({100 * sum(b.values()) / len(b):.0f}%)"
+            if b is not None and base is not None and base["block"] is not None:
+                block_cell += f"; {paired_count(b, base['block'])}"
+            block_cell += " | " if b is not None else ""
         lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {val} | {wins} | {paired} "
-                     f"| {row['final_distance']:.1f} | {row['failing_seconds']:.1f} | `{row['hash']}` |")
+                     f"| {block_cell}{row['final_distance']:.1f} | {row['failing_seconds']:.1f} | `{row['hash']}` |")
         previous = row
     return "\n".join(lines)
 

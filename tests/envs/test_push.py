@@ -115,7 +115,7 @@ def test_success_is_adajepas_joint_agent_and_block_test():
 
 
 def test_object_features_are_the_block_pose_about_the_centre():
-    feats = object_features(torch.tensor([_state(block=(456.0, 156.0, math.pi / 2))]))
+    feats = object_features(torch.from_numpy(_state(block=(456.0, 156.0, math.pi / 2))[None]))
     assert torch.allclose(feats, torch.tensor([[2.0, -1.0, 0.0, 1.0]], dtype=feats.dtype), atol=1e-6)
 
 

@@ -373,3 +373,23 @@ def test_object_weight_refuses_a_task_without_object_features(monkeypatch, tmp_p
         run(monkeypatch, "pretrain.py", "--data", maze, "--preset", "cpu-maze", "--config-override", grounded,
             "--object-weight", "1", "--steps", "2", "--batch-size", "2", "--val-windows", "2", "--threads", "1",
             "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
+
+
+def test_rest_scale_shrinks_a_frozen_encoders_z_v_around_its_object_block(monkeypatch, tmp_path, data):
+    grounded = json.dumps({**json.loads(TINY), "object_dims": 4, "object_scale": 5.0})
+    common = ["--data", data, "--preset", "cpu-push", "--batch-size", "4", "--val-windows", "4", "--val-every", "2",
+              "--warmup", "2", "--threads", "1", "--autocast", "none"]
+    run(monkeypatch, "pretrain.py", *common, "--config-override", grounded, "--object-weight", "1", "--steps", "2",
+        "--run-dir", tmp_path / "a", "--out", tmp_path / "ckpt_a")
+    run(monkeypatch, "pretrain.py", *common, "--config-override", grounded, "--init-from", tmp_path / "a" / "last.pt",
+        "--freeze-encoder", "--rest-scale", "0.1", "--rollout-steps", "2", "--steps", "2",
+        "--run-dir", tmp_path / "b", "--out", tmp_path / "ckpt_b")
+    before = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt_a").image_encoder.head
+    after = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt_b").image_encoder.head
+    assert torch.allclose(after.rest[-1].weight, 0.1 * before.rest[-1].weight)
+    assert torch.equal(after.object[0].weight, before.object[0].weight)  # the block itself is unchanged
+    meta = json.loads((tmp_path / "ckpt_b" / "config.json").read_text())["metadata"]
+    assert meta["rest_scale"] == 0.1 and meta["frozen_encoder"]
+    with pytest.raises(SystemExit, match="--rest-scale rescales a frozen encoder"):
+        run(monkeypatch, "pretrain.py", *common, "--config-override", grounded, "--rest-scale", "0.1", "--steps", "2",
+            "--run-dir", tmp_path / "c", "--out", tmp_path / "ckpt_c")
