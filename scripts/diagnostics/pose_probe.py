@@ -8,8 +8,9 @@ and the pose-dynamics diagnostic.
 (:meth:`envs.push.PushEnv.random_state`; 6/7 to fit, 1/7 to score) to block x, y, cos θ, sin θ
 and agent x, y; median errors on the held-out states in px and degrees. CEM's cost is a squared
 distance in ``z_v``, so it sees what a linear read sees. Also the pose's share of ``z_v``'s
-variance: the energy of the centred latents in the probe's 4-D block subspace over their total,
-which is how much the prediction loss and the planner's distance weigh the block.
+variance (:func:`pose_share`: the part of the centred latents' energy that a linear function of
+the block's pose explains), which is how much the prediction loss and the planner's distance
+weigh the block.
 
 **The diagnostic.** On ``--windows`` held-out 6-frame windows of ``--buffer`` whose block moves,
 the block's position read by the probe (a) from the encoder's latent of the last frame, (b) from
@@ -70,11 +71,23 @@ def pose_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
             "agent_px": float(np.median(np.linalg.norm(pred[:, 4:6] - true[:, 4:6], axis=1)))}
 
 
-def pose_share(z: np.ndarray, w: np.ndarray) -> float:
-    """Share of the centred latents' energy in the column space of the block's probe weights."""
-    q, _ = np.linalg.qr(w[:, :4])  # (D, 4): an orthonormal basis of the block directions
-    zc = z - z.mean(0)
-    return float(((zc @ q) ** 2).sum() / (zc**2).sum())
+def pose_share(z: np.ndarray, pose: np.ndarray) -> float:
+    """Share of the centred latents' energy that a linear function of the block's pose explains:
+    ``z`` regressed on ``pose`` (block x, y, cos θ, sin θ), the energy of the fit over ``z``'s.
+
+    It is how much of ``z_v`` moves with the block, hence how much the prediction loss and the
+    planner's squared distance weigh it (1: ``z_v`` is the pose; 0: ``z_v`` ignores it).
+
+    Examples:
+        >>> rng = np.random.default_rng(0)
+        >>> pose = rng.normal(size=(500, 4))
+        >>> z = np.c_[pose @ rng.normal(size=(4, 6)), np.zeros((500, 6))]
+        >>> round(pose_share(z, pose), 3), round(pose_share(rng.normal(size=(500, 12)), pose), 2)
+        (1.0, 0.01)
+    """
+    zc, pc = z - z.mean(0), np.c_[pose - pose.mean(0)]
+    fit = pc @ np.linalg.lstsq(pc, zc, rcond=None)[0]
+    return float((fit**2).sum() / (zc**2).sum())
 
 
 @torch.no_grad()
@@ -94,7 +107,7 @@ def probe(wm, shape: str = "T", states: int = 7000, seed: int = 0):
     y = pose_targets(s)
     fit = np.arange(states) < states * 6 // 7
     model = fit_ridge(z[fit], y[fit])
-    return model, {**pose_errors(predict_ridge(model, z[~fit]), y[~fit]), "pose_share": pose_share(z, model[0]),
+    return model, {**pose_errors(predict_ridge(model, z[~fit]), y[~fit]), "pose_share": pose_share(z, y[:, :4]),
                    "fit_states": int(fit.sum()), "scored_states": int((~fit).sum())}
 
 

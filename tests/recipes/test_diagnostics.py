@@ -318,6 +318,9 @@ def test_the_pose_probe_reads_a_latent_that_is_the_pose():
     lin = fit_ridge(z[:250], y[:250], alpha=1e-6)
     err = pose_errors(predict_ridge(lin, z[250:]), y[250:])
     assert err["block_px"] < 1e-2 and err["angle_deg"] < 1e-2 and err["agent_px"] < 1e-2
-    # the block's probe directions are the first four axes here: its share is their energy's
+    # the pose explains the block's four columns, and of the agent's only what random states tie
+    # to the block (the agent is drawn clear of it)
     zc = z - z.mean(0)
-    assert pose_share(z, lin[0]) == pytest.approx((zc[:, :4] ** 2).sum() / (zc**2).sum(), rel=1e-3)
+    share = pose_share(z, y[:, :4])
+    assert share == pytest.approx((zc[:, :4] ** 2).sum() / (zc**2).sum(), abs=0.02)
+    assert pose_share(z[:, 4:], y[:, :4]) < 0.05
