@@ -151,17 +151,16 @@ class BlockGeometry:
         return np.array([pose[0] + c * x - s * y, pose[1] + s * x + c * y])
 
 
-def _angle_gap(state: np.ndarray, goal_state: np.ndarray) -> np.ndarray:
+def _pose_within(state, goal_state, positions: slice, pos_tol: float, angle_tol: float) -> np.ndarray:
+    """The distance of ``state[..., positions]`` to the goal's below ``pos_tol`` and the block's
+    angle, compared on the circle, within ``angle_tol``."""
+    state, goal_state = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
+    dist = np.linalg.norm(state[..., positions] - goal_state[..., positions], axis=-1)
     dangle = state[..., 4] - goal_state[..., 4]
-    return np.abs(np.arctan2(np.sin(dangle), np.cos(dangle)))
+    return (dist < pos_tol) & (np.abs(np.arctan2(np.sin(dangle), np.cos(dangle))) < angle_tol)
 
 
-def push_success(
-    state: np.ndarray,
-    goal_state: np.ndarray,
-    pos_tol: float = SUCCESS_POS_TOL,
-    angle_tol: float = SUCCESS_ANGLE_TOL,
-) -> np.ndarray:
+def push_success(state, goal_state, pos_tol: float = SUCCESS_POS_TOL, angle_tol: float = SUCCESS_ANGLE_TOL) -> np.ndarray:
     """The benchmark's success test (AdaJEPA's, which is DINO-WM's ``eval_state``): the distance
     between (agent x, agent y, block x, block y) and the goal's, the four numbers taken jointly, is
     below ``pos_tol`` px, and the block's angle is within ``angle_tol`` rad of the goal's.
@@ -181,17 +180,10 @@ def push_success(
         >>> bool(push_success(s, g)), bool(push_success(s + [15, 0, 0, 0, 0, 0, 0], g))
         (True, False)
     """
-    state, goal_state = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
-    dist = np.linalg.norm(state[..., 0:4] - goal_state[..., 0:4], axis=-1)
-    return (dist < pos_tol) & (_angle_gap(state, goal_state) < angle_tol)
+    return _pose_within(state, goal_state, slice(0, 4), pos_tol, angle_tol)
 
 
-def block_success(
-    state: np.ndarray,
-    goal_state: np.ndarray,
-    pos_tol: float = SUCCESS_POS_TOL,
-    angle_tol: float = SUCCESS_ANGLE_TOL,
-) -> np.ndarray:
+def block_success(state, goal_state, pos_tol: float = SUCCESS_POS_TOL, angle_tol: float = SUCCESS_ANGLE_TOL) -> np.ndarray:
     """The block-only test: block within ``pos_tol`` px and ``angle_tol`` rad of the goal pose,
     wherever the agent is. Every episode records it beside :func:`push_success` (the benchmark's);
     push records written before that test was the benchmark's hold this one as ``success``.
@@ -202,9 +194,7 @@ def block_success(
         >>> bool(block_success(s, g)), bool(push_success(s, g))
         (True, False)
     """
-    state, goal_state = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
-    dist = np.linalg.norm(state[..., 2:4] - goal_state[..., 2:4], axis=-1)
-    return (dist < pos_tol) & (_angle_gap(state, goal_state) < angle_tol)
+    return _pose_within(state, goal_state, slice(2, 4), pos_tol, angle_tol)
 
 
 OBJECT_SCALE_PX = 100.0  # px per unit of the object features' position
