@@ -31,6 +31,7 @@ import torch
 from torchrl.data.replay_buffers import SliceSampler
 
 from envs.push import PushEnv
+from envs.registry import get_task, list_tasks
 from sandwich_rl import JEPAWorldModel
 from sandwich_rl.data import collect_config, load_buffer
 
@@ -151,8 +152,13 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.states < 7 or args.windows < 1:
         parser.error("--states must be at least 7 and --windows at least 1")
+    task = collect_config(args.buffer).get("task")
+    if task not in list_tasks() or get_task(task).simulator != "push":
+        parser.error(f"--buffer {args.buffer}: not a push buffer of recipes/collect.py (its task: {task!r})")
     torch.set_num_threads(1)
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint).eval()
+    if wm.config.num_patches != 1 or wm.config.proprio_in != 4:
+        parser.error(f"{args.checkpoint}: not a push world model (one visual token and the pusher's proprio)")
     shape = args.shape or collect_config(args.buffer).get("shape") or "T"
     lin, result = probe(wm, shape, args.states)
     print(f"{args.checkpoint}: ridge probe from z_v on {result['fit_states']} rendered random states, scored on "

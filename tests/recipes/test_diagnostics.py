@@ -324,3 +324,11 @@ def test_the_pose_probe_reads_a_latent_that_is_the_pose():
     share = pose_share(z, y[:, :4])
     assert share == pytest.approx((zc[:, :4] ** 2).sum() / (zc**2).sum(), abs=0.02)
     assert pose_share(z[:, 4:], y[:, :4]) < 0.05
+
+
+def test_the_pose_probe_refuses_a_buffer_that_is_not_a_push_collection(tmp_path, capsys):
+    from scripts.diagnostics.pose_probe import main
+
+    with pytest.raises(SystemExit):
+        main(["checkpoints/pusht", "--buffer", str(tmp_path / "nothing")])
+    assert "not a push buffer of recipes/collect.py" in capsys.readouterr().err
