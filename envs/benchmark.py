@@ -37,6 +37,12 @@ log = logging.getLogger(__name__)
 GOAL_TRAJECTORIES = "goal_trajectories.npz"  # held-out trajectories shipped beside a push or cube checkpoint
 
 
+def _reached(test: str, states, goal_state) -> bool:
+    """Whether the ``"module:function"`` ``test`` holds at any state after the first (sticky)."""
+    after = np.asarray(states, np.float64)[1:]
+    return bool(np.any(resolve(test)(after, np.asarray(goal_state, np.float64))))
+
+
 def success_tests(task: str, states, goal_state) -> dict[str, bool]:
     """The task's other success tests (``Task.success_tests``) on an episode's states after each
     block (``states[1:]`` of a record), each sticky as the benchmark's own: reached once counts.
@@ -48,9 +54,7 @@ def success_tests(task: str, states, goal_state) -> dict[str, bool]:
         >>> success_tests("medium_maze", [[0.0] * 4, [1.0] * 4], [1.0] * 4)
         {}
     """
-    after = np.asarray(states, np.float64)[1:]
-    return {name: bool(np.any(resolve(fn)(after, np.asarray(goal_state, np.float64))))
-            for name, fn in get_task(task).success_tests.items()}
+    return {name: _reached(fn, states, goal_state) for name, fn in get_task(task).success_tests.items()}
 
 
 def scored(record: dict) -> dict:
@@ -75,8 +79,7 @@ def scored(record: dict) -> dict:
     task = get_task(get_condition(record["condition"]).task)
     if not task.success or "success_tests" in record or "states" not in record:
         return record
-    test = resolve(task.success)
-    now = bool(np.any(test(np.asarray(record["states"], np.float64)[1:], np.asarray(record["goal_state"], np.float64))))
+    now = _reached(task.success, record["states"], record["goal_state"])
     return {**record, "success": now, "success_tests": {"block": bool(record["success"])}, "success_rescored": True}
 
 

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs.push import CANVAS, PushEnv, block_success, push_success
+from envs.push import CANVAS, OBJECT_SCALE_PX, PushEnv, block_success, object_features, push_success
 from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
 
@@ -79,12 +79,16 @@ def state_costs(sim: PushEnv, start: np.ndarray, goal: np.ndarray, plans: np.nda
 
 
 def state_features(states: torch.Tensor) -> torch.Tensor:
-    """Push states ``(..., 7)`` → the reference's features ``(..., 8)``: agent x, y, block x, y
-    (per 100 px about the centre), cos θ, sin θ, agent vx, vy (per 100 px/s)."""
-    c = CANVAS / 2
-    return torch.stack([(states[..., 0] - c) / 100, (states[..., 1] - c) / 100, (states[..., 2] - c) / 100,
-                        (states[..., 3] - c) / 100, torch.cos(states[..., 4]), torch.sin(states[..., 4]),
-                        states[..., 5] / 100, states[..., 6] / 100], -1)
+    """Push states ``(..., 7)`` → the reference's features ``(..., 8)``: agent x, y (per 100 px
+    about the centre), the block as a world model's object block holds it
+    (:func:`envs.push.object_features`: x, y likewise, cos θ, sin θ), agent vx, vy (per 100 px/s)."""
+    agent = (states[..., 0:2] - CANVAS / 2) / OBJECT_SCALE_PX
+    return torch.cat([agent, object_features(states), states[..., 5:7] / OBJECT_SCALE_PX], -1)
+
+
+def feature_positions(feats: torch.Tensor) -> torch.Tensor:
+    """Block positions in px ``(..., 2)`` of the reference's features ``(..., 8)``."""
+    return feats[..., 2:4] * OBJECT_SCALE_PX + CANVAS / 2
 
 
 class StateDynamics(torch.nn.Module):
@@ -145,7 +149,7 @@ def fit_state_dynamics(buffer_dir, steps: int = 6000, batch: int = 512, seed: in
 
 def block_pose_errors(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Block position (px) and angle (degrees) errors between feature tensors ``(..., 8)``."""
-    px = (pred[..., 2:4] - true[..., 2:4]).norm(dim=-1) * 100
+    px = (feature_positions(pred) - feature_positions(true)).norm(dim=-1)
     ang = torch.atan2(pred[..., 5], pred[..., 4]) - torch.atan2(true[..., 5], true[..., 4])
     return px, torch.rad2deg(torch.atan2(torch.sin(ang), torch.cos(ang)).abs())
 

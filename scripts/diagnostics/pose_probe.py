@@ -132,11 +132,11 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
            "rollout_px": err(predict_ridge(lin, pred_v[:, -1].reshape(n, -1).double().numpy())[:, 0:2]),
            "stays_px": err(batch["state"][:, 0, 2:4].double().numpy())}
     if reference is not None:
-        from scripts.diagnostics.oracle_planning import state_features
+        from scripts.diagnostics.oracle_planning import feature_positions, state_features
 
         feats = state_features(batch["state"][:, 0].double()).float()
         pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1]
-        out["reference_px"] = err(pred[:, 2:4].double().numpy() * 100 + 256.0)
+        out["reference_px"] = err(feature_positions(pred.double()).numpy())
     return out
 
 

@@ -83,6 +83,10 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
     }
 
 
+def success_count(out: dict) -> str:
+    return f"{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
+
+
 def paired_count(out: dict, base: dict) -> str:
     common = sorted(set(out) & set(base))
     won = sum(out[k] and not base[k] for k in common)
@@ -99,7 +103,7 @@ def markdown(rows: list[dict]) -> str:
     previous, by_name = None, {row["rung"]: row for row in rows}
     for row in rows:
         out = row["outcomes"]
-        wins = f"{'≥ ' if row['rescored'] else ''}{sum(out.values())}/{len(out)} ({100 * sum(out.values()) / len(out):.0f}%)"
+        wins = ("≥ " if row["rescored"] else "") + success_count(out)
         seeds = sorted({seed for seed, _ in out})
         if len(seeds) > 1:
             per_seed = (100 * sum(v for (s, _), v in out.items() if s == seed) / sum(s == seed for s, _ in out)
@@ -118,13 +122,12 @@ def markdown(rows: list[dict]) -> str:
         steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
         minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
         val = "–" if row["val_mse"] is None else f"{row['val_mse']:.3f}"
-        block_cell = ""
+        block_cell, b = "", row["block"]
         if block:
-            b = row["block"]
-            block_cell = "– | " if b is None else f"{sum(b.values())}/{len(b)} ({100 * sum(b.values()) / len(b):.0f}%)"
+            block_cell = "–" if b is None else success_count(b)
             if b is not None and base is not None and base["block"] is not None:
                 block_cell += f"; {paired_count(b, base['block'])}"
-            block_cell += " | " if b is not None else ""
+            block_cell += " | "
         lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {val} | {wins} | {paired} "
                      f"| {block_cell}{row['final_distance']:.1f} | {row['failing_seconds']:.1f} | `{row['hash']}` |")
         previous = row
