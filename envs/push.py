@@ -215,6 +215,23 @@ def object_features(state):
                         torch.cos(state[..., 4]), torch.sin(state[..., 4])], -1)
 
 
+def block_and_agent_features(state):
+    """The block's pose and the pusher's position as one object block: ``(..., 7)`` states →
+    ``(..., 6)`` = :func:`object_features` then the agent's ((x − 256) / 100, (y − 256) / 100).
+
+    Grounding a world model's object block in these puts the agent in the latent at the block's
+    scale, so that the planner's distance weighs the pusher's position as AdaJEPA's success test
+    does (jointly with the block's, in the same units).
+
+    Examples:
+        >>> block_and_agent_features(torch.tensor([156.0, 256.0, 356.0, 256.0, 0.0, 0.0, 0.0])).tolist()
+        [1.0, 0.0, 1.0, 0.0, -1.0, 0.0]
+    """
+    state = torch.as_tensor(state)
+    agent = (state[..., 0:2] - CANVAS / 2) / OBJECT_SCALE_PX
+    return torch.cat([object_features(state), agent], -1)
+
+
 def _pd_low_level_step(
     pos: np.ndarray, vel: np.ndarray, action: np.ndarray, k_p: float, k_v: float
 ) -> tuple[np.ndarray, np.ndarray]:

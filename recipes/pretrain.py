@@ -108,6 +108,10 @@ def parse_args(argv=None):
                         "weight times the MSE of the block / object_scale against the task's object_features of each "
                         "frame's simulator state (the push tasks: the block's pose). A state-grounded encoder, a "
                         "departure from self-supervised pretraining (docs/pushing.md); planning reads no state")
+    p.add_argument("--object-target", default=None, metavar="MODULE:FUNCTION",
+                   help="with --object-weight: the state features the object block is grounded in, instead of the "
+                        "task's object_features (e.g. envs.push:block_and_agent_features: the block's pose and the "
+                        "pusher's position, object_dims 6)")
     p.add_argument("--rest-scale", type=float, default=1.0,
                    help="with --freeze-encoder on a model with an object block: multiply the rest of z_v (its "
                         "LayerNorm's affine) by this before training, so that the object block carries the "
@@ -170,13 +174,23 @@ def validation_error(model, windows, chunk=128, rollout_steps=0, object_weight=0
     return mean("pred"), mean("rollout"), mean("object")
 
 
-def object_targets(data_dir: Path):
-    """The task's ``object_features`` for the buffer at ``data_dir`` (its collection's task)."""
+def object_targets(data_dir: Path, target: str | None, object_dims: int, state: torch.Tensor):
+    """The state features the object block is grounded in: ``target`` (``"module:function"``) or
+    the task's ``object_features`` for the buffer at ``data_dir`` (its collection's task); refuses
+    features whose width on ``state`` (a simulator state of the buffer) is not ``object_dims``."""
     task = collect_config(data_dir).get("task")
-    features = get_task(task).object_features if task in list_tasks() else ""
+    features = target or (get_task(task).object_features if task in list_tasks() else "")
     if not features:
         raise SystemExit(f"--object-weight: {data_dir} holds {task!r} data, a task with no object_features")
-    return resolve(features)
+    try:
+        fn = resolve(features)
+    except (ImportError, AttributeError, ValueError) as e:
+        raise SystemExit(f"--object-target {features!r}: {e}") from None
+    width = fn(torch.as_tensor(state)).shape[-1]
+    if width != object_dims:
+        raise SystemExit(f"{features} gives {width} features per state, the config's object_dims is "
+                         f"{object_dims}: set object_dims to {width}")
+    return fn
 
 
 def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:
@@ -315,7 +329,10 @@ def _pretrain(args, argv):
     if args.object_weight and (args.freeze_encoder or not config.object_dims):
         raise SystemExit("--object-weight grounds an encoder's object block: it needs config object_dims > 0 and a "
                          "trained encoder (not --freeze-encoder)")
-    to_object = object_targets(args.data) if args.object_weight else None
+    to_object = (object_targets(args.data, args.object_target, config.object_dims, train_rb.storage[0]["state"])
+                 if args.object_weight else None)
+    if args.object_target and not args.object_weight:
+        raise SystemExit("--object-target names what --object-weight grounds the object block in: give --object-weight")
     extra_keys = ([args.vcreg_groups] if args.vcreg_groups else []) + (["state"] if to_object else [])
     if args.freeze_encoder and (args.init_from is None or args.reconstruction_weight or args.straightening_weight):
         raise SystemExit("--freeze-encoder trains on the latents of an encoder loaded with --init-from; "

@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from envs.push import GOAL_OFFSET, SHAPES, PushEnv, block_success, object_features, push_success
+from envs.push import GOAL_OFFSET, SHAPES, PushEnv, block_and_agent_features, block_success, object_features, push_success
 from envs.push_explorer import ExploratoryPusher
 
 KEYS = {
@@ -117,6 +117,13 @@ def test_success_is_adajepas_joint_agent_and_block_test():
 def test_object_features_are_the_block_pose_about_the_centre():
     feats = object_features(torch.from_numpy(_state(block=(456.0, 156.0, math.pi / 2))[None]))
     assert torch.allclose(feats, torch.tensor([[2.0, -1.0, 0.0, 1.0]], dtype=feats.dtype), atol=1e-6)
+
+
+def test_block_and_agent_features_append_the_agent_at_the_blocks_scale():
+    state = torch.from_numpy(_state(agent=(156.0, 406.0), block=(456.0, 156.0, math.pi / 2))[None])
+    feats = block_and_agent_features(state)
+    assert torch.equal(feats[..., :4], object_features(state))
+    assert torch.allclose(feats[..., 4:], torch.tensor([[-1.0, 1.5]], dtype=feats.dtype), atol=1e-6)
 
 
 def test_success_and_termination_in_the_tensordict():

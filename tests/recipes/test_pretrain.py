@@ -364,6 +364,22 @@ def test_an_object_block_is_grounded_in_the_tasks_object_state(monkeypatch, tmp_
         pretrain(monkeypatch, data, tmp_path / "run2", tmp_path / "ckpt2", 2, "--object-weight", "1")
 
 
+def test_object_target_grounds_the_block_in_other_state_features(monkeypatch, tmp_path, data):
+    common = ["--data", data, "--preset", "cpu-push", "--object-weight", "10", "--steps", "2", "--batch-size", "4",
+              "--val-windows", "4", "--threads", "1", "--autocast", "none"]
+    six = json.dumps({**json.loads(TINY), "object_dims": 6, "object_scale": 5.0})
+    run(monkeypatch, "pretrain.py", *common, "--config-override", six, "--object-target",
+        "envs.push:block_and_agent_features", "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
+    assert JEPAWorldModel.from_checkpoint(tmp_path / "ckpt").config.object_dims == 6
+    four = json.dumps({**json.loads(TINY), "object_dims": 4})
+    with pytest.raises(SystemExit, match="gives 6 features per state, the config's object_dims is 4"):
+        run(monkeypatch, "pretrain.py", *common, "--config-override", four, "--object-target",
+            "envs.push:block_and_agent_features", "--run-dir", tmp_path / "r2", "--out", tmp_path / "c2")
+    with pytest.raises(SystemExit, match="--object-target 'envs.push:no_such'"):
+        run(monkeypatch, "pretrain.py", *common, "--config-override", six, "--object-target", "envs.push:no_such",
+            "--run-dir", tmp_path / "r3", "--out", tmp_path / "c3")
+
+
 def test_object_weight_refuses_a_task_without_object_features(monkeypatch, tmp_path):
     maze = tmp_path / "maze"
     run(monkeypatch, "collect.py", "--task", "medium_maze", "--episodes", "2", "--blocks-per-episode", "3",
