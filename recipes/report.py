@@ -19,6 +19,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -30,7 +31,8 @@ import envs  # noqa: E402
 from envs.benchmark import scored  # noqa: E402
 from sandwich_rl.arms import ARM_SPECS  # noqa: E402
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import condition_stats, mean_std, paired_difference, paired_differences  # noqa: E402
+from sandwich_rl.metrics import (condition_stats, mcnemar_exact, mean_se, mean_std, paired_difference,  # noqa: E402
+                                 paired_differences, paired_episodes, seed_rates)
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_ORDER = [name for name, spec in ARM_SPECS.items() if not spec.ablation]  # the main tables' columns
@@ -179,6 +181,63 @@ def paired_table(records, subsets, arms):
             mean, se, n = paired_difference(records, "sandwich", b, conds)
             cells.append((f"{mean:+.1f} ± {se:.1f}" if n > 1 else f"{mean:+.1f}") if n else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {n} |")
+    return lines
+
+
+# The paper's Table V (mean ± std over five seeds of 50 episodes), by compound shift; its blur is
+# σ = 2 px on 224 px frames, which the registry's "blur0.57" is on 64 px frames (same relative blur).
+PAPER_TABLE_V = {
+    "medium_maze/blur+damping50x": {"sandwich": "65.6 ± 6.2", "sandwich-no-action": "63.6 ± 3.8",
+                                    "sandwich-no-out": "56.4 ± 2.2", "sandwich-no-in": "64.4 ± 1.7"},
+    "pusht/blur+kv2x": {"sandwich": "87.6 ± 3.0", "sandwich-no-action": "77.6 ± 3.0",
+                        "sandwich-no-out": "72.0 ± 5.1", "sandwich-no-in": "71.2 ± 1.8"},
+}
+
+
+def paper_table_v(condition: str) -> dict:
+    """The paper's Table V column for ``condition`` (any blur scale of its compound shift), or {}."""
+    return PAPER_TABLE_V.get(re.sub(r"blur[0-9.]+", "blur", condition), {})
+
+
+def ablation_tables(records):
+    """Table V, one table per condition the ablation arms played: each configuration's success
+    (mean ± s.e. over seeds), its difference from Full paired per seed (mean ± s.e.), the episodes
+    it won and lost against Full on the same pairs with the exact McNemar p, and the paper's
+    figure. Frozen and the AdaJEPA arms played on the same condition are shown for reference."""
+    lines = []
+    conds = sorted({r["condition"] for r in records if r["arm"] in ABLATIONS[1:]})
+    for cond in conds:
+        mine = [r for r in records if r["condition"] == cond]
+        present = {r["arm"] for r in mine}
+        if "sandwich" not in present:
+            lines += [f"### Table V: residual-pathway ablation, {cond}", "",
+                      "The full Sandwich has no records on this condition: nothing to compare the ablations with.", ""]
+            continue
+        rates = seed_rates(mine)
+        seeds = sorted({r["seed"] for r in mine if r["arm"] == "sandwich"})
+        episodes = sum(r["arm"] == "sandwich" for r in mine)
+        paper = paper_table_v(cond)
+        lines += [f"### Table V: residual-pathway ablation, {cond}", "",
+                  f"Full: {episodes} episodes over seeds {seeds}. Success (%) mean ± s.e. over seeds; Δ against Full "
+                  "paired per seed (mean ± s.e.); episodes won / lost against Full on the same start/goal pairs, "
+                  "exact McNemar p" + ("; the paper's mean ± std over five seeds of 50." if paper else "."), "",
+                  "| Configuration | success | Δ vs Full | won / lost vs Full (p) |" + (" paper |" if paper else ""),
+                  "|---|---|---|---|" + ("---|" if paper else "")]
+        for arm in ABLATIONS + [a for a in ARM_ORDER if a != "sandwich"]:
+            if arm not in present:
+                continue
+            mean, se = mean_se([v for (_, a, _), v in rates.items() if a == arm])
+            cell = f"{mean:.1f} ± {se:.1f}" if se == se else f"{mean:.1f}"
+            if arm == "sandwich":
+                delta, versus = "–", "–"
+            else:
+                d_mean, d_se, n = paired_difference(mine, arm, "sandwich")
+                delta = (f"{d_mean:+.1f} ± {d_se:.1f}" if n > 1 else f"{d_mean:+.1f}") if n else "–"
+                won, lost, pairs = paired_episodes(mine, arm, "sandwich")
+                versus = f"+{won} / −{lost} of {pairs} ({mcnemar_exact(won, lost):.2f})" if pairs else "–"
+            label = "Full (Ours)" if arm == "sandwich" else SHORT[arm]
+            lines.append(f"| {label} | {cell} | {delta} | {versus} |" + (f" {paper.get(arm, '–')} |" if paper else ""))
+        lines.append("")
     return lines
 
 
@@ -426,19 +485,7 @@ def main(argv=None):
         if primary:
             lines += shift_type_table(records, primary, arms) + [""]
     lines += block_only_table(records, primary + compound + others, arms) + [""]
-    ablation_arms = [a for a in ABLATIONS if a in arms_present]
-    if len(ablation_arms) > 1:
-        conds = sorted({r["condition"] for r in records if r["arm"] in ABLATIONS[1:]})
-        lines += ["### Ablation (residual pathways)", "", "| Configuration | " + " | ".join(conds) + " |",
-                  "|" + "---|" * (len(conds) + 1)]
-        for a in ablation_arms:
-            cells = []
-            for c in conds:
-                s, full = stats.get((c, a)), stats.get((c, "sandwich"))
-                text = fmt(s, partial=partial.get((c, a)))
-                cells.append(f"{text} [{s[0] - full[0]:+.1f}]" if s and full and a != "sandwich" else text)
-            lines.append(f"| {SHORT[a]} | " + " | ".join(cells) + " |")
-        lines.append("")
+    lines += ablation_tables(records)
     headline = []
     for name, conds in (("primary", primary), ("compound", compound), ("cube", cube)):
         avg = {a: group_average(stats, conds, a) for a in arms} if conds else {}

@@ -11,7 +11,8 @@ import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 
-__all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "mean_std", "mean_se"]
+__all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "paired_episodes", "mean_std",
+           "mean_se", "mcnemar_exact"]
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -107,3 +108,26 @@ def paired_difference(
     """
     diffs = paired_differences(records, arm, baseline, conditions)
     return (*mean_se(diffs), len(diffs))
+
+
+def paired_episodes(
+    records: Iterable[dict], arm: str, baseline: str, conditions: Sequence[str] | None = None
+) -> tuple[int, int, int]:
+    """Episodes ``arm`` won and lost against ``baseline`` on the same (condition, seed, episode),
+    and how many such pairs there are: the discordant counts :func:`mcnemar_exact` tests.
+
+    Examples:
+        >>> recs = [{"condition": "c", "arm": a, "seed": 0, "episode": e, "success": ok}
+        ...         for a, e, ok in [("x", 0, True), ("y", 0, False), ("x", 1, True), ("y", 1, True), ("x", 2, False)]]
+        >>> paired_episodes(recs, "x", "y")
+        (1, 0, 2)
+    """
+    outcomes: dict[str, dict] = {arm: {}, baseline: {}}
+    for r in records:
+        if r["arm"] in outcomes and (conditions is None or r["condition"] in conditions):
+            outcomes[r["arm"]][(r["condition"], r["seed"], r["episode"])] = bool(r["success"])
+    ours, theirs = outcomes[arm], outcomes[baseline]
+    common = set(ours) & set(theirs)
+    won = sum(ours[k] and not theirs[k] for k in common)
+    lost = sum(theirs[k] and not ours[k] for k in common)
+    return won, lost, len(common)

@@ -97,3 +97,24 @@ def test_push_records_of_the_old_block_only_test_are_rescored_and_shown_under_bo
     assert "4 of these 4 episodes were recorded while the block-only test" in report and "lower bound" in report
     block = report.split("### Push conditions under the block-only test")[1]
     assert "| pusht/none | 50.0 |" in block  # the block-only test, as recorded
+
+
+def test_table_v_pairs_each_ablation_with_full_and_shows_the_papers_column(tmp_path, monkeypatch):
+    store = RecordStore(tmp_path)
+    cond = "medium_maze/blur0.57+damping50x"
+    outcomes = {"sandwich": [[True, True, False], [True, False, False]],
+                "sandwich-no-out": [[False, True, False], [False, False, True]],
+                "frozen": [[False, False, False], [False, False, False]]}
+    for arm, seeds in outcomes.items():
+        for seed, eps in enumerate(seeds):
+            for e, ok in enumerate(eps):
+                store.write({**fake_record(cond, "frozen" if arm == "frozen" else "sandwich", seed, e, ok), "arm": arm})
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    table = report[report.index(f"### Table V: residual-pathway ablation, {cond}"):]
+    # Full: seeds 66.7, 33.3 -> 50.0 ± 16.7; -r_out: 33.3, 33.3 -> 33.3 ± 0.0, per-seed Δ -33.3, 0 -> -16.7 ± 16.7;
+    # episodes: -r_out won (seed 1, ep 2), lost (seed 0, ep 0) and (seed 1, ep 0) -> +1 / -2 of 6, p = 1.00
+    assert "| Full (Ours) | 50.0 ± 16.7 | – | – | 65.6 ± 6.2 |" in table
+    assert "| −r_out | 33.3 ± 0.0 | -16.7 ± 16.7 | +1 / −2 of 6 (1.00) | 56.4 ± 2.2 |" in table
+    assert "| Frozen | 0.0 ± 0.0 | -50.0 ± 16.7 | +0 / −3 of 6 (0.25) | – |" in table
