@@ -24,15 +24,21 @@ episodes (over several seeds also each seed's success rate and the per-seed pair
 mean ± s.e.), where the task has one, the block-only test beside the benchmark's (a push rung
 recorded before AdaJEPA's test was the benchmark's shows "≥": re-scored from its states,
 :func:`envs.benchmark.scored`), the mean final distance to the goal (the task's units: px of the block for the push
-tasks, cells for the mazes) and the seconds one failing episode took.
+tasks, cells for the mazes) and the seconds one failing episode took. For the push tasks a second
+table says where the episodes end: the pusher's and the block's median distance from their goal
+positions at each episode's last state, and each rung's paired difference from the rung it is
+paired against (mean ± s.e. over the shared episodes, and on how many it ended closer / further).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import statistics
 from pathlib import Path
 
 from envs.benchmark import scored
+from envs.registry import get_task
 from sandwich_rl.evaluation import RecordStore
 from sandwich_rl.metrics import mcnemar_exact, mean_se
 
@@ -71,6 +77,10 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
         "steps": rung.get("steps", meta.get("steps")),
         "minutes": rung.get("minutes", meta["train_seconds"] / 60 if "train_seconds" in meta else None),
         "outcomes": {(r["seed"], r["episode"]): bool(r["success"]) for r in records},
+        # the push tasks: how far the pusher and the block end from their goal positions (px)
+        "ends": ({(r["seed"], r["episode"]): end_errors(r) for r in records}
+                 if get_task(condition.split("/")[0]).simulator == "push"
+                 and all(r.get("states") and "goal_state" in r for r in records) else None),
         # a task's other test (the push tasks' block-only one); re-scored records bound the benchmark's from below
         "block": ({(r["seed"], r["episode"]): bool(r["success_tests"]["block"]) for r in records}
                   if all("block" in r.get("success_tests", {}) for r in records) else None),
@@ -81,6 +91,33 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
         "hash": hashes.pop(),
         "vs": rung.get("vs"),
     }
+
+
+def end_errors(record: dict) -> tuple[float, float]:
+    """A push episode's last state: the pusher's and the block's distance (px) from the goal's."""
+    last, goal = record["states"][-1], record["goal_state"]
+    return math.dist(last[0:2], goal[0:2]), math.dist(last[2:4], goal[2:4])
+
+
+def ends_markdown(rows: list[dict]) -> str:
+    """Where each push rung's episodes end, paired against the rung :func:`markdown` pairs it with."""
+    lines = ["| rung | pusher's end (median px) | block's end (median px) | pusher, paired (px; closer / further) "
+             "| block, paired (px; closer / further) |", "|---|---|---|---|---|"]
+    previous, by_name = None, {row["rung"]: row for row in rows}
+    for row in rows:
+        ends = row["ends"]
+        base = None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
+        cells = [f"{statistics.median(e[i] for e in ends.values()):.0f}" for i in (0, 1)]
+        for i in (0, 1):
+            if base is None:
+                cells.append("–")
+                continue
+            diffs = [ends[k][i] - base["ends"][k][i] for k in sorted(set(ends) & set(base["ends"]))]
+            mean, se = mean_se(diffs)
+            cells.append(f"`{base['rung']}`: {mean:+.1f} ± {se:.1f}; {sum(d < 0 for d in diffs)} / {sum(d > 0 for d in diffs)}")
+        lines.append(f"| `{row['rung']}` | " + " | ".join(cells) + " |")
+        previous = row
+    return "\n".join(lines)
 
 
 def success_count(out: dict) -> str:
@@ -144,7 +181,10 @@ def main(argv=None):
         raise SystemExit(f"{args.directory}: no ladder.json (the rungs, in order)")
     ladder = json.loads(spec.read_text())
     rungs = [r for r in ladder["rungs"] if (rung_dir(args.directory, r) / "records").is_dir()]
-    print(markdown([rung_row(args.directory, r, ladder["condition"], args.first) for r in rungs]))
+    rows = [rung_row(args.directory, r, ladder["condition"], args.first) for r in rungs]
+    print(markdown(rows))
+    if all(row["ends"] is not None for row in rows):
+        print("\nWhere the episodes end:\n\n" + ends_markdown(rows))
 
 
 if __name__ == "__main__":

@@ -193,6 +193,32 @@ def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):
     assert out[3].startswith("| `a_sw` |  |  | 3,000 | 10 | 0.059 | 1/1 (100%) | `a`: +1 / −0 of 1 (p = 1.00) |")
 
 
+def test_ladder_says_where_push_episodes_end_paired_against_the_rung_above(tmp_path, capsys):
+    import json
+
+    from sandwich_rl.evaluation import RecordStore
+    from scripts.tools.ladder import main
+
+    goal = [100.0, 100.0, 200.0, 200.0, 0.0, 0.0, 0.0]
+
+    def rung(name, ends):  # (pusher's, block's) x offsets from their goal positions at the last state
+        store = RecordStore(tmp_path / name)
+        for e, (agent, block) in enumerate(ends):
+            last = [100.0 + agent, 100.0, 200.0 + block, 200.0, 0.0, 0.0, 0.0]
+            store.write({"condition": "pusht/none", "arm": "frozen", "seed": 0, "episode": e, "success": False,
+                         "success_tests": {"block": False}, "final_distance": block, "wall_time": 1.0,
+                         "checkpoint_hash": name, "start_state": goal, "goal_state": goal, "states": [goal, last]})
+
+    rung("a", [(30.0, 10.0), (50.0, 20.0), (10.0, 30.0)])
+    rung("b", [(20.0, 40.0), (40.0, 20.0), (40.0, 60.0)])
+    (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [{"rung": "a"}, {"rung": "b"}]}))
+    main([str(tmp_path)])
+    out = capsys.readouterr().out.splitlines()
+    assert out[out.index("Where the episodes end:") + 4] == "| `a` | 30 | 20 | – | – |"
+    # b − a: pusher −10, −10, +30 -> +3.3 ± 13.3, closer on 2, further on 1; block +30, 0, +30 -> +20.0 ± 10.0
+    assert out[-1] == "| `b` | 40 | 40 | `a`: +3.3 ± 13.3; 2 / 1 | `a`: +20.0 ± 10.0; 0 / 2 |"
+
+
 def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
     import runpy
     import sys as _sys
