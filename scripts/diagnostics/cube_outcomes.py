@@ -29,7 +29,8 @@ RESTING_Z = 0.02  # the cube's centre when it lies on the table (half its 4 cm e
 IN_AIR = RESTING_Z + 0.01
 
 
-def _place(z: float) -> str:
+def cube_place(z: float) -> str:
+    """``"air"`` or ``"table"``: where a cube whose centre is at height ``z`` (m) is."""
     return "air" if z > IN_AIR else "table"
 
 
@@ -43,7 +44,7 @@ def outcomes(records) -> dict[tuple[str, str], dict[str, float]]:
             continue
         cube = np.asarray(r["states"], float)[:, CUBE_QPOS]
         goal = np.asarray(r["goal_state"], float)[CUBE_QPOS]
-        kind = f"{_place(cube[0, 2])} -> {_place(goal[2])}"
+        kind = f"{cube_place(cube[0, 2])} -> {cube_place(goal[2])}"
         per[(r["arm"], kind)].append((float(r["success"]), float(cube[-1, 2] <= IN_AIR),
                                       float((cube[1:, 2] > max(cube[0, 2], RESTING_Z) + 0.01).any()),
                                       float(np.linalg.norm(cube[-1, :2] - cube[0, :2]))))

@@ -26,7 +26,8 @@ rolled out in a copy of the simulator instead of the world model. Two costs:
   first 5 cycles, then every block ∝ 2^t, as the push tasks plan; ``all``; ``terminal``). It
   bounds what a world model whose latent carried the state could reach with this data and this
   planner; the chosen block is executed in the simulator and the next cycle starts from its
-  true state.
+  true state. The cube's state reference is ``scripts.diagnostics.cube_reference``, on the same
+  dynamics model and CEM loop.
 
 Every episode is scored with both tests: the benchmark's (AdaJEPA's joint agent + block test,
 :func:`envs.push.push_success`; the episode stops there) and the block-only one
@@ -92,8 +93,9 @@ def feature_positions(feats: torch.Tensor) -> torch.Tensor:
 
 
 class StateDynamics(torch.nn.Module):
-    """The state reference's dynamics: features of a state and one action block ``(5, 2)`` → the
-    change of the features over that block (an MLP, 3 hidden layers of ``width``).
+    """The state reference's dynamics: ``features`` of a state and one action block ``(5,
+    action_dim)`` → the change of the features over that block (an MLP, 3 hidden layers of
+    ``width``). The push tasks': 8 features (:func:`state_features`), 2-d actions.
 
     Examples:
         >>> model = StateDynamics(width=16)
@@ -101,17 +103,17 @@ class StateDynamics(torch.nn.Module):
         torch.Size([4, 8])
     """
 
-    def __init__(self, width: int = 512):
+    def __init__(self, width: int = 512, features: int = 8, action_dim: int = 2):
         super().__init__()
-        self.net = torch.nn.Sequential(torch.nn.Linear(8 + 2 * BLOCK, width), torch.nn.GELU(),
+        self.net = torch.nn.Sequential(torch.nn.Linear(features + action_dim * BLOCK, width), torch.nn.GELU(),
                                        torch.nn.Linear(width, width), torch.nn.GELU(),
-                                       torch.nn.Linear(width, width), torch.nn.GELU(), torch.nn.Linear(width, 8))
+                                       torch.nn.Linear(width, width), torch.nn.GELU(), torch.nn.Linear(width, features))
 
     def forward(self, feats: torch.Tensor, block: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([feats, block.flatten(-2)], -1))
 
     def rollout(self, feats: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
-        """``feats (N, 8)``, ``plans (N, H, 5, 2)`` → predicted features after each block ``(N, H, 8)``."""
+        """``feats (N, F)``, ``plans (N, H, 5, A)`` → predicted features after each block ``(N, H, F)``."""
         out = []
         for h in range(plans.shape[1]):
             feats = feats + self(feats, plans[:, h])
@@ -119,22 +121,27 @@ class StateDynamics(torch.nn.Module):
         return torch.stack(out, 1)
 
 
-def block_transitions(buffer_dir) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every (state, action block, next state) of a collected push buffer, as features."""
+def push_row_features(rows) -> torch.Tensor:
+    """The reference's features ``(N, 8)`` of a push buffer's rows (:func:`state_features` of ``state``)."""
+    return state_features(rows["state"].double()).float()
+
+
+def block_transitions(buffer_dir, features=push_row_features) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every (state, action block, next state) of a collected buffer, as ``features`` (a function
+    of the buffer's rows, ``state`` and ``proprio``, to ``(N, F)``; the push tasks' by default)."""
     rb = load_buffer(buffer_dir)
-    rows = read_rows(rb, ["state", "action", "action_valid", "episode"])
+    rows = read_rows(rb, ["state", "proprio", "action", "action_valid", "episode"])
     ok = rows["action_valid"][:-1] & (rows["episode"][:-1] == rows["episode"][1:])
-    states = rows["state"].double()
-    return (state_features(states[:-1][ok]).float(), rows["action"][:-1][ok].float(),
-            state_features(states[1:][ok]).float())
+    feats = features(rows)
+    return feats[:-1][ok], rows["action"][:-1][ok].float(), feats[1:][ok]
 
 
 def fit_state_dynamics(buffer_dir, steps: int = 6000, batch: int = 512, seed: int = 0,
-                       width: int = 512) -> StateDynamics:
+                       width: int = 512, features=push_row_features) -> StateDynamics:
     """Trains :class:`StateDynamics` on a collected buffer's block transitions (AdamW 1e-3, cosine)."""
     torch.manual_seed(seed)
-    x, a, y = block_transitions(buffer_dir)
-    model = StateDynamics(width)
+    x, a, y = block_transitions(buffer_dir, features)
+    model = StateDynamics(width, x.shape[-1], a.shape[-1])
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     for _ in range(steps):
@@ -172,13 +179,21 @@ class ReferenceCost:
             px, deg = block_pose_errors(pred, g.expand_as(pred))
             agent = (pred[..., 0:2] - g[0:2]).norm(dim=-1) * 100
             per_block = (px / 20) ** 2 + (deg / 20) ** 2 + self.agent_weight * (agent / 20) ** 2  # (N, H)
-        h = per_block.shape[1]
-        if self.schedule == "terminal" or (self.schedule == "staged" and cycle <= TERMINAL_CYCLES):
-            weights = torch.zeros(h).index_fill_(0, torch.tensor([h - 1]), 1.0)
-        else:
-            weights = 2.0 ** torch.arange(h, dtype=torch.float32)
-            weights /= weights.sum()
-        return (per_block * weights).sum(-1).numpy()
+        return (per_block * schedule_weights(self.schedule, per_block.shape[1], cycle)).sum(-1).numpy()
+
+
+def schedule_weights(schedule: str, horizon: int, cycle: int) -> torch.Tensor:
+    """The weights ``(horizon,)`` a cost ``schedule`` gives each predicted block in ``cycle``
+    (``terminal``: the last; ``all``: ∝ 2^t; ``staged``: terminal for the first 5 cycles, then all).
+
+    Examples:
+        >>> schedule_weights("staged", 3, cycle=6).tolist()
+        [0.1428571492433548, 0.2857142984867096, 0.5714285969734192]
+    """
+    if schedule == "terminal" or (schedule == "staged" and cycle <= TERMINAL_CYCLES):
+        return torch.zeros(horizon).index_fill_(0, torch.tensor([horizon - 1]), 1.0)
+    weights = 2.0 ** torch.arange(horizon, dtype=torch.float32)
+    return weights / weights.sum()
 
 
 def encode_states(wm, env: PushEnv, states) -> tuple[torch.Tensor, torch.Tensor]:
@@ -209,6 +224,33 @@ class LatentCost:
         return cost.numpy()
 
 
+def cem_plan(cost, mean: np.ndarray, rng: np.random.Generator, *, candidates=200, elites=30, iterations=10,
+             cycle: int = 1) -> np.ndarray:
+    """One cycle of the evaluation's CEM around ``mean`` ``(H, 5, A)``: ``iterations`` refits of a
+    Gaussian whose std starts at 1, the samples clipped to [-1, 1], sample 0 the mean; ``cost(plans
+    (N, H, 5, A), cycle) -> (N,)``. Returns the final mean."""
+    std = np.ones_like(mean)
+    for _ in range(iterations):
+        plans = np.clip(mean + std * rng.normal(size=(candidates, *mean.shape)), -1.0, 1.0)
+        plans[0] = np.clip(mean, -1.0, 1.0)
+        elite = plans[np.argsort(cost(plans, cycle))[:elites]]
+        mean, std = elite.mean(0), elite.std(0)
+    return mean
+
+
+def receding_horizon(cost, step, block_shape, *, rng: np.random.Generator, cycles=20, **cem) -> int:
+    """The evaluation's receding-horizon loop: every cycle :func:`cem_plan` (keywords ``cem``) from
+    the previous plan shifted by one block and padded with zeros (warm start; zeros at first),
+    and ``step(block) -> done`` executes its first block. Returns the cycles used."""
+    mean = np.zeros((HORIZON, *block_shape))
+    for cycle in range(1, cycles + 1):
+        mean = cem_plan(cost, mean, rng, cycle=cycle, **cem)
+        if step(mean[0]):
+            break
+        mean = np.concatenate([mean[1:], np.zeros((1, *block_shape))])
+    return cycle
+
+
 def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30, iterations=10,
                    cycles=20, seed=0) -> dict:
     """One receding-horizon episode of CEM; returns both tests' success and the cycles used.
@@ -222,23 +264,19 @@ def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30
         True
     """
     env, sim = PushEnv(shape=shape), PushEnv(shape=shape)
-    rng = np.random.default_rng(seed)
     env.set_state(start)
-    mean = np.zeros((HORIZON, BLOCK, 2))
     block_ok = False
-    for cycle in range(1, cycles + 1):
-        state, std = env.get_state(), np.ones_like(mean)
-        for _ in range(iterations):
-            plans = np.clip(mean + std * rng.normal(size=(candidates, *mean.shape)), -1.0, 1.0)
-            plans[0] = np.clip(mean, -1.0, 1.0)
-            elite = plans[np.argsort(cost_fn(sim, state, goal, plans, cycle))[:elites]]
-            mean, std = elite.mean(0), elite.std(0)
-        for action in mean[0]:
+
+    def step(block) -> bool:
+        nonlocal block_ok
+        for action in block:
             env.step_low_level(action)
         block_ok |= bool(block_success(env.get_state(), goal))
-        if push_success(env.get_state(), goal):
-            break
-        mean = np.concatenate([mean[1:], np.zeros((1, BLOCK, 2))])  # warm start
+        return bool(push_success(env.get_state(), goal))
+
+    cycle = receding_horizon(lambda plans, cycle: cost_fn(sim, env.get_state(), goal, plans, cycle), step, (BLOCK, 2),
+                             candidates=candidates, elites=elites, iterations=iterations, cycles=cycles,
+                             rng=np.random.default_rng(seed))
     final = env.get_state()
     return {"success": bool(push_success(final, goal)), "block_success": block_ok or bool(block_success(final, goal)),
             "cycles": cycle, "block_err_px": float(np.linalg.norm(final[2:4] - goal[2:4])),
