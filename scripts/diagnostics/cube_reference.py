@@ -2,7 +2,7 @@
 
     python -m scripts.diagnostics.cube_reference --data data/cube \\
         --pairs results/cpu/cube/records/cube__none/frozen/seed0.jsonl results/cpu/cube/records/cube__none/frozen/seed1.jsonl \\
-        --expert checkpoints/cube/goal_trajectories.npz [--effector-weight 0 1] [--cycles 20] [--json OUT.json]
+        --heldout checkpoints/cube/goal_trajectories.npz [--effector-weight 0 1] [--cycles 20] [--json OUT.json]
 
 The cube's ``oracle_planning --cost reference``: dynamics learned on the simulator states of a
 collected cube buffer (``--data``; :class:`~scripts.diagnostics.oracle_planning.StateDynamics`
@@ -21,15 +21,16 @@ Before planning it measures what the reference can learn at all:
 - the data: how often the cube is in the air (held, since it does not float) and how many
   5-block windows lift it from the table (the table → air pairs' kind), from ``--data``;
 - the dynamics: the cube's and the effector's position error of open-loop rollouts on every
-  5-block window of ``--data``'s held-out trajectories, median after 1 and 5 blocks, against
-  "the cube stays where it is", on all windows and on those where the cube moved.
+  5-block window of the held-out trajectories (``--heldout``: those the pairs were drawn from,
+  a checkpoint's ``goal_trajectories.npz``, written from the data's held-out split), median after
+  1 and 5 blocks, against "the cube stays where it is", on all windows, on those where the cube
+  moved and on those that lift it.
 
-And per pair, with ``--expert`` (the held-out trajectories the pairs were drawn from, a
-checkpoint's ``goal_trajectories.npz``): the expert's own 5 blocks from the start, whose end is
-the goal, against the first cycle's plan, each with the cube's terminal error the model predicts
-and the one the simulator gives when the plan is played open loop. A cheaper predicted error for
-the expert's plan than for CEM's is a search failure; a predicted error far from the simulated
-one, the model's. An episode of 20 failing cycles takes a few seconds.
+And per pair: the expert's own 5 blocks from the start (in ``--heldout``), whose end is the
+goal, against the first cycle's plan, each with the cube's terminal error the model predicts and
+the one the simulator gives when the plan is played open loop. A cheaper predicted cost for the
+expert's plan than for CEM's is a search failure; a predicted error far from the played one, the
+model's. An episode of 20 failing cycles takes ~3 s of a free core (Xeon, fp32), the fit under 10 minutes.
 """
 from __future__ import annotations
 
@@ -195,13 +196,22 @@ def data_summary(buffer_dir) -> dict:
             "windows_table_to_air": float(windows.mean()), "windows": int(windows.size)}
 
 
-def heldout_errors(model: StateDynamics, heldout_dir, horizon: int = HORIZON) -> dict:
-    """Open-loop errors (m) of ``model`` on every ``horizon``-block window of held-out trajectories:
-    medians of the cube's and the effector's position error after 1 and ``horizon`` blocks, with
-    "the cube stays" beside them, on all windows and on those whose cube moved by 4 cm."""
-    arrays = trajectory_arrays(load_buffer(heldout_dir), ["state", "proprio", "action"])
-    feats = cube_features(torch.as_tensor(arrays["state"]), torch.as_tensor(arrays["proprio"]))  # (N, T + 1, F)
-    actions = torch.as_tensor(arrays["action"])
+def trajectory_features(env, states: np.ndarray) -> torch.Tensor:
+    """:func:`env_features` of cube states ``(..., 48)``, each set in ``env`` → ``(..., 29)``."""
+    out = []
+    for state in np.asarray(states, dtype=np.float64).reshape(-1, states.shape[-1]):
+        env.set_state(state)
+        out.append(env_features(env))
+    return torch.stack(out).reshape(*states.shape[:-1], -1)
+
+
+def heldout_errors(model: StateDynamics, feats: torch.Tensor, actions, horizon: int = HORIZON) -> dict:
+    """Open-loop errors (m) of ``model`` on every ``horizon``-block window of held-out trajectories
+    (features ``(N, T + 1, 29)``, ``actions (N, T + 1, 5, 5)``, row ``t``'s block leading to row
+    ``t + 1``): medians of the cube's and the effector's position error after 1 and ``horizon``
+    blocks, with "the cube stays" beside them, on all windows, on those whose cube moved 4 cm by
+    their end, and on those that lift it from the table."""
+    actions = torch.as_tensor(actions, dtype=torch.float32)
     starts = range(feats.shape[1] - horizon)
     x = torch.cat([feats[:, t] for t in starts])  # (W, F)
     plans = torch.cat([actions[:, t : t + horizon] for t in starts])  # (W, H, 5, 5)
@@ -211,12 +221,13 @@ def heldout_errors(model: StateDynamics, heldout_dir, horizon: int = HORIZON) ->
     cube = (positions(pred) - positions(true)).norm(dim=-1)  # (W, H)
     stays = (positions(x)[:, None] - positions(true)).norm(dim=-1)
     effector = (positions(pred, EFFECTOR) - positions(true, EFFECTOR)).norm(dim=-1)
-    moved = stays[:, -1] > SUCCESS_RADIUS
-    out = {"windows": len(x), "windows_cube_moved": int(moved.sum())}
+    subsets = {"": torch.ones(len(x), dtype=torch.bool), "_moved": stays[:, -1] > SUCCESS_RADIUS,
+               "_lifted": (positions(x)[:, 2] <= IN_AIR) & (positions(true[:, -1])[:, 2] > IN_AIR)}
+    out = {f"windows{k}": int(m.sum()) for k, m in subsets.items()}
     for k in (1, horizon):
         for name, err in (("cube", cube), ("cube_stays", stays), ("effector", effector)):
-            out[f"{name}_after_{k}"] = float(err[:, k - 1].median())
-            out[f"{name}_after_{k}_moved"] = float(err[moved, k - 1].median()) if moved.any() else None
+            for sub, m in subsets.items():
+                out[f"{name}_after_{k}{sub}"] = float(err[m, k - 1].median()) if m.any() else None
     return out
 
 
@@ -234,7 +245,9 @@ def main(argv=None):
     parser.add_argument("--pairs", type=Path, nargs="+", required=True,
                         help="cells of cube records (records/cube__none/<arm>/seed<s>.jsonl)")
     parser.add_argument("--data", type=Path, required=True, help="the collected cube buffer the reference learns from")
-    parser.add_argument("--expert", type=Path, help="the held-out trajectories the pairs come from (goal_trajectories.npz)")
+    parser.add_argument("--heldout", type=Path, required=True,
+                        help="the held-out trajectories the pairs come from, outside --data's training split "
+                             "(states and actions: a checkpoint's goal_trajectories.npz)")
     parser.add_argument("--effector-weight", type=float, nargs="+", default=[0.0],
                         help="weights of the effector's error (0: the cube alone); several: one run each")
     parser.add_argument("--schedule", choices=["staged", "all", "terminal"], default="terminal")
@@ -249,9 +262,6 @@ def main(argv=None):
     pairs = read_pairs(args.pairs, args.episodes)
     if not pairs:
         raise SystemExit(f"{[str(p) for p in args.pairs]}: no episode records of recipes/evaluate.py")
-    heldout = args.data / "heldout"
-    if not (heldout / "storage").is_dir():
-        raise SystemExit(f"{args.data} has no held-out trajectories (recipes/collect.py --heldout-fraction)")
     data = data_summary(args.data)
     print(f"data {args.data}: {data['trajectories']} trajectories, the cube in the air in "
           f"{100 * data['rows_in_air']:.1f}% of rows, {data['lifts']} lifts from the table in "
@@ -261,16 +271,16 @@ def main(argv=None):
     model = fit_state_dynamics(args.data, steps=args.model_steps, seed=args.seed, width=args.width,
                                features=cube_row_features)
     fit_seconds = time.time() - t0
-    errors = heldout_errors(model, heldout)
-    e = {k: "-" if v is None else f"{1e3 * v:.1f}" for k, v in errors.items()}  # mm
-    print(f"state dynamics trained in {fit_seconds:.0f} s; held-out cube error (median, mm), model / cube stays: "
-          f"after 1 block {e['cube_after_1']} / {e['cube_stays_after_1']}, after {HORIZON} {e[f'cube_after_{HORIZON}']} / "
-          f"{e[f'cube_stays_after_{HORIZON}']}; on the {errors['windows_cube_moved']} of {errors['windows']} windows "
-          f"whose cube moved 4 cm: {e['cube_after_1_moved']} / {e['cube_stays_after_1_moved']}, "
-          f"{e[f'cube_after_{HORIZON}_moved']} / {e[f'cube_stays_after_{HORIZON}_moved']}; effector "
-          f"{e['effector_after_1']}, {e[f'effector_after_{HORIZON}']}", flush=True)
-    trajectories = dict(np.load(args.expert)) if args.expert is not None else None
+    trajectories = dict(np.load(args.heldout))
     env = CubeEnv(image_size=16)
+    errors = heldout_errors(model, trajectory_features(env, trajectories["states"]), trajectories["actions"])
+    e = {k: "-" if v is None else f"{1e3 * v:.0f}" for k, v in errors.items()}  # mm
+    print(f"state dynamics trained in {fit_seconds:.0f} s; held-out cube error (median, mm), model / cube stays, "
+          f"after 1 and {HORIZON} blocks: " + "; ".join(
+              f"{name} ({errors[f'windows{sub}']}) {e[f'cube_after_1{sub}']} / {e[f'cube_stays_after_1{sub}']}, "
+              f"{e[f'cube_after_{HORIZON}{sub}']} / {e[f'cube_stays_after_{HORIZON}{sub}']}"
+              for name, sub in (("all windows", ""), ("the cube moved 4 cm", "_moved"), ("lifted", "_lifted")))
+          + f"; effector {e['effector_after_1']}, {e[f'effector_after_{HORIZON}']}", flush=True)
     runs = [run_pairs(env, pairs, model, w, args, trajectories) for w in args.effector_weight]
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -292,7 +302,7 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories) -> dict:
         out.update(seed=record["seed"], episode=record["episode"], seconds=time.time() - t0,
                    kind=f"{cube_place(start[CUBE_QPOS][2])} -> {cube_place(goal[CUBE_QPOS][2])}",
                    recorded_success=bool(record["success"]))
-        plan = expert_plan(trajectories, start) if trajectories is not None else None
+        plan = expert_plan(trajectories, start)
         check = ""
         if plan is not None:
             out["plans"] = plan_check(env, start, goal, cost, plan, seed)

@@ -337,7 +337,7 @@ def test_the_pose_probe_refuses_a_buffer_that_is_not_a_push_collection(tmp_path,
 def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_experts_plan(tmp_path, capsys):
     pytest.importorskip("ogbench")
     from sandwich_rl.data import load_buffer, trajectory_arrays
-    from scripts.diagnostics.cube_reference import CUBE, EFFECTOR, cube_features, data_summary, main, positions
+    from scripts.diagnostics.cube_reference import EFFECTOR, cube_features, data_summary, main, positions
 
     out = tmp_path / "cube"
     sys_argv = ["--task", "cube", "--episodes", "2", "--blocks-per-episode", "6", "--heldout-fraction", "0.5",
@@ -353,7 +353,6 @@ def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_ex
     feats = cube_features(state, proprio)  # (7, 29)
     assert torch.allclose(positions(feats), state[:, 14:17], atol=1e-6)
     assert torch.allclose(positions(feats, EFFECTOR), proprio[:, 0:3], atol=1e-6) and feats.shape == (7, 29)
-    assert CUBE.stop - CUBE.start == 3
     expert = tmp_path / "goal_trajectories.npz"  # the held-out trajectory the pairs are drawn from
     np.savez(expert, states=held["state"], actions=held["action"])
     start, goal = held["state"][0, 0], held["state"][0, 5]
@@ -361,12 +360,14 @@ def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_ex
     cell.write_text("".join(json.dumps({"seed": 0, "episode": e, "success": False, "start_state": start.tolist(),
                                         "goal_state": g.tolist()}) + "\n" for e, g in enumerate([goal, start])))
     result = tmp_path / "reference.json"
-    main(["--pairs", str(cell), "--data", str(out), "--expert", str(expert), "--model-steps", "20", "--width", "16",
+    main(["--pairs", str(cell), "--data", str(out), "--heldout", str(expert), "--model-steps", "20", "--width", "16",
           "--cycles", "1", "--json", str(result)])
     assert "expert's plans: " in capsys.readouterr().out
-    run = json.loads(result.read_text())["runs"][0]
+    written = json.loads(result.read_text())
+    assert written["heldout_errors"]["windows"] == 2  # one held-out trajectory of 6 blocks: two 5-block windows
+    run = written["runs"][0]
     # the expert's own 5 blocks, played from the recorded start, end on the goal
     assert run["totals"]["episodes"] == 2 and run["episodes"][0]["plans"]["expert"]["played_error"] < 0.01
     assert run["episodes"][1]["success"] and run["episodes"][1]["cycles"] == 1  # the goal is the start
     with pytest.raises(SystemExit, match="no episode records"):
-        main(["--pairs", str(tmp_path / "none.jsonl"), "--data", str(out)])
+        main(["--pairs", str(tmp_path / "none.jsonl"), "--data", str(out), "--heldout", str(expert)])
