@@ -231,8 +231,14 @@ def ablation_tables(records):
             if arm == "sandwich":
                 delta, versus = "–", "–"
             else:
-                d_mean, d_se, n = paired_difference(mine, arm, "sandwich")
-                delta = (f"{d_mean:+.1f} ± {d_se:.1f}" if n > 1 else f"{d_mean:+.1f}") if n else "–"
+                # per seed, on the episodes both played (a cell still running pairs on what it has)
+                out = {(r["seed"], r["episode"]): bool(r["success"]) for r in mine if r["arm"] == arm}
+                full = {(r["seed"], r["episode"]): bool(r["success"]) for r in mine if r["arm"] == "sandwich"}
+                common = set(out) & set(full)
+                per_seed = [100 * sum(out[k] - full[k] for k in common if k[0] == s) / sum(k[0] == s for k in common)
+                            for s in sorted({k[0] for k in common})]
+                d_mean, d_se = mean_se(per_seed)
+                delta = (f"{d_mean:+.1f} ± {d_se:.1f}" if len(per_seed) > 1 else f"{d_mean:+.1f}") if per_seed else "–"
                 won, lost, pairs = paired_episodes(mine, arm, "sandwich")
                 versus = f"+{won} / −{lost} of {pairs} ({mcnemar_exact(won, lost):.2f})" if pairs else "–"
             label = "Full (Ours)" if arm == "sandwich" else SHORT[arm]
