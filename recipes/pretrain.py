@@ -329,10 +329,10 @@ def _pretrain(args, argv):
     if args.object_weight and (args.freeze_encoder or not config.object_dims):
         raise SystemExit("--object-weight grounds an encoder's object block: it needs config object_dims > 0 and a "
                          "trained encoder (not --freeze-encoder)")
-    to_object = (object_targets(args.data, args.object_target, config.object_dims, train_rb.storage[0]["state"])
-                 if args.object_weight else None)
     if args.object_target and not args.object_weight:
         raise SystemExit("--object-target names what --object-weight grounds the object block in: give --object-weight")
+    to_object = (object_targets(args.data, args.object_target, config.object_dims, train_rb.storage[0]["state"])
+                 if args.object_weight else None)
     extra_keys = ([args.vcreg_groups] if args.vcreg_groups else []) + (["state"] if to_object else [])
     if args.freeze_encoder and (args.init_from is None or args.reconstruction_weight or args.straightening_weight):
         raise SystemExit("--freeze-encoder trains on the latents of an encoder loaded with --init-from; "

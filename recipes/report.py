@@ -31,8 +31,8 @@ import envs  # noqa: E402
 from envs.benchmark import scored  # noqa: E402
 from sandwich_rl.arms import ARM_SPECS  # noqa: E402
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import (condition_stats, mcnemar_exact, mean_se, mean_std, paired_difference,  # noqa: E402
-                                 paired_differences, paired_episodes, seed_rates)
+from sandwich_rl.metrics import (condition_stats, discordant, episode_outcomes, mcnemar_exact, mean_se,  # noqa: E402
+                                 mean_std, paired_difference, paired_differences, seed_differences, seed_rates)
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_ORDER = [name for name, spec in ARM_SPECS.items() if not spec.ablation]  # the main tables' columns
@@ -232,14 +232,11 @@ def ablation_tables(records):
                 delta, versus = "–", "–"
             else:
                 # per seed, on the episodes both played (a cell still running pairs on what it has)
-                out = {(r["seed"], r["episode"]): bool(r["success"]) for r in mine if r["arm"] == arm}
-                full = {(r["seed"], r["episode"]): bool(r["success"]) for r in mine if r["arm"] == "sandwich"}
-                common = set(out) & set(full)
-                per_seed = [100 * sum(out[k] - full[k] for k in common if k[0] == s) / sum(k[0] == s for k in common)
-                            for s in sorted({k[0] for k in common})]
+                out, full = ({k[1:]: v for k, v in episode_outcomes(mine, a).items()} for a in (arm, "sandwich"))
+                per_seed = seed_differences(out, full)
                 d_mean, d_se = mean_se(per_seed)
                 delta = (f"{d_mean:+.1f} ± {d_se:.1f}" if len(per_seed) > 1 else f"{d_mean:+.1f}") if per_seed else "–"
-                won, lost, pairs = paired_episodes(mine, arm, "sandwich")
+                won, lost, pairs = discordant(out, full)
                 versus = f"+{won} / −{lost} of {pairs} ({mcnemar_exact(won, lost):.2f})" if pairs else "–"
             label = "Full (Ours)" if arm == "sandwich" else SHORT[arm]
             lines.append(f"| {label} | {cell} | {delta} | {versus} |" + (f" {paper.get(arm, '–')} |" if paper else ""))

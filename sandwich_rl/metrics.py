@@ -11,8 +11,8 @@ import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 
-__all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "paired_episodes", "mean_std",
-           "mean_se", "mcnemar_exact"]
+__all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "paired_episodes",
+           "episode_outcomes", "discordant", "seed_differences", "mean_std", "mean_se", "mcnemar_exact"]
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -110,11 +110,44 @@ def paired_difference(
     return (*mean_se(diffs), len(diffs))
 
 
+def episode_outcomes(records: Iterable[dict], arm: str, conditions: Sequence[str] | None = None) -> dict[tuple, bool]:
+    """``arm``'s success per ``(condition, seed, episode)``: what pairs it with another arm's episodes
+    (same start/goal pair and planner noise)."""
+    return {(r["condition"], r["seed"], r["episode"]): bool(r["success"]) for r in records
+            if r["arm"] == arm and (conditions is None or r["condition"] in conditions)}
+
+
+def discordant(ours: dict, theirs: dict) -> tuple[int, int, int]:
+    """Of the keys both outcome maps hold: how many ``ours`` won (it succeeded, ``theirs`` did not),
+    how many it lost, and how many keys there are; the counts :func:`mcnemar_exact` tests.
+
+    Examples:
+        >>> discordant({0: True, 1: True, 2: False}, {0: False, 1: True, 3: True})
+        (1, 0, 2)
+    """
+    common = set(ours) & set(theirs)
+    return (sum(ours[k] and not theirs[k] for k in common), sum(theirs[k] and not ours[k] for k in common),
+            len(common))
+
+
+def seed_differences(ours: dict, theirs: dict) -> list[float]:
+    """Per seed, ``ours`` − ``theirs`` success rates (percentage points) on the episodes both
+    played: outcome maps keyed ``(seed, episode)``, one entry per seed either shares.
+
+    Examples:
+        >>> seed_differences({(0, 0): True, (0, 1): True, (1, 0): False}, {(0, 0): False, (0, 1): True, (1, 0): True})
+        [50.0, -100.0]
+    """
+    common = set(ours) & set(theirs)
+    return [100 * sum(ours[k] - theirs[k] for k in common if k[0] == s) / sum(k[0] == s for k in common)
+            for s in sorted({k[0] for k in common})]
+
+
 def paired_episodes(
     records: Iterable[dict], arm: str, baseline: str, conditions: Sequence[str] | None = None
 ) -> tuple[int, int, int]:
     """Episodes ``arm`` won and lost against ``baseline`` on the same (condition, seed, episode),
-    and how many such pairs there are: the discordant counts :func:`mcnemar_exact` tests.
+    and how many such pairs there are (:func:`discordant` of their :func:`episode_outcomes`).
 
     Examples:
         >>> recs = [{"condition": "c", "arm": a, "seed": 0, "episode": e, "success": ok}
@@ -122,12 +155,5 @@ def paired_episodes(
         >>> paired_episodes(recs, "x", "y")
         (1, 0, 2)
     """
-    outcomes: dict[str, dict] = {arm: {}, baseline: {}}
-    for r in records:
-        if r["arm"] in outcomes and (conditions is None or r["condition"] in conditions):
-            outcomes[r["arm"]][(r["condition"], r["seed"], r["episode"])] = bool(r["success"])
-    ours, theirs = outcomes[arm], outcomes[baseline]
-    common = set(ours) & set(theirs)
-    won = sum(ours[k] and not theirs[k] for k in common)
-    lost = sum(theirs[k] and not ours[k] for k in common)
-    return won, lost, len(common)
+    records = list(records)
+    return discordant(episode_outcomes(records, arm, conditions), episode_outcomes(records, baseline, conditions))

@@ -29,6 +29,12 @@ RESTING_Z = 0.02  # the cube's centre when it lies on the table (half its 4 cm e
 IN_AIR = RESTING_Z + 0.01
 
 
+def lift_height(start_z: float) -> float:
+    """The height (m) a cube that starts at ``start_z`` must pass to count as lifted: 1 cm above
+    its start and above resting on the table."""
+    return max(start_z, RESTING_Z) + 0.01
+
+
 def cube_place(z: float) -> str:
     """``"air"`` or ``"table"``: where a cube whose centre is at height ``z`` (m) is."""
     return "air" if z > IN_AIR else "table"
@@ -46,7 +52,7 @@ def outcomes(records) -> dict[tuple[str, str], dict[str, float]]:
         goal = np.asarray(r["goal_state"], float)[CUBE_QPOS]
         kind = f"{cube_place(cube[0, 2])} -> {cube_place(goal[2])}"
         per[(r["arm"], kind)].append((float(r["success"]), float(cube[-1, 2] <= IN_AIR),
-                                      float((cube[1:, 2] > max(cube[0, 2], RESTING_Z) + 0.01).any()),
+                                      float((cube[1:, 2] > lift_height(cube[0, 2])).any()),
                                       float(np.linalg.norm(cube[-1, :2] - cube[0, :2]))))
     keys = ("success", "ends_on_table", "lifted", "travel")
     return {k: {"episodes": len(v), **{n: round(float(m), 3) for n, m in zip(keys, np.mean(v, axis=0))}}

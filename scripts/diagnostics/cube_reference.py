@@ -45,7 +45,7 @@ import torch
 from envs.cube import ACTION_DIM, CUBE_QPOS, NQ, NV, CubeEnv
 from sandwich_rl.data import load_buffer, trajectory_arrays
 from sandwich_rl.evaluation import RecordStore
-from scripts.diagnostics.cube_outcomes import IN_AIR, RESTING_Z, cube_place
+from scripts.diagnostics.cube_outcomes import IN_AIR, cube_place, lift_height
 from scripts.diagnostics.oracle_planning import (BLOCK, HORIZON, StateDynamics, cem_plan, fit_state_dynamics,
                                                  receding_horizon, schedule_weights)
 
@@ -135,7 +135,7 @@ def reference_episode(env, start, goal, cost: CubeReferenceCost, *, cycles=20, s
     ``(48,)``); returns its success, the cycles used, the final cube distance (m) and whether the
     cube was lifted (higher than at the start and than resting, by 1 cm, after some block)."""
     env.set_state(start)
-    floor = max(float(np.asarray(start)[CUBE_QPOS][2]), RESTING_Z) + 0.01
+    floor = lift_height(float(np.asarray(start)[CUBE_QPOS][2]))
     lifted = False
 
     def step(block) -> bool:

@@ -38,9 +38,9 @@ import statistics
 from pathlib import Path
 
 from envs.benchmark import scored
-from envs.registry import get_task
+from envs.registry import get_condition, get_task
 from sandwich_rl.evaluation import RecordStore
-from sandwich_rl.metrics import mcnemar_exact, mean_se
+from sandwich_rl.metrics import discordant, mcnemar_exact, mean_se, seed_differences
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -79,7 +79,7 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
         "outcomes": {(r["seed"], r["episode"]): bool(r["success"]) for r in records},
         # the push tasks: how far the pusher and the block end from their goal positions (px)
         "ends": ({(r["seed"], r["episode"]): end_errors(r) for r in records}
-                 if get_task(condition.split("/")[0]).simulator == "push"
+                 if get_task(get_condition(condition).task).simulator == "push"
                  and all(r.get("states") and "goal_state" in r for r in records) else None),
         # a task's other test (the push tasks' block-only one); re-scored records bound the benchmark's from below
         "block": ({(r["seed"], r["episode"]): bool(r["success_tests"]["block"]) for r in records}
@@ -99,14 +99,19 @@ def end_errors(record: dict) -> tuple[float, float]:
     return math.dist(last[0:2], goal[0:2]), math.dist(last[2:4], goal[2:4])
 
 
+def paired_bases(rows: list[dict]) -> list[dict | None]:
+    """The rung each row is paired against: its ``"vs"``, by default the row above, none for ``"-"``."""
+    by_name = {row["rung"]: row for row in rows}
+    return [None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
+            for previous, row in zip([None] + rows[:-1], rows)]
+
+
 def ends_markdown(rows: list[dict]) -> str:
     """Where each push rung's episodes end, paired against the rung :func:`markdown` pairs it with."""
     lines = ["| rung | pusher's end (median px) | block's end (median px) | pusher, paired (px; closer / further) "
              "| block, paired (px; closer / further) |", "|---|---|---|---|---|"]
-    previous, by_name = None, {row["rung"]: row for row in rows}
-    for row in rows:
+    for row, base in zip(rows, paired_bases(rows)):
         ends = row["ends"]
-        base = None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
         cells = [f"{statistics.median(e[i] for e in ends.values()):.0f}" for i in (0, 1)]
         for i in (0, 1):
             if base is None:
@@ -116,7 +121,6 @@ def ends_markdown(rows: list[dict]) -> str:
             mean, se = mean_se(diffs)
             cells.append(f"`{base['rung']}`: {mean:+.1f} ± {se:.1f}; {sum(d < 0 for d in diffs)} / {sum(d > 0 for d in diffs)}")
         lines.append(f"| `{row['rung']}` | " + " | ".join(cells) + " |")
-        previous = row
     return "\n".join(lines)
 
 
@@ -125,10 +129,8 @@ def success_count(out: dict) -> str:
 
 
 def paired_count(out: dict, base: dict) -> str:
-    common = sorted(set(out) & set(base))
-    won = sum(out[k] and not base[k] for k in common)
-    lost = sum(base[k] and not out[k] for k in common)
-    return f"+{won} / −{lost} of {len(common)} (p = {mcnemar_exact(won, lost):.2f})"
+    won, lost, n = discordant(out, base)
+    return f"+{won} / −{lost} of {n} (p = {mcnemar_exact(won, lost):.2f})"
 
 
 def markdown(rows: list[dict]) -> str:
@@ -137,8 +139,7 @@ def markdown(rows: list[dict]) -> str:
              "| paired against (won/lost) | " + ("block-only test (paired) | " if block else "")
              + "final distance | s per failing episode | checkpoint |",
              "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if block else "")]
-    previous, by_name = None, {row["rung"]: row for row in rows}
-    for row in rows:
+    for row, base in zip(rows, paired_bases(rows)):
         out = row["outcomes"]
         wins = ("≥ " if row["rescored"] else "") + success_count(out)
         seeds = sorted({seed for seed, _ in out})
@@ -147,15 +148,12 @@ def markdown(rows: list[dict]) -> str:
                         for seed in seeds)
             wins += "; per seed " + ", ".join(f"{r:.0f}" for r in per_seed)
         paired = "–"
-        base = None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
         if base is not None:
-            common = sorted(set(out) & set(base["outcomes"]))
             paired = f"`{base['rung']}`: {paired_count(out, base['outcomes'])}"
-            seeds = sorted({seed for seed, _ in common})
-            if len(seeds) > 1:  # the paper's reading: per-seed success rates, their paired difference
-                rate = lambda o, s: 100 * sum(o[k] for k in common if k[0] == s) / sum(k[0] == s for k in common)  # noqa: E731
-                diff, se = mean_se([rate(out, s) - rate(base["outcomes"], s) for s in seeds])
-                paired += f"; per seed {diff:+.1f} ± {se:.1f} pp ({len(seeds)} seeds)"
+            per_seed = seed_differences(out, base["outcomes"])
+            if len(per_seed) > 1:  # the paper's reading: per-seed success rates, their paired difference
+                diff, se = mean_se(per_seed)
+                paired += f"; per seed {diff:+.1f} ± {se:.1f} pp ({len(per_seed)} seeds)"
         steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
         minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
         val = "–" if row["val_mse"] is None else f"{row['val_mse']:.3f}"
@@ -167,7 +165,6 @@ def markdown(rows: list[dict]) -> str:
             block_cell += " | "
         lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {val} | {wins} | {paired} "
                      f"| {block_cell}{row['final_distance']:.1f} | {row['failing_seconds']:.1f} | `{row['hash']}` |")
-        previous = row
     return "\n".join(lines)
 
 
