@@ -193,8 +193,13 @@ def object_targets(data_dir: Path, target: str | None, object_dims: int, state: 
     return fn
 
 
+FRESH_PARTS = (".object_dynamics.",)  # parts a run may add to the model it starts from
+
+
 def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:
     """Loads a run's ``last.pt`` into ``model`` (and ``decoder``); returns the steps it had trained.
+    A run may add an object-dynamics MLP (``object_dynamics: "mlp"``) to the model it starts
+    from: that part alone may be absent from the file, and starts fresh.
 
     Refuses a file that is not a run checkpoint, or one whose model or decoder does not match this
     run's configuration, before any step is taken.
@@ -216,7 +221,12 @@ def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None
     if not isinstance(state, dict) or "model" not in state:
         raise SystemExit(f"--init-from {path}: not a checkpoint of recipes/pretrain.py (no 'model' entry)")
     try:
-        model.load_state_dict(state["model"])
+        missing, unexpected = model.load_state_dict(state["model"], strict=False)
+        fresh = [k for k in missing if any(part in f".{k}" for part in FRESH_PARTS)]
+        if unexpected or len(fresh) != len(missing):
+            raise RuntimeError(f"missing keys {sorted(set(missing) - set(fresh))}, unexpected keys {sorted(unexpected)}")
+        if fresh:  # a part the loaded run did not have starts from its initialisation
+            log.info("%s holds no weights for %d tensors of %s, which start fresh", path, len(fresh), FRESH_PARTS)
         if decoder is not None:
             if "decoder" not in state:
                 raise SystemExit(f"--init-from {path}: that run had no reconstruction decoder; "

@@ -50,6 +50,12 @@ class WorldModelConfig:
             ``object_scale``. 0: none (the paper's encoder).
         object_scale: the object block's factor. It sets the block's share of ``z_v``'s energy,
             hence how much the prediction loss and the planner's squared distance weigh it.
+        object_dynamics: how the predictor predicts the object block. ``"transformer"``: as the
+            rest of ``z_v``, from its output token. ``"mlp"``: an MLP of ``object_dynamics_width``
+            (:class:`~sandwich_rl.networks.ObjectDynamics`) on the frame's own object block,
+            ``z_p`` and ``z_a`` predicts the block's *change*, as the push tasks' state reference
+            does (``scripts/diagnostics/oracle_planning.py``); the transformer predicts the rest.
+        object_dynamics_width: hidden width of that MLP (three hidden layers).
 
     Examples:
         >>> cfg = WorldModelConfig.preset("paper-maze")
@@ -79,6 +85,8 @@ class WorldModelConfig:
     num_patches: int = 1
     object_dims: int = 0
     object_scale: float = 1.0
+    object_dynamics: str = "transformer"
+    object_dynamics_width: int = 512
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
@@ -107,6 +115,10 @@ class WorldModelConfig:
         if not 0 <= self.object_dims < self.visual_dim or (self.object_dims and (self.head != "mlp" or self.num_patches != 1)):
             raise ValueError(f"object_dims must be in [0, visual_dim) and needs the one-token mlp head, got "
                              f"{self.object_dims} with head {self.head!r}, {self.num_patches} patches")
+        if self.object_dynamics not in ("transformer", "mlp"):
+            raise ValueError(f"object_dynamics must be 'transformer' or 'mlp', got {self.object_dynamics!r}")
+        if self.object_dynamics == "mlp" and not self.object_dims:
+            raise ValueError("object_dynamics 'mlp' predicts the object block: it needs object_dims > 0")
         if self.history < 1 or self.depth < 1:
             raise ValueError("history and depth must be at least 1")
 

@@ -14,7 +14,7 @@ from torch import nn
 
 from sandwich_rl.config import WorldModelConfig
 
-__all__ = ["Attention", "Block", "ImageEncoder", "ObjectBlockHead", "Predictor", "ResBlock", "VectorEncoder",
+__all__ = ["Attention", "Block", "ImageEncoder", "ObjectBlockHead", "ObjectDynamics", "Predictor", "ResBlock", "VectorEncoder",
            "check_trailing_shape", "conv_stage", "image_batch"]
 
 
@@ -238,6 +238,35 @@ class Block(nn.Module):
         return x + self.mlp(x), kv
 
 
+class ObjectDynamics(nn.Module):
+    """The object block's dynamics: a frame's object block (divided by ``scale``), ``z_p`` and
+    ``z_a`` → the block's next value, ``obj + scale * mlp(obj / scale, z_p, z_a)``.
+
+    An MLP with three hidden layers that predicts the *change* of the block over one action
+    block, the form in which the push tasks' state reference learns the same transitions
+    (``scripts/diagnostics/oracle_planning.py``: a 5-block rollout error of 33 px on held-out
+    windows, 37 px when it reads a grounded encoder's object block instead of the state, against
+    53 px for the transformer predictor on that block; see ``docs/pushing.md``).
+
+    Examples:
+        >>> dyn = ObjectDynamics(object_dims=6, context_dims=20, width=16, scale=24.0)
+        >>> obj, ctx = torch.zeros(4, 3, 6), torch.zeros(4, 3, 20)
+        >>> dyn(obj, ctx).shape
+        torch.Size([4, 3, 6])
+    """
+
+    def __init__(self, object_dims: int, context_dims: int, width: int, scale: float):
+        super().__init__()
+        self.scale = float(scale)
+        self.net = nn.Sequential(nn.Linear(object_dims + context_dims, width), nn.GELU(),
+                                 nn.Linear(width, width), nn.GELU(),
+                                 nn.Linear(width, width), nn.GELU(), nn.Linear(width, object_dims))
+
+    def forward(self, obj: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``obj (..., object_dims)`` (as ``z_v`` holds it), ``context (..., context_dims)`` → next ``obj``."""
+        return obj + self.scale * self.net(torch.cat([obj / self.scale, context], -1))
+
+
 class Predictor(nn.Module):
     """Frame-causal transformer over up to ``K`` frames of ``P`` tokens each.
 
@@ -245,7 +274,9 @@ class Predictor(nn.Module):
     patches), adds a learned position embedding, and returns the visual and proprio parts of
     the prediction at every position: ``pred[t]`` predicts frame ``t + 1``. A frame's tokens see
     the tokens of all frames up to its own. With ``last_only=True`` only the last frame's
-    prediction is computed (the final block evaluates queries for that frame alone).
+    prediction is computed (the final block evaluates queries for that frame alone). With
+    ``config.object_dynamics == "mlp"`` the object block of each prediction comes from
+    :class:`ObjectDynamics` on the frame's own tokens instead of the transformer's output.
 
     Examples:
         >>> import torch
@@ -270,6 +301,9 @@ class Predictor(nn.Module):
             Block(dim, config.heads, config.head_dim, config.mlp_dim, config.dropout) for _ in range(config.depth)
         )
         self.norm = nn.LayerNorm(dim)
+        if config.object_dynamics == "mlp":
+            self.object_dynamics = ObjectDynamics(config.object_dims, dim - config.visual_dim,
+                                                  config.object_dynamics_width, config.object_scale)
 
     def tokens(self, z_v, z_p, z_a) -> torch.Tensor:
         """``(B, T, [P,] ·)`` latents → tokens ``(B, T, P, D)``."""
@@ -288,7 +322,7 @@ class Predictor(nn.Module):
         if tok.shape[1] > self.config.history:
             raise ValueError(f"predictor context is at most {self.config.history} frames, got {tok.shape[1]}")
         x, _ = self.attend(tok, last_only=last_only)
-        return self.readout(x)
+        return self.readout(x, tok[:, -1:] if last_only else tok)
 
     def attend(self, tok: torch.Tensor, past: list | None = None, last_only: bool = False):
         """Runs the blocks on the tokens ``(B, n, P, D)`` of ``n`` frames that follow ``past``.
@@ -318,10 +352,20 @@ class Predictor(nn.Module):
             caches.append(kv)
         return rearrange(self.norm(x), "b (t p) d -> b t p d", p=p), caches
 
-    def readout(self, x: torch.Tensor):
-        """Normalised outputs ``(B, T, P, D)`` → ``pred_z_v`` ``(B, T, [P,] Dv)``, ``pred_z_p`` ``(B, T, Dp)``."""
+    def readout(self, x: torch.Tensor, tok: torch.Tensor | None = None):
+        """Normalised outputs ``(B, T, P, D)`` → ``pred_z_v`` ``(B, T, [P,] Dv)``, ``pred_z_p`` ``(B, T, Dp)``.
+
+        ``tok`` are the input tokens of the same frames, which :class:`ObjectDynamics` reads
+        (needed with ``object_dynamics == "mlp"``).
+        """
         cfg = self.config
         pred_v = x[..., : cfg.visual_dim]
+        if cfg.object_dynamics == "mlp":
+            if tok is None:
+                raise ValueError("a predictor with object_dynamics 'mlp' reads the input tokens: pass tok")
+            d, v = cfg.object_dims, cfg.visual_dim
+            obj = self.object_dynamics(tok[..., v - d : v], tok[..., v:])
+            pred_v = torch.cat([pred_v[..., : v - d], obj], -1)
         pred_p = x[..., cfg.visual_dim : cfg.observation_dim].mean(-2) if cfg.has_proprio else None
         if cfg.num_patches == 1:
             pred_v = pred_v.squeeze(-2)

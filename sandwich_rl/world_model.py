@@ -365,7 +365,7 @@ class JEPAWorldModel(TensorDictSequential):
                     new = shared
             x, cache = predictor.attend(tok[:, new:end], cache, last_only=True)  # (B, 1, P, D)
             first = start
-            pv, pp = predictor.readout(x)
+            pv, pp = predictor.readout(x, tok[:, end - 1 : end])
             pv, pp = self._correct_prediction(pv[:, -1], pp[:, -1] if pp is not None else None)
             out_v[:, h] = pv
             if out_p is not None:

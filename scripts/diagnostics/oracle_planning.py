@@ -126,21 +126,22 @@ def push_row_features(rows) -> torch.Tensor:
     return state_features(rows["state"].double()).float()
 
 
-def block_transitions(buffer_dir, features=push_row_features) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def block_transitions(buffer_dir, features=push_row_features, keys=()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Every (state, action block, next state) of a collected buffer, as ``features`` (a function
-    of the buffer's rows, ``state`` and ``proprio``, to ``(N, F)``; the push tasks' by default)."""
+    of the buffer's rows, ``state`` and ``proprio`` and any other ``keys``, to ``(N, F)``; the push
+    tasks' by default)."""
     rb = load_buffer(buffer_dir)
-    rows = read_rows(rb, ["state", "proprio", "action", "action_valid", "episode"])
+    rows = read_rows(rb, ["state", "proprio", "action", "action_valid", "episode", *keys])
     ok = rows["action_valid"][:-1] & (rows["episode"][:-1] == rows["episode"][1:])
     feats = features(rows)
     return feats[:-1][ok], rows["action"][:-1][ok].float(), feats[1:][ok]
 
 
 def fit_state_dynamics(buffer_dir, steps: int = 6000, batch: int = 512, seed: int = 0,
-                       width: int = 512, features=push_row_features) -> StateDynamics:
+                       width: int = 512, features=push_row_features, keys=()) -> StateDynamics:
     """Trains :class:`StateDynamics` on a collected buffer's block transitions (AdamW 1e-3, cosine)."""
     torch.manual_seed(seed)
-    x, a, y = block_transitions(buffer_dir, features)
+    x, a, y = block_transitions(buffer_dir, features, keys)
     model = StateDynamics(width, x.shape[-1], a.shape[-1])
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)

@@ -18,7 +18,10 @@ the predictor's 5-block open-loop rollout from the first frame with the executed
 model's own predictions fed back, as the planner imagines), against (c) "the block stays"
 (the first frame's true position); with ``--reference``, (d) the state reference's own 5-block
 error (:func:`scripts.diagnostics.oracle_planning.fit_state_dynamics`), the accuracy a model that plans
-reaches. Medians in px. The success tolerance is 20 px.
+reaches; with ``--object-reference``, (e) the same reference fitted on the model's own object
+block (from the encoder, divided by its scale) and the proprio instead of the state: how well a
+dynamics model can do from what the latent holds, which separates the latent from the predictor.
+Medians in px. The success tolerance is 20 px.
 """
 from __future__ import annotations
 
@@ -112,9 +115,30 @@ def probe(wm, shape: str = "T", states: int = 7000, seed: int = 0):
                    "fit_states": int(fit.sum()), "scored_states": int((~fit).sum())}
 
 
+def object_block_features(wm):
+    """A function of a push buffer's rows (``pixels``, ``proprio``) → the features the reference
+    reads from a model's latent ``(N, object_dims + 4)``: the encoder's object block divided by its
+    scale, then the pusher's position and velocity as :func:`~scripts.diagnostics.oracle_planning.state_features`
+    scales them. For an object block grounded in the block's position first
+    (:func:`envs.push.object_features`), features 0–1 are the block's x, y per 100 px about the centre."""
+    from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX
+
+    d, scale = wm.config.object_dims, wm.config.object_scale
+
+    @torch.no_grad()
+    def features(rows) -> torch.Tensor:
+        pixels = rows["pixels"]
+        z = torch.cat([wm.image_encoder(pixels[i : i + 1024]) for i in range(0, len(pixels), 1024)])
+        p = rows["proprio"].float()
+        return torch.cat([z[:, -d:] / scale, (p[:, :2] - CANVAS / 2) / OBJECT_SCALE_PX, p[:, 2:] / OBJECT_SCALE_PX], -1)
+
+    return features
+
+
 @torch.no_grad()
-def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=None) -> dict:
-    """Median block-position errors after 5 blocks: encoder, predictor rollout, "stays", reference."""
+def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=None, object_reference=None) -> dict:
+    """Median block-position errors after 5 blocks: encoder, predictor rollout, "stays", reference,
+    and the reference on the model's object block (``object_reference``: (fitted model, features))."""
     length = HORIZON + 1
     rb = load_buffer(buffer, SliceSampler(slice_len=length, traj_key="episode"), 2 * windows * length)
     torch.manual_seed(seed)
@@ -137,6 +161,13 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
         feats = state_features(batch["state"][:, 0].double()).float()
         pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1]
         out["reference_px"] = err(feature_positions(pred.double()).numpy())
+    if object_reference is not None:
+        from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX
+
+        dynamics, features = object_reference
+        first = features({"pixels": batch["pixels"][:, 0], "proprio": batch["proprio"][:, 0]})
+        pred = dynamics.rollout(first, batch["action"][:, :HORIZON].float())[:, -1]
+        out["object_reference_px"] = err((pred[:, :2] * OBJECT_SCALE_PX + CANVAS / 2).double().numpy())
     return out
 
 
@@ -147,6 +178,8 @@ def main(argv=None):
     parser.add_argument("--states", type=int, default=7000, help="rendered random states (6/7 fit, 1/7 scored)")
     parser.add_argument("--windows", type=int, default=512)
     parser.add_argument("--reference", type=Path, help="a buffer to train the state reference on (its 5-block error)")
+    parser.add_argument("--object-reference", type=Path,
+                        help="a buffer to fit the state reference on the model's own object block (its 5-block error)")
     parser.add_argument("--shape", help="the block (default: the buffer's collection's, else T)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
@@ -169,10 +202,19 @@ def main(argv=None):
         from scripts.diagnostics.oracle_planning import fit_state_dynamics
 
         reference = fit_state_dynamics(args.reference)
-    dyn = pose_dynamics(wm, lin, args.buffer, args.windows, reference=reference)
+    object_reference = None
+    if args.object_reference is not None:
+        if wm.config.object_dims < 2:
+            parser.error(f"--object-reference: {args.checkpoint} has no object block holding the block's position")
+        from scripts.diagnostics.oracle_planning import fit_state_dynamics
+
+        features = object_block_features(wm)
+        object_reference = fit_state_dynamics(args.object_reference, features=features, keys=("pixels",)), features
+    dyn = pose_dynamics(wm, lin, args.buffer, args.windows, reference=reference, object_reference=object_reference)
     print(f"  block position after 5 blocks on {dyn['windows']} moving held-out windows (median px): encoder "
           f"{dyn['encoder_px']:.0f}, predictor's rollout {dyn['rollout_px']:.0f}, block stays {dyn['stays_px']:.0f}"
-          + (f", state reference {dyn['reference_px']:.0f}" if "reference_px" in dyn else ""))
+          + (f", state reference {dyn['reference_px']:.0f}" if "reference_px" in dyn else "")
+          + (f", reference on the object block {dyn['object_reference_px']:.0f}" if "object_reference_px" in dyn else ""))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"checkpoint": args.checkpoint, "probe": result, "dynamics": dyn,

@@ -52,8 +52,11 @@ def test_teacher_forced_prediction_is_frame_causal():
     assert not torch.allclose(out[:, 2], ref[:, 2])
 
 
-def test_rollout_matches_step_by_step_prediction():
-    wm = JEPAWorldModel("tiny").eval()
+@pytest.mark.parametrize("config", [WorldModelConfig.preset("tiny"),
+                                    WorldModelConfig.preset("tiny", object_dims=3, object_scale=7.0, object_dynamics="mlp",
+                                                            object_dynamics_width=8)])
+def test_rollout_matches_step_by_step_prediction(config):
+    wm = JEPAWorldModel(config).eval()
     td = batch(wm.config, b=4, t=2)
     with torch.no_grad():
         z_v, z_p = wm.encode_obs(td["pixels"], td["proprio"])
@@ -289,3 +292,33 @@ def test_an_object_block_ends_z_v_scaled_and_without_layernorm(tmp_path):
         WorldModelConfig.preset("tiny", object_dims=-1)
     with pytest.raises(ValueError, match="needs the one-token mlp head"):
         WorldModelConfig.preset("tiny-cube", object_dims=2)
+
+
+def test_object_dynamics_predicts_the_object_block_change_from_the_frame_itself(tmp_path):
+    torch.manual_seed(0)
+    cfg = WorldModelConfig.preset("tiny", object_dims=3, object_scale=7.0, object_dynamics="mlp", object_dynamics_width=8)
+    wm = JEPAWorldModel(cfg).eval()
+    dyn = wm.predictor.object_dynamics
+    z_v, z_p, z_a = torch.randn(2, 3, cfg.visual_dim), torch.randn(2, 3, cfg.proprio_dim), torch.randn(2, 3, cfg.action_dim)
+    with torch.no_grad():
+        pred_v, _ = wm.predict(z_v, z_p, z_a)
+        want = z_v[..., -3:] + 7.0 * dyn.net(torch.cat([z_v[..., -3:] / 7.0, z_p, z_a], -1))
+        torch.testing.assert_close(pred_v[..., -3:], want)
+        for p in wm.predictor.blocks.parameters():  # the transformer does not reach the object block
+            p.add_(torch.randn_like(p))
+        again, _ = wm.predict(z_v, z_p, z_a)
+        torch.testing.assert_close(again[..., -3:], want)
+        assert not torch.allclose(again[..., :-3], pred_v[..., :-3])
+        dyn.net[-1].weight.zero_(), dyn.net[-1].bias.zero_()  # no change: the block stays where it is
+        torch.testing.assert_close(wm.predict(z_v, z_p, z_a)[0][..., -3:], z_v[..., -3:])
+    # AdaJEPA's predlast adapts the predictor's output stage, the object dynamics with it
+    arm = make_arm("predlast", wm)
+    assert all(p.requires_grad for p in arm.model.predictor.object_dynamics.parameters())
+    wm.save(tmp_path / "ckpt")
+    assert JEPAWorldModel.from_checkpoint(tmp_path / "ckpt").config.object_dynamics == "mlp"
+    with pytest.raises(ValueError, match="needs object_dims > 0"):
+        WorldModelConfig.preset("tiny", object_dynamics="mlp")
+    with pytest.raises(ValueError, match="object_dynamics must be"):
+        WorldModelConfig.preset("tiny", object_dims=3, object_dynamics="gru")
+    with pytest.raises(ValueError, match="pass tok"):
+        wm.predictor.readout(torch.zeros(1, 1, 1, cfg.token_dim))

@@ -329,6 +329,22 @@ def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_sche
     agent = ReferenceCost(zero, agent_weight=1.0, schedule="terminal")(None, start, goal, plans)
     assert agent[0] == pytest.approx(expected + (np.linalg.norm(goal[0:2] - start[0:2]) / 20) ** 2, rel=1e-4)
     assert model.rollout(feats[:1].float(), torch.tensor(plan[None], dtype=torch.float32)).shape == (1, 5, 8)
+    # the same reference on a model's own object block: its transitions read the buffer's frames
+    from sandwich_rl import JEPAWorldModel, WorldModelConfig
+    from sandwich_rl.data import load_buffer, read_rows
+    from scripts.diagnostics.oracle_planning import block_transitions
+    from scripts.diagnostics.pose_probe import object_block_features
+
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=4, object_scale=5.0)).eval()
+    x, a, y = block_transitions(out, object_block_features(wm), keys=("pixels",))
+    rows = read_rows(load_buffer(out), ["pixels", "proprio", "action_valid", "episode"])
+    ok = rows["action_valid"][:-1] & (rows["episode"][:-1] == rows["episode"][1:])
+    with torch.no_grad():
+        z_v, _ = wm.encode_obs(rows["pixels"], rows["proprio"])
+    torch.testing.assert_close(x[:, :4], z_v[:-1][ok][:, -4:] / 5.0)
+    torch.testing.assert_close(y[:, :4], z_v[1:][ok][:, -4:] / 5.0)
+    assert fit_state_dynamics(out, steps=2, batch=8, width=8, features=object_block_features(wm),
+                              keys=("pixels",))(x[:2], a[:2]).shape == (2, 8)
     with pytest.raises(ValueError, match="schedule must be"):
         ReferenceCost(zero, 1.0, "sometimes")
 
@@ -350,6 +366,25 @@ def test_the_pose_probe_reads_a_latent_that_is_the_pose():
     share = pose_share(z, y[:, :4])
     assert share == pytest.approx((zc[:, :4] ** 2).sum() / (zc**2).sum(), abs=0.02)
     assert pose_share(z[:, 4:], y[:, :4]) < 0.05
+
+
+def test_the_object_reference_reads_the_models_object_block_and_the_pushers_proprio():
+    from sandwich_rl import JEPAWorldModel, WorldModelConfig
+    from scripts.diagnostics.oracle_planning import StateDynamics, state_features
+    from scripts.diagnostics.pose_probe import object_block_features
+
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=4, object_scale=5.0)).eval()
+    pixels = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)
+    state = torch.tensor([[156.0, 306.0, 0, 0, 0, 50.0, -100.0]] * 3)
+    proprio = state[:, [0, 1, 5, 6]]
+    feats = object_block_features(wm)({"pixels": pixels, "proprio": proprio})
+    with torch.no_grad():
+        z_v, _ = wm.encode_obs(pixels, proprio)
+    torch.testing.assert_close(feats[:, :4], z_v[:, -4:] / 5.0)
+    # the pusher as the state reference's features hold it: x, y per 100 px about the centre, then velocity
+    torch.testing.assert_close(feats[:, 4:], state_features(state)[:, [0, 1, 6, 7]])
+    assert StateDynamics(width=8, features=feats.shape[-1])(feats, torch.zeros(3, 5, 2)).shape == (3, 8)
 
 
 def test_the_pose_probe_refuses_a_buffer_that_is_not_a_push_collection(tmp_path, capsys):

@@ -409,3 +409,15 @@ def test_rest_scale_shrinks_a_frozen_encoders_z_v_around_its_object_block(monkey
     with pytest.raises(SystemExit, match="--rest-scale rescales a frozen encoder"):
         run(monkeypatch, "pretrain.py", *common, "--config-override", grounded, "--rest-scale", "0.1", "--steps", "2",
             "--run-dir", tmp_path / "c", "--out", tmp_path / "ckpt_c")
+    # a run may add the object-dynamics MLP to the model it starts from: only that part starts fresh
+    with_dynamics = json.dumps({**json.loads(grounded), "object_dynamics": "mlp", "object_dynamics_width": 8})
+    run(monkeypatch, "pretrain.py", *common, "--config-override", with_dynamics, "--init-from", tmp_path / "b" / "last.pt",
+        "--freeze-encoder", "--rollout-steps", "2", "--steps", "2", "--lr", "0", "--run-dir", tmp_path / "d", "--out", tmp_path / "ckpt_d")
+    b, d = (JEPAWorldModel.from_checkpoint(tmp_path / c).state_dict() for c in ("ckpt_b", "ckpt_d"))
+    assert all(torch.equal(b[k], d[k]) for k in b) and any("object_dynamics" in k for k in set(d) - set(b))
+    with pytest.raises(SystemExit, match="missing keys .*norm"):  # any other missing part is refused, named
+        state = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+        state["model"] = {k: v for k, v in state["model"].items() if not k.endswith("module.3.module.norm.weight")}
+        torch.save(state, tmp_path / "broken.pt")
+        run(monkeypatch, "pretrain.py", *common, "--config-override", grounded, "--init-from", tmp_path / "broken.pt",
+            "--freeze-encoder", "--steps", "2", "--run-dir", tmp_path / "e", "--out", tmp_path / "ckpt_e")
