@@ -27,6 +27,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import scipy.linalg
 import torch
 from torchrl.data.replay_buffers import SliceSampler
 
@@ -53,10 +54,17 @@ def fit_ridge(x: np.ndarray, y: np.ndarray, alpha: float = 1.0) -> tuple[np.ndar
         >>> np.allclose(predict_ridge((w, b, m), x), y, atol=1e-4)
         True
     """
+    return fit_ridges(x, y, [alpha])[0]
+
+
+def fit_ridges(x: np.ndarray, y: np.ndarray, alphas) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`fit_ridge` for each of ``alphas``, the centred Gram matrix formed once (at thousands
+    of latent dimensions it costs as much as a solve; the solves are Cholesky's)."""
     mean = x.mean(0)
     xc = x - mean
-    w = np.linalg.solve(xc.T @ xc + alpha * np.eye(x.shape[1]), xc.T @ (y - y.mean(0)))
-    return w, y.mean(0), mean
+    gram, xty = xc.T @ xc, xc.T @ (y - y.mean(0))
+    eye = np.eye(x.shape[1])
+    return [(scipy.linalg.solve(gram + alpha * eye, xty, assume_a="pos"), y.mean(0), mean) for alpha in alphas]
 
 
 def predict_ridge(probe, x: np.ndarray) -> np.ndarray:
