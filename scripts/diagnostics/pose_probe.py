@@ -123,30 +123,31 @@ def probe(wm, shape: str = "T", states: int = 7000, seed: int = 0):
                    "fit_states": int(fit.sum()), "scored_states": int((~fit).sum())}
 
 
-def object_block_features(wm):
-    """A function of a push buffer's rows (``pixels``, ``proprio``) → the features the reference
-    reads from a model's latent ``(N, object_dims + 4)``: the encoder's object block divided by its
-    scale, then the pusher's position and velocity as :func:`~scripts.diagnostics.oracle_planning.state_features`
-    scales them. For an object block grounded in the block's position first
-    (:func:`envs.push.object_features`), features 0–1 are the block's x, y per 100 px about the centre."""
+def object_block_inputs(wm, z_v: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    """The features the reference reads from a model's latent ``(N, object_dims + 4)``: the object
+    block of ``z_v`` divided by its scale, then the pusher's position and velocity (``proprio``) as
+    :func:`~scripts.diagnostics.oracle_planning.state_features` scales them. For an object block
+    grounded in the block's position first (:func:`envs.push.object_features`), features 0–1 are
+    the block's x, y per 100 px about the centre."""
     from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX
 
-    d, scale = wm.config.object_dims, wm.config.object_scale
+    p = proprio.float()
+    return torch.cat([z_v[:, -wm.config.object_dims :].float() / wm.config.object_scale,
+                      (p[:, :2] - CANVAS / 2) / OBJECT_SCALE_PX, p[:, 2:] / OBJECT_SCALE_PX], -1)
 
-    @torch.no_grad()
-    def features(rows) -> torch.Tensor:
-        pixels = rows["pixels"]
-        z = torch.cat([wm.image_encoder(pixels[i : i + 1024]) for i in range(0, len(pixels), 1024)])
-        p = rows["proprio"].float()
-        return torch.cat([z[:, -d:] / scale, (p[:, :2] - CANVAS / 2) / OBJECT_SCALE_PX, p[:, 2:] / OBJECT_SCALE_PX], -1)
 
-    return features
+def object_block_features(wm):
+    """A function of a push buffer's rows (``pixels``, ``proprio``) → :func:`object_block_inputs`
+    of their encoded frames: the features the reference fits on a model's own object block."""
+    return lambda rows: object_block_inputs(wm, torch.from_numpy(encode(wm, rows["pixels"], rows["proprio"])),
+                                            rows["proprio"])
 
 
 @torch.no_grad()
 def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=None, object_reference=None) -> dict:
     """Median block-position errors after 5 blocks: encoder, predictor rollout, "stays", reference,
-    and the reference on the model's object block (``object_reference``: (fitted model, features))."""
+    and the reference fitted on the model's object block (``object_reference``, read through
+    :func:`object_block_inputs`)."""
     length = HORIZON + 1
     rb = load_buffer(buffer, SliceSampler(slice_len=length, traj_key="episode"), 2 * windows * length)
     torch.manual_seed(seed)
@@ -172,9 +173,8 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
     if object_reference is not None:
         from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX
 
-        dynamics, features = object_reference
-        first = features({"pixels": batch["pixels"][:, 0], "proprio": batch["proprio"][:, 0]})
-        pred = dynamics.rollout(first, batch["action"][:, :HORIZON].float())[:, -1]
+        first = object_block_inputs(wm, z_v[:, 0], batch["proprio"][:, 0])  # the frames already encoded
+        pred = object_reference.rollout(first, batch["action"][:, :HORIZON].float())[:, -1]
         out["object_reference_px"] = err((pred[:, :2] * OBJECT_SCALE_PX + CANVAS / 2).double().numpy())
     return out
 
@@ -216,8 +216,7 @@ def main(argv=None):
             parser.error(f"--object-reference: {args.checkpoint} has no object block holding the block's position")
         from scripts.diagnostics.oracle_planning import fit_state_dynamics
 
-        features = object_block_features(wm)
-        object_reference = fit_state_dynamics(args.object_reference, features=features, keys=("pixels",)), features
+        object_reference = fit_state_dynamics(args.object_reference, features=object_block_features(wm), keys=("pixels",))
     dyn = pose_dynamics(wm, lin, args.buffer, args.windows, reference=reference, object_reference=object_reference)
     print(f"  block position after 5 blocks on {dyn['windows']} moving held-out windows (median px): encoder "
           f"{dyn['encoder_px']:.0f}, predictor's rollout {dyn['rollout_px']:.0f}, block stays {dyn['stays_px']:.0f}"
