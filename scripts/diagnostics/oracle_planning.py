@@ -3,7 +3,8 @@
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost state [--episodes 20]
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost reference --data data/pusht_mix \
-        [--agent-weight 1] [--schedule staged] [--episodes 50] [--json OUT.json]
+        [--agent-weight 1] [--schedule staged] [--velocity-weight 0] [--goal-velocity goal]
+        [--episodes 50] [--json OUT.json]
 
 Replays the start/goal pairs of an evaluation cell (``CELL``: one arm's records of
 ``recipes/evaluate.py``, e.g. ``results/frozen/pusht/records/pusht__none/frozen/seed0.jsonl``)
@@ -165,12 +166,21 @@ def block_pose_errors(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Ten
 class ReferenceCost:
     """``reference`` cost: the candidates rolled out in :class:`StateDynamics` from the true state,
     each predicted state's pose error to the goal (and the agent's, weighted), over the blocks
-    the ``schedule`` weighs."""
+    the ``schedule`` weighs.
 
-    def __init__(self, model: StateDynamics, agent_weight: float = 1.0, schedule: str = "staged"):
+    With ``velocity_weight`` > 0 the agent's velocity is priced too, ``(‖Δv‖ / 100 px/s)²``, against
+    the goal state's velocity (``goal_velocity="goal"``: what a world model's proprio term sees, the
+    proprio being x, y, vx, vy) or against rest (``"rest"``).
+    """
+
+    def __init__(self, model: StateDynamics, agent_weight: float = 1.0, schedule: str = "staged",
+                 velocity_weight: float = 0.0, goal_velocity: str = "goal"):
         if schedule not in ("staged", "all", "terminal"):
             raise ValueError(f"schedule must be staged, all or terminal, got {schedule!r}")
+        if goal_velocity not in ("goal", "rest"):
+            raise ValueError(f"goal_velocity must be goal or rest, got {goal_velocity!r}")
         self.model, self.agent_weight, self.schedule = model, agent_weight, schedule
+        self.velocity_weight, self.goal_velocity = velocity_weight, goal_velocity
 
     def __call__(self, sim, start, goal, plans, cycle: int = 1) -> np.ndarray:
         with torch.no_grad():
@@ -180,6 +190,9 @@ class ReferenceCost:
             px, deg = block_pose_errors(pred, g.expand_as(pred))
             agent = (pred[..., 0:2] - g[0:2]).norm(dim=-1) * 100
             per_block = (px / 20) ** 2 + (deg / 20) ** 2 + self.agent_weight * (agent / 20) ** 2  # (N, H)
+            if self.velocity_weight:
+                target = g[6:8] if self.goal_velocity == "goal" else torch.zeros(2)
+                per_block = per_block + self.velocity_weight * (pred[..., 6:8] - target).norm(dim=-1) ** 2
         return (per_block * schedule_weights(self.schedule, per_block.shape[1], cycle)).sum(-1).numpy()
 
 
@@ -296,6 +309,12 @@ def main(argv=None):
                              "weight is 1); several: one run over the pairs each, the model trained once")
     parser.add_argument("--schedule", choices=["staged", "all", "terminal"], nargs="+", default=["staged"],
                         help="--cost reference: which predicted blocks the cost weighs (the push tasks': staged)")
+    parser.add_argument("--velocity-weight", type=float, nargs="+", default=[0.0],
+                        help="--cost reference: weights of the agent's velocity error, (|dv| / 100 px/s)^2 "
+                             "(0: position only); several: one run each")
+    parser.add_argument("--goal-velocity", choices=["goal", "rest"], nargs="+", default=["goal"],
+                        help="--cost reference: the velocity the agent is priced against, the goal state's (as a "
+                             "world model's proprio term sees it) or zero")
     parser.add_argument("--proprio-weight", type=float, default=1.0)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--shape", default="T")
@@ -325,16 +344,20 @@ def main(argv=None):
         t0 = time.time()
         dynamics = fit_state_dynamics(args.data, steps=args.model_steps, seed=args.seed)
         print(f"state reference trained on {args.data} in {time.time() - t0:.0f} s", flush=True)
-    variants = ([(w, s) for s in args.schedule for w in args.agent_weight] if dynamics is not None else [(None, None)])
-    results = [run_pairs(records, args, wm, dynamics, w, s) for w, s in variants]
+    variants = [(None, None, 0.0, "goal")]
+    if dynamics is not None:  # a zero velocity weight makes the velocity target moot: one run
+        variants = list(dict.fromkeys((w, s, v, gv if v else "goal") for s in args.schedule for w in args.agent_weight
+                                      for v in args.velocity_weight for gv in args.goal_velocity))
+    results = [run_pairs(records, args, wm, dynamics, *variant) for variant in variants]
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "runs": results}, indent=1) + "\n")
 
 
-def run_pairs(records, args, wm, dynamics, agent_weight, schedule) -> dict:
+def run_pairs(records, args, wm, dynamics, agent_weight, schedule, velocity_weight=0.0, goal_velocity="goal") -> dict:
     """Plays every pair with one cost; prints each episode and the totals, returns them."""
-    reference = ReferenceCost(dynamics, agent_weight, schedule) if dynamics is not None else None
+    reference = (ReferenceCost(dynamics, agent_weight, schedule, velocity_weight, goal_velocity)
+                 if dynamics is not None else None)
     outcomes = []
     for record in records:
         start, goal = np.asarray(record["start_state"]), np.asarray(record["goal_state"])
@@ -342,7 +365,7 @@ def run_pairs(records, args, wm, dynamics, agent_weight, schedule) -> dict:
                    state_costs if wm is None else LatentCost(wm, goal, PushEnv(shape=args.shape), args.proprio_weight))
         t0 = time.time()
         out = oracle_episode(start, goal, cost_fn, shape=args.shape, seed=args.seed + record["episode"])
-        out.update(episode=record["episode"], seconds=time.time() - t0)
+        out.update(episode=record["episode"], seed=record["seed"], seconds=time.time() - t0)
         outcomes.append(out)
         print(f"episode {record['episode']}: {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
               f"(block-only test {'met' if out['block_success'] else 'not met'}; block {out['block_err_px']:.1f} px, "
@@ -354,11 +377,13 @@ def run_pairs(records, args, wm, dynamics, agent_weight, schedule) -> dict:
               "seconds_per_failing_episode": float(np.mean(failing)) if failing else None,
               "cpu": torch.backends.cpu.get_cpu_capability()}
     label = {"state": "simulator, state cost", "latent": f"simulator, latent cost of {args.checkpoint}",
-             "reference": f"state reference of {args.data}, agent weight {agent_weight}, {schedule}"}[args.cost]
+             "reference": f"state reference of {args.data}, agent weight {agent_weight}, {schedule}"
+                          + (f", velocity weight {velocity_weight} to the {goal_velocity}'s" if velocity_weight else "")}[args.cost]
     recorded = sum(bool(r["success"]) for r in records)
     print(f"{label}: {totals['success']}/{n} solved (AdaJEPA's test), {totals['block_success']}/{n} block-only; "
           f"the recorded episodes: {recorded}/{n}", flush=True)
-    return {"cost": label, "agent_weight": agent_weight, "schedule": schedule, "totals": totals, "episodes": outcomes}
+    return {"cost": label, "agent_weight": agent_weight, "schedule": schedule, "velocity_weight": velocity_weight,
+            "goal_velocity": goal_velocity, "totals": totals, "episodes": outcomes}
 
 
 if __name__ == "__main__":

@@ -15,7 +15,11 @@ same pairs, e.g. a shift; its ``"arm"`` picks one arm of a run directory that ho
 one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
 ``recipes/evaluate.py``; or the rung's ``"run"``, a run directory elsewhere in the repository)
 beside a copy of that rung's checkpoint ``config.json`` as ``<dir>/<rung>/model_config.json``
-(its training facts; the weights are not kept). Every rung is
+(its training facts; the weights are not kept). A push ladder's rung may instead be a run of
+the state reference (``{"rung": ..., "reference": "results/reference/X.json", "cost": K}``: the
+``K``-th cost of a ``scripts.diagnostics.oracle_planning --json`` file, on the same pairs), so
+the pixel models pair against what a model of the simulator state plans with the same cost
+and planner. Every rung is
 scored on the same episodes (same conditions, seeds, start/goal pairs and planner noise), so the
 rungs compare pair by pair: the table gives each rung's success, its paired wins and losses
 against another rung on the episodes both played (same seed and episode: the same start/goal
@@ -27,7 +31,11 @@ recorded before AdaJEPA's test was the benchmark's shows "≥": re-scored from i
 tasks, cells for the mazes) and the seconds one failing episode took. For the push tasks a second
 table says where the episodes end: the pusher's and the block's median distance from their goal
 positions at each episode's last state, and each rung's paired difference from the rung it is
-paired against (mean ± s.e. over the shared episodes, and on how many it ended closer / further).
+paired against (mean ± s.e. over the shared episodes, and on how many it ended closer / further);
+a third, the endgame: of the episodes that met the block-only test, in how many the pusher came
+within 20 px of its goal position (AdaJEPA's tolerance) while the block was in place, its median
+closest approach then, and its median distance at the episode's end; and the goal states' own
+pusher speed, which the proprio term of a push task's cost prices (the proprio is x, y, vx, vy).
 """
 from __future__ import annotations
 
@@ -37,7 +45,10 @@ import math
 import statistics
 from pathlib import Path
 
+import numpy as np
+
 from envs.benchmark import scored
+from envs.push import block_success
 from envs.registry import get_condition, get_task
 from sandwich_rl.evaluation import RecordStore
 from sandwich_rl.metrics import discordant, mcnemar_exact, mean_se, seed_differences
@@ -49,9 +60,56 @@ def rung_dir(directory: Path, rung: dict) -> Path:
     return ROOT / rung["run"] if "run" in rung else directory / rung["rung"]
 
 
+def reference_row(rung: dict, first: int | None = None) -> dict:
+    """The facts of a state-reference rung: one cost's episodes of an ``oracle_planning`` JSON.
+    The episodes' seeds are the evaluation seed of the pairs they replayed (read from the pairs'
+    records when the JSON predates storing them)."""
+    path = ROOT / rung["reference"]
+    if not path.is_file():
+        raise SystemExit(f"{path}: no state-reference JSON (python -m scripts.diagnostics.oracle_planning ... --json {path})")
+    found = json.loads(path.read_text())
+    runs = found["runs"]
+    index = rung.get("cost", 0)
+    if not 0 <= index < len(runs):
+        raise SystemExit(f"{path}: \"cost\": {index} out of range, the file holds {len(runs)} costs")
+    run = runs[index]
+    episodes = [e for e in run["episodes"] if first is None or e["episode"] < first]
+    if any("seed" not in e for e in episodes):
+        pairs = ROOT / found["args"]["pairs"]
+        seeds = {r["episode"]: r["seed"] for r in RecordStore.read_cell(pairs)} if pairs.is_file() else {}
+        if not all(e["episode"] in seeds for e in episodes):
+            raise SystemExit(f"{path}: its episodes name no seed and {pairs} does not give them")
+        episodes = [{**e, "seed": seeds[e["episode"]]} for e in episodes]
+    failing = [e["seconds"] for e in episodes if not e["success"]]
+    key = lambda e: (e["seed"], e["episode"])  # noqa: E731
+    return {
+        "rung": rung["rung"], "lever": rung.get("lever", run["cost"]), "data": rung.get("data", found["args"].get("data", "")),
+        "steps": rung.get("steps", found["args"].get("model_steps")), "minutes": rung.get("minutes"),
+        "outcomes": {key(e): bool(e["success"]) for e in episodes},
+        "ends": {key(e): (e["agent_err_px"], e["block_err_px"]) for e in episodes},
+        "endgame": None,  # the reference keeps no per-block states
+        "goal_speeds": None,
+        "block": {key(e): bool(e["block_success"]) for e in episodes},
+        "rescored": False,
+        "final_distance": sum(e["block_err_px"] for e in episodes) / len(episodes),
+        "failing_seconds": sum(failing) / len(failing) if failing else float("nan"),
+        "val_mse": None, "hash": "state reference", "vs": rung.get("vs"),
+    }
+
+
+def endgame(record: dict) -> float | None:
+    """A push episode's pusher's closest approach (px) to its goal position at a state where the
+    block met the block-only test; ``None`` where the block never did."""
+    goal = record["goal_state"]
+    near = [math.dist(s[0:2], goal[0:2]) for s in record["states"] if block_success(np.asarray(s), np.asarray(goal))]
+    return min(near) if near else None
+
+
 def rung_row(directory: Path, rung: dict, condition: str, first: int | None = None) -> dict:
     """The measured facts of one rung (its records of ``condition``, or of the rung's own, of the
     first ``first`` episodes if given, and its training metadata)."""
+    if "reference" in rung:
+        return reference_row(rung, first)
     run = rung_dir(directory, rung)
     condition = rung.get("condition", condition)
     arm = rung.get("arm")
@@ -66,6 +124,8 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
     hashes = {r["checkpoint_hash"] for r in records}
     if len(hashes) != 1:
         raise SystemExit(f"{run}: records of {len(hashes)} checkpoints {sorted(hashes)}: one model per rung")
+    push = (get_task(get_condition(condition).task).simulator == "push"
+            and all(r.get("states") and "goal_state" in r for r in records))
     meta_files = [d / "model_config.json" for d in (directory / rung["rung"], run) if (d / "model_config.json").is_file()]
     meta = json.loads(meta_files[0].read_text())["metadata"] if meta_files else {}
     # an episode that played its whole budget (a re-scored one stopped at its block-only success)
@@ -78,9 +138,9 @@ def rung_row(directory: Path, rung: dict, condition: str, first: int | None = No
         "minutes": rung.get("minutes", meta["train_seconds"] / 60 if "train_seconds" in meta else None),
         "outcomes": {(r["seed"], r["episode"]): bool(r["success"]) for r in records},
         # the push tasks: how far the pusher and the block end from their goal positions (px)
-        "ends": ({(r["seed"], r["episode"]): end_errors(r) for r in records}
-                 if get_task(get_condition(condition).task).simulator == "push"
-                 and all(r.get("states") and "goal_state" in r for r in records) else None),
+        "ends": ({(r["seed"], r["episode"]): end_errors(r) for r in records} if push else None),
+        "endgame": {(r["seed"], r["episode"]): endgame(r) for r in records} if push else None,
+        "goal_speeds": [math.hypot(*r["goal_state"][5:7]) for r in records] if push else None,
         # a task's other test (the push tasks' block-only one); re-scored records bound the benchmark's from below
         "block": ({(r["seed"], r["episode"]): bool(r["success_tests"]["block"]) for r in records}
                   if all("block" in r.get("success_tests", {}) for r in records) else None),
@@ -121,6 +181,23 @@ def ends_markdown(rows: list[dict]) -> str:
             mean, se = mean_se(diffs)
             cells.append(f"`{base['rung']}`: {mean:+.1f} ± {se:.1f}; {sum(d < 0 for d in diffs)} / {sum(d > 0 for d in diffs)}")
         lines.append(f"| `{row['rung']}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def endgame_markdown(rows: list[dict]) -> str:
+    """Where the push rungs' block-only successes lose AdaJEPA's test: the pusher's approach."""
+    lines = ["| rung | met the block-only test | of them, the pusher within 20 px with the block in place "
+             "| its closest approach then (median px) | its distance at the end (median px) |",
+             "|---|---|---|---|---|"]
+    for row in rows:
+        if row["endgame"] is None:
+            continue
+        met = [k for k, ok in row["block"].items() if ok] if row["block"] else []
+        near = [row["endgame"][k] for k in met if row["endgame"][k] is not None]
+        close = sum(d < 20 for d in near)
+        approach = f"{statistics.median(near):.0f}" if near else "–"
+        end = f"{statistics.median(row['ends'][k][0] for k in met):.0f}" if met else "–"
+        lines.append(f"| `{row['rung']}` | {len(met)} | {close} | {approach} | {end} |")
     return "\n".join(lines)
 
 
@@ -177,11 +254,17 @@ def main(argv=None):
     if not spec.is_file():
         raise SystemExit(f"{args.directory}: no ladder.json (the rungs, in order)")
     ladder = json.loads(spec.read_text())
-    rungs = [r for r in ladder["rungs"] if (rung_dir(args.directory, r) / "records").is_dir()]
+    rungs = [r for r in ladder["rungs"]
+             if ((ROOT / r["reference"]).is_file() if "reference" in r else (rung_dir(args.directory, r) / "records").is_dir())]
     rows = [rung_row(args.directory, r, ladder["condition"], args.first) for r in rungs]
     print(markdown(rows))
     if all(row["ends"] is not None for row in rows):
         print("\nWhere the episodes end:\n\n" + ends_markdown(rows))
+    if any(row["endgame"] is not None for row in rows):
+        print("\nThe endgame of the block-only successes:\n\n" + endgame_markdown(rows))
+        speeds = next(row["goal_speeds"] for row in rows if row["goal_speeds"] is not None)
+        print(f"\nThe goal states' pusher speed, which a proprio term prices: median {statistics.median(speeds):.0f} px/s, "
+              f"90th percentile {np.percentile(speeds, 90):.0f} px/s ({len(speeds)} pairs)")
 
 
 if __name__ == "__main__":

@@ -216,7 +216,45 @@ def test_ladder_says_where_push_episodes_end_paired_against_the_rung_above(tmp_p
     out = capsys.readouterr().out.splitlines()
     assert out[out.index("Where the episodes end:") + 4] == "| `a` | 30 | 20 | – | – |"
     # b − a: pusher −10, −10, +30 -> +3.3 ± 13.3, closer on 2, further on 1; block +30, 0, +30 -> +20.0 ± 10.0
-    assert out[-1] == "| `b` | 40 | 40 | `a`: +3.3 ± 13.3; 2 / 1 | `a`: +20.0 ± 10.0; 0 / 2 |"
+    assert out[out.index("Where the episodes end:") + 5] == "| `b` | 40 | 40 | `a`: +3.3 ± 13.3; 2 / 1 | `a`: +20.0 ± 10.0; 0 / 2 |"
+
+
+def test_ladder_pairs_a_state_reference_run_and_reads_the_endgame(tmp_path, capsys):
+    import json
+
+    from sandwich_rl.evaluation import RecordStore
+    from scripts.tools.ladder import main
+
+    goal = [100.0, 100.0, 200.0, 200.0, 0.0, 30.0, 40.0]  # the goal's pusher moves at 50 px/s
+    store = RecordStore(tmp_path / "model")
+    # episode 0: the block in place with the pusher 10 px off, then 40 px off at the end
+    # episode 1: the block in place with the pusher 30 px off; episode 2: the block never in place
+    trajectories = [[[160.0, 100.0, 200.0, 200.0, 0.0, 0.0, 0.0], [110.0, 100.0, 205.0, 200.0, 0.0, 0.0, 0.0],
+                     [140.0, 100.0, 205.0, 200.0, 0.0, 0.0, 0.0]],
+                    [[130.0, 100.0, 200.0, 200.0, 0.0, 0.0, 0.0]],
+                    [[100.0, 100.0, 260.0, 200.0, 0.0, 0.0, 0.0]]]
+    for e, states in enumerate(trajectories):
+        store.write({"condition": "pusht/none", "arm": "frozen", "seed": 0, "episode": e, "success": False,
+                     "success_tests": {"block": e < 2}, "final_distance": 1.0, "wall_time": 2.0,
+                     "checkpoint_hash": "m", "start_state": goal, "goal_state": goal, "states": states})
+    pairs = RecordStore(tmp_path / "model").cell_file("pusht/none", "frozen", 0)
+    episodes = [{"episode": e, "success": e == 2, "block_success": e == 2, "block_err_px": 5.0, "agent_err_px": 10.0,
+                 "seconds": 3.0} for e in range(3)]
+    (tmp_path / "ref.json").write_text(json.dumps({"args": {"pairs": str(pairs), "data": "d", "model_steps": "6"},
+                                                   "runs": [{"cost": "c", "episodes": episodes}]}))
+    (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [
+        {"rung": "model"}, {"rung": "ref", "reference": str(tmp_path / "ref.json"), "cost": 0}]}))
+    main([str(tmp_path)])
+    out = capsys.readouterr().out.splitlines()
+    ref = next(line for line in out if line.startswith("| `ref` | c |"))
+    assert "1/3 (33%) | `model`: +1 / −0 of 3" in ref and "1/3 (33%); +1 / −2 of 3" in ref and "`state reference`" in ref
+    # of the two block-only successes one brought the pusher within 20 px; approaches 10 and 30, ends 40 and 30
+    assert out[out.index("The endgame of the block-only successes:") + 4] == "| `model` | 2 | 1 | 20 | 35 |"
+    assert out[-1].startswith("The goal states' pusher speed, which a proprio term prices: median 50 px/s")
+    (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [
+        {"rung": "ref", "reference": str(tmp_path / "ref.json"), "cost": 3}]}))
+    with pytest.raises(SystemExit, match="out of range, the file holds 1 costs"):
+        main([str(tmp_path)])
 
 
 def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
@@ -328,6 +366,15 @@ def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_sche
     assert ReferenceCost(zero, 0.0, "all")(None, start, goal, plans) == pytest.approx(there, rel=1e-4)
     agent = ReferenceCost(zero, agent_weight=1.0, schedule="terminal")(None, start, goal, plans)
     assert agent[0] == pytest.approx(expected + (np.linalg.norm(goal[0:2] - start[0:2]) / 20) ** 2, rel=1e-4)
+    # the agent's velocity, priced against the goal state's or against rest, per 100 px/s
+    moving = goal.copy()
+    moving[5:7] = [30.0, 40.0]  # 50 px/s
+    to_goal = ReferenceCost(zero, 0.0, "terminal", velocity_weight=2.0)(None, moving, goal, plans)
+    to_rest = ReferenceCost(zero, 0.0, "terminal", velocity_weight=2.0, goal_velocity="rest")(None, moving, moving, plans)
+    assert to_goal[0] == pytest.approx(2.0 * (np.linalg.norm(goal[5:7] - moving[5:7]) / 100) ** 2, rel=1e-4)
+    assert to_rest[0] == pytest.approx(2.0 * 0.5 ** 2, rel=1e-4)
+    with pytest.raises(ValueError, match="goal_velocity must be"):
+        ReferenceCost(zero, 1.0, "staged", goal_velocity="still")
     assert model.rollout(feats[:1].float(), torch.tensor(plan[None], dtype=torch.float32)).shape == (1, 5, 8)
     # the same reference on a model's own object block: its transitions read the buffer's frames
     from sandwich_rl import JEPAWorldModel, WorldModelConfig
