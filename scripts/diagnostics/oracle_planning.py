@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs.push import CANVAS, OBJECT_SCALE_PX, PushEnv, block_success, object_features, push_success
+from envs.push import CANVAS, OBJECT_SCALE_PX, SHAPES, PushEnv, block_success, object_features, push_success
 from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
 
@@ -127,22 +127,30 @@ def push_row_features(rows) -> torch.Tensor:
     return state_features(rows["state"].double()).float()
 
 
-def block_transitions(buffer_dir, features=push_row_features, keys=()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def block_transitions(buffer_dir, features=push_row_features, keys=(), shape: str | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Every (state, action block, next state) of a collected buffer, as ``features`` (a function
     of the buffer's rows, ``state`` and ``proprio`` and any other ``keys``, to ``(N, F)``; the push
-    tasks' by default)."""
+    tasks' by default); with ``shape``, only those of that block (a PushObj buffer holds several:
+    the state has no shape, so a reference fitted on all of them would average their dynamics)."""
     rb = load_buffer(buffer_dir)
-    rows = read_rows(rb, ["state", "proprio", "action", "action_valid", "episode", *keys])
+    rows = read_rows(rb, ["state", "proprio", "action", "action_valid", "episode", *keys,
+                          *(["layout"] if shape is not None else [])])
     ok = rows["action_valid"][:-1] & (rows["episode"][:-1] == rows["episode"][1:])
+    if shape is not None:
+        ok &= rows["layout"][:-1] == SHAPES.index(shape)
+        if not ok.any():
+            raise ValueError(f"{buffer_dir}: no block transitions of the shape {shape!r}")
     feats = features(rows)
     return feats[:-1][ok], rows["action"][:-1][ok].float(), feats[1:][ok]
 
 
 def fit_state_dynamics(buffer_dir, steps: int = 6000, batch: int = 512, seed: int = 0,
-                       width: int = 512, features=push_row_features, keys=()) -> StateDynamics:
-    """Trains :class:`StateDynamics` on a collected buffer's block transitions (AdamW 1e-3, cosine)."""
+                       width: int = 512, features=push_row_features, keys=(), shape: str | None = None) -> StateDynamics:
+    """Trains :class:`StateDynamics` on a collected buffer's block transitions (of one ``shape``
+    if given; AdamW 1e-3, cosine)."""
     torch.manual_seed(seed)
-    x, a, y = block_transitions(buffer_dir, features, keys)
+    x, a, y = block_transitions(buffer_dir, features, keys, shape)
     model = StateDynamics(width, x.shape[-1], a.shape[-1])
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
@@ -317,7 +325,8 @@ def main(argv=None):
                              "world model's proprio term sees it) or zero")
     parser.add_argument("--proprio-weight", type=float, default=1.0)
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--shape", default="T")
+    parser.add_argument("--shape", default="T", help="the block the pairs push (PushObj: the condition's); the state "
+                        "reference learns from that block's transitions only")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the per-episode outcomes and the totals here")
     args = parser.parse_args(argv)
@@ -342,7 +351,7 @@ def main(argv=None):
         if args.data is None:
             raise SystemExit("--cost reference needs --data (a buffer of recipes/collect.py)")
         t0 = time.time()
-        dynamics = fit_state_dynamics(args.data, steps=args.model_steps, seed=args.seed)
+        dynamics = fit_state_dynamics(args.data, steps=args.model_steps, seed=args.seed, shape=args.shape)
         print(f"state reference trained on {args.data} in {time.time() - t0:.0f} s", flush=True)
     variants = [(None, None, 0.0, "goal")]
     if dynamics is not None:  # a zero velocity weight makes the velocity target moot: one run

@@ -8,8 +8,8 @@ order::
     {"condition": "pusht/none",
      "rungs": [{"rung": "r0_pushobj_init", "lever": "the shipped pushobj weights", "data": "..."}, ...]}
 
-(a rung's ``"vs"`` names the rung its paired wins and losses are counted against, by default
-the one above it, ``"-"`` for none; its ``"condition"`` scores it on another condition of the
+(a rung's ``"vs"`` names the rung its paired wins and losses are counted against, or a list of
+them, by default the one above it, ``"-"`` for none; its ``"condition"`` scores it on another condition of the
 same pairs, e.g. a shift; its ``"arm"`` picks one arm of a run directory that holds several; its
 ``"seeds"`` keeps the records of those seeds only) and
 one evaluation run directory per rung (``<dir>/<rung>/records/...``, written by
@@ -159,27 +159,32 @@ def end_errors(record: dict) -> tuple[float, float]:
     return math.dist(last[0:2], goal[0:2]), math.dist(last[2:4], goal[2:4])
 
 
-def paired_bases(rows: list[dict]) -> list[dict | None]:
-    """The rung each row is paired against: its ``"vs"``, by default the row above, none for ``"-"``."""
+def paired_bases(rows: list[dict]) -> list[list[dict]]:
+    """The rungs each row is paired against: its ``"vs"`` (a name or a list of names), by default
+    the row above, none for ``"-"``."""
     by_name = {row["rung"]: row for row in rows}
-    return [None if row["vs"] == "-" else by_name.get(row["vs"]) if row["vs"] else previous
-            for previous, row in zip([None] + rows[:-1], rows)]
+    bases = []
+    for previous, row in zip([None] + rows[:-1], rows):
+        vs = row["vs"]
+        names = [] if vs == "-" else [vs] if isinstance(vs, str) else list(vs or [])
+        bases.append([by_name[n] for n in names if n in by_name] if vs else [previous] if previous else [])
+    return bases
 
 
 def ends_markdown(rows: list[dict]) -> str:
-    """Where each push rung's episodes end, paired against the rung :func:`markdown` pairs it with."""
+    """Where each push rung's episodes end, paired against the rungs :func:`markdown` pairs it with."""
     lines = ["| rung | pusher's end (median px) | block's end (median px) | pusher, paired (px; closer / further) "
              "| block, paired (px; closer / further) |", "|---|---|---|---|---|"]
-    for row, base in zip(rows, paired_bases(rows)):
+    for row, bases in zip(rows, paired_bases(rows)):
         ends = row["ends"]
         cells = [f"{statistics.median(e[i] for e in ends.values()):.0f}" for i in (0, 1)]
         for i in (0, 1):
-            if base is None:
-                cells.append("–")
-                continue
-            diffs = [ends[k][i] - base["ends"][k][i] for k in sorted(set(ends) & set(base["ends"]))]
-            mean, se = mean_se(diffs)
-            cells.append(f"`{base['rung']}`: {mean:+.1f} ± {se:.1f}; {sum(d < 0 for d in diffs)} / {sum(d > 0 for d in diffs)}")
+            paired = []
+            for base in bases:
+                diffs = [ends[k][i] - base["ends"][k][i] for k in sorted(set(ends) & set(base["ends"]))]
+                mean, se = mean_se(diffs)
+                paired.append(f"`{base['rung']}`: {mean:+.1f} ± {se:.1f}; {sum(d < 0 for d in diffs)} / {sum(d > 0 for d in diffs)}")
+            cells.append(" · ".join(paired) or "–")
         lines.append(f"| `{row['rung']}` | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -216,7 +221,7 @@ def markdown(rows: list[dict]) -> str:
              "| paired against (won/lost) | " + ("block-only test (paired) | " if block else "")
              + "final distance | s per failing episode | checkpoint |",
              "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if block else "")]
-    for row, base in zip(rows, paired_bases(rows)):
+    for row, bases in zip(rows, paired_bases(rows)):
         out = row["outcomes"]
         wins = ("≥ " if row["rescored"] else "") + success_count(out)
         seeds = sorted({seed for seed, _ in out})
@@ -224,21 +229,24 @@ def markdown(rows: list[dict]) -> str:
             per_seed = (100 * sum(v for (s, _), v in out.items() if s == seed) / sum(s == seed for s, _ in out)
                         for seed in seeds)
             wins += "; per seed " + ", ".join(f"{r:.0f}" for r in per_seed)
-        paired = "–"
-        if base is not None:
-            paired = f"`{base['rung']}`: {paired_count(out, base['outcomes'])}"
+        paired = []
+        for base in bases:
+            paired.append(f"`{base['rung']}`: {paired_count(out, base['outcomes'])}")
             per_seed = seed_differences(out, base["outcomes"])
             if len(per_seed) > 1:  # the paper's reading: per-seed success rates, their paired difference
                 diff, se = mean_se(per_seed)
-                paired += f"; per seed {diff:+.1f} ± {se:.1f} pp ({len(per_seed)} seeds)"
+                paired[-1] += f"; per seed {diff:+.1f} ± {se:.1f} pp ({len(per_seed)} seeds)"
+        paired = " · ".join(paired) or "–"
         steps = row["steps"] if isinstance(row["steps"], str) else "–" if row["steps"] is None else f"{row['steps']:,}"
         minutes = row["minutes"] if isinstance(row["minutes"], str) else "–" if row["minutes"] is None else f"{row['minutes']:.0f}"
         val = "–" if row["val_mse"] is None else f"{row['val_mse']:.3f}"
         block_cell, b = "", row["block"]
         if block:
             block_cell = "–" if b is None else success_count(b)
-            if b is not None and base is not None and base["block"] is not None:
-                block_cell += f"; {paired_count(b, base['block'])}"
+            for base in bases if b is not None else []:
+                if base["block"] is not None:
+                    name = f"`{base['rung']}`: " if len(bases) > 1 else ""
+                    block_cell += f"; {name}{paired_count(b, base['block'])}"
             block_cell += " | "
         lines.append(f"| `{row['rung']}` | {row['lever']} | {row['data']} | {steps} | {minutes} | {val} | {wins} | {paired} "
                      f"| {block_cell}{row['final_distance']:.1f} | {row['failing_seconds']:.1f} | `{row['hash']}` |")

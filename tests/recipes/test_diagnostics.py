@@ -338,7 +338,8 @@ def test_the_episode_benchmarks_timers_see_every_part_of_a_cycle():
 
 
 def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_schedule(tmp_path):
-    from scripts.diagnostics.oracle_planning import ReferenceCost, StateDynamics, block_pose_errors, fit_state_dynamics, state_features
+    from scripts.diagnostics.oracle_planning import (ReferenceCost, StateDynamics, block_pose_errors, block_transitions,
+                                                     fit_state_dynamics, state_features)
 
     out = tmp_path / "pusht"
     sys_argv = ["--task", "pusht", "--episodes", "4", "--blocks-per-episode", "5", "--image-size", "16", "--out", out]
@@ -346,7 +347,9 @@ def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_sche
     mp.setattr(sys, "argv", ["collect.py", *map(str, sys_argv)])
     runpy.run_path(str(RECIPES / "collect.py"), run_name="__main__")
     mp.undo()
-    model = fit_state_dynamics(out, steps=200, batch=32, width=32)
+    model = fit_state_dynamics(out, steps=200, batch=32, width=32, shape="T")  # a PushT buffer: all of it
+    with pytest.raises(ValueError, match="no block transitions of the shape 'L'"):
+        block_transitions(out, shape="L")
     start, plan, goal = expert_pair(3)
     feats = state_features(torch.tensor(np.stack([start, goal])))
     assert feats.shape == (2, 8) and torch.allclose(feats[0, 4:6].norm(), torch.tensor(1.0, dtype=feats.dtype))
@@ -379,7 +382,6 @@ def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_sche
     # the same reference on a model's own object block: its transitions read the buffer's frames
     from sandwich_rl import JEPAWorldModel, WorldModelConfig
     from sandwich_rl.data import load_buffer, read_rows
-    from scripts.diagnostics.oracle_planning import block_transitions
     from scripts.diagnostics.pose_probe import object_block_features
 
     wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=4, object_scale=5.0)).eval()
