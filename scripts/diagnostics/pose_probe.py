@@ -21,7 +21,10 @@ error (:func:`scripts.diagnostics.oracle_planning.fit_state_dynamics`), the accu
 reaches; with ``--object-reference``, (e) the same reference fitted on the model's own object
 block (from the encoder, divided by its scale) and the proprio instead of the state: how well a
 dynamics model can do from what the latent holds, which separates the latent from the predictor.
-Medians in px. The success tolerance is 20 px.
+Medians in px. The success tolerance is 20 px. The same for the pusher (AdaJEPA's test holds it
+to the same 20 px jointly with the block): the probe's reading of the encoder and of the rollout,
+the rollout's predicted proprio decoded (with its velocity error), "the pusher stays", and the
+reference's.
 """
 from __future__ import annotations
 
@@ -147,7 +150,8 @@ def object_block_features(wm):
 def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=None, object_reference=None) -> dict:
     """Median block-position errors after 5 blocks: encoder, predictor rollout, "stays", reference,
     and the reference fitted on the model's object block (``object_reference``, read through
-    :func:`object_block_inputs`)."""
+    :func:`object_block_inputs`); the same for the pusher (``agent_*``: the probe's reading, the
+    predicted proprio latent decoded, its velocity error in px/s)."""
     length = HORIZON + 1
     rb = load_buffer(buffer, SliceSampler(slice_len=length, traj_key="episode"), 2 * windows * length)
     torch.manual_seed(seed)
@@ -157,19 +161,30 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
     n = batch.shape[0]
     z_v, z_p = wm.encode_obs(batch["pixels"], batch["proprio"] if wm.config.has_proprio else None)
     z_a = wm.encode_action_raw(batch["action"][:, :HORIZON])
-    pred_v, _ = wm.rollout(z_v[:, :1], z_p[:, :1] if z_p is not None else None, z_a, HORIZON)
+    pred_v, pred_p = wm.rollout(z_v[:, :1], z_p[:, :1] if z_p is not None else None, z_a, HORIZON)
     true = batch["state"][:, -1].double().numpy()
-    err = lambda xy: float(np.median(np.linalg.norm(xy - true[:, 2:4], axis=1)))  # noqa: E731
-    out = {"windows": n,
-           "encoder_px": err(predict_ridge(lin, z_v[:, -1].reshape(n, -1).double().numpy())[:, 0:2]),
-           "rollout_px": err(predict_ridge(lin, pred_v[:, -1].reshape(n, -1).double().numpy())[:, 0:2]),
-           "stays_px": err(batch["state"][:, 0, 2:4].double().numpy())}
+    err = lambda xy, at=slice(2, 4): float(np.median(np.linalg.norm(xy - true[:, at], axis=1)))  # noqa: E731
+    agent = lambda xy: err(xy, slice(0, 2))  # noqa: E731
+    speed = lambda v: err(v, slice(5, 7))  # noqa: E731
+    read_end = predict_ridge(lin, z_v[:, -1].reshape(n, -1).double().numpy())
+    read_rollout = predict_ridge(lin, pred_v[:, -1].reshape(n, -1).double().numpy())
+    first = batch["state"][:, 0].double().numpy()
+    out = {"windows": n, "encoder_px": err(read_end[:, 0:2]), "rollout_px": err(read_rollout[:, 0:2]),
+           "stays_px": err(first[:, 2:4]),
+           # the pusher: read by the probe, and (its velocity too) from the predicted proprio latent
+           "agent_encoder_px": agent(read_end[:, 4:6]), "agent_rollout_px": agent(read_rollout[:, 4:6]),
+           "agent_stays_px": agent(first[:, 0:2])}
+    if pred_p is not None:
+        decoded = wm.decode_proprio(pred_p[:, -1].reshape(n, -1)).double().numpy()
+        out |= {"agent_proprio_rollout_px": agent(decoded[:, 0:2]), "agent_speed_rollout": speed(decoded[:, 2:4])}
     if reference is not None:
-        from scripts.diagnostics.oracle_planning import feature_positions, state_features
+        from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX, feature_positions, state_features
 
         feats = state_features(batch["state"][:, 0].double()).float()
-        pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1]
-        out["reference_px"] = err(feature_positions(pred.double()).numpy())
+        pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1].double()
+        out |= {"reference_px": err(feature_positions(pred).numpy()),
+                "agent_reference_px": agent((pred[:, 0:2] * OBJECT_SCALE_PX + CANVAS / 2).numpy()),
+                "agent_speed_reference": speed((pred[:, 6:8] * OBJECT_SCALE_PX).numpy())}
     if object_reference is not None:
         from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX
 
@@ -222,6 +237,13 @@ def main(argv=None):
           f"{dyn['encoder_px']:.0f}, predictor's rollout {dyn['rollout_px']:.0f}, block stays {dyn['stays_px']:.0f}"
           + (f", state reference {dyn['reference_px']:.0f}" if "reference_px" in dyn else "")
           + (f", reference on the object block {dyn['object_reference_px']:.0f}" if "object_reference_px" in dyn else ""))
+    print(f"  the pusher after 5 blocks (median px): probe of the encoder {dyn['agent_encoder_px']:.0f}, of the rollout "
+          f"{dyn['agent_rollout_px']:.0f}"
+          + (f", the rollout's proprio {dyn['agent_proprio_rollout_px']:.0f} (velocity {dyn['agent_speed_rollout']:.0f} "
+             "px/s off)" if "agent_proprio_rollout_px" in dyn else "")
+          + f", pusher stays {dyn['agent_stays_px']:.0f}"
+          + (f", state reference {dyn['agent_reference_px']:.0f} (velocity {dyn['agent_speed_reference']:.0f} px/s off)"
+             if "agent_reference_px" in dyn else ""))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"checkpoint": args.checkpoint, "probe": result, "dynamics": dyn,

@@ -436,6 +436,33 @@ def test_the_object_reference_reads_the_models_object_block_and_the_pushers_prop
     assert StateDynamics(width=8, features=feats.shape[-1])(feats, torch.zeros(3, 5, 2)).shape == (3, 8)
 
 
+def test_the_dynamics_diagnostic_scores_the_block_and_the_pusher_after_five_blocks(tmp_path):
+    from sandwich_rl import JEPAWorldModel, WorldModelConfig
+    from sandwich_rl.data import load_buffer, read_rows
+    from scripts.diagnostics.oracle_planning import fit_state_dynamics
+    from scripts.diagnostics.pose_probe import pose_dynamics
+
+    out = tmp_path / "pusht"
+    sys_argv = ["--task", "pusht", "--episodes", "4", "--blocks-per-episode", "8", "--image-size", "16", "--out", out]
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sys, "argv", ["collect.py", *map(str, sys_argv)])
+    runpy.run_path(str(RECIPES / "collect.py"), run_name="__main__")
+    mp.undo()
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
+    dim = wm.config.visual_dim * wm.config.num_patches
+    centre = np.array([256.0, 256.0, 1.0, 0.0, 256.0, 256.0])
+    lin = (np.zeros((dim, 6)), centre, np.zeros(dim))  # a probe that reads every latent as the canvas's centre
+    reference = fit_state_dynamics(out, steps=2, batch=8, width=8)
+    got = pose_dynamics(wm, lin, out, windows=3, reference=reference)
+    assert {"agent_encoder_px", "agent_rollout_px", "agent_proprio_rollout_px", "agent_speed_rollout",
+            "agent_stays_px", "agent_reference_px", "agent_speed_reference"} <= set(got)
+    assert got["agent_encoder_px"] == got["agent_rollout_px"]  # the constant probe: the same reading
+    states = read_rows(load_buffer(out), ["state"])["state"].double().numpy()
+    assert 0.0 <= got["agent_stays_px"] <= np.ptp(states[:, 0:2], axis=0).max() * 2 ** 0.5
+    assert got["agent_encoder_px"] <= np.linalg.norm(np.abs(states[:, 0:2] - 256.0).max(0)) + 1e-6
+
+
 def test_the_pose_probe_refuses_a_buffer_that_is_not_a_push_collection(tmp_path, capsys):
     from scripts.diagnostics.pose_probe import main
 
