@@ -37,7 +37,7 @@ import scipy.linalg
 import torch
 from torchrl.data.replay_buffers import SliceSampler
 
-from envs.push import PushEnv
+from envs.push import SHAPES, PushEnv
 from envs.registry import get_task, list_tasks
 from sandwich_rl import JEPAWorldModel
 from sandwich_rl.data import collect_config, load_buffer
@@ -147,17 +147,23 @@ def object_block_features(wm):
 
 
 @torch.no_grad()
-def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=None, object_reference=None) -> dict:
+def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=None, object_reference=None,
+                  shape: str | None = None) -> dict:
     """Median block-position errors after 5 blocks: encoder, predictor rollout, "stays", reference,
     and the reference fitted on the model's object block (``object_reference``, read through
     :func:`object_block_inputs`); the same for the pusher (``agent_*``: the probe's reading, the
-    predicted proprio latent decoded, its velocity error in px/s)."""
+    predicted proprio latent decoded, its velocity error in px/s). With ``shape``, the windows of
+    that block only (a PushObj buffer holds several; the probe is fitted on one)."""
     length = HORIZON + 1
     rb = load_buffer(buffer, SliceSampler(slice_len=length, traj_key="episode"), 2 * windows * length)
     torch.manual_seed(seed)
     batch = rb.sample().reshape(-1, length)
-    moved = (batch["state"][:, -1, 2:4] - batch["state"][:, 0, 2:4]).norm(dim=-1) > 1.0
-    batch = batch[moved][:windows]
+    keep = (batch["state"][:, -1, 2:4] - batch["state"][:, 0, 2:4]).norm(dim=-1) > 1.0
+    if shape is not None:
+        keep &= batch["layout"][:, 0] == SHAPES.index(shape)
+    batch = batch[keep][:windows]
+    if batch.shape[0] == 0:
+        raise ValueError(f"{buffer}: no held-out window in which the {shape or ''} block moves".replace("  ", " "))
     n = batch.shape[0]
     z_v, z_p = wm.encode_obs(batch["pixels"], batch["proprio"] if wm.config.has_proprio else None)
     z_a = wm.encode_action_raw(batch["action"][:, :HORIZON])
@@ -203,7 +209,8 @@ def main(argv=None):
     parser.add_argument("--reference", type=Path, help="a buffer to train the state reference on (its 5-block error)")
     parser.add_argument("--object-reference", type=Path,
                         help="a buffer to fit the state reference on the model's own object block (its 5-block error)")
-    parser.add_argument("--shape", help="the block (default: the buffer's collection's, else T)")
+    parser.add_argument("--shape", help="the block the probe renders and the windows and references keep (default: the "
+                        "buffer's collection's, else T)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     if args.states < 7 or args.windows < 1:
@@ -224,15 +231,17 @@ def main(argv=None):
     if args.reference is not None:
         from scripts.diagnostics.oracle_planning import fit_state_dynamics
 
-        reference = fit_state_dynamics(args.reference)
+        reference = fit_state_dynamics(args.reference, shape=shape)
     object_reference = None
     if args.object_reference is not None:
         if wm.config.object_dims < 2:
             parser.error(f"--object-reference: {args.checkpoint} has no object block holding the block's position")
         from scripts.diagnostics.oracle_planning import fit_state_dynamics
 
-        object_reference = fit_state_dynamics(args.object_reference, features=object_block_features(wm), keys=("pixels",))
-    dyn = pose_dynamics(wm, lin, args.buffer, args.windows, reference=reference, object_reference=object_reference)
+        object_reference = fit_state_dynamics(args.object_reference, features=object_block_features(wm), keys=("pixels",),
+                                              shape=shape)
+    dyn = pose_dynamics(wm, lin, args.buffer, args.windows, reference=reference, object_reference=object_reference,
+                        shape=shape)
     print(f"  block position after 5 blocks on {dyn['windows']} moving held-out windows (median px): encoder "
           f"{dyn['encoder_px']:.0f}, predictor's rollout {dyn['rollout_px']:.0f}, block stays {dyn['stays_px']:.0f}"
           + (f", state reference {dyn['reference_px']:.0f}" if "reference_px" in dyn else "")

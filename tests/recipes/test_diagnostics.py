@@ -454,13 +454,15 @@ def test_the_dynamics_diagnostic_scores_the_block_and_the_pusher_after_five_bloc
     centre = np.array([256.0, 256.0, 1.0, 0.0, 256.0, 256.0])
     lin = (np.zeros((dim, 6)), centre, np.zeros(dim))  # a probe that reads every latent as the canvas's centre
     reference = fit_state_dynamics(out, steps=2, batch=8, width=8)
-    got = pose_dynamics(wm, lin, out, windows=3, reference=reference)
+    got = pose_dynamics(wm, lin, out, windows=3, reference=reference, shape="T")
     assert {"agent_encoder_px", "agent_rollout_px", "agent_proprio_rollout_px", "agent_speed_rollout",
             "agent_stays_px", "agent_reference_px", "agent_speed_reference"} <= set(got)
     assert got["agent_encoder_px"] == got["agent_rollout_px"]  # the constant probe: the same reading
     states = read_rows(load_buffer(out), ["state"])["state"].double().numpy()
     assert 0.0 <= got["agent_stays_px"] <= np.ptp(states[:, 0:2], axis=0).max() * 2 ** 0.5
     assert got["agent_encoder_px"] <= np.linalg.norm(np.abs(states[:, 0:2] - 256.0).max(0)) + 1e-6
+    with pytest.raises(ValueError, match="no held-out window in which the L block moves"):
+        pose_dynamics(wm, lin, out, windows=3, shape="L")  # a PushT buffer holds no L
 
 
 def test_the_pose_probe_refuses_a_buffer_that_is_not_a_push_collection(tmp_path, capsys):
