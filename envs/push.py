@@ -200,6 +200,26 @@ def block_success(state, goal_state, pos_tol: float = SUCCESS_POS_TOL, angle_tol
 OBJECT_SCALE_PX = 100.0  # px per unit of the object features' position
 
 
+def feature_units(px):
+    """Canvas positions (px, any shape) → the object features' units: per 100 px about the centre.
+
+    Examples:
+        >>> feature_units(torch.tensor([356.0, 256.0])).tolist()
+        [1.0, 0.0]
+    """
+    return (px - CANVAS / 2) / OBJECT_SCALE_PX
+
+
+def feature_pixels(units):
+    """The inverse of :func:`feature_units`: positions in the object features' units → px.
+
+    Examples:
+        >>> feature_pixels(torch.tensor([-1.0, 0.5])).tolist()
+        [156.0, 306.0]
+    """
+    return units * OBJECT_SCALE_PX + CANVAS / 2
+
+
 def object_features(state):
     """The block's pose as a world model's object block holds it: ``(..., 7)`` states →
     ``(..., 4)`` = ((x − 256) / 100, (y − 256) / 100, cos θ, sin θ), position in units of 100 px
@@ -210,9 +230,7 @@ def object_features(state):
         [1.0, 0.0, 1.0, 0.0]
     """
     state = torch.as_tensor(state)
-    centre = CANVAS / 2
-    return torch.stack([(state[..., 2] - centre) / OBJECT_SCALE_PX, (state[..., 3] - centre) / OBJECT_SCALE_PX,
-                        torch.cos(state[..., 4]), torch.sin(state[..., 4])], -1)
+    return torch.cat([feature_units(state[..., 2:4]), torch.cos(state[..., 4:5]), torch.sin(state[..., 4:5])], -1)
 
 
 def block_and_agent_features(state):
@@ -228,8 +246,7 @@ def block_and_agent_features(state):
         [1.0, 0.0, 1.0, 0.0, -1.0, 0.0]
     """
     state = torch.as_tensor(state)
-    agent = (state[..., 0:2] - CANVAS / 2) / OBJECT_SCALE_PX
-    return torch.cat([object_features(state), agent], -1)
+    return torch.cat([object_features(state), feature_units(state[..., 0:2])], -1)
 
 
 def _pd_low_level_step(

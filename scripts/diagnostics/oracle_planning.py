@@ -51,7 +51,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs.push import CANVAS, OBJECT_SCALE_PX, SHAPES, PushEnv, block_success, object_features, push_success
+from envs.push import (OBJECT_SCALE_PX, SHAPES, PushEnv, block_success, feature_pixels, feature_units, object_features,
+                       push_success)
 from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
 
@@ -84,13 +85,12 @@ def state_features(states: torch.Tensor) -> torch.Tensor:
     """Push states ``(..., 7)`` → the reference's features ``(..., 8)``: agent x, y (per 100 px
     about the centre), the block as a world model's object block holds it
     (:func:`envs.push.object_features`: x, y likewise, cos θ, sin θ), agent vx, vy (per 100 px/s)."""
-    agent = (states[..., 0:2] - CANVAS / 2) / OBJECT_SCALE_PX
-    return torch.cat([agent, object_features(states), states[..., 5:7] / OBJECT_SCALE_PX], -1)
+    return torch.cat([feature_units(states[..., 0:2]), object_features(states), states[..., 5:7] / OBJECT_SCALE_PX], -1)
 
 
 def feature_positions(feats: torch.Tensor) -> torch.Tensor:
     """Block positions in px ``(..., 2)`` of the reference's features ``(..., 8)``."""
-    return feats[..., 2:4] * OBJECT_SCALE_PX + CANVAS / 2
+    return feature_pixels(feats[..., 2:4])
 
 
 class StateDynamics(torch.nn.Module):
@@ -374,7 +374,7 @@ def run_pairs(records, args, wm, dynamics, agent_weight, schedule, velocity_weig
                    state_costs if wm is None else LatentCost(wm, goal, PushEnv(shape=args.shape), args.proprio_weight))
         t0 = time.time()
         out = oracle_episode(start, goal, cost_fn, shape=args.shape, seed=args.seed + record["episode"])
-        out.update(episode=record["episode"], seed=record["seed"], seconds=time.time() - t0)
+        out.update(episode=record["episode"], seed=record.get("seed"), seconds=time.time() - t0)
         outcomes.append(out)
         print(f"episode {record['episode']}: {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
               f"(block-only test {'met' if out['block_success'] else 'not met'}; block {out['block_err_px']:.1f} px, "

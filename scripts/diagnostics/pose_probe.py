@@ -37,7 +37,7 @@ import scipy.linalg
 import torch
 from torchrl.data.replay_buffers import SliceSampler
 
-from envs.push import SHAPES, PushEnv
+from envs.push import OBJECT_SCALE_PX, SHAPES, PushEnv, feature_pixels, feature_units
 from envs.registry import get_task, list_tasks
 from sandwich_rl import JEPAWorldModel
 from sandwich_rl.data import collect_config, load_buffer
@@ -132,11 +132,9 @@ def object_block_inputs(wm, z_v: torch.Tensor, proprio: torch.Tensor) -> torch.T
     :func:`~scripts.diagnostics.oracle_planning.state_features` scales them. For an object block
     grounded in the block's position first (:func:`envs.push.object_features`), features 0–1 are
     the block's x, y per 100 px about the centre."""
-    from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX
-
     p = proprio.float()
     return torch.cat([z_v[:, -wm.config.object_dims :].float() / wm.config.object_scale,
-                      (p[:, :2] - CANVAS / 2) / OBJECT_SCALE_PX, p[:, 2:] / OBJECT_SCALE_PX], -1)
+                      feature_units(p[:, :2]), p[:, 2:] / OBJECT_SCALE_PX], -1)
 
 
 def object_block_features(wm):
@@ -184,19 +182,17 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
         decoded = wm.decode_proprio(pred_p[:, -1].reshape(n, -1)).double().numpy()
         out |= {"agent_proprio_rollout_px": agent(decoded[:, 0:2]), "agent_speed_rollout": speed(decoded[:, 2:4])}
     if reference is not None:
-        from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX, feature_positions, state_features
+        from scripts.diagnostics.oracle_planning import feature_positions, state_features
 
         feats = state_features(batch["state"][:, 0].double()).float()
         pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1].double()
         out |= {"reference_px": err(feature_positions(pred).numpy()),
-                "agent_reference_px": agent((pred[:, 0:2] * OBJECT_SCALE_PX + CANVAS / 2).numpy()),
+                "agent_reference_px": agent(feature_pixels(pred[:, 0:2]).numpy()),
                 "agent_speed_reference": speed((pred[:, 6:8] * OBJECT_SCALE_PX).numpy())}
     if object_reference is not None:
-        from scripts.diagnostics.oracle_planning import CANVAS, OBJECT_SCALE_PX
-
         first = object_block_inputs(wm, z_v[:, 0], batch["proprio"][:, 0])  # the frames already encoded
         pred = object_reference.rollout(first, batch["action"][:, :HORIZON].float())[:, -1]
-        out["object_reference_px"] = err((pred[:, :2] * OBJECT_SCALE_PX + CANVAS / 2).double().numpy())
+        out["object_reference_px"] = err(feature_pixels(pred[:, :2]).double().numpy())
     return out
 
 

@@ -74,7 +74,7 @@ def reference_row(rung: dict, first: int | None = None) -> dict:
         raise SystemExit(f"{path}: \"cost\": {index} out of range, the file holds {len(runs)} costs")
     run = runs[index]
     episodes = [e for e in run["episodes"] if first is None or e["episode"] < first]
-    if any("seed" not in e for e in episodes):
+    if any(e.get("seed") is None for e in episodes):
         pairs = ROOT / found["args"]["pairs"]
         seeds = {r["episode"]: r["seed"] for r in RecordStore.read_cell(pairs)} if pairs.is_file() else {}
         if not all(e["episode"] in seeds for e in episodes):
