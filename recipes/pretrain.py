@@ -193,7 +193,7 @@ def object_targets(data_dir: Path, target: str | None, object_dims: int, state: 
     return fn
 
 
-FRESH_PARTS = (".object_dynamics.",)  # parts a run may add to the model it starts from
+FRESH_PARTS = (".object_dynamics.", ".proprio_dynamics.")  # parts a run may add to the model it starts from
 
 
 def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:

@@ -319,6 +319,7 @@ def _build_arm(spec: ArmSpec, world_model: JEPAWorldModel, residual_kwargs: dict
         if last:  # the predictor's output stage: its last block, final norm and an object-dynamics MLP
             pred_params += list(predictor.norm.parameters())
             pred_params += list(getattr(predictor, "object_dynamics", nn.Identity()).parameters())
+            pred_params += list(getattr(predictor, "proprio_dynamics", nn.Identity()).parameters())
         pred_lr, head_lr = spec.lrs
         groups = [{"params": pred_params, "lr": pred_lr}]
         if head is not None:

@@ -55,6 +55,9 @@ class WorldModelConfig:
             (:class:`~sandwich_rl.networks.ObjectDynamics`) on the frame's own object block,
             ``z_p`` and ``z_a`` predicts the block's *change*, as the push tasks' state reference
             does (``scripts/diagnostics/oracle_planning.py``); the transformer predicts the rest.
+            ``"mlp+proprio"``: the same, and a second MLP of that width predicts ``z_p``'s change
+            from ``z_p``, the object block and ``z_a`` (the pusher's velocity, which the
+            transformer's ``z_p`` does not carry; ``docs/pushing.md``).
         object_dynamics_width: hidden width of that MLP (three hidden layers).
 
     Examples:
@@ -115,10 +118,12 @@ class WorldModelConfig:
         if not 0 <= self.object_dims < self.visual_dim or (self.object_dims and (self.head != "mlp" or self.num_patches != 1)):
             raise ValueError(f"object_dims must be in [0, visual_dim) and needs the one-token mlp head, got "
                              f"{self.object_dims} with head {self.head!r}, {self.num_patches} patches")
-        if self.object_dynamics not in ("transformer", "mlp"):
-            raise ValueError(f"object_dynamics must be 'transformer' or 'mlp', got {self.object_dynamics!r}")
-        if self.object_dynamics == "mlp" and not self.object_dims:
-            raise ValueError("object_dynamics 'mlp' predicts the object block: it needs object_dims > 0")
+        if self.object_dynamics not in ("transformer", "mlp", "mlp+proprio"):
+            raise ValueError(f"object_dynamics must be 'transformer', 'mlp' or 'mlp+proprio', got {self.object_dynamics!r}")
+        if self.object_dynamics != "transformer" and not self.object_dims:
+            raise ValueError(f"object_dynamics {self.object_dynamics!r} predicts the object block: it needs object_dims > 0")
+        if self.object_dynamics == "mlp+proprio" and not self.has_proprio:
+            raise ValueError("object_dynamics 'mlp+proprio' predicts z_p as well: it needs proprio_in > 0")
         if self.history < 1 or self.depth < 1:
             raise ValueError("history and depth must be at least 1")
 

@@ -276,7 +276,8 @@ class Predictor(nn.Module):
     the tokens of all frames up to its own. With ``last_only=True`` only the last frame's
     prediction is computed (the final block evaluates queries for that frame alone). With
     ``config.object_dynamics == "mlp"`` the object block of each prediction comes from
-    :class:`ObjectDynamics` on the frame's own tokens instead of the transformer's output.
+    :class:`ObjectDynamics` on the frame's own tokens instead of the transformer's output; with
+    ``"mlp+proprio"`` ``pred_z_p`` too, from a second one.
 
     Examples:
         >>> import torch
@@ -301,9 +302,12 @@ class Predictor(nn.Module):
             Block(dim, config.heads, config.head_dim, config.mlp_dim, config.dropout) for _ in range(config.depth)
         )
         self.norm = nn.LayerNorm(dim)
-        if config.object_dynamics == "mlp":
+        if config.object_dynamics in ("mlp", "mlp+proprio"):
             self.object_dynamics = ObjectDynamics(config.object_dims, dim - config.visual_dim,
                                                   config.object_dynamics_width, config.object_scale)
+        if config.object_dynamics == "mlp+proprio":  # z_p's change from z_p, the object block / scale and z_a
+            self.proprio_dynamics = ObjectDynamics(config.proprio_dim, config.object_dims + config.action_dim,
+                                                   config.object_dynamics_width, 1.0)
 
     def tokens(self, z_v, z_p, z_a) -> torch.Tensor:
         """``(B, T, [P,] ·)`` latents → tokens ``(B, T, P, D)``."""
@@ -360,13 +364,18 @@ class Predictor(nn.Module):
         """
         cfg = self.config
         pred_v = x[..., : cfg.visual_dim]
-        if cfg.object_dynamics == "mlp":
+        if cfg.object_dynamics != "transformer":
             if tok is None:
-                raise ValueError("a predictor with object_dynamics 'mlp' reads the input tokens: pass tok")
+                raise ValueError(f"a predictor with object_dynamics {cfg.object_dynamics!r} reads the input tokens: pass tok")
             d, v = cfg.object_dims, cfg.visual_dim
             obj = self.object_dynamics(tok[..., v - d : v], tok[..., v:])
             pred_v = torch.cat([pred_v[..., : v - d], obj], -1)
         pred_p = x[..., cfg.visual_dim : cfg.observation_dim].mean(-2) if cfg.has_proprio else None
+        if cfg.object_dynamics == "mlp+proprio":
+            d, v, o = cfg.object_dims, cfg.visual_dim, cfg.observation_dim
+            frame = tok.mean(-2)  # z_v's object block, z_p and z_a are the same in every patch token
+            pred_p = self.proprio_dynamics(frame[..., v:o], torch.cat([frame[..., v - d : v] / cfg.object_scale,
+                                                                        frame[..., o:]], -1))
         if cfg.num_patches == 1:
             pred_v = pred_v.squeeze(-2)
         return pred_v, pred_p

@@ -54,7 +54,9 @@ def test_teacher_forced_prediction_is_frame_causal():
 
 @pytest.mark.parametrize("config", [WorldModelConfig.preset("tiny"),
                                     WorldModelConfig.preset("tiny", object_dims=3, object_scale=7.0, object_dynamics="mlp",
-                                                            object_dynamics_width=8)])
+                                                            object_dynamics_width=8),
+                                    WorldModelConfig.preset("tiny", object_dims=3, object_scale=7.0,
+                                                            object_dynamics="mlp+proprio", object_dynamics_width=8)])
 def test_rollout_matches_step_by_step_prediction(config):
     wm = JEPAWorldModel(config).eval()
     td = batch(wm.config, b=4, t=2)
@@ -322,3 +324,23 @@ def test_object_dynamics_predicts_the_object_block_change_from_the_frame_itself(
         WorldModelConfig.preset("tiny", object_dims=3, object_dynamics="gru")
     with pytest.raises(ValueError, match="pass tok"):
         wm.predictor.readout(torch.zeros(1, 1, 1, cfg.token_dim))
+
+
+def test_proprio_dynamics_predicts_z_p_from_the_frame_itself():
+    torch.manual_seed(0)
+    cfg = WorldModelConfig.preset("tiny", object_dims=3, object_scale=7.0, object_dynamics="mlp+proprio",
+                                  object_dynamics_width=8)
+    wm = JEPAWorldModel(cfg).eval()
+    dyn = wm.predictor.proprio_dynamics
+    z_v, z_p, z_a = torch.randn(2, 3, cfg.visual_dim), torch.randn(2, 3, cfg.proprio_dim), torch.randn(2, 3, cfg.action_dim)
+    with torch.no_grad():
+        _, pred_p = wm.predict(z_v, z_p, z_a)
+        want = z_p + dyn.net(torch.cat([z_p, z_v[..., -3:] / 7.0, z_a], -1))  # z_p's change, at scale 1
+        torch.testing.assert_close(pred_p, want)
+        for p in wm.predictor.blocks.parameters():  # the transformer reaches neither z_p nor the object block
+            p.add_(torch.randn_like(p))
+        torch.testing.assert_close(wm.predict(z_v, z_p, z_a)[1], want)
+    arm = make_arm("predlast", wm)  # the output stage AdaJEPA adapts holds it
+    assert all(p.requires_grad for p in arm.model.predictor.proprio_dynamics.parameters())
+    with pytest.raises(ValueError, match="needs proprio_in > 0"):
+        WorldModelConfig.preset("tiny", object_dims=3, object_dynamics="mlp+proprio", proprio_in=0)
