@@ -15,6 +15,16 @@ from sandwich_rl import JEPAWorldModel, WorldModelConfig
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
 
+def collect(*argv):
+    """Runs ``recipes/collect.py`` with ``argv`` in this process."""
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sys, "argv", ["collect.py", *map(str, argv)])
+    try:
+        runpy.run_path(str(RECIPES / "collect.py"), run_name="__main__")
+    finally:
+        mp.undo()
+
+
 def expert_pair(seed=0):
     """A start, the pusher's 5 blocks from it and the state they reach (the protocol's goal)."""
     env, rng = PushEnv(seed=seed), np.random.default_rng(seed)
@@ -258,19 +268,10 @@ def test_ladder_pairs_a_state_reference_run_and_reads_the_endgame(tmp_path, caps
 
 
 def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
-    import runpy
-    import sys as _sys
-
     from scripts.diagnostics.rollout_errors import main, rollout_errors
 
-    collect = Path(__file__).resolve().parents[2] / "recipes" / "collect.py"
-    argv = ["collect.py", "--task", "pusht", "--episodes", "2", "--blocks-per-episode", "6", "--image-size", "16",
-            "--out", str(tmp_path / "data")]
-    old, _sys.argv = _sys.argv, argv
-    try:
-        runpy.run_path(str(collect), run_name="__main__")
-    finally:
-        _sys.argv = old
+    collect("--task", "pusht", "--episodes", "2", "--blocks-per-episode", "6", "--image-size", "16",
+            "--out", tmp_path / "data")
     torch.manual_seed(0)
     for name in ("a", "b"):
         JEPAWorldModel(WorldModelConfig.preset("tiny")).eval().save(tmp_path / name)
@@ -342,11 +343,7 @@ def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_sche
                                                      fit_state_dynamics, state_features)
 
     out = tmp_path / "pusht"
-    sys_argv = ["--task", "pusht", "--episodes", "4", "--blocks-per-episode", "5", "--image-size", "16", "--out", out]
-    mp = pytest.MonkeyPatch()
-    mp.setattr(sys, "argv", ["collect.py", *map(str, sys_argv)])
-    runpy.run_path(str(RECIPES / "collect.py"), run_name="__main__")
-    mp.undo()
+    collect("--task", "pusht", "--episodes", "4", "--blocks-per-episode", "5", "--image-size", "16", "--out", out)
     model = fit_state_dynamics(out, steps=200, batch=32, width=32, shape="T")  # a PushT buffer: all of it
     with pytest.raises(ValueError, match="no block transitions of the shape 'L'"):
         block_transitions(out, shape="L")
@@ -443,11 +440,7 @@ def test_the_dynamics_diagnostic_scores_the_block_and_the_pusher_after_five_bloc
     from scripts.diagnostics.pose_probe import pose_dynamics
 
     out = tmp_path / "pusht"
-    sys_argv = ["--task", "pusht", "--episodes", "4", "--blocks-per-episode", "8", "--image-size", "16", "--out", out]
-    mp = pytest.MonkeyPatch()
-    mp.setattr(sys, "argv", ["collect.py", *map(str, sys_argv)])
-    runpy.run_path(str(RECIPES / "collect.py"), run_name="__main__")
-    mp.undo()
+    collect("--task", "pusht", "--episodes", "4", "--blocks-per-episode", "8", "--image-size", "16", "--out", out)
     torch.manual_seed(0)
     wm = JEPAWorldModel(WorldModelConfig.preset("tiny")).eval()
     dim = wm.config.visual_dim * wm.config.num_patches
@@ -479,12 +472,8 @@ def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_ex
     from scripts.diagnostics.cube_reference import EFFECTOR, cube_features, data_summary, main, positions
 
     out = tmp_path / "cube"
-    sys_argv = ["--task", "cube", "--episodes", "2", "--blocks-per-episode", "6", "--heldout-fraction", "0.5",
-                "--image-size", "16", "--out", out]
-    mp = pytest.MonkeyPatch()
-    mp.setattr(sys, "argv", ["collect.py", *map(str, sys_argv)])
-    runpy.run_path(str(RECIPES / "collect.py"), run_name="__main__")
-    mp.undo()
+    collect("--task", "cube", "--episodes", "2", "--blocks-per-episode", "6", "--heldout-fraction", "0.5",
+            "--image-size", "16", "--out", out)
     summary = data_summary(out)
     assert (summary["trajectories"], summary["rows"], summary["windows"]) == (1, 7, 2)
     held = trajectory_arrays(load_buffer(out / "heldout"), ["state", "proprio", "action"])
