@@ -103,6 +103,10 @@ def parse_args(argv=None):
     p.add_argument("--rollout-steps", type=at_least(0), default=0,
                    help="add the latent error of open-loop rollouts this many blocks deep (the planner's "
                         "horizon is 5); windows then hold max(K, H) + 1 frames")
+    p.add_argument("--rollout-proprio-weight", type=float, default=1.0,
+                   help="weight of each z_p feature's squared error in the rollout loss (1: the plain mean over "
+                        "z_v's and z_p's features, where cpu-push's z_p is 10 of 394); e.g. 38.4 weighs the "
+                        "proprio as much as the image")
     p.add_argument("--object-weight", type=float, default=0.0,
                    help="ground the model's object block (config object_dims > 0) in the task's object state: this "
                         "weight times the MSE of the block / object_scale against the task's object_features of each "
@@ -434,7 +438,7 @@ def _pretrain(args, argv):
                 visual_covariance_weight=args.visual_covariance_weight, group_key=args.vcreg_groups,
                 decoder=decoder, reconstruction_weight=args.reconstruction_weight,
                 straightening_weight=args.straightening_weight, rollout_steps=args.rollout_steps,
-                object_weight=args.object_weight,
+                rollout_proprio_weight=args.rollout_proprio_weight, object_weight=args.object_weight,
             )
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite pretraining loss at step {step}: {parts}")

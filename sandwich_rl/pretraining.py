@@ -106,7 +106,7 @@ def straightening(z: torch.Tensor) -> torch.Tensor:
     return (1.0 - torch.nn.functional.cosine_similarity(d[:, 1:], d[:, :-1], dim=-1, eps=1e-8)).mean()
 
 
-def rollout_error(model, windows: TensorDictBase, horizon: int) -> torch.Tensor:
+def rollout_error(model, windows: TensorDictBase, horizon: int, proprio_weight: float = 1.0) -> torch.Tensor:
     """Latent MSE (visual + proprio) of an open-loop rollout, as the planner imagines one.
 
     From the first frame of each window ``(B, >= horizon + 1)``, :meth:`JEPAWorldModel.rollout`
@@ -114,6 +114,10 @@ def rollout_error(model, windows: TensorDictBase, horizon: int) -> torch.Tensor:
     back as the next input; they are compared with the encoded frames that followed (under
     stop-gradient). Teacher forcing trains one step from true latents only; a plan is scored on
     the model's own predictions ``horizon`` blocks deep, where errors compound.
+
+    The mean runs over ``z_v``'s and ``z_p``'s features alike, so ``z_p`` weighs ``Dp / (Dv + Dp)``
+    of it (10 of 394 for ``cpu-push``); ``proprio_weight`` multiplies each ``z_p`` feature's squared
+    error (1: the plain mean), e.g. ``Dv / Dp`` to weigh the proprio as much as the image.
     """
     if windows.shape[1] < horizon + 1:
         raise ValueError(f"a {horizon}-step rollout needs windows of {horizon + 1} frames, got {windows.shape[1]}")
@@ -123,7 +127,7 @@ def rollout_error(model, windows: TensorDictBase, horizon: int) -> torch.Tensor:
     pred_v, pred_p = model.rollout(z_v[:, :1], z_p[:, :1] if z_p is not None else None, z_a, horizon)
     sq = (pred_v - z_v[:, 1:].detach()).pow(2).flatten(2)  # (B, H, Dv)
     if pred_p is not None:
-        sq = torch.cat([sq, (pred_p - z_p[:, 1:].detach()).pow(2)], -1)
+        sq = torch.cat([sq, proprio_weight * (pred_p - z_p[:, 1:].detach()).pow(2)], -1)
     return sq.mean()
 
 
@@ -143,6 +147,7 @@ def pretraining_loss(
     straightening_weight: float = 0.0,
     rollout_steps: int = 0,
     rollout_weight: float = 1.0,
+    rollout_proprio_weight: float = 1.0,
     object_weight: float = 0.0,
     object_key: str = "object",
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -159,7 +164,8 @@ def pretraining_loss(
     Windows may carry a frozen encoder's precomputed ``z_v`` instead of ``pixels``.
     ``rollout_steps`` ``H > 0`` adds ``rollout_weight`` times :func:`rollout_error` of an
     ``H``-step open-loop rollout (part ``rollout``); the windows then hold ``max(K, H) + 1``
-    frames, of which the teacher-forced terms use the first ``K + 1``.
+    frames, of which the teacher-forced terms use the first ``K + 1``; ``rollout_proprio_weight``
+    weighs its ``z_p`` features (:func:`rollout_error`'s ``proprio_weight``).
     """
     full = windows
     windows = windows[:, : model.config.history + 1]
@@ -195,7 +201,7 @@ def pretraining_loss(
         loss = loss + straightening_weight * straight
         parts["straight"] = float(straight.detach())
     if rollout_steps:
-        rollout = rollout_error(model, full, rollout_steps)
+        rollout = rollout_error(model, full, rollout_steps, rollout_proprio_weight)
         loss = loss + rollout_weight * rollout
         parts["rollout"] = float(rollout.detach())
     if decoder is not None:

@@ -92,6 +92,8 @@ def test_rollout_error_scores_the_models_own_open_loop_predictions(model_and_win
         pred_v, pred_p = wm.rollout(z_v[:, :1], z_p[:, :1], wm.encode_action_raw(windows["action"][:, :h]), h)
         expected = torch.cat([(pred_v - z_v[:, 1:]).pow(2), (pred_p - z_p[:, 1:]).pow(2)], -1).mean()
         assert rollout_error(wm, windows, h).item() == pytest.approx(expected.item(), rel=1e-5)
+        weighed = torch.cat([(pred_v - z_v[:, 1:]).pow(2), 5.0 * (pred_p - z_p[:, 1:]).pow(2)], -1).mean()
+        assert rollout_error(wm, windows, h, proprio_weight=5.0).item() == pytest.approx(weighed.item(), rel=1e-5)
         # one step from a true frame is the teacher-forced prediction of position 0
         tf = latent_prediction_errors(wm, *window_frames(windows, wm.config.history))[:, 0].mean()
         assert rollout_error(wm, windows, 1).item() == pytest.approx(tf.item(), rel=1e-5)
