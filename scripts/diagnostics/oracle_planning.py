@@ -3,7 +3,7 @@
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost state [--episodes 20]
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost reference --data data/pusht_mix \
-        [--agent-weight 1] [--schedule staged] [--velocity-weight 0] [--goal-velocity goal]
+        [--agent-weight 1] [--schedule staged] [--velocity-weight 0] [--goal-velocity goal] [--angle-weight 1]
         [--episodes 50] [--json OUT.json]
 
 Replays the start/goal pairs of an evaluation cell (``CELL``: one arm's records of
@@ -22,8 +22,8 @@ rolled out in a copy of the simulator instead of the world model. Two costs:
 - ``reference``: *the state reference*. Dynamics learned on the simulator states of a collected
   buffer (``--data``; :class:`StateDynamics`, a 3-layer MLP, a few minutes), the candidates
   rolled out in that model instead of the simulator, the cost on the predicted states: the
-  block's pose error (``(px / 20)² + (angle / 20°)²``) plus ``--agent-weight`` × the agent's
-  ``(px / 20)²``, with the evaluation's ``--schedule`` (``staged``: the last block only for the
+  block's pose error (``(px / 20)² + --angle-weight × (angle / 20°)²``) plus ``--agent-weight`` ×
+  the agent's ``(px / 20)²`` (and ``--velocity-weight`` × its velocity's), with the evaluation's ``--schedule`` (``staged``: the last block only for the
   first 5 cycles, then every block ∝ 2^t, as the push tasks plan; ``all``; ``terminal``). It
   bounds what a world model whose latent carried the state could reach with this data and this
   planner; the chosen block is executed in the simulator and the next cycle starts from its
@@ -47,6 +47,7 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -178,17 +179,19 @@ class ReferenceCost:
 
     With ``velocity_weight`` > 0 the agent's velocity is priced too, ``(‖Δv‖ / 100 px/s)²``, against
     the goal state's velocity (``goal_velocity="goal"``: what a world model's proprio term sees, the
-    proprio being x, y, vx, vy) or against rest (``"rest"``).
+    proprio being x, y, vx, vy) or against rest (``"rest"``). ``angle_weight`` scales the block
+    angle's term, so that the reference can be priced as a world model's cost prices the pose
+    (``python -m scripts.diagnostics.probe_cost CHECKPOINT`` measures that pricing).
     """
 
     def __init__(self, model: StateDynamics, agent_weight: float = 1.0, schedule: str = "staged",
-                 velocity_weight: float = 0.0, goal_velocity: str = "goal"):
+                 velocity_weight: float = 0.0, goal_velocity: str = "goal", angle_weight: float = 1.0):
         if schedule not in ("staged", "all", "terminal"):
             raise ValueError(f"schedule must be staged, all or terminal, got {schedule!r}")
         if goal_velocity not in ("goal", "rest"):
             raise ValueError(f"goal_velocity must be goal or rest, got {goal_velocity!r}")
         self.model, self.agent_weight, self.schedule = model, agent_weight, schedule
-        self.velocity_weight, self.goal_velocity = velocity_weight, goal_velocity
+        self.velocity_weight, self.goal_velocity, self.angle_weight = velocity_weight, goal_velocity, angle_weight
 
     def __call__(self, sim, start, goal, plans, cycle: int = 1) -> np.ndarray:
         with torch.no_grad():
@@ -197,7 +200,7 @@ class ReferenceCost:
             g = state_features(torch.as_tensor(np.asarray(goal), dtype=torch.float64)).float()
             px, deg = block_pose_errors(pred, g.expand_as(pred))
             agent = (pred[..., 0:2] - g[0:2]).norm(dim=-1) * 100
-            per_block = (px / 20) ** 2 + (deg / 20) ** 2 + self.agent_weight * (agent / 20) ** 2  # (N, H)
+            per_block = (px / 20) ** 2 + self.angle_weight * (deg / 20) ** 2 + self.agent_weight * (agent / 20) ** 2
             if self.velocity_weight:
                 target = g[6:8] if self.goal_velocity == "goal" else torch.zeros(2)
                 per_block = per_block + self.velocity_weight * (pred[..., 6:8] - target).norm(dim=-1) ** 2
@@ -323,6 +326,8 @@ def main(argv=None):
     parser.add_argument("--goal-velocity", choices=["goal", "rest"], nargs="+", default=["goal"],
                         help="--cost reference: the velocity the agent is priced against, the goal state's (as a "
                              "world model's proprio term sees it) or zero")
+    parser.add_argument("--angle-weight", type=float, nargs="+", default=[1.0],
+                        help="--cost reference: weights of the block angle's error, (deg / 20)^2; several: one run each")
     parser.add_argument("--proprio-weight", type=float, default=1.0)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--shape", default="T", help="the block the pairs push (PushObj: the condition's); the state "
@@ -353,20 +358,38 @@ def main(argv=None):
         t0 = time.time()
         dynamics = fit_state_dynamics(args.data, steps=args.model_steps, seed=args.seed, shape=args.shape)
         print(f"state reference trained on {args.data} in {time.time() - t0:.0f} s", flush=True)
-    variants = [(None, None, 0.0, "goal")]
+    variants = [None]
     if dynamics is not None:  # a zero velocity weight makes the velocity target moot: one run
-        variants = list(dict.fromkeys((w, s, v, gv if v else "goal") for s in args.schedule for w in args.agent_weight
-                                      for v in args.velocity_weight for gv in args.goal_velocity))
-    results = [run_pairs(records, args, wm, dynamics, *variant) for variant in variants]
+        variants = list(dict.fromkeys(
+            CostVariant(w, s, v, gv if v else "goal", a) for s in args.schedule for w in args.agent_weight
+            for v in args.velocity_weight for gv in args.goal_velocity for a in args.angle_weight))
+    results = [run_pairs(records, args, wm, dynamics, variant) for variant in variants]
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "runs": results}, indent=1) + "\n")
 
 
-def run_pairs(records, args, wm, dynamics, agent_weight, schedule, velocity_weight=0.0, goal_velocity="goal") -> dict:
-    """Plays every pair with one cost; prints each episode and the totals, returns them."""
-    reference = (ReferenceCost(dynamics, agent_weight, schedule, velocity_weight, goal_velocity)
-                 if dynamics is not None else None)
+class CostVariant(NamedTuple):
+    """The weights of one :class:`ReferenceCost` (its arguments after the model)."""
+
+    agent_weight: float = 1.0
+    schedule: str = "staged"
+    velocity_weight: float = 0.0
+    goal_velocity: str = "goal"
+    angle_weight: float = 1.0
+
+    def label(self) -> str:
+        """How a run with these weights is named in the output, e.g. ``agent weight 1.0, staged``."""
+        return (f"agent weight {self.agent_weight}, {self.schedule}"
+                + (f", velocity weight {self.velocity_weight} to the {self.goal_velocity}'s" if self.velocity_weight else "")
+                + (f", angle weight {self.angle_weight}" if self.angle_weight != 1.0 else ""))
+
+
+def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None) -> dict:
+    """Plays every pair with one cost (``variant``: the reference's weights, with ``dynamics``);
+    prints each episode and the totals, returns them."""
+    variant = variant or CostVariant()
+    reference = ReferenceCost(dynamics, *variant) if dynamics is not None else None
     outcomes = []
     for record in records:
         start, goal = np.asarray(record["start_state"]), np.asarray(record["goal_state"])
@@ -386,13 +409,12 @@ def run_pairs(records, args, wm, dynamics, agent_weight, schedule, velocity_weig
               "seconds_per_failing_episode": float(np.mean(failing)) if failing else None,
               "cpu": torch.backends.cpu.get_cpu_capability()}
     label = {"state": "simulator, state cost", "latent": f"simulator, latent cost of {args.checkpoint}",
-             "reference": f"state reference of {args.data}, agent weight {agent_weight}, {schedule}"
-                          + (f", velocity weight {velocity_weight} to the {goal_velocity}'s" if velocity_weight else "")}[args.cost]
+             "reference": f"state reference of {args.data}, {variant.label()}"}[args.cost]
     recorded = sum(bool(r["success"]) for r in records)
     print(f"{label}: {totals['success']}/{n} solved (AdaJEPA's test), {totals['block_success']}/{n} block-only; "
           f"the recorded episodes: {recorded}/{n}", flush=True)
-    return {"cost": label, "agent_weight": agent_weight, "schedule": schedule, "velocity_weight": velocity_weight,
-            "goal_velocity": goal_velocity, "totals": totals, "episodes": outcomes}
+    weights = variant._asdict() if dynamics is not None else {}
+    return {"cost": label, **weights, "totals": totals, "episodes": outcomes}
 
 
 if __name__ == "__main__":

@@ -5,11 +5,20 @@
 Draws ``--goals`` random goal states (at rest), renders each goal and a perturbed copy of it,
 encodes both with the world model, and prints the median of the two terms of the planner's
 cost (MSE of ``z_v`` and of ``z_p`` against the goal's) per perturbation: the pusher moved by
-30 or 80 px, the block moved by 20 or 60 px (success needs it within 20 px), the block turned
-by 20° or 45° (success needs π/9 = 20°), and an unrelated random state. A cost that charges
-more for the pusher 30 px away than for the block 60 px off its goal makes CEM park the pusher
-on the goal frame's pusher instead of pushing (the shipped first PushT model did; see README).
-``z_p`` holds the pusher alone, so it is 0 for every block perturbation.
+20, 30 or 80 px (AdaJEPA's test needs it within 20 px), the pusher given a velocity of 100 px/s
+(the proprio is x, y, vx, vy; the frame does not change), the block moved by 20 or 60 px
+(success needs it within 20 px), the block turned by 20° or 45° (success needs π/9 = 20°), and
+an unrelated random state. A cost that charges more for the pusher 30 px away than for the block
+60 px off its goal makes CEM park the pusher on the goal frame's pusher instead of pushing (the
+shipped first PushT model did; see README). ``z_p`` holds the pusher alone, so it is 0 for every
+block perturbation.
+
+The last two columns put the model's pricing beside the state reference's
+(``scripts.diagnostics.oracle_planning --cost reference`` with agent, angle and velocity weights
+1): each perturbation's total cost (visual + ``--proprio-weight`` × proprio) divided by that of
+the block moved 20 px, and the reference's ratio for the same perturbation, in which the block
+20 px off, turned 20°, the pusher 20 px off and 100 px/s too fast all cost the same. Where the
+model's ratio is larger, its cost holds CEM to that term harder than the reference's does.
 """
 from __future__ import annotations
 
@@ -24,14 +33,35 @@ from sandwich_rl import JEPAWorldModel
 from scripts.diagnostics.oracle_planning import encode_states
 
 PERTURBATIONS = {
+    "pusher moved 20 px": ("agent", 20.0),
     "pusher moved 30 px": ("agent", 30.0),
     "pusher moved 80 px": ("agent", 80.0),
     "block moved 20 px": ("block", 20.0),
     "block moved 60 px": ("block", 60.0),
     "block turned 20°": ("turn", math.radians(20)),
     "block turned 45°": ("turn", math.radians(45)),
+    "pusher at 100 px/s": ("velocity", 100.0),
     "random state": ("random", 0.0),
 }
+BLOCK_20PX = "block moved 20 px"
+
+
+def reference_price(kind: str, size: float) -> float | None:
+    """The state reference's cost of one perturbation (agent, angle and velocity weights 1, one
+    block), in units of the block 20 px off: ``(px / 20)²``, ``(deg / 20)²``, ``(px/s / 100)²``;
+    ``None`` for a random state.
+
+    Examples:
+        >>> reference_price("agent", 30.0), reference_price("turn", math.radians(20))
+        (2.25, 1.0)
+    """
+    if kind in ("agent", "block"):
+        return (size / 20) ** 2
+    if kind == "turn":
+        return (math.degrees(size) / 20) ** 2
+    if kind == "velocity":
+        return (size / 100) ** 2
+    return None
 
 
 def _perturb(env: PushEnv, goal: np.ndarray, kind: str, size: float, rng: np.random.Generator) -> np.ndarray:
@@ -44,9 +74,9 @@ def _perturb(env: PushEnv, goal: np.ndarray, kind: str, size: float, rng: np.ran
         state[2:4] += size * direction
     elif kind == "turn":
         state[4] = (state[4] + size * rng.choice([-1.0, 1.0])) % (2 * math.pi)
-    else:
+    elif kind == "random":
         state = env.random_state(rng)
-    state[5:7] = 0.0
+    state[5:7] = size * direction if kind == "velocity" else 0.0
     return state
 
 
@@ -82,6 +112,7 @@ def main(argv=None):
     parser.add_argument("--shape", default="T", help="block shape to render (PushObj: T, L, Z, +, ...)")
     parser.add_argument("--goals", type=int, default=40)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--proprio-weight", type=float, default=1.0, help="the planner's α (the push tasks': 1)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint).eval()
@@ -90,9 +121,12 @@ def main(argv=None):
     except ValueError as err:
         raise SystemExit(f"{args.checkpoint}: {err}") from None
     print(f"{args.checkpoint}: median cost against {args.goals} random goals (shape {args.shape})")
-    print(f"  {'perturbation':22s} {'visual':>8s} {'proprio':>8s}")
+    total = {name: visual + args.proprio_weight * proprio for name, (visual, proprio) in costs.items()}
+    print(f"  {'perturbation':22s} {'visual':>8s} {'proprio':>8s} {'total':>8s} {'÷ block 20 px':>14s} {'reference':>10s}")
     for name, (visual, proprio) in costs.items():
-        print(f"  {name:22s} {visual:8.4f} {proprio:8.4f}")
+        ref = reference_price(*PERTURBATIONS[name])
+        print(f"  {name:22s} {visual:8.4f} {proprio:8.4f} {total[name]:8.4f} {total[name] / total[BLOCK_20PX]:14.2f} "
+              f"{'—' if ref is None else f'{ref:.2f}':>10s}")
 
 
 if __name__ == "__main__":

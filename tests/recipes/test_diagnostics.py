@@ -83,7 +83,9 @@ def test_probe_cost_reports_both_cost_terms_per_perturbation():
     # z_p encodes the pusher alone: moving or turning the block leaves the proprio term at 0
     assert all(costs[name][1] == 0.0 for name in PERTURBATIONS if name.startswith("block"))
     assert costs["pusher moved 80 px"][1] > costs["pusher moved 30 px"][1] > 0
-    assert all(visual > 0 for visual, _ in costs.values())
+    # a velocity is in the proprio alone: the frame, so z_v, does not change
+    assert costs["pusher at 100 px/s"][0] == 0.0 and costs["pusher at 100 px/s"][1] > 0
+    assert all(visual > 0 for name, (visual, _) in costs.items() if name != "pusher at 100 px/s")
     cube = JEPAWorldModel.for_config(WorldModelConfig.preset("tiny-cube", image_size=16))
     with pytest.raises(ValueError, match="push tasks"):
         cost_sensitivity(cube, goals=1)
@@ -366,6 +368,9 @@ def test_the_state_reference_learns_block_dynamics_and_its_cost_follows_the_sche
     assert ReferenceCost(zero, 0.0, "all")(None, start, goal, plans) == pytest.approx(there, rel=1e-4)
     agent = ReferenceCost(zero, agent_weight=1.0, schedule="terminal")(None, start, goal, plans)
     assert agent[0] == pytest.approx(expected + (np.linalg.norm(goal[0:2] - start[0:2]) / 20) ** 2, rel=1e-4)
+    # the angle's term alone scales with its weight (a model's cost may price the angle more)
+    angle = ReferenceCost(zero, 0.0, "terminal", angle_weight=3.0)(None, start, goal, plans)
+    assert angle[0] - there[0] == pytest.approx(2.0 * (deg.item() / 20) ** 2, rel=1e-3)
     # the agent's velocity, priced against the goal state's or against rest, per 100 px/s
     moving = goal.copy()
     moving[5:7] = [30.0, 40.0]  # 50 px/s
