@@ -220,6 +220,27 @@ def feature_pixels(units):
     return units * OBJECT_SCALE_PX + CANVAS / 2
 
 
+def velocity_units(px_per_s):
+    """Velocities in px/s → the object features' units (per 100 px/s), as the state reference reads
+    the pusher's velocity.
+
+    Examples:
+        >>> velocity_units(torch.tensor([50.0, -100.0])).tolist()
+        [0.5, -1.0]
+    """
+    return px_per_s / OBJECT_SCALE_PX
+
+
+def velocity_pixels(units):
+    """The inverse of :func:`velocity_units`: velocities in the features' units → px/s.
+
+    Examples:
+        >>> velocity_pixels(torch.tensor([0.5])).tolist()
+        [50.0]
+    """
+    return units * OBJECT_SCALE_PX
+
+
 def object_features(state):
     """The block's pose as a world model's object block holds it: ``(..., 7)`` states →
     ``(..., 4)`` = ((x − 256) / 100, (y − 256) / 100, cos θ, sin θ), position in units of 100 px

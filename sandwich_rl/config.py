@@ -49,7 +49,11 @@ class WorldModelConfig:
             (``recipes/pretrain.py --object-weight``; the push tasks: the block's pose), times
             ``object_scale``. 0: none (the paper's encoder).
         object_scale: the object block's factor. It sets the block's share of ``z_v``'s energy,
-            hence how much the prediction loss and the planner's squared distance weigh it.
+            hence how much the prediction loss and the planner's squared distance weigh it. A
+            sequence of ``object_dims`` factors scales each feature on its own: the push tasks'
+            object features at one scale price a 20° turn of the block ~3× a 20 px move
+            (``scripts/diagnostics/probe_cost.py``), where the success test gives both the same
+            tolerance; a smaller factor on the angle's two features evens them (``docs/pushing.md``).
         object_dynamics: how the predictor predicts the object block. ``"transformer"``: as the
             rest of ``z_v``, from its output token. ``"mlp"``: an MLP of ``object_dynamics_width``
             (:class:`~sandwich_rl.networks.ObjectDynamics`) on the frame's own object block,
@@ -87,13 +91,19 @@ class WorldModelConfig:
     dropout: float = 0.1
     num_patches: int = 1
     object_dims: int = 0
-    object_scale: float = 1.0
+    object_scale: float | tuple[float, ...] = 1.0
     object_dynamics: str = "transformer"
     object_dynamics_width: int = 512
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
         object.__setattr__(self, "encoder_channels", tuple(self.encoder_channels))
+        if isinstance(self.object_scale, (list, tuple)):
+            object.__setattr__(self, "object_scale", tuple(float(x) for x in self.object_scale))
+            if len(self.object_scale) != self.object_dims:
+                raise ValueError(f"object_scale has {len(self.object_scale)} factors for {self.object_dims} object_dims")
+        if min(self.object_scales, default=1.0) <= 0:
+            raise ValueError(f"object_scale must be positive, got {self.object_scale}")
         if self.encoder not in ENCODERS:
             raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
         stages = len(self.encoder_channels)
@@ -128,6 +138,18 @@ class WorldModelConfig:
             raise ValueError("history and depth must be at least 1")
 
     @property
+    def object_scales(self) -> tuple[float, ...]:
+        """The factor of each of the ``object_dims`` object features (``object_scale`` per feature).
+
+        Examples:
+            >>> WorldModelConfig.preset("tiny", object_dims=3, object_scale=2.0).object_scales
+            (2.0, 2.0, 2.0)
+        """
+        if isinstance(self.object_scale, tuple):
+            return self.object_scale
+        return (float(self.object_scale),) * self.object_dims
+
+    @property
     def has_proprio(self) -> bool:
         return self.proprio_in > 0
 
@@ -153,6 +175,8 @@ class WorldModelConfig:
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         out["encoder_channels"] = list(self.encoder_channels)
+        if isinstance(self.object_scale, tuple):
+            out["object_scale"] = list(self.object_scale)
         return out
 
     @classmethod

@@ -62,7 +62,8 @@ def conv_stage(cin: int, cout: int) -> nn.Module:
 
 
 class ObjectBlockHead(nn.Module):
-    """A projection head whose output ends in an object block: ``[rest(h); scale * object(h)]``.
+    """A projection head whose output ends in an object block: ``[rest(h); scale * object(h)]``
+    (``scale``: one factor, or one per object feature).
 
     ``rest`` is the usual head (ending in LayerNorm); ``object`` a small MLP without a norm, whose
     output pretraining grounds in the task's object state (the push block's pose), so that the
@@ -75,9 +76,10 @@ class ObjectBlockHead(nn.Module):
         torch.Size([3, 8])
     """
 
-    def __init__(self, rest: nn.Module, object_head: nn.Module, scale: float):
+    def __init__(self, rest: nn.Module, object_head: nn.Module, scale: float | tuple[float, ...]):
         super().__init__()
-        self.rest, self.object, self.scale = rest, object_head, float(scale)
+        self.rest, self.object = rest, object_head
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32), persistent=False)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.rest(h), self.scale * self.object(h)], -1)  # (B, visual_dim)
@@ -255,9 +257,9 @@ class ObjectDynamics(nn.Module):
         torch.Size([4, 3, 6])
     """
 
-    def __init__(self, object_dims: int, context_dims: int, width: int, scale: float):
+    def __init__(self, object_dims: int, context_dims: int, width: int, scale: float | tuple[float, ...]):
         super().__init__()
-        self.scale = float(scale)
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32), persistent=False)
         self.net = nn.Sequential(nn.Linear(object_dims + context_dims, width), nn.GELU(),
                                  nn.Linear(width, width), nn.GELU(),
                                  nn.Linear(width, width), nn.GELU(), nn.Linear(width, object_dims))
@@ -304,7 +306,7 @@ class Predictor(nn.Module):
         self.norm = nn.LayerNorm(dim)
         if config.object_dynamics in ("mlp", "mlp+proprio"):
             self.object_dynamics = ObjectDynamics(config.object_dims, dim - config.visual_dim,
-                                                  config.object_dynamics_width, config.object_scale)
+                                                  config.object_dynamics_width, config.object_scales)
         if config.object_dynamics == "mlp+proprio":  # z_p's change from z_p, the object block / scale and z_a
             self.proprio_dynamics = ObjectDynamics(config.proprio_dim, config.object_dims + config.action_dim,
                                                    config.object_dynamics_width, 1.0)
@@ -370,11 +372,13 @@ class Predictor(nn.Module):
             d, v = cfg.object_dims, cfg.visual_dim
             obj = self.object_dynamics(tok[..., v - d : v], tok[..., v:])
             pred_v = torch.cat([pred_v[..., : v - d], obj], -1)
-        pred_p = x[..., cfg.visual_dim : cfg.observation_dim].mean(-2) if cfg.has_proprio else None
+        pred_p = None
+        if cfg.has_proprio and cfg.object_dynamics != "mlp+proprio":
+            pred_p = x[..., cfg.visual_dim : cfg.observation_dim].mean(-2)
         if cfg.object_dynamics == "mlp+proprio":
             d, v, o = cfg.object_dims, cfg.visual_dim, cfg.observation_dim
             frame = tok.mean(-2)  # z_v's object block, z_p and z_a are the same in every patch token
-            pred_p = self.proprio_dynamics(frame[..., v:o], torch.cat([frame[..., v - d : v] / cfg.object_scale,
+            pred_p = self.proprio_dynamics(frame[..., v:o], torch.cat([frame[..., v - d : v] / self.object_dynamics.scale,
                                                                         frame[..., o:]], -1))
         if cfg.num_patches == 1:
             pred_v = pred_v.squeeze(-2)

@@ -52,7 +52,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from envs.push import (OBJECT_SCALE_PX, SHAPES, PushEnv, block_success, feature_pixels, feature_units, object_features,
+from envs.push import (SHAPES, PushEnv, block_success, feature_pixels, feature_units, object_features, velocity_units,
                        push_success)
 from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
@@ -86,7 +86,7 @@ def state_features(states: torch.Tensor) -> torch.Tensor:
     """Push states ``(..., 7)`` → the reference's features ``(..., 8)``: agent x, y (per 100 px
     about the centre), the block as a world model's object block holds it
     (:func:`envs.push.object_features`: x, y likewise, cos θ, sin θ), agent vx, vy (per 100 px/s)."""
-    return torch.cat([feature_units(states[..., 0:2]), object_features(states), states[..., 5:7] / OBJECT_SCALE_PX], -1)
+    return torch.cat([feature_units(states[..., 0:2]), object_features(states), velocity_units(states[..., 5:7])], -1)
 
 
 def feature_positions(feats: torch.Tensor) -> torch.Tensor:

@@ -37,7 +37,7 @@ import scipy.linalg
 import torch
 from torchrl.data.replay_buffers import SliceSampler
 
-from envs.push import OBJECT_SCALE_PX, SHAPES, PushEnv, feature_pixels, feature_units
+from envs.push import SHAPES, PushEnv, feature_pixels, feature_units, velocity_pixels, velocity_units
 from envs.registry import get_task, list_tasks
 from sandwich_rl import JEPAWorldModel
 from sandwich_rl.data import collect_config, load_buffer
@@ -133,8 +133,8 @@ def object_block_inputs(wm, z_v: torch.Tensor, proprio: torch.Tensor) -> torch.T
     grounded in the block's position first (:func:`envs.push.object_features`), features 0–1 are
     the block's x, y per 100 px about the centre."""
     p = proprio.float()
-    return torch.cat([z_v[:, -wm.config.object_dims :].float() / wm.config.object_scale,
-                      feature_units(p[:, :2]), p[:, 2:] / OBJECT_SCALE_PX], -1)
+    return torch.cat([z_v[:, -wm.config.object_dims :].float() / torch.tensor(wm.config.object_scales),
+                      feature_units(p[:, :2]), velocity_units(p[:, 2:])], -1)
 
 
 def object_block_features(wm):
@@ -188,7 +188,7 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
         pred = reference.rollout(feats, batch["action"][:, :HORIZON].float())[:, -1].double()
         out |= {"reference_px": err(feature_positions(pred).numpy()),
                 "agent_reference_px": agent(feature_pixels(pred[:, 0:2]).numpy()),
-                "agent_speed_reference": speed((pred[:, 6:8] * OBJECT_SCALE_PX).numpy())}
+                "agent_speed_reference": speed(velocity_pixels(pred[:, 6:8]).numpy())}
     if object_reference is not None:
         first = object_block_inputs(wm, z_v[:, 0], batch["proprio"][:, 0])  # the frames already encoded
         pred = object_reference.rollout(first, batch["action"][:, :HORIZON].float())[:, -1]

@@ -344,3 +344,33 @@ def test_proprio_dynamics_predicts_z_p_from_the_frame_itself():
     assert all(p.requires_grad for p in arm.model.predictor.proprio_dynamics.parameters())
     with pytest.raises(ValueError, match="needs proprio_in > 0"):
         WorldModelConfig.preset("tiny", object_dims=3, object_dynamics="mlp+proprio", proprio_in=0)
+
+
+def test_a_per_feature_object_scale_rescales_the_block_and_leaves_its_dynamics_in_feature_units(tmp_path):
+    torch.manual_seed(0)
+    even = WorldModelConfig.preset("tiny", object_dims=3, object_scale=7.0, object_dynamics="mlp+proprio",
+                                   object_dynamics_width=8)
+    wm = JEPAWorldModel(even).eval()
+    scaled = JEPAWorldModel(even.replace(object_scale=[7.0, 7.0, 2.0])).eval()
+    scaled.load_state_dict(wm.state_dict())  # the factors are the config's, not weights
+    assert scaled.config.object_scale == (7.0, 7.0, 2.0) and scaled.config.object_scales == (7.0, 7.0, 2.0)
+    factor = torch.tensor([1.0, 1.0, 2.0 / 7.0])
+    pixels = torch.randint(0, 256, (4, even.image_size, even.image_size, 3), dtype=torch.uint8)
+    proprio = torch.randn(4, even.proprio_in)
+    with torch.no_grad():
+        z_v, z_p = wm.encode_obs(pixels, proprio)
+        s_v, s_p = scaled.encode_obs(pixels, proprio)
+        torch.testing.assert_close(s_v[:, -3:], z_v[:, -3:] * factor)  # the third feature at 2 instead of 7
+        torch.testing.assert_close(s_v[:, :-3], z_v[:, :-3])
+        # the MLPs read block / scale, so the object block and z_p roll out the same, in feature units
+        z_a = torch.randn(4, 1, even.action_dim)
+        pred_v, pred_p = wm.predict(z_v[:, None], z_p[:, None], z_a)
+        s_pred_v, s_pred_p = scaled.predict(s_v[:, None], s_p[:, None], z_a)
+        torch.testing.assert_close(s_pred_v[..., -3:], pred_v[..., -3:] * factor)
+        torch.testing.assert_close(s_pred_p, pred_p)
+    scaled.save(tmp_path / "ckpt")
+    assert JEPAWorldModel.from_checkpoint(tmp_path / "ckpt").config.object_scale == (7.0, 7.0, 2.0)
+    with pytest.raises(ValueError, match="2 factors for 3 object_dims"):
+        even.replace(object_scale=[1.0, 2.0])
+    with pytest.raises(ValueError, match="must be positive"):
+        even.replace(object_scale=[1.0, 0.0, 2.0])
