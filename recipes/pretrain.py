@@ -32,7 +32,8 @@ different arguments into the same directory are refused. ``--init-from RUN/last.
 run from another run's weights with a fresh optimiser and schedule (to train a finished run
 longer; the checkpoint's metadata records it). The held-out trajectories saved beside the
 checkpoint (the push and cube tasks' start/goal pairs) come from ``--data``'s ``heldout`` split,
-or from ``--goal-data`` (a fixed goal set for models trained on different data). At the end the model is saved with
+or from ``--goal-data`` (a fixed goal set for models trained on different data); ``--goal-trajectories
+FILE`` copies another checkpoint's file instead (a candidate planned on the shipped model's pairs). At the end the model is saved with
 ``JEPAWorldModel.save`` to ``--out`` with its training facts in the config's metadata.
 """
 from __future__ import annotations
@@ -42,10 +43,12 @@ import contextlib
 import json
 import logging
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -126,6 +129,10 @@ def parse_args(argv=None):
     p.add_argument("--goal-data", type=Path, default=None, metavar="HELDOUT_BUFFER",
                    help="held-out buffer whose trajectories evaluation draws start/goal pairs from "
                         "(default: --data/heldout); e.g. a fixed goal set shared by models trained on other data")
+    p.add_argument("--goal-trajectories", type=Path, default=None, metavar="NPZ",
+                   help="copy this goal_trajectories.npz (another checkpoint's, e.g. checkpoints/pusht's) beside "
+                        "the checkpoint instead of writing one from --data or --goal-data, so that a candidate "
+                        "plays the same start/goal pairs as that model")
     p.add_argument("--val-windows", type=at_least(1), default=512)
     p.add_argument("--val-every", type=at_least(1), default=250)
     p.add_argument("--logger", default="csv", choices=LOGGERS,
@@ -283,6 +290,17 @@ def _pretrain(args, argv):
     # ---- config ----
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     torch.set_num_threads(args.threads)
+    if args.goal_trajectories is not None:
+        if args.goal_data is not None:
+            raise SystemExit("give --goal-data or --goal-trajectories, not both")
+        try:
+            with np.load(args.goal_trajectories) as f:
+                missing = {"states", "goal_offset"} - set(f.files)
+        except (OSError, ValueError) as err:
+            raise SystemExit(f"--goal-trajectories {args.goal_trajectories}: not a readable .npz ({err})") from None
+        if missing:
+            raise SystemExit(f"--goal-trajectories {args.goal_trajectories}: no {sorted(missing)}: not a "
+                             f"{GOAL_TRAJECTORIES} of recipes/pretrain.py")
     run_dir = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     args_file = run_dir / "args.json"
@@ -486,6 +504,7 @@ def _pretrain(args, argv):
         "heldout_rows": len(val_rb),
         "steps": args.steps,
         **({"init_from": str(args.init_from), "init_steps": init_steps} if args.init_from is not None else {}),
+        **({"goal_trajectories": str(args.goal_trajectories)} if args.goal_trajectories is not None else {}),
         **({"mix_data": [str(d) for d in args.mix_data], "mix_fraction": args.mix_fraction} if args.mix_data else {}),
         **({"frozen_encoder": True} if args.freeze_encoder else {}),
         **({"rest_scale": args.rest_scale} if args.rest_scale != 1.0 else {}),
@@ -497,8 +516,11 @@ def _pretrain(args, argv):
         "recipe": shlex.join(["recipes/pretrain.py", *map(str, sys.argv[1:] if argv is None else argv)]),
     }
     model.eval().save(args.out, metadata=metadata)
-    goal_dir = args.goal_data if args.goal_data is not None else args.data
-    save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES, goal_push_speed(goal_dir))
+    if args.goal_trajectories is not None:
+        shutil.copyfile(args.goal_trajectories, args.out / GOAL_TRAJECTORIES)
+    else:
+        goal_dir = args.goal_data if args.goal_data is not None else args.data
+        save_goal_trajectories(goal_rb, args.out / GOAL_TRAJECTORIES, goal_push_speed(goal_dir))
     save_curves(run_dir)
     log.info("saved %s (hash %s): %s", args.out, model.checkpoint_hash, metadata)
     if args.logger == "csv":

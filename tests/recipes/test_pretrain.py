@@ -290,6 +290,22 @@ def test_goal_data_sets_the_goal_trajectories_saved_beside_the_checkpoint(monkey
         "--image-size", "16", "--out", maze)
     with pytest.raises(SystemExit, match="another task"):
         run(monkeypatch, "pretrain.py", *base, "--goal-data", maze, "--run-dir", tmp_path / "b", "--out", tmp_path / "d")
+    # another checkpoint's goal file, copied as it is (a candidate plays the shipped model's pairs)
+    run(monkeypatch, "pretrain.py", *base, "--goal-trajectories", tmp_path / "c" / "goal_trajectories.npz",
+        "--run-dir", tmp_path / "e", "--out", tmp_path / "f")
+    assert (tmp_path / "f" / "goal_trajectories.npz").read_bytes() == (tmp_path / "c" / "goal_trajectories.npz").read_bytes()
+    assert json.loads((tmp_path / "f" / "config.json").read_text())["metadata"]["goal_trajectories"].endswith("c/goal_trajectories.npz")
+    (tmp_path / "bad.npz").write_text("not an archive")
+    with pytest.raises(SystemExit, match="not a readable .npz"):
+        run(monkeypatch, "pretrain.py", *base, "--goal-trajectories", tmp_path / "bad.npz", "--run-dir", tmp_path / "g",
+            "--out", tmp_path / "h")
+    np.savez(tmp_path / "other.npz", x=np.zeros(2))
+    with pytest.raises(SystemExit, match="no \\['goal_offset', 'states'\\]"):
+        run(monkeypatch, "pretrain.py", *base, "--goal-trajectories", tmp_path / "other.npz", "--run-dir", tmp_path / "g",
+            "--out", tmp_path / "h")
+    with pytest.raises(SystemExit, match="not both"):
+        run(monkeypatch, "pretrain.py", *base, "--goal-data", data, "--goal-trajectories", tmp_path / "other.npz",
+            "--run-dir", tmp_path / "g", "--out", tmp_path / "h")
 
 
 def test_plot_curves_joins_a_continued_run_after_its_parent(monkeypatch, tmp_path, data):
