@@ -369,6 +369,24 @@ def main(argv=None):
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "runs": results}, indent=1) + "\n")
 
 
+def recorded_successes(records) -> str:
+    """What the replayed records themselves scored: AdaJEPA's test and the block-only one where
+    they hold both (``success_tests``); records made before AdaJEPA's test scored the block alone.
+
+    Examples:
+        >>> print(recorded_successes([{"success": True, "success_tests": {"block": True}},
+        ...                           {"success": False, "success_tests": {"block": True}}]))
+        1/2 (AdaJEPA's test), 2/2 block-only
+        >>> print(recorded_successes([{"success": True}, {"success": False}]))
+        1/2 (block-only: records made before AdaJEPA's test)
+    """
+    n = len(records)
+    if all("success_tests" in r for r in records):
+        block = sum(bool(r["success_tests"]["block"]) for r in records)
+        return f"{sum(bool(r['success']) for r in records)}/{n} (AdaJEPA's test), {block}/{n} block-only"
+    return f"{sum(bool(r['success']) for r in records)}/{n} (block-only: records made before AdaJEPA's test)"
+
+
 class CostVariant(NamedTuple):
     """The weights of one :class:`ReferenceCost` (its arguments after the model)."""
 
@@ -410,7 +428,7 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None) -
               "cpu": torch.backends.cpu.get_cpu_capability()}
     label = {"state": "simulator, state cost", "latent": f"simulator, latent cost of {args.checkpoint}",
              "reference": f"state reference of {args.data}, {variant.label()}"}[args.cost]
-    recorded = sum(bool(r["success"]) for r in records)
+    recorded = recorded_successes(records)
     print(f"{label}: {totals['success']}/{n} solved (AdaJEPA's test), {totals['block_success']}/{n} block-only; "
           f"the recorded episodes: {recorded}/{n}", flush=True)
     weights = variant._asdict() if dynamics is not None else {}
