@@ -430,7 +430,7 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None) -
              "reference": f"state reference of {args.data}, {variant.label()}"}[args.cost]
     recorded = recorded_successes(records)
     print(f"{label}: {totals['success']}/{n} solved (AdaJEPA's test), {totals['block_success']}/{n} block-only; "
-          f"the recorded episodes: {recorded}/{n}", flush=True)
+          f"the recorded episodes: {recorded}", flush=True)
     weights = variant._asdict() if dynamics is not None else {}
     return {"cost": label, **weights, "totals": totals, "episodes": outcomes}
 

@@ -67,7 +67,7 @@ def test_oracle_replays_recorded_pairs(tmp_path, capsys):
     cell.write_text(json.dumps(
         {"episode": 0, "success": False, "start_state": start.tolist(), "goal_state": goal.tolist()}) + "\n")
     main(["--pairs", str(cell), "--cost", "state", "--episodes", "1"])
-    assert "1/1 block-only; the recorded episodes: 0/1 (block-only: records made before" in capsys.readouterr().out
+    assert "1/1 block-only; the recorded episodes: 0/1 (block-only: records made before AdaJEPA's test)\n" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no episode records"):
         main(["--pairs", str(tmp_path / "none.jsonl"), "--cost", "state"])
     with pytest.raises(SystemExit, match="needs --checkpoint"):
