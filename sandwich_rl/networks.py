@@ -82,7 +82,8 @@ class ObjectBlockHead(nn.Module):
         self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32), persistent=False)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.rest(h), self.scale * self.object(h)], -1)  # (B, visual_dim)
+        obj = self.object(h)
+        return torch.cat([self.rest(h), self.scale.to(obj.dtype) * obj], -1)  # (B, visual_dim)
 
 
 class ImageEncoder(nn.Module):
@@ -266,7 +267,8 @@ class ObjectDynamics(nn.Module):
 
     def forward(self, obj: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         """``obj (..., object_dims)`` (as ``z_v`` holds it), ``context (..., context_dims)`` → next ``obj``."""
-        return obj + self.scale * self.net(torch.cat([obj / self.scale, context], -1))
+        scale = self.scale.to(obj.dtype)  # the factors keep the block's dtype (bf16 under autocast)
+        return obj + scale * self.net(torch.cat([obj / scale, context], -1))
 
 
 class Predictor(nn.Module):
@@ -378,7 +380,7 @@ class Predictor(nn.Module):
         if cfg.object_dynamics == "mlp+proprio":
             d, v, o = cfg.object_dims, cfg.visual_dim, cfg.observation_dim
             frame = tok.mean(-2)  # z_v's object block, z_p and z_a are the same in every patch token
-            pred_p = self.proprio_dynamics(frame[..., v:o], torch.cat([frame[..., v - d : v] / self.object_dynamics.scale,
+            pred_p = self.proprio_dynamics(frame[..., v:o], torch.cat([frame[..., v - d : v] / self.object_dynamics.scale.to(frame.dtype),
                                                                         frame[..., o:]], -1))
         if cfg.num_patches == 1:
             pred_v = pred_v.squeeze(-2)
