@@ -193,7 +193,7 @@ def pretraining_loss(
         if not n_obj or object_key not in frames.keys():
             raise ValueError(f"object_weight needs a model with an object block and {object_key!r} targets in the windows")
         target = frames[object_key].to(z_v.dtype)  # (F, object_dims)
-        obj = (z_v[:, -n_obj:] / z_v.new_tensor(model.config.object_scales) - target).pow(2).mean()
+        obj = (model.object_block(z_v) - target).pow(2).mean()
         loss = loss + object_weight * obj
         parts["object"] = float(obj.detach())
     if straightening_weight:

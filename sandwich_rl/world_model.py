@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from sandwich_rl.config import WorldModelConfig
-from sandwich_rl.networks import ImageEncoder, Predictor, VectorEncoder
+from sandwich_rl.networks import ImageEncoder, ObjectBlockHead, Predictor, VectorEncoder
 
 __all__ = ["JEPAWorldModel", "CheckpointError", "check_finite", "device_of", "read_safetensors"]
 
@@ -193,6 +193,20 @@ class JEPAWorldModel(TensorDictSequential):
     @property
     def image_encoder(self) -> ImageEncoder:
         return self._parts["image_encoder"]
+
+    def object_block(self, z_v: torch.Tensor) -> torch.Tensor:
+        """The object block of visual latents ``z_v`` ``(..., visual_dim)`` in the units pretraining
+        grounds it in: its last ``config.object_dims`` features divided by the encoder head's scale.
+
+        Examples:
+            >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2, object_scale=(4.0, 2.0)))
+            >>> wm.object_block(torch.full((3, wm.config.visual_dim), 8.0)).tolist()[0]
+            [2.0, 4.0]
+        """
+        head = self.image_encoder.head
+        if not isinstance(head, ObjectBlockHead):
+            raise ValueError("this model's latent has no object block (its config has object_dims = 0)")
+        return z_v[..., -self.config.object_dims :] / head.scale.to(z_v.dtype)
 
     @property
     def proprio_encoder(self) -> nn.Module | None:

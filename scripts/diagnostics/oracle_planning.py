@@ -52,8 +52,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from envs.push import (SHAPES, PushEnv, block_success, feature_pixels, feature_units, object_features, velocity_units,
-                       push_success)
+from envs.push import (SHAPES, SUCCESS_ANGLE_TOL, SUCCESS_POS_TOL, PushEnv, block_success, feature_pixels,
+                       feature_units, object_features, push_success, velocity_units)
 from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
 
@@ -172,6 +172,21 @@ def block_pose_errors(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Ten
     return px, torch.rad2deg(torch.atan2(torch.sin(ang), torch.cos(ang)).abs())
 
 
+def pose_price(block_px=0.0, angle_deg=0.0, agent_px=0.0, velocity=0.0, *, angle_weight: float = 1.0,
+               agent_weight: float = 1.0, velocity_weight: float = 1.0):
+    """The state reference's price of one predicted block's errors (floats or tensors): the block's
+    position and angle and the agent's position over the success test's tolerances (20 px, 20°),
+    the velocity error in the features' own units (100 px/s), each squared and weighted.
+
+    Examples:
+        >>> pose_price(block_px=20.0), pose_price(agent_px=30.0), pose_price(angle_deg=20.0, angle_weight=2.7)
+        (1.0, 2.25, 2.7)
+    """
+    tol_deg = math.degrees(SUCCESS_ANGLE_TOL)
+    return ((block_px / SUCCESS_POS_TOL) ** 2 + angle_weight * (angle_deg / tol_deg) ** 2
+            + agent_weight * (agent_px / SUCCESS_POS_TOL) ** 2 + velocity_weight * velocity ** 2)
+
+
 class ReferenceCost:
     """``reference`` cost: the candidates rolled out in :class:`StateDynamics` from the true state,
     each predicted state's pose error to the goal (and the agent's, weighted), over the blocks
@@ -200,10 +215,12 @@ class ReferenceCost:
             g = state_features(torch.as_tensor(np.asarray(goal), dtype=torch.float64)).float()
             px, deg = block_pose_errors(pred, g.expand_as(pred))
             agent = (pred[..., 0:2] - g[0:2]).norm(dim=-1) * 100
-            per_block = (px / 20) ** 2 + self.angle_weight * (deg / 20) ** 2 + self.agent_weight * (agent / 20) ** 2
+            velocity = 0.0
             if self.velocity_weight:
                 target = g[6:8] if self.goal_velocity == "goal" else torch.zeros(2)
-                per_block = per_block + self.velocity_weight * (pred[..., 6:8] - target).norm(dim=-1) ** 2
+                velocity = (pred[..., 6:8] - target).norm(dim=-1)
+            per_block = pose_price(px, deg, agent, velocity, angle_weight=self.angle_weight,
+                                   agent_weight=self.agent_weight, velocity_weight=self.velocity_weight)
         return (per_block * schedule_weights(self.schedule, per_block.shape[1], cycle)).sum(-1).numpy()
 
 

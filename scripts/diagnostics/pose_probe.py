@@ -133,7 +133,7 @@ def object_block_inputs(wm, z_v: torch.Tensor, proprio: torch.Tensor) -> torch.T
     grounded in the block's position first (:func:`envs.push.object_features`), features 0–1 are
     the block's x, y per 100 px about the centre."""
     p = proprio.float()
-    return torch.cat([z_v[:, -wm.config.object_dims :].float() / torch.tensor(wm.config.object_scales),
+    return torch.cat([wm.object_block(z_v.float()),
                       feature_units(p[:, :2]), velocity_units(p[:, 2:])], -1)
 
 

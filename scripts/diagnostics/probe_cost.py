@@ -28,9 +28,9 @@ import math
 import numpy as np
 import torch
 
-from envs.push import PushEnv
+from envs.push import SUCCESS_POS_TOL, PushEnv, velocity_units
 from sandwich_rl import JEPAWorldModel
-from scripts.diagnostics.oracle_planning import encode_states
+from scripts.diagnostics.oracle_planning import encode_states, pose_price
 
 PERTURBATIONS = {
     "pusher moved 20 px": ("agent", 20.0),
@@ -47,21 +47,19 @@ BLOCK_20PX = "block moved 20 px"
 
 
 def reference_price(kind: str, size: float) -> float | None:
-    """The state reference's cost of one perturbation (agent, angle and velocity weights 1, one
-    block), in units of the block 20 px off: ``(px / 20)²``, ``(deg / 20)²``, ``(px/s / 100)²``;
-    ``None`` for a random state.
+    """The state reference's cost of one perturbation (:func:`~scripts.diagnostics.oracle_planning.
+    pose_price` with every weight 1, one block), in units of the block 20 px off; ``None`` for a
+    random state.
 
     Examples:
         >>> reference_price("agent", 30.0), reference_price("turn", math.radians(20))
         (2.25, 1.0)
     """
-    if kind in ("agent", "block"):
-        return (size / 20) ** 2
-    if kind == "turn":
-        return (math.degrees(size) / 20) ** 2
-    if kind == "velocity":
-        return (size / 100) ** 2
-    return None
+    if kind == "random":
+        return None
+    error = {"agent": "agent_px", "block": "block_px", "turn": "angle_deg", "velocity": "velocity"}[kind]
+    size = {"turn": math.degrees(size), "velocity": velocity_units(size)}.get(kind, size)
+    return pose_price(**{error: size}) / pose_price(block_px=SUCCESS_POS_TOL)
 
 
 def _perturb(env: PushEnv, goal: np.ndarray, kind: str, size: float, rng: np.random.Generator) -> np.ndarray:
