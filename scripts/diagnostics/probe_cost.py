@@ -57,9 +57,9 @@ def reference_price(kind: str, size: float) -> float | None:
     """
     if kind == "random":
         return None
-    error = {"agent": "agent_px", "block": "block_px", "turn": "angle_deg", "velocity": "velocity"}[kind]
-    size = {"turn": math.degrees(size), "velocity": velocity_units(size)}.get(kind, size)
-    return pose_price(**{error: size}) / pose_price(block_px=SUCCESS_POS_TOL)
+    error = {"agent": {"agent_px": size}, "block": {"block_px": size}, "turn": {"angle_deg": math.degrees(size)},
+             "velocity": {"velocity": velocity_units(size)}}[kind]
+    return pose_price(**error) / pose_price(block_px=SUCCESS_POS_TOL)
 
 
 def _perturb(env: PushEnv, goal: np.ndarray, kind: str, size: float, rng: np.random.Generator) -> np.ndarray:
