@@ -160,6 +160,11 @@ def episode_scalars(record: dict) -> dict[str, float]:
     return {f"{prefix}/{k}": float(v) for k, v in out.items()}
 
 
+def _follows_schedule(grid: dict) -> bool:
+    """Whether any arm of ``grid`` steps by ``--update-schedule`` (a Sandwich arm)."""
+    return any(ARM_SPECS[a].follows_schedule for a in grid["arms"] if a in ARM_SPECS)
+
+
 def grow_grid(stored: dict, spec: dict) -> dict | None:
     """The grid a run directory holds after ``spec`` is added to ``stored``, or None if they differ.
 
@@ -179,9 +184,23 @@ def grow_grid(stored: dict, spec: dict) -> dict | None:
         [0, 1, 2]
         >>> grow_grid(old, {**old, "settings": {"episodes": 20, "cycles": 10}}) is None
         True
+
+        The update schedule binds only the Sandwich arms: an AdaJEPA arm joins a grid whose
+        Sandwich arms stepped in AdaJEPA's loop, and the grid keeps that pin.
+
+        >>> paper = {**old, "arms": ["sandwich"], "settings": {**old["settings"], "update_schedule": "adajepa"}}
+        >>> grow_grid(paper, {**old, "arms": ["predlast"]})["settings"]["update_schedule"]
+        'adajepa'
+        >>> grow_grid(paper, {**old, "arms": ["sandwich"]}) is None  # one Adam per episode: another protocol
+        True
     """
     if stored == spec:
         return spec
+    followers = [g for g in (stored, spec) if _follows_schedule(g)]
+    if len(followers) < 2:  # the schedule binds only the arms that follow it: the grid that has them pins it
+        pin = (followers or [stored])[0]["settings"].get("update_schedule")
+        stored, spec = ({**g, "settings": {**{k: v for k, v in g["settings"].items() if k != "update_schedule"},
+                                           **({"update_schedule": pin} if pin else {})}} for g in (stored, spec))
     same = lambda d: {**d, "conditions": None, "arms": None,  # noqa: E731
                       "settings": {**d["settings"], "episodes": None, "seeds": None}}
     if same(stored) != same(spec):

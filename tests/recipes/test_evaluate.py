@@ -426,6 +426,9 @@ def test_sandwich_steps_in_the_papers_schedule_by_default_and_records_name_it(mo
     schedule = {r["arm"]: r.get("update_schedule") for r in RecordStore(tmp_path / "paper").load()}
     assert schedule == {"frozen": None, "sandwich": "adajepa", "predfirst": "adajepa"}
     assert json.loads((tmp_path / "paper" / "grid.json").read_text())["settings"]["update_schedule"] == "adajepa"
+    evaluate(monkeypatch, *base, "--arms", "predlast", "--out", tmp_path / "paper")  # an arm it does not bind joins
+    assert json.loads((tmp_path / "paper" / "grid.json").read_text())["settings"]["update_schedule"] == "adajepa"
+    assert {r["arm"] for r in RecordStore(tmp_path / "paper").load()} == {"frozen", "sandwich", "predfirst", "predlast"}
     evaluate(monkeypatch, *base, "--arms", "sandwich", "--update-schedule", "episode", "--out", tmp_path / "ep")
     assert [r["update_schedule"] for r in RecordStore(tmp_path / "ep").load()] == ["episode"]
     # a grid pinned without the option was played one Adam per episode: it resumes only so
@@ -434,3 +437,5 @@ def test_sandwich_steps_in_the_papers_schedule_by_default_and_records_name_it(mo
         evaluate(monkeypatch, *base, "--arms", "sandwich", "--out", tmp_path / "ep")
     evaluate(monkeypatch, *base, "--arms", "frozen", "--out", tmp_path / "frozen")  # no arm follows it: not pinned
     assert "update_schedule" not in json.loads((tmp_path / "frozen" / "grid.json").read_text())["settings"]
+    evaluate(monkeypatch, *base, "--arms", "sandwich", "--out", tmp_path / "frozen")  # the first arm it binds pins it
+    assert json.loads((tmp_path / "frozen" / "grid.json").read_text())["settings"]["update_schedule"] == "adajepa"
