@@ -44,12 +44,57 @@ if os.environ["MUJOCO_GL"] == "egl":
     if _gl_context.GLContext is not _EGLContext:
         _gl_context.GLContext = _EGLContext
 
-__all__ = ["CubeEnv", "NoisyCubeExpert", "cube_explorer", "register_cube", "CUBE_CONDITIONS"]
+__all__ = ["CubeEnv", "NoisyCubeExpert", "cube_explorer", "effector_positions", "grasp_features", "register_cube", "CUBE_CONDITIONS"]
 
 ACTION_DIM = 5
 NQ, NV, NU = 21, 20, 7
 CUBE_QPOS = slice(14, 17)  # the cube's position in qpos, hence in the state [qpos; qvel; ctrl]
 CUBE_JOINT = "object_joint_0"
+GRIPPER_QPOS = 6  # the gripper's right driver joint, whose position OGBench reads as its opening
+TABLE_CENTRE, DM = (0.425, 0.0, 0.0), 10.0  # OGBench's state observation: positions about the table's centre, in dm
+_KINEMATICS: list = []  # (model, data, pinch site) of a scene built once, for effector_positions
+
+
+def effector_positions(states: np.ndarray) -> np.ndarray:
+    """The end effector's (OGBench's pinch site's) position in m ``(..., 3)`` of cube states
+    ``(..., 48)``: forward kinematics of their joint positions in a scene of its own (built on
+    the first call, ~1 s; then ~10 µs a state)."""
+    if not _KINEMATICS:
+        from ogbench.manipspace.envs.cube_env import CubeEnv as OGBenchCubeEnv
+
+        og = OGBenchCubeEnv(env_type="single", ob_type="states", mode="data_collection", visualize_info=False)
+        og.reset(seed=0)
+        _KINEMATICS.extend([og.model, mujoco.MjData(og.model), og._pinch_site_id])
+    model, data, site = _KINEMATICS
+    flat = np.asarray(states, dtype=np.float64).reshape(-1, np.shape(states)[-1])
+    out = np.empty((len(flat), 3))
+    for i, state in enumerate(flat):
+        data.qpos[:] = state[:NQ]
+        mujoco.mj_kinematics(model, data)
+        out[i] = data.site_xpos[site]
+    return out.reshape(*np.shape(states)[:-1], 3)
+
+
+def grasp_features(state):
+    """Cube states ``(..., 48)`` → what a grasp is made of ``(..., 7)``: the end effector's
+    position, the gripper's opening times 3 (0 open, 3 closed) and the cube's position, positions
+    in dm about the table's centre, as OGBench's state observation gives them (and as
+    ``scripts/diagnostics/cube_probe.py`` reads them from a latent). The target a cube model's
+    object token is grounded in (``recipes/pretrain.py --object-target envs.cube:grasp_features``,
+    ``object_dims`` 7).
+
+    Examples:
+        >>> state = torch.zeros(48)
+        >>> state[14:17] = torch.tensor([0.525, 0.0, 0.02])  # the cube 10 cm in front of the centre
+        >>> [round(x, 2) for x in grasp_features(state)[3:].tolist()]
+        [0.0, 1.0, 0.0, 0.2]
+    """
+    state = torch.as_tensor(state)
+    centre = torch.tensor(TABLE_CENTRE, dtype=torch.float64)
+    effector = (torch.from_numpy(effector_positions(state.double().numpy())) - centre) * DM
+    opening = (state[..., GRIPPER_QPOS : GRIPPER_QPOS + 1].double() / 0.8).clamp(0, 1) * 3.0
+    cube = (state[..., CUBE_QPOS].double() - centre) * DM
+    return torch.cat([effector, opening, cube], -1).float()
 
 
 def _quat_about(axis: np.ndarray, degrees: float) -> np.ndarray:

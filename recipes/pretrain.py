@@ -204,13 +204,17 @@ def object_targets(data_dir: Path, target: str | None, object_dims: int, state: 
     return fn
 
 
-FRESH_PARTS = (".object_dynamics.", ".proprio_dynamics.")  # parts a run may add to the model it starts from
+FRESH_PARTS = (".object_dynamics.", ".proprio_dynamics.",  # parts a run may add to the model it starts from
+               ".object_token.", ".object_pos_embedding")
+FRESH_FIELDS = ("object_dynamics", "object_dynamics_width")  # the config fields that add them (and, to a model
+ADDED_BLOCK_FIELDS = ("object_dims", "object_scale")             # without one, an object block)
 
 
 def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:
-    """Loads a run's ``last.pt`` into ``model`` (and ``decoder``); returns the steps it had trained.
-    A run may add an object-dynamics MLP (``object_dynamics: "mlp"``) to the model it starts
-    from: that part alone may be absent from the file, and starts fresh.
+    """Loads a run's ``last.pt`` or a checkpoint directory into ``model`` (and ``decoder``); returns
+    the steps it had trained. A run may add an object-dynamics MLP (``object_dynamics: "mlp"``)
+    or, on a patch-token model, an object token to the model it starts from: those parts alone
+    may be absent from the file, and start fresh.
 
     Refuses a file that is not a run checkpoint, or one whose model or decoder does not match this
     run's configuration, before any step is taken.
@@ -220,19 +224,24 @@ def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None
             raise SystemExit(f"--init-from {path}: a checkpoint holds no reconstruction decoder; "
                              "use --reconstruction-weight 0 or a run's last.pt")
         try:  # refuses a checkpoint of another configuration, naming the fields that differ
-            stored = JEPAWorldModel.from_checkpoint(path, config=model.config)
+            stored = JEPAWorldModel.from_checkpoint(path)
+            mine, theirs = model.config.to_dict(), stored.config.to_dict()
+            free = FRESH_FIELDS + (ADDED_BLOCK_FIELDS if not theirs["object_dims"] else ())
+            if any(mine[k] != theirs[k] for k in mine if k not in free):
+                JEPAWorldModel.from_checkpoint(path, config=model.config)
         except CheckpointError as err:
             raise SystemExit(f"--init-from {path}: {err}") from None
-        model.load_state_dict(stored.state_dict())
-        log.info("initialised from checkpoint %s (hash %s)", path, stored.checkpoint_hash)
-        return int(json.loads((path / "config.json").read_text())["metadata"].get("steps", 0))
-    if not path.is_file():
+        weights, steps = stored.state_dict(), int(json.loads((path / "config.json").read_text())["metadata"].get("steps", 0))
+        source = f"checkpoint {path} (hash {stored.checkpoint_hash})"
+    elif not path.is_file():
         raise SystemExit(f"--init-from {path}: no such file (give a run directory's last.pt or a checkpoint directory)")
-    state = torch.load(path, weights_only=False, map_location="cpu")
-    if not isinstance(state, dict) or "model" not in state:
-        raise SystemExit(f"--init-from {path}: not a checkpoint of recipes/pretrain.py (no 'model' entry)")
+    else:
+        state = torch.load(path, weights_only=False, map_location="cpu")
+        if not isinstance(state, dict) or "model" not in state:
+            raise SystemExit(f"--init-from {path}: not a checkpoint of recipes/pretrain.py (no 'model' entry)")
+        weights, steps, source = state["model"], int(state.get("step", 0)), str(path)
     try:
-        missing, unexpected = model.load_state_dict(state["model"], strict=False)
+        missing, unexpected = model.load_state_dict(weights, strict=False)
         fresh = [k for k in missing if any(part in f".{k}" for part in FRESH_PARTS)]
         if unexpected or len(fresh) != len(missing):
             raise RuntimeError(f"missing keys {sorted(set(missing) - set(fresh))}, unexpected keys {sorted(unexpected)}")
@@ -246,8 +255,8 @@ def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None
     except RuntimeError as err:
         raise SystemExit(f"--init-from {path}: its weights do not fit this configuration "
                          f"(--preset/--config-override must match the run it came from): {err}") from None
-    log.info("initialised from %s (%d steps)", path, state.get("step", 0))
-    return int(state.get("step", 0))
+    log.info("initialised from %s (%d steps)", source, steps)
+    return steps
 
 
 def lr_at(step, args):
@@ -395,7 +404,7 @@ def _pretrain(args, argv):
             raise SystemExit("--rest-scale rescales a frozen encoder's z_v around its object block: it needs "
                              "--freeze-encoder and config object_dims > 0")
         with torch.no_grad():  # the rest's LayerNorm: its output scales with its affine
-            norm = model.image_encoder.head.rest[-1]
+            norm = model.image_encoder.norm if config.object_token else model.image_encoder.head.rest[-1]  # the cells
             norm.weight.mul_(args.rest_scale)
             norm.bias.mul_(args.rest_scale)
     if args.freeze_encoder:

@@ -47,7 +47,9 @@ class WorldModelConfig:
         object_dims: the last ``object_dims`` features of ``z_v`` form an *object block*: a
             separate head (no LayerNorm) that pretraining grounds in the task's object state
             (``recipes/pretrain.py --object-weight``; the push tasks: the block's pose), times
-            ``object_scale``. 0: none (the paper's encoder).
+            ``object_scale``. 0: none (the paper's encoder). On the ``"patch"`` encoder the block
+            is one extra token per frame after the cells (:attr:`object_token`; the cube:
+            ``envs.cube:grasp_features``).
         object_scale: the object block's factor. It sets the block's share of ``z_v``'s energy,
             hence how much the prediction loss and the planner's squared distance weigh it. A
             sequence of ``object_dims`` factors scales each feature on its own: the push tasks'
@@ -125,9 +127,11 @@ class WorldModelConfig:
         if self.head == "spatial" and (self.encoder not in ("conv", "resnet") or self.visual_dim % self.encoder_grid**2):
             raise ValueError(f"a spatial head needs a conv/resnet encoder and visual_dim divisible by its "
                              f"{self.encoder_grid}x{self.encoder_grid} grid, got {self.encoder!r}, {self.visual_dim}")
-        if not 0 <= self.object_dims < self.visual_dim or (self.object_dims and (self.head != "mlp" or self.num_patches != 1)):
-            raise ValueError(f"object_dims must be in [0, visual_dim) and needs the one-token mlp head, got "
-                             f"{self.object_dims} with head {self.head!r}, {self.num_patches} patches")
+        one_token = self.head == "mlp" and self.num_patches == 1
+        if not 0 <= self.object_dims < self.visual_dim or (self.object_dims and not (one_token or self.encoder == "patch")):
+            raise ValueError(f"object_dims must be in [0, visual_dim) and needs the one-token mlp head or the "
+                             f"'patch' encoder (an object token), got {self.object_dims} with encoder "
+                             f"{self.encoder!r}, head {self.head!r}, {self.num_patches} patches")
         if self.object_dynamics not in ("transformer", "mlp", "mlp+proprio"):
             raise ValueError(f"object_dynamics must be 'transformer', 'mlp' or 'mlp+proprio', got {self.object_dynamics!r}")
         if self.object_dynamics != "transformer" and not self.object_dims:
@@ -161,6 +165,24 @@ class WorldModelConfig:
     def observation_dim(self) -> int:
         """Width of the part of a token that is predicted and compared (visual + proprio)."""
         return self.token_dim - self.action_dim
+
+    @property
+    def object_token(self) -> bool:
+        """Whether each frame's ``z_v`` ends in an *object token*: a patch-token model with
+        ``object_dims`` holds its object block in one token after the ``num_patches`` cells,
+        ``[0, ..., 0; object block]``.
+
+        Examples:
+            >>> cfg = WorldModelConfig.preset("tiny-cube", object_dims=10)
+            >>> cfg.object_token, cfg.frame_tokens
+            (True, 17)
+        """
+        return self.object_dims > 0 and self.encoder in PATCH_ENCODERS
+
+    @property
+    def frame_tokens(self) -> int:
+        """Tokens per frame in the predictor: the ``num_patches`` cells and the object token if any."""
+        return self.num_patches + int(self.object_token)
 
     @property
     def encoder_grid(self) -> int:

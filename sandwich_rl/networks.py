@@ -14,7 +14,7 @@ from torch import nn
 
 from sandwich_rl.config import WorldModelConfig
 
-__all__ = ["Attention", "Block", "ImageEncoder", "ObjectBlockHead", "ObjectDynamics", "Predictor", "ResBlock", "VectorEncoder",
+__all__ = ["Attention", "Block", "ImageEncoder", "ObjectBlockHead", "ObjectDynamics", "ObjectToken", "Predictor", "ResBlock", "VectorEncoder",
            "check_trailing_shape", "conv_stage", "image_batch"]
 
 
@@ -84,6 +84,33 @@ class ObjectBlockHead(nn.Module):
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         obj = self.object(h)
         return torch.cat([self.rest(h), self.scale.to(obj.dtype) * obj], -1)  # (B, visual_dim)
+
+
+class ObjectToken(nn.Module):
+    """A patch encoder's object token: flattened backbone features ``(B, F)`` → one token
+    ``(B, 1, visual_dim)`` = ``[0, ..., 0; scale * mlp(h)]``.
+
+    The patch-token counterpart of :class:`ObjectBlockHead`: the last ``object_dims`` features
+    hold the object block pretraining grounds in the task's object state, the rest are zeros so
+    that the token weighs in the prediction loss and the planner's distance through its block
+    alone.
+
+    Examples:
+        >>> token = ObjectToken(nn.Linear(8, 2), visual_dim=6, scale=10.0)
+        >>> token(torch.ones(3, 8)).shape
+        torch.Size([3, 1, 6])
+        >>> bool((token(torch.ones(3, 8))[..., :4] == 0).all())
+        True
+    """
+
+    def __init__(self, mlp: nn.Module, visual_dim: int, scale: float | tuple[float, ...]):
+        super().__init__()
+        self.mlp, self.visual_dim = mlp, visual_dim
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32), persistent=False)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        obj = self.scale.to(h.dtype) * self.mlp(h)  # (B, object_dims)
+        return F.pad(obj, (self.visual_dim - obj.shape[-1], 0)).unsqueeze(-2)
 
 
 class ImageEncoder(nn.Module):
@@ -301,6 +328,9 @@ class Predictor(nn.Module):
         self.config = config
         dim = config.token_dim
         self.pos_embedding = nn.Parameter(0.02 * torch.randn(1, config.history * config.num_patches, dim))
+        # a patch model's object token: its own positions, so that adding it leaves the cells' as trained
+        self.object_pos_embedding = (nn.Parameter(0.02 * torch.randn(1, config.history, dim))
+                                     if config.object_token else None)
         self.dropout = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(
             Block(dim, config.heads, config.head_dim, config.mlp_dim, config.dropout) for _ in range(config.depth)
@@ -346,7 +376,7 @@ class Predictor(nn.Module):
         """
         b, n, p, _ = tok.shape
         start = 0 if past is None else past[0][0].shape[2] // p  # frames before these
-        x = self.dropout(rearrange(tok, "b t p d -> b (t p) d") + self.pos_embedding[:, start * p : (start + n) * p])
+        x = self.dropout(rearrange(tok, "b t p d -> b (t p) d") + self.positions()[:, start * p : (start + n) * p])
         key_frame = torch.arange(start + n, device=x.device).repeat_interleave(p)
         mask = key_frame[None, :] <= key_frame[start * p :, None]  # (n*P, (start+n)*P): query frame ≥ key frame
         mask = mask if n > 1 else None  # the last frame's queries see every key
@@ -360,6 +390,13 @@ class Predictor(nn.Module):
             caches.append(kv)
         return rearrange(self.norm(x), "b (t p) d -> b t p d", p=p), caches
 
+    def positions(self) -> torch.Tensor:
+        """The position embedding of a full context ``(1, K * frame_tokens, D)``, frame by frame."""
+        if self.object_pos_embedding is None:
+            return self.pos_embedding
+        cells = rearrange(self.pos_embedding, "1 (k p) d -> 1 k p d", k=self.config.history)
+        return rearrange(torch.cat([cells, self.object_pos_embedding.unsqueeze(-2)], -2), "1 k p d -> 1 (k p) d")
+
     def readout(self, x: torch.Tensor, tok: torch.Tensor | None = None):
         """Normalised outputs ``(B, T, P, D)`` → ``pred_z_v`` ``(B, T, [P,] Dv)``, ``pred_z_p`` ``(B, T, Dp)``.
 
@@ -372,8 +409,15 @@ class Predictor(nn.Module):
             if tok is None:
                 raise ValueError(f"a predictor with object_dynamics {cfg.object_dynamics!r} reads the input tokens: pass tok")
             d, v = cfg.object_dims, cfg.visual_dim
-            obj = self.object_dynamics(tok[..., v - d : v], tok[..., v:])
-            pred_v = torch.cat([pred_v[..., : v - d], obj], -1)
+            if cfg.object_token:  # the object token's block alone; the cells stay the transformer's
+                obj = self.object_dynamics(tok[..., -1:, v - d : v], tok[..., -1:, v:])
+                pred_v = torch.cat([pred_v[..., :-1, :], F.pad(obj, (v - d, 0))], -2)
+            else:
+                obj = self.object_dynamics(tok[..., v - d : v], tok[..., v:])
+                pred_v = torch.cat([pred_v[..., : v - d], obj], -1)
+        elif cfg.object_token:  # the object token's rest is zero by construction
+            d, v = cfg.object_dims, cfg.visual_dim
+            pred_v = torch.cat([pred_v[..., :-1, :], F.pad(pred_v[..., -1:, v - d :], (v - d, 0))], -2)
         pred_p = None
         if cfg.has_proprio and cfg.object_dynamics != "mlp+proprio":
             pred_p = x[..., cfg.visual_dim : cfg.observation_dim].mean(-2)

@@ -27,7 +27,7 @@ from einops import rearrange
 from torch import nn
 
 from sandwich_rl.config import DINOV2_PATCH, PATCH_ENCODERS, WorldModelConfig
-from sandwich_rl.networks import Predictor, VectorEncoder, conv_stage, image_batch
+from sandwich_rl.networks import ObjectToken, Predictor, VectorEncoder, conv_stage, image_batch
 from sandwich_rl.world_model import CheckpointError, JEPAWorldModel, read_safetensors
 
 __all__ = ["PatchWorldModel", "DINOv2ViT", "DINOv2Encoder", "ConvPatchEncoder", "load_dinov2"]
@@ -299,11 +299,18 @@ class ConvPatchEncoder(nn.Module):
     ``Linear(channels, visual_dim) → LayerNorm`` per cell. Pixels are normalised with mean 0.5
     and std 0.5. Unlike the DINOv2 encoder it is trained by pretraining, then frozen like it.
 
+    With ``config.object_dims`` an :class:`~sandwich_rl.networks.ObjectToken` follows the cells:
+    an MLP (``Linear(flat, head_hidden) → GELU → Linear(head_hidden, object_dims)``) on the whole
+    grid's features, whose output pretraining grounds in the object's state.
+
     Examples:
         >>> import torch
         >>> encoder = ConvPatchEncoder(WorldModelConfig.preset("cpu-cube"))
         >>> encoder(torch.zeros(2, 64, 64, 3, dtype=torch.uint8)).shape  # 4 x 4 cells
         torch.Size([2, 16, 384])
+        >>> ConvPatchEncoder(WorldModelConfig.preset("tiny-cube", object_dims=10))(
+        ...     torch.zeros(2, 16, 16, 3, dtype=torch.uint8)).shape  # the cells, then the object token
+        torch.Size([2, 17, 384])
     """
 
     def __init__(self, config: WorldModelConfig):
@@ -313,11 +320,19 @@ class ConvPatchEncoder(nn.Module):
         self.backbone = nn.Sequential(*(conv_stage(a, b) for a, b in zip(chans[:-1], chans[1:])))
         self.proj = nn.Linear(chans[-1], config.visual_dim)
         self.norm = nn.LayerNorm(config.visual_dim)
+        self.object_token = None
+        if config.object_dims:
+            flat = chans[-1] * config.encoder_grid**2
+            mlp = nn.Sequential(nn.Linear(flat, config.head_hidden), nn.GELU(), nn.Linear(config.head_hidden, config.object_dims))
+            self.object_token = ObjectToken(mlp, config.visual_dim, config.object_scale)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         x, lead = image_batch(pixels, self.image_size)
-        cells = rearrange(self.backbone((x - 0.5) / 0.5), "b c h w -> b (h w) c")  # (B, P, C)
-        return self.norm(self.proj(cells)).reshape(*lead, *cells.shape[1:-1], -1)  # (..., P, Dv)
+        h = self.backbone((x - 0.5) / 0.5)  # (B, C, g, g)
+        tokens = self.norm(self.proj(rearrange(h, "b c h w -> b (h w) c")))  # (B, P, Dv)
+        if self.object_token is not None:
+            tokens = torch.cat([tokens, self.object_token(h.flatten(1))], -2)  # (B, P + 1, Dv)
+        return tokens.reshape(*lead, *tokens.shape[1:])  # (..., P[+1], Dv)
 
 
 class PatchWorldModel(JEPAWorldModel, encoders=PATCH_ENCODERS):

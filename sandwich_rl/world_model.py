@@ -195,17 +195,21 @@ class JEPAWorldModel(TensorDictSequential):
         return self._parts["image_encoder"]
 
     def object_block(self, z_v: torch.Tensor) -> torch.Tensor:
-        """The object block of visual latents ``z_v`` ``(..., visual_dim)`` in the units pretraining
-        grounds it in: its last ``config.object_dims`` features divided by the encoder head's scale.
+        """The object block of visual latents ``z_v`` ``(..., visual_dim)`` (a patch model's
+        ``(..., P + 1, visual_dim)``: its object token's) in the units pretraining grounds it in:
+        its last ``config.object_dims`` features divided by the encoder head's scale.
 
         Examples:
             >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2, object_scale=(4.0, 2.0)))
             >>> wm.object_block(torch.full((3, wm.config.visual_dim), 8.0)).tolist()[0]
             [2.0, 4.0]
         """
-        head = self.image_encoder.head
-        if not isinstance(head, ObjectBlockHead):
-            raise ValueError("this model's latent has no object block (its config has object_dims = 0)")
+        if self.config.object_token:  # a patch model's: the last token of each frame
+            head, z_v = self.image_encoder.object_token, z_v[..., -1, :]
+        else:
+            head = self.image_encoder.head
+            if not isinstance(head, ObjectBlockHead):
+                raise ValueError("this model's latent has no object block (its config has object_dims = 0)")
         return z_v[..., -self.config.object_dims :] / head.scale.to(z_v.dtype)
 
     @property

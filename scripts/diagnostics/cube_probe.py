@@ -209,7 +209,7 @@ def main(argv=None):
     z = {k: encode(wm, torch.from_numpy(v["pixels"]).flatten(0, 1), None) for k, v in sets.items()}  # (N * T, P * D)
     y = {k: cube_targets(v["state"], v["proprio"]).reshape(-1, len(TARGETS)) for k, v in sets.items()}
 
-    tokens = wm.config.num_patches
+    tokens = wm.config.frame_tokens  # the cells and, on a model that has one, the object token
     validation = np.arange(len(z["fit"])) >= train["state"].shape[1] * (n_fit - math.ceil(n_fit / 7))  # the last 1/7
     lin, chosen = fit_probe(z["fit"], y["fit"], validation, args.alphas)
     lin_pooled, chosen_pooled = fit_probe(pooled(z["fit"], tokens), y["fit"], validation, args.alphas)

@@ -151,3 +151,40 @@ def test_configs_check_the_patch_count():
         PatchWorldModel(WorldModelConfig.preset("tiny-cube", proprio_in=4))
     assert WorldModelConfig.preset("paper-cube").num_patches == 256
     assert isinstance(PatchWorldModel("tiny-cube").image_encoder, nn.Module)
+
+
+@pytest.mark.parametrize("dynamics", ["transformer", "mlp"])
+def test_an_object_token_follows_the_cells_and_the_rollout_carries_it(dynamics):
+    torch.manual_seed(0)
+    cfg = WorldModelConfig.preset("tiny-cube", object_dims=10, object_scale=3.0, object_dynamics=dynamics,
+                                  object_dynamics_width=16)
+    wm = PatchWorldModel(cfg).eval()
+    assert cfg.frame_tokens == 17
+    with torch.no_grad():
+        out = wm(batch(cfg))
+        assert out["z_v"].shape == out["pred_z_v"].shape == (3, 3, 17, 384)
+        for z in (out["z_v"], out["pred_z_v"]):  # the object token is its block: the rest is zero
+            assert (z[..., -1, :-10] == 0).all() and z[..., -1, -10:].abs().sum() > 0
+        assert torch.allclose(wm.object_block(out["z_v"]), out["z_v"][..., -1, -10:] / 3.0)
+        # the cached rollout is the predictor applied frame by frame on its own predictions
+        z_v, _ = wm.encode_obs(out["pixels"][:1, :1])
+        z_a = wm.encode_action_raw(torch.rand(1, 3, 5, 5))
+        pred, _ = wm.rollout(z_v, None, z_a, horizon=3)
+        frames = z_v
+        for t in range(3):
+            nxt, _ = wm.predictor(frames, None, z_a[:, : t + 1])
+            frames = torch.cat([frames, nxt[:, -1:]], 1)
+        torch.testing.assert_close(pred, frames[:, 1:], atol=1e-4, rtol=1e-4)
+    if dynamics == "mlp":  # the object token's block comes from the MLP, the cells from the transformer
+        with torch.no_grad():
+            wm.predictor.object_dynamics.net[-1].weight.zero_()
+            wm.predictor.object_dynamics.net[-1].bias.zero_()
+            again = wm(batch(cfg))
+        torch.testing.assert_close(again["pred_z_v"][..., -1, :], again["z_v"][..., -1, :])
+
+
+def test_the_object_token_is_refused_where_it_has_no_encoder_head():
+    with pytest.raises(ValueError, match="the 'patch' encoder"):
+        WorldModelConfig.preset("paper-cube", object_dims=10)  # DINOv2 has no trained head to ground
+    assert not WorldModelConfig.preset("tiny-cube").object_token
+    assert WorldModelConfig.preset("tiny-cube").frame_tokens == 16

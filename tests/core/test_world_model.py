@@ -292,8 +292,8 @@ def test_an_object_block_ends_z_v_scaled_and_without_layernorm(tmp_path):
     assert torch.equal(again.encode_obs(pixels, torch.zeros(5, cfg.proprio_in))[0][:, -3:], z_v[:, -3:])
     with pytest.raises(ValueError, match="object_dims must be in"):
         WorldModelConfig.preset("tiny", object_dims=-1)
-    with pytest.raises(ValueError, match="needs the one-token mlp head"):
-        WorldModelConfig.preset("tiny-cube", object_dims=2)
+    with pytest.raises(ValueError, match="needs the one-token mlp head or the 'patch' encoder"):
+        WorldModelConfig.preset("tiny", head="spatial", visual_dim=384, object_dims=2)
 
 
 def test_object_dynamics_predicts_the_object_block_change_from_the_frame_itself(tmp_path):

@@ -1,4 +1,5 @@
 import json
+import math
 import logging
 import runpy
 import sys
@@ -236,6 +237,26 @@ def test_patch_token_model_pretrains_from_a_cube_buffer(monkeypatch, tmp_path):
         "--run-dir", tmp_path / "run", "--out", tmp_path / "ckpt")
     wm = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")
     assert type(wm).__name__ == "PatchWorldModel" and wm.config.num_patches == 16
+    # the checkpoint gains an object token grounded in the grasp's state and its own dynamics: those parts
+    # start fresh, every other weight is the checkpoint's (lr 0)
+    token = json.dumps({"object_dims": 7, "object_scale": 5.0, "object_dynamics": "mlp", "object_dynamics_width": 8})
+    common = ["--data", data, "--preset", "tiny-cube", "--steps", 2, "--batch-size", "2", "--val-windows", "2",
+              "--val-every", "2", "--warmup", "1", "--threads", "1", "--autocast", "none"]
+    run(monkeypatch, "pretrain.py", *common, "--config-override", token, "--init-from", tmp_path / "ckpt", "--lr", 0,
+        "--object-weight", 1, "--object-target", "envs.cube:grasp_features", "--rollout-steps", 2,
+        "--run-dir", tmp_path / "run_obj", "--out", tmp_path / "ckpt_obj")
+    grown = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt_obj")
+    assert grown.config.frame_tokens == 17
+    before, after = wm.state_dict(), grown.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    added = set(after) - set(before)
+    assert all(any(part in k for part in ("object_token", "object_pos_embedding", "object_dynamics")) for k in added)
+    assert any("object_token" in k for k in added) and any("object_dynamics" in k for k in added)
+    logged = json.loads((tmp_path / "run_obj" / "log.jsonl").read_text().splitlines()[-1])
+    assert math.isfinite(logged["object"]) and math.isfinite(logged["val_rollout"])
+    with pytest.raises(SystemExit, match="mlp_dim"):  # any other field than the ones adding the token is refused
+        run(monkeypatch, "pretrain.py", *common, "--config-override", json.dumps({**json.loads(token), "mlp_dim": 64}),
+            "--init-from", tmp_path / "ckpt", "--run-dir", tmp_path / "run_bad", "--out", tmp_path / "ckpt_bad")
 
 
 def test_diagnose_planning_compares_cem_with_the_expert(monkeypatch, tmp_path, capsys):
