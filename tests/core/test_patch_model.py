@@ -188,3 +188,20 @@ def test_the_object_token_is_refused_where_it_has_no_encoder_head():
         WorldModelConfig.preset("paper-cube", object_dims=10)  # DINOv2 has no trained head to ground
     assert not WorldModelConfig.preset("tiny-cube").object_token
     assert WorldModelConfig.preset("tiny-cube").frame_tokens == 16
+
+
+@pytest.mark.parametrize("arm_name", ["frozen", "sandwich", "predlast"])
+def test_a_model_with_an_object_token_plans_and_adapts(arm_name):
+    from sandwich_rl import TestTimeAdapter
+
+    cfg = WorldModelConfig.preset("tiny-cube", object_dims=7, object_scale=5.0, object_dynamics="mlp",
+                                  object_dynamics_width=8)
+    arm = make_arm(arm_name, PatchWorldModel(cfg))
+    planner = LatentCEMPlanner(arm.model, num_candidates=8, top_k=2, optim_steps=2)
+    frame = lambda: torch.randint(0, 256, (16, 16, 3), dtype=torch.uint8)  # noqa: E731
+    action = planner(TensorDict({"pixels": frame(), "goal_pixels": frame()}, []))["action"]
+    assert action.shape == (5, 5) and action.abs().max() <= 1
+    if arm_name != "frozen":
+        adapter = TestTimeAdapter(arm)
+        adapter.observe(TensorDict(pixels=frame()), action, TensorDict(pixels=frame()))
+        assert math.isfinite(adapter.step())
