@@ -23,6 +23,7 @@ import re
 from pathlib import Path
 
 from sandwich_rl.arms import ARMS, make_arm
+from sandwich_rl.config import PATCH_ENCODERS
 from sandwich_rl.world_model import JEPAWorldModel
 
 __all__ = ["describe", "main"]
@@ -82,11 +83,20 @@ def describe(checkpoint: str | Path) -> dict:
     }
 
 
+def _object_part(cfg: dict) -> str:
+    """What a config's object block adds to the line on its tokens ("" without one)."""
+    dims = cfg.get("object_dims", 0)
+    if not dims:
+        return ""
+    where = "an object token" if cfg["encoder"] in PATCH_ENCODERS else "an object block"
+    return f" with {where} of {dims} ({cfg.get('object_dynamics', 'transformer')} dynamics)"
+
+
 def _text(info: dict) -> str:
     cfg, params = info["config"], info["parameters"]
     lines = [f"{info['checkpoint']}: {info['class']}, hash {info['hash']}",
              f"  {cfg['encoder']} encoder at {cfg['image_size']} px, {cfg['num_patches']} token(s) of "
-             f"{cfg['visual_dim']} per frame, predictor depth {cfg['depth']} ({cfg['heads']}x{cfg['head_dim']} heads, "
+             f"{cfg['visual_dim']} per frame{_object_part(cfg)}, predictor depth {cfg['depth']} ({cfg['heads']}x{cfg['head_dim']} heads, "
              f"MLP {cfg['mlp_dim']}), history {cfg['history']}, action blocks {cfg['frameskip']} x {cfg['action_in']}",
              f"parameters: {params['total']:,}"]
     lines += [f"  {name:16s} {count:>11,}" for name, count in params["parts"].items()]
