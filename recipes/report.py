@@ -436,6 +436,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--runs", nargs="+", type=Path, required=True)
     p.add_argument("--out", type=Path)
+    p.add_argument("--arms", nargs="+", choices=list(ARM_SPECS), default=None,
+                   help="report these arms only (default: every arm the runs hold), e.g. the finished ones of a growing grid")
     args = p.parse_args(argv)
     out = args.out or args.runs[0] / "report"
     out.mkdir(parents=True, exist_ok=True)
@@ -445,7 +447,8 @@ def main(argv=None):
 
     # ---- aggregate ----
     # push records hold AdaJEPA's test as success; those written before it are re-scored from their states
-    records = [scored(r) for run in args.runs for r in RecordStore(run).load()]
+    records = [scored(r) for run in args.runs for r in RecordStore(run).load()
+               if args.arms is None or r["arm"] in args.arms]
     if not records:
         raise SystemExit(f"no episode records under {[str(r) for r in args.runs]}")
     present = {r["condition"] for r in records}
@@ -462,7 +465,7 @@ def main(argv=None):
 
     # ---- tables ----
     seeds = sorted({r["seed"] for r in records})
-    planned = planned_episodes(args.runs)
+    planned = {k: n for k, n in planned_episodes(args.runs).items() if args.arms is None or k[1] in args.arms}
     partial = partial_cells(records, planned)
     lines = [f"# Evaluation report: {', '.join(str(r) for r in args.runs)}", "",
              f"{len(records)} episodes; seeds {seeds}; arms {arms}. Success rate (%), mean ± std over seeds.", ""]

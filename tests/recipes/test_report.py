@@ -78,6 +78,11 @@ def test_an_interim_report_marks_the_cells_still_running(tmp_path, monkeypatch):
     report = (tmp_path / "report" / "report.md").read_text()
     assert "**Interim:** 5 of the 8 episodes the grids plan." in report
     assert "| pusht/kv2x | **100.0 ± 0.0** | 0.0 (1/4) | -100.0 |" in report  # finished cells carry no mark
+    # --arms reports the finished arms alone: no interim mark, no column for the running arm
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--arms", "frozen", "--out", str(tmp_path / "f")])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "f" / "report.md").read_text()
+    assert "4 episodes; seeds [0, 1]; arms ['frozen']" in report and "Interim" not in report
 
 
 def test_push_records_of_the_old_block_only_test_are_rescored_and_shown_under_both(tmp_path, monkeypatch):
