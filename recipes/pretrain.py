@@ -206,8 +206,10 @@ def object_targets(data_dir: Path, target: str | None, object_dims: int, state: 
 
 FRESH_PARTS = (".object_dynamics.", ".proprio_dynamics.",  # parts a run may add to the model it starts from
                ".object_token.", ".object_pos_embedding")
-FRESH_FIELDS = ("object_dynamics", "object_dynamics_width")  # the config fields that add them (and, to a model
-ADDED_BLOCK_FIELDS = ("object_dims", "object_scale")             # without one, an object block)
+# config fields in which a run may differ from the checkpoint directory it starts from (they add fresh parts
+# only), and those it may set where that checkpoint has no object block at all
+FRESH_FIELDS = ("object_dynamics", "object_dynamics_width")
+ADDED_BLOCK_FIELDS = ("object_dims", "object_scale")
 
 
 def load_initial_weights(path: Path, model: nn.Module, decoder: nn.Module | None) -> int:
