@@ -52,13 +52,14 @@ CUBE_QPOS = slice(14, 17)  # the cube's position in qpos, hence in the state [qp
 CUBE_JOINT = "object_joint_0"
 GRIPPER_QPOS = 6  # the gripper's right driver joint, whose position OGBench reads as its opening
 TABLE_CENTRE, DM = (0.425, 0.0, 0.0), 10.0  # OGBench's state observation: positions about the table's centre, in dm
+GRIPPER_SCALE = 3.0  # ... and the gripper's opening (0-1) times 3
 _KINEMATICS: list = []  # (model, data, pinch site) of a scene built once, for effector_positions
 
 
 def effector_positions(states: np.ndarray) -> np.ndarray:
     """The end effector's (OGBench's pinch site's) position in m ``(..., 3)`` of cube states
     ``(..., 48)``: forward kinematics of their joint positions in a scene of its own (built on
-    the first call, ~1 s; then ~10 µs a state)."""
+    the first call; each state then costs one kinematics pass, no simulation step)."""
     if not _KINEMATICS:
         from ogbench.manipspace.envs.cube_env import CubeEnv as OGBenchCubeEnv
 
@@ -92,7 +93,7 @@ def grasp_features(state):
     state = torch.as_tensor(state)
     centre = torch.tensor(TABLE_CENTRE, dtype=torch.float64)
     effector = (torch.from_numpy(effector_positions(state.double().numpy())) - centre) * DM
-    opening = (state[..., GRIPPER_QPOS : GRIPPER_QPOS + 1].double() / 0.8).clamp(0, 1) * 3.0
+    opening = (state[..., GRIPPER_QPOS : GRIPPER_QPOS + 1].double() / 0.8).clamp(0, 1) * GRIPPER_SCALE
     cube = (state[..., CUBE_QPOS].double() - centre) * DM
     return torch.cat([effector, opening, cube], -1).float()
 

@@ -42,14 +42,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs.cube import ACTION_DIM, CUBE_QPOS, NQ, NV, CubeEnv
+from envs.cube import ACTION_DIM, CUBE_QPOS, DM, GRIPPER_SCALE, NQ, NV, TABLE_CENTRE, CubeEnv
 from sandwich_rl.data import load_buffer, trajectory_arrays
 from sandwich_rl.evaluation import RecordStore
 from scripts.diagnostics.cube_outcomes import IN_AIR, cube_place, lift_height
 from scripts.diagnostics.oracle_planning import (BLOCK, HORIZON, StateDynamics, cem_plan, fit_state_dynamics,
                                                  receding_horizon, schedule_weights)
 
-CENTRE, SCALE = np.array([0.425, 0.0, 0.0]), 10.0  # OGBench's state observation: positions about the table's centre, in dm
+CENTRE, SCALE = np.array(TABLE_CENTRE), DM  # OGBench's state observation: positions about the table's centre, in dm
 SUCCESS_RADIUS = CubeEnv.success_radius  # m
 # the features of cube_features, by position
 EFFECTOR, CUBE = slice(12, 15), slice(19, 22)
@@ -77,7 +77,7 @@ def cube_features(state: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
     return torch.cat([
         state[..., 0:6], qvel[..., 0:6],
         (proprio[..., 0:3] - centre) * SCALE, torch.cos(proprio[..., 3:4]), torch.sin(proprio[..., 3:4]),
-        proprio[..., 4:5] * 3.0, qvel[..., 6:7],
+        proprio[..., 4:5] * GRIPPER_SCALE, qvel[..., 6:7],
         (state[..., CUBE_QPOS] - centre) * SCALE, state[..., 17:21], qvel[..., 14:17],
     ], -1).float()
 
