@@ -51,6 +51,22 @@ def paper_numbers():
     return {r["condition"]: r for r in csv.DictReader(open(path))} if path.exists() else {}
 
 
+def paper_name(condition: str) -> str:
+    """The name of the paper's row for ``condition``: the same shifts with the blur at the paper's
+    σ = 2 px. The paper blurs 224 px frames, so its σ = 2 is σ ≈ 0.57 on 64 px frames
+    (``blur0.57``); a condition at any blur scale is read beside the paper's blurred row.
+
+    >>> paper_name("medium_maze/blur0.57+damping50x")
+    'medium_maze/blur2+damping50x'
+    """
+    return re.sub(r"blur[0-9.]+", "blur2", condition)
+
+
+def paper_row(paper, condition):
+    """The paper's figures for ``condition`` (its own row, else :func:`paper_name`'s), or ``None``."""
+    return paper.get(condition) or paper.get(paper_name(condition))
+
+
 def fmt(stat, bold=False, partial=None):
     """``mean ± std`` (bold for the best arm), ``(k/N)`` after it while a cell has k of its N episodes."""
     if stat is None:
@@ -96,7 +112,7 @@ def success_rows(stats, conditions, arms, paper, partial=None):
             row.append(f"{cells['sandwich'][0] - cells['frozen'][0]:+.1f}")
         else:
             row.append("–")
-        p = paper.get(cond)
+        p = paper_row(paper, cond)
         row.append(" / ".join(p[a] for a in PAPER_ARMS) if p else "–")
         lines.append("| " + " | ".join(row) + " |")
     return lines
@@ -107,17 +123,21 @@ def group_average(stats, conditions, arm):
     return sum(values) / len(values) if values and len(values) == len(conditions) else None
 
 
-def paper_average(paper, conditions):
-    """The paper's F / pl / pf / Ours averaged over ``conditions``, as the paper column shows it
-    (empty when the paper has no number for one of them). It averages the paper's rounded rows, so
-    it can differ by 0.1 from the paper's own average row (PushT Frozen: 47.6 here, 47.5 there)."""
+def paper_means(paper, conditions) -> dict:
+    """``arm -> `` the paper's success averaged over ``conditions`` (empty when the paper has no
+    number for one of them). It averages the paper's rounded rows, so it can differ by 0.1 from the
+    paper's own average row (PushT Frozen: 47.6 here, 47.5 there)."""
     if not conditions:
-        return ""
+        return {}
     try:
-        values = [[float(paper[c][a]) for c in conditions] for a in PAPER_ARMS]
-    except (KeyError, ValueError):
-        return ""
-    return " / ".join(f"{sum(v) / len(v):.1f}" for v in values)
+        return {a: sum(float(paper_row(paper, c)[a]) for c in conditions) / len(conditions) for a in PAPER_ARMS}
+    except (KeyError, TypeError, ValueError):
+        return {}
+
+
+def paper_average(paper, conditions):
+    """The paper's F / pl / pf / Ours averaged over ``conditions``, as the paper column shows it."""
+    return " / ".join(f"{v:.1f}" for v in paper_means(paper, conditions).values())
 
 
 def average_row(stats, conditions, arms, paper, label, mark):
@@ -184,19 +204,18 @@ def paired_table(records, subsets, arms):
     return lines
 
 
-# The paper's Table V (mean ± std over five seeds of 50 episodes), by compound shift; its blur is
-# σ = 2 px on 224 px frames, which the registry's "blur0.57" is on 64 px frames (same relative blur).
+# The paper's Table V (mean ± std over five seeds of 50 episodes), by compound shift.
 PAPER_TABLE_V = {
-    "medium_maze/blur+damping50x": {"sandwich": "65.6 ± 6.2", "sandwich-no-action": "63.6 ± 3.8",
+    "medium_maze/blur2+damping50x": {"sandwich": "65.6 ± 6.2", "sandwich-no-action": "63.6 ± 3.8",
                                     "sandwich-no-out": "56.4 ± 2.2", "sandwich-no-in": "64.4 ± 1.7"},
-    "pusht/blur+kv2x": {"sandwich": "87.6 ± 3.0", "sandwich-no-action": "77.6 ± 3.0",
+    "pusht/blur2+kv2x": {"sandwich": "87.6 ± 3.0", "sandwich-no-action": "77.6 ± 3.0",
                         "sandwich-no-out": "72.0 ± 5.1", "sandwich-no-in": "71.2 ± 1.8"},
 }
 
 
 def paper_table_v(condition: str) -> dict:
     """The paper's Table V column for ``condition`` (any blur scale of its compound shift), or {}."""
-    return PAPER_TABLE_V.get(re.sub(r"blur[0-9.]+", "blur", condition), {})
+    return PAPER_TABLE_V.get(paper_name(condition), {})
 
 
 def ablation_tables(records):
@@ -344,7 +363,8 @@ def plot_benchmark(stats, primary, compound, paper, path):
     x = np.arange(len(conditions))
     for i, arm in enumerate(arms):
         ours = [stats.get((c, arm), (np.nan, 0, 0))[0] for c in conditions]
-        theirs = [float(paper[c][arm]) if c in paper and paper[c].get(arm) else np.nan for c in conditions]
+        theirs = [float(paper_row(paper, c)[arm]) if paper_row(paper, c) and paper_row(paper, c).get(arm) else np.nan
+                  for c in conditions]
         offset = (2 * i - (2 * len(arms) - 1) / 2) * width
         ax.bar(x + offset, ours, width, color=colors[i % len(colors)])
         ax.bar(x + offset + width, theirs, width, color=colors[i % len(colors)], alpha=0.35, hatch="//")
@@ -458,6 +478,9 @@ def main(argv=None):
     paper = paper_numbers()
     primary = [c for c in envs.list_conditions("primary") if c in present]
     compound = [c for c in envs.list_conditions("compound") if c in present]
+    # the paper's compound shifts at another blur scale (e.g. "blur0.57" on 64 px frames) read as Table II rows
+    compound += sorted(c for c in present - set(compound)
+                       if envs.get_condition(c).kind == "compound" and paper_name(c) in envs.list_conditions("compound"))
     rest = present - set(primary) - set(compound)
     cube = sorted((c for c in rest if envs.get_condition(c).task == "cube"), key=lambda c: (c != "cube/none", c))
     others = sorted(rest - set(cube))
@@ -476,6 +499,10 @@ def main(argv=None):
         lines += table(stats, by_group, arms, paper, "Table I: primary conditions", partial) + [""]
     if compound:
         lines += table(stats, {"compound": compound}, arms, paper, "Table II: compound conditions", partial) + [""]
+        rescaled = [c for c in compound if c != paper_name(c)]
+        if rescaled:
+            lines += [f"{', '.join(rescaled)}: the paper's compound shift at another blur scale, shown beside the "
+                      "paper's σ = 2 px row (σ = 2 px on its 224 px frames is σ ≈ 0.57 px on 64 px frames).", ""]
     if cube:
         lines += table(stats, {"cube": cube}, arms, paper, "Table IV: OGBench-Cube", partial) + [""]
         cube_records = [r for r in records if r["condition"] in cube]
@@ -495,11 +522,17 @@ def main(argv=None):
     headline = []
     for name, conds in (("primary", primary), ("compound", compound), ("cube", cube)):
         avg = {a: group_average(stats, conds, a) for a in arms} if conds else {}
+        theirs = paper_means(paper, conds)
+        on_rows = f" over {len(conds)} condition{'s' * (len(conds) > 1)}"
         if avg.get("sandwich") is not None and avg.get("frozen"):
-            headline.append(f"- {name}: Sandwich ÷ Frozen = {avg['sandwich'] / avg['frozen']:.2f}")
+            line = f"- {name}: Sandwich ÷ Frozen = {avg['sandwich'] / avg['frozen']:.2f}{on_rows}"
+            headline.append(line + (f" (the paper on the same rows: {theirs['sandwich'] / theirs['frozen']:.2f})"
+                                    if theirs else ""))
         best = max((avg[b] for b in ("predlast", "predfirst") if avg.get(b) is not None), default=None)
         if avg.get("sandwich") is not None and best:
-            headline.append(f"- {name}: Sandwich ÷ best AdaJEPA arm = {avg['sandwich'] / best:.2f}")
+            line = f"- {name}: Sandwich ÷ best AdaJEPA arm = {avg['sandwich'] / best:.2f}{on_rows}"
+            headline.append(line + (f" (the paper: {theirs['sandwich'] / max(theirs['predlast'], theirs['predfirst']):.2f})"
+                                    if theirs else ""))
     params = {r["arm"]: r["num_trainable"] for r in records}
     if "sandwich" in params and params.get("predfirst"):
         headline.append(f"- adapted parameters: Sandwich {params['sandwich']:,} vs predfirst {params['predfirst']:,}"

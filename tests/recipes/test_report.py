@@ -123,3 +123,32 @@ def test_table_v_pairs_each_ablation_with_full_and_shows_the_papers_column(tmp_p
     assert "| Full (Ours) | 50.0 ± 16.7 | – | – | 65.6 ± 6.2 |" in table
     assert "| −r_out | 33.3 ± 0.0 | -16.7 ± 16.7 | +1 / −2 of 6 (1.00) | 56.4 ± 2.2 |" in table
     assert "| Frozen | 0.0 ± 0.0 | -50.0 ± 16.7 | +0 / −3 of 6 (0.25) | – |" in table
+
+
+def test_compound_shifts_at_the_papers_blur_scale_are_table_ii_rows_with_the_papers_ratio(tmp_path, monkeypatch):
+    store = RecordStore(tmp_path)
+    outcomes = {  # (condition, arm) -> seeds of episodes
+        ("medium_maze/blur0.57+damping50x", "frozen"): [[False, False], [True, False]],
+        ("medium_maze/blur0.57+damping50x", "predfirst"): [[True, False], [False, False]],
+        ("medium_maze/blur0.57+damping50x", "sandwich"): [[True, True], [True, False]],
+        ("medium_maze/blur0.57+density10x", "frozen"): [[True, False], [True, False]],
+        ("medium_maze/blur0.57+density10x", "predfirst"): [[False, False], [False, False]],
+        ("medium_maze/blur0.57+density10x", "sandwich"): [[True, False], [True, True]],
+    }
+    for (cond, arm), seeds in outcomes.items():
+        for seed, eps in enumerate(seeds):
+            for e, ok in enumerate(eps):
+                store.write(fake_record(cond, arm, seed, e, ok))
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    table = report[report.index("### Table II: compound conditions"):]
+    # damping: frozen 0, 50 -> 25.0 ± 35.4; predfirst 50, 0; sandwich 100, 50 -> 75.0 ± 35.4; the paper's σ = 2 row
+    assert ("| medium_maze/blur0.57+damping50x | 25.0 ± 35.4 | 25.0 ± 35.4 | **75.0 ± 35.4** | +50.0 "
+            "| 46.8 / 54.0 / 56.0 / 65.6 |") in table
+    assert "| medium_maze/blur0.57+density10x | 50.0 ± 0.0 | 0.0 ± 0.0 | **75.0 ± 35.4** |" in table
+    assert "shown beside the paper's σ = 2 px row" in table
+    assert "Other conditions" not in report
+    # averages: Sandwich 75.0, Frozen 37.5, predfirst 12.5; the paper's rows: 53.2 / 42.8 and 53.2 / 46.6
+    assert "- compound: Sandwich ÷ Frozen = 2.00 over 2 conditions (the paper on the same rows: 1.24)" in report
+    assert "- compound: Sandwich ÷ best AdaJEPA arm = 6.00 over 2 conditions (the paper: 1.14)" in report
