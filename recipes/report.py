@@ -204,6 +204,25 @@ def paired_table(records, subsets, arms):
     return lines
 
 
+def paired_episodes_table(records, subsets, arms):
+    """Table III's pairs counted by episode: of the start/goal pairs Ours and a baseline both
+    played, the ones Ours won and lost, with the exact McNemar p of that split."""
+    baselines = [b for b in BASELINES if b in arms]
+    header = ["Subset"] + [f"Ours vs {SHORT[b]}" for b in baselines]
+    lines = ["### Paired episodes: won / lost by Ours of the pairs both played (exact McNemar p)", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, conds in subsets.items():
+        if not conds:
+            continue
+        ours = episode_outcomes(records, "sandwich", conds)
+        cells = []
+        for b in baselines:
+            won, lost, pairs = discordant(ours, episode_outcomes(records, b, conds))
+            cells.append(f"+{won} / −{lost} of {pairs} ({mcnemar_exact(won, lost):.2g})" if pairs else "–")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 # The paper's Table V (mean ± std over five seeds of 50 episodes), by compound shift.
 PAPER_TABLE_V = {
     "medium_maze/blur2+damping50x": {"sandwich": "65.6 ± 6.2", "sandwich-no-action": "63.6 ± 3.8",
@@ -515,6 +534,7 @@ def main(argv=None):
         subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
                    f"Compound ({len(compound)})": compound, f"Cube ({len(cube)})": cube, "Other": others}
         lines += paired_table(records, subsets, arms) + [""]
+        lines += paired_episodes_table(records, subsets, arms) + [""]
         if primary:
             lines += shift_type_table(records, primary, arms) + [""]
     lines += block_only_table(records, primary + compound + others, arms) + [""]
