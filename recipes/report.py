@@ -9,8 +9,10 @@ Reads the episode records of one or more run directories of ``recipes/evaluate.p
 with error bars over seeds, per arm), ``prediction_error.png`` (one-step prediction error vs
 cycle, per arm) and ``trajectories.png`` (start, goal and executed path of every arm from the
 same start). Table I/II: mean ± std over seeds, group averages, Δ = Sandwich − Frozen, best in
-bold; Table III: paired differences, mean ± standard error over (condition, seed) pairs; the mean
-final distance to the goal per cell. The paper's figures (``docs/paper_tables.csv``) are shown
+bold; Table III: paired differences, mean ± standard error over (condition, seed) pairs, and the
+same pairs by episode (won / lost, exact McNemar p); the mean final distance to the goal per cell.
+The paper's compound shifts at another blur scale (``blur0.57`` on 64 px frames is the paper's
+σ = 2 px on 224 px frames) are Table II rows beside the paper's blurred row. The paper's figures (``docs/paper_tables.csv``) are shown
 beside ours. While a grid runs, cells not finished are marked with their (done/planned) episodes.
 """
 from __future__ import annotations
