@@ -125,6 +125,15 @@ def group_average(stats, conditions, arm):
     return sum(values) / len(values) if values and len(values) == len(conditions) else None
 
 
+def rescaled_note(conditions, paper) -> list[str]:
+    """A line under a table naming its rows shown beside the paper's row at the paper's blur."""
+    rescaled = [c for c in conditions if c not in paper and paper_name(c) in paper]
+    if not rescaled:
+        return []
+    return [f"{', '.join(rescaled)}: at another blur scale than the paper's row shown beside it (σ = 2 px on "
+            "the paper's 224 px frames is σ ≈ 0.57 px on 64 px frames).", ""]
+
+
 def paper_means(paper, conditions) -> dict:
     """``arm -> `` the paper's success averaged over ``conditions`` (empty when the paper has no
     number for one of them). It averages the paper's rounded rows, so it can differ by 0.1 from the
@@ -520,10 +529,7 @@ def main(argv=None):
         lines += table(stats, by_group, arms, paper, "Table I: primary conditions", partial) + [""]
     if compound:
         lines += table(stats, {"compound": compound}, arms, paper, "Table II: compound conditions", partial) + [""]
-        rescaled = [c for c in compound if c != paper_name(c)]
-        if rescaled:
-            lines += [f"{', '.join(rescaled)}: the paper's compound shift at another blur scale, shown beside the "
-                      "paper's σ = 2 px row (σ = 2 px on its 224 px frames is σ ≈ 0.57 px on 64 px frames).", ""]
+        lines += rescaled_note(compound, paper)
     if cube:
         lines += table(stats, {"cube": cube}, arms, paper, "Table IV: OGBench-Cube", partial) + [""]
         cube_records = [r for r in records if r["condition"] in cube]
@@ -532,6 +538,7 @@ def main(argv=None):
                   f"(LeWorldModel protocol): {redrawn} over {len(cube_records)} episodes.", ""]
     if others:
         lines += table(stats, {"other": others}, arms, paper, "Other conditions", partial) + [""]
+        lines += rescaled_note(others, paper)
     if "sandwich" in arms:
         subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
                    f"Compound ({len(compound)})": compound, f"Cube ({len(cube)})": cube, "Other": others}
