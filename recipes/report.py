@@ -79,14 +79,16 @@ def fmt(stat, bold=False, partial=None):
     return f"{text} ({partial[0]}/{partial[1]})" if partial else text
 
 
-def planned_episodes(runs):
-    """``(condition, arm) -> episodes`` that the runs' ``grid.json`` files plan (empty without them)."""
+def planned_episodes(runs, seeds=None):
+    """``(condition, arm) -> episodes`` that the runs' ``grid.json`` files plan (empty without them),
+    over ``seeds`` only when given."""
     planned = defaultdict(int)
     for run in runs:
         grid = Path(run) / "grid.json"
         if grid.is_file():
             spec = json.loads(grid.read_text())
-            per_cell = spec["settings"]["episodes"] * len(spec["settings"]["seeds"])
+            planned_seeds = [s for s in spec["settings"]["seeds"] if seeds is None or s in seeds]
+            per_cell = spec["settings"]["episodes"] * len(planned_seeds)
             for cond in spec["conditions"]:
                 for arm in spec["arms"]:
                     planned[(cond, arm)] += per_cell
@@ -488,6 +490,8 @@ def main(argv=None):
     p.add_argument("--out", type=Path)
     p.add_argument("--arms", nargs="+", choices=list(ARM_SPECS), default=None,
                    help="report these arms only (default: every arm the runs hold), e.g. the finished ones of a growing grid")
+    p.add_argument("--seeds", nargs="+", type=int, default=None,
+                   help="report these seeds only (default: every seed the runs hold), e.g. the finished ones of a growing grid")
     args = p.parse_args(argv)
     out = args.out or args.runs[0] / "report"
     out.mkdir(parents=True, exist_ok=True)
@@ -498,7 +502,7 @@ def main(argv=None):
     # ---- aggregate ----
     # push records hold AdaJEPA's test as success; those written before it are re-scored from their states
     records = [scored(r) for run in args.runs for r in RecordStore(run).load()
-               if args.arms is None or r["arm"] in args.arms]
+               if (args.arms is None or r["arm"] in args.arms) and (args.seeds is None or r["seed"] in args.seeds)]
     if not records:
         raise SystemExit(f"no episode records under {[str(r) for r in args.runs]}")
     present = {r["condition"] for r in records}
@@ -518,7 +522,7 @@ def main(argv=None):
 
     # ---- tables ----
     seeds = sorted({r["seed"] for r in records})
-    planned = {k: n for k, n in planned_episodes(args.runs).items() if args.arms is None or k[1] in args.arms}
+    planned = {k: n for k, n in planned_episodes(args.runs, args.seeds).items() if args.arms is None or k[1] in args.arms}
     partial = partial_cells(records, planned)
     lines = [f"# Evaluation report: {', '.join(str(r) for r in args.runs)}", "",
              f"{len(records)} episodes; seeds {seeds}; arms {arms}. Success rate (%), mean ± std over seeds.", ""]

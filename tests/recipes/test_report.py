@@ -83,6 +83,15 @@ def test_an_interim_report_marks_the_cells_still_running(tmp_path, monkeypatch):
     runpy.run_path(str(SCRIPT), run_name="__main__")
     report = (tmp_path / "f" / "report.md").read_text()
     assert "4 episodes; seeds [0, 1]; arms ['frozen']" in report and "Interim" not in report
+    # --seeds reports those seeds alone, and what the grid plans for them
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--seeds", "1", "--arms", "frozen",
+                                      "--out", str(tmp_path / "s")])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "s" / "report.md").read_text()
+    assert "2 episodes; seeds [1]; arms ['frozen']" in report and "Interim" not in report
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--seeds", "0", "--out", str(tmp_path / "z")])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    assert "**Interim:** 3 of the 4 episodes the grids plan." in (tmp_path / "z" / "report.md").read_text()
 
 
 def test_push_records_of_the_old_block_only_test_are_rescored_and_shown_under_both(tmp_path, monkeypatch):
