@@ -410,9 +410,10 @@ def plot_benchmark(stats, primary, compound, paper, path):
     handles = [Patch(color=colors[i % len(colors)], label=SHORT.get(a, a)) for i, a in enumerate(arms)]
     handles += [Patch(facecolor="white", edgecolor="black", label="ours (solid)"),
                 Patch(facecolor="white", edgecolor="black", hatch="//", label="paper (hatched)")]
-    ax.legend(handles=handles, fontsize=7, ncol=len(handles), loc="upper center", bbox_to_anchor=(0.5, -0.32))
+    # above the axes: below them it would cross the rotated condition names
+    ax.legend(handles=handles, fontsize=7, ncol=len(handles), loc="lower center", bbox_to_anchor=(0.5, 1.01))
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
 
 
