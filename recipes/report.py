@@ -79,6 +79,11 @@ def fmt(stat, bold=False, partial=None):
     return f"{text} ({partial[0]}/{partial[1]})" if partial else text
 
 
+def fmt_p(p: float) -> str:
+    """A p-value to two decimals, ``< 0.01`` below them (never a p that reads as zero)."""
+    return "< 0.01" if p < 0.005 else f"{p:.2f}"
+
+
 def planned_episodes(runs, seeds=None):
     """``(condition, arm) -> episodes`` that the runs' ``grid.json`` files plan (empty without them),
     over ``seeds`` only when given."""
@@ -231,7 +236,7 @@ def paired_episodes_table(records, subsets, arms):
         cells = []
         for b in baselines:
             won, lost, pairs = discordant(ours, episode_outcomes(records, b, conds))
-            cells.append(f"+{won} / −{lost} of {pairs} ({mcnemar_exact(won, lost):.2g})" if pairs else "–")
+            cells.append(f"+{won} / −{lost} of {pairs} ({fmt_p(mcnemar_exact(won, lost))})" if pairs else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines
 
@@ -288,7 +293,7 @@ def ablation_tables(records):
                 d_mean, d_se = mean_se(per_seed)
                 delta = (f"{d_mean:+.1f} ± {d_se:.1f}" if len(per_seed) > 1 else f"{d_mean:+.1f}") if per_seed else "–"
                 won, lost, pairs = discordant(out, full)
-                versus = f"+{won} / −{lost} of {pairs} ({mcnemar_exact(won, lost):.2f})" if pairs else "–"
+                versus = f"+{won} / −{lost} of {pairs} ({fmt_p(mcnemar_exact(won, lost))})" if pairs else "–"
             label = "Full (Ours)" if arm == "sandwich" else SHORT[arm]
             lines.append(f"| {label} | {cell} | {delta} | {versus} |" + (f" {paper.get(arm, '–')} |" if paper else ""))
         lines.append("")

@@ -160,7 +160,7 @@ def test_compound_shifts_at_the_papers_blur_scale_are_table_ii_rows_with_the_pap
     assert "Other conditions" not in report
     # by episode (damping d, density D; seed, episode): Ours beats Frozen on d00, d01, D11 and loses none;
     # it beats predfirst on d01, d10, D00, D10, D11 and loses none. McNemar: 2 / 2^3, 2 / 2^5
-    assert "| Compound (2) | +3 / −0 of 8 (0.25) | +5 / −0 of 8 (0.062) |" in report
+    assert "| Compound (2) | +3 / −0 of 8 (0.25) | +5 / −0 of 8 (0.06) |" in report
     # averages: Sandwich 75.0, Frozen 37.5, predfirst 12.5; the paper's rows: 53.2 / 42.8 and 53.2 / 46.6
     assert "- compound: Sandwich ÷ Frozen = 2.00 over 2 conditions (the paper on the same rows: 1.24)" in report
     assert "- compound: Sandwich ÷ best AdaJEPA arm = 6.00 over 2 conditions (the paper: 1.14)" in report
