@@ -11,9 +11,10 @@ cycle, per arm) and ``trajectories.png`` (start, goal and executed path of every
 same start). Table I/II: mean ± std over seeds, group averages, Δ = Sandwich − Frozen, best in
 bold; Table III: paired differences, mean ± standard error over (condition, seed) pairs, and the
 same pairs by episode (won / lost, exact McNemar p); the mean final distance to the goal per cell.
-The paper's compound shifts at another blur scale (``blur0.57`` on 64 px frames is the paper's
-σ = 2 px on 224 px frames) are Table II rows beside the paper's blurred row. The paper's figures (``docs/paper_tables.csv``) are shown
-beside ours. While a grid runs, cells not finished are marked with their (done/planned) episodes.
+The paper's figures (``docs/paper_tables.csv``) are shown beside ours; the paper's compound shifts
+at another blur scale (``blur0.57`` on 64 px frames is the paper's σ = 2 px on 224 px frames) are
+Table II rows beside the paper's blurred row. While a grid runs, cells not finished are marked
+with their (done/planned) episodes.
 """
 from __future__ import annotations
 
@@ -137,8 +138,8 @@ def rescaled_note(conditions, paper) -> list[str]:
     rescaled = [c for c in conditions if c not in paper and paper_name(c) in paper]
     if not rescaled:
         return []
-    return [f"{', '.join(rescaled)}: at another blur scale than the paper's row shown beside it (σ = 2 px on "
-            "the paper's 224 px frames is σ ≈ 0.57 px on 64 px frames).", ""]
+    return [f"{', '.join(rescaled)}: shown beside the paper's σ = 2 px row (the paper blurs 224 px frames; "
+            "its σ = 2 px is σ ≈ 0.57 px on 64 px frames).", ""]
 
 
 def paper_means(paper, conditions) -> dict:
@@ -400,8 +401,7 @@ def plot_benchmark(stats, primary, compound, paper, path):
     x = np.arange(len(conditions))
     for i, arm in enumerate(arms):
         ours = [stats.get((c, arm), (np.nan, 0, 0))[0] for c in conditions]
-        theirs = [float(paper_row(paper, c)[arm]) if paper_row(paper, c) and paper_row(paper, c).get(arm) else np.nan
-                  for c in conditions]
+        theirs = [float(row[arm]) if row.get(arm) else np.nan for row in (paper_row(paper, c) or {} for c in conditions)]
         offset = (2 * i - (2 * len(arms) - 1) / 2) * width
         ax.bar(x + offset, ours, width, color=colors[i % len(colors)])
         ax.bar(x + offset + width, theirs, width, color=colors[i % len(colors)], alpha=0.35, hatch="//")

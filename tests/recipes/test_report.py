@@ -156,7 +156,7 @@ def test_compound_shifts_at_the_papers_blur_scale_are_table_ii_rows_with_the_pap
     assert ("| medium_maze/blur0.57+damping50x | 25.0 ± 35.4 | 25.0 ± 35.4 | **75.0 ± 35.4** | +50.0 "
             "| 46.8 / 54.0 / 56.0 / 65.6 |") in table
     assert "| medium_maze/blur0.57+density10x | 50.0 ± 0.0 | 0.0 ± 0.0 | **75.0 ± 35.4** |" in table
-    assert "medium_maze/blur0.57+density10x: at another blur scale than the paper's row shown beside it" in table
+    assert "medium_maze/blur0.57+density10x: shown beside the paper's σ = 2 px row" in table
     assert "Other conditions" not in report
     # by episode (damping d, density D; seed, episode): Ours beats Frozen on d00, d01, D11 and loses none;
     # it beats predfirst on d01, d10, D00, D10, D11 and loses none. McNemar: 2 / 2^3, 2 / 2^5
