@@ -25,7 +25,9 @@ other conditions or arms, the same protocol and checkpoints otherwise; :func:`gr
 ``process`` (a local pool), ``ray`` (cells are Ray tasks of ``--threads`` CPUs each, on the cluster
 at ``--ray-address`` or ``$RAY_ADDRESS``, else on a local instance; ``pip install ray``; records
 are written by the workers, so on a cluster ``--out`` must be a shared file system). Each cell runs with
-``--threads`` torch threads whatever the backend, so the records do not depend on it.
+``--threads`` torch threads whatever the backend, so the records do not depend on it. Cells are
+played seed by seed (every condition and arm of seed 0, then of seed 1, ...), so a long grid that
+stops holds whole seeds whose episodes pair across the arms (``recipes/report.py --seeds``).
 """
 from __future__ import annotations
 
@@ -241,7 +243,8 @@ def main(argv=None):
         conditions = expand_conditions(args.conditions)
     except KeyError as e:
         raise SystemExit(f"--conditions: {e.args[0]}") from None
-    grid = [(c, a, s) for c in conditions for a in args.arms for s in settings.seeds]
+    # seed by seed: an interrupted grid holds whole seeds of every cell, which pair (report.py --seeds)
+    grid = [(c, a, s) for s in settings.seeds for c in conditions for a in args.arms]
     pinned = settings.to_dict()
     if not any(ARM_SPECS[a].follows_schedule for a in args.arms):
         pinned.pop("update_schedule", None)  # no arm of this grid follows it: frozen and AdaJEPA grids resume as before

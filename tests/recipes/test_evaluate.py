@@ -47,6 +47,16 @@ def test_smoke_grid_runs_end_to_end_and_resumes_exactly(monkeypatch, tmp_path, c
     assert all(line.startswith("{") and line.endswith("}") for f in cells for line in f.read_text().splitlines())
 
 
+def test_cells_are_played_seed_by_seed(monkeypatch, tmp_path, checkpoints):
+    played = []
+    monkeypatch.setattr("envs.benchmark.run_cell", lambda c, a, s, *_, **__: played.append((c.name, a, s)))
+    evaluate(monkeypatch, "--conditions", "medium_maze/none", "pusht/kv2x", "--arms", "frozen", "sandwich",
+             "--seeds", 0, 1, "--preset", "smoke", "--checkpoints", checkpoints, "--out", tmp_path)
+    assert [s for *_, s in played] == [0, 0, 0, 0, 1, 1, 1, 1]  # every cell of seed 0 before any of seed 1
+    assert played[:4] == [("medium_maze/none", "frozen", 0), ("medium_maze/none", "sandwich", 0),
+                          ("pusht/kv2x", "frozen", 0), ("pusht/kv2x", "sandwich", 0)]
+
+
 def test_a_different_grid_into_the_same_directory_is_refused(monkeypatch, tmp_path, checkpoints):
     base = ["--arms", "frozen", "--preset", "smoke", "--checkpoints", checkpoints, "--out", tmp_path]
     evaluate(monkeypatch, "--conditions", "medium_maze/none", *base)
