@@ -85,6 +85,12 @@ def fmt_p(p: float) -> str:
     return "< 0.01" if p < 0.005 else f"{p:.2f}"
 
 
+def fmt_pairs(ours: dict, theirs: dict) -> str:
+    """``+won / −lost of pairs (p)`` over the episodes both outcome maps hold (exact McNemar p), or –."""
+    won, lost, pairs = discordant(ours, theirs)
+    return f"+{won} / −{lost} of {pairs} ({fmt_p(mcnemar_exact(won, lost))})" if pairs else "–"
+
+
 def planned_episodes(runs, seeds=None):
     """``(condition, arm) -> episodes`` that the runs' ``grid.json`` files plan (empty without them),
     over ``seeds`` only when given."""
@@ -234,10 +240,7 @@ def paired_episodes_table(records, subsets, arms):
         if not conds:
             continue
         ours = episode_outcomes(records, "sandwich", conds)
-        cells = []
-        for b in baselines:
-            won, lost, pairs = discordant(ours, episode_outcomes(records, b, conds))
-            cells.append(f"+{won} / −{lost} of {pairs} ({fmt_p(mcnemar_exact(won, lost))})" if pairs else "–")
+        cells = [fmt_pairs(ours, episode_outcomes(records, b, conds)) for b in baselines]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines
 
@@ -293,8 +296,7 @@ def ablation_tables(records):
                 per_seed = seed_differences(out, full)
                 d_mean, d_se = mean_se(per_seed)
                 delta = (f"{d_mean:+.1f} ± {d_se:.1f}" if len(per_seed) > 1 else f"{d_mean:+.1f}") if per_seed else "–"
-                won, lost, pairs = discordant(out, full)
-                versus = f"+{won} / −{lost} of {pairs} ({fmt_p(mcnemar_exact(won, lost))})" if pairs else "–"
+                versus = fmt_pairs(out, full)
             label = "Full (Ours)" if arm == "sandwich" else SHORT[arm]
             lines.append(f"| {label} | {cell} | {delta} | {versus} |" + (f" {paper.get(arm, '–')} |" if paper else ""))
         lines.append("")
@@ -517,10 +519,11 @@ def main(argv=None):
     stats = condition_stats(records)
     paper = paper_numbers()
     primary = [c for c in envs.list_conditions("primary") if c in present]
-    compound = [c for c in envs.list_conditions("compound") if c in present]
+    table_ii = envs.list_conditions("compound")
+    compound = [c for c in table_ii if c in present]
     # the paper's compound shifts at another blur scale (e.g. "blur0.57" on 64 px frames) read as Table II rows
     compound += sorted(c for c in present - set(compound)
-                       if envs.get_condition(c).kind == "compound" and paper_name(c) in envs.list_conditions("compound"))
+                       if envs.get_condition(c).kind == "compound" and paper_name(c) in table_ii)
     rest = present - set(primary) - set(compound)
     cube = sorted((c for c in rest if envs.get_condition(c).task == "cube"), key=lambda c: (c != "cube/none", c))
     others = sorted(rest - set(cube))
