@@ -34,8 +34,8 @@ import envs  # noqa: E402
 from envs.benchmark import scored  # noqa: E402
 from sandwich_rl.arms import ARM_SPECS  # noqa: E402
 from sandwich_rl.evaluation import RecordStore  # noqa: E402
-from sandwich_rl.metrics import (condition_stats, discordant, episode_outcomes, mcnemar_exact, mean_se,  # noqa: E402
-                                 mean_std, paired_difference, paired_differences, seed_differences, seed_rates)
+from sandwich_rl.metrics import (condition_stats, discordant, episode_outcomes, format_p, mcnemar_exact,  # noqa: E402
+                                 mean_se, mean_std, paired_difference, paired_differences, seed_differences, seed_rates)
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_ORDER = [name for name, spec in ARM_SPECS.items() if not spec.ablation]  # the main tables' columns
@@ -80,15 +80,10 @@ def fmt(stat, bold=False, partial=None):
     return f"{text} ({partial[0]}/{partial[1]})" if partial else text
 
 
-def fmt_p(p: float) -> str:
-    """A p-value to two decimals, ``< 0.01`` below them (never a p that reads as zero)."""
-    return "< 0.01" if p < 0.005 else f"{p:.2f}"
-
-
 def fmt_pairs(ours: dict, theirs: dict) -> str:
     """``+won / −lost of pairs (p)`` over the episodes both outcome maps hold (exact McNemar p), or –."""
     won, lost, pairs = discordant(ours, theirs)
-    return f"+{won} / −{lost} of {pairs} ({fmt_p(mcnemar_exact(won, lost))})" if pairs else "–"
+    return f"+{won} / −{lost} of {pairs} ({format_p(mcnemar_exact(won, lost))})" if pairs else "–"
 
 
 def planned_episodes(runs, seeds=None):

@@ -12,7 +12,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 
 __all__ = ["seed_rates", "condition_stats", "paired_difference", "paired_differences", "paired_episodes",
-           "episode_outcomes", "discordant", "seed_differences", "mean_std", "mean_se", "mcnemar_exact"]
+           "episode_outcomes", "discordant", "seed_differences", "mean_std", "mean_se", "mcnemar_exact", "format_p"]
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -69,6 +69,16 @@ def mcnemar_exact(won: int, lost: int) -> float:
     """
     n, k = won + lost, min(won, lost)
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
+
+
+def format_p(p: float) -> str:
+    """A p-value to two decimals, ``< 0.01`` below them (never a p that reads as zero).
+
+    Examples:
+        >>> format_p(mcnemar_exact(8, 3)), format_p(mcnemar_exact(82, 1))
+        ('0.23', '< 0.01')
+    """
+    return "< 0.01" if p < 0.005 else f"{p:.2f}"
 
 
 def paired_differences(

@@ -51,7 +51,7 @@ from envs.benchmark import scored
 from envs.push import block_success
 from envs.registry import get_condition, get_task
 from sandwich_rl.evaluation import RecordStore
-from sandwich_rl.metrics import discordant, mcnemar_exact, mean_se, seed_differences
+from sandwich_rl.metrics import discordant, format_p, mcnemar_exact, mean_se, seed_differences
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -212,7 +212,8 @@ def success_count(out: dict) -> str:
 
 def paired_count(out: dict, base: dict) -> str:
     won, lost, n = discordant(out, base)
-    return f"+{won} / −{lost} of {n} (p = {mcnemar_exact(won, lost):.2f})"
+    p = format_p(mcnemar_exact(won, lost))
+    return f"+{won} / −{lost} of {n} (p {p if p.startswith('<') else '= ' + p})"
 
 
 def markdown(rows: list[dict]) -> str:

@@ -504,3 +504,11 @@ def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_ex
     assert run["episodes"][1]["success"] and run["episodes"][1]["cycles"] == 1  # the goal is the start
     with pytest.raises(SystemExit, match="no episode records"):
         main(["--pairs", str(tmp_path / "none.jsonl"), "--data", str(out), "--heldout", str(expert)])
+
+
+def test_ladder_paired_count_never_prints_a_p_that_reads_as_zero():
+    from scripts.tools.ladder import paired_count
+
+    base = {e: False for e in range(12)}
+    assert paired_count({e: True for e in range(12)}, base) == "+12 / −0 of 12 (p < 0.01)"
+    assert paired_count({0: True, 1: True, **{e: False for e in range(2, 12)}}, base) == "+2 / −0 of 12 (p = 0.50)"
