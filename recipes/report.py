@@ -504,10 +504,15 @@ def main(argv=None):
 
     # ---- aggregate ----
     # push records hold AdaJEPA's test as success; those written before it are re-scored from their states
-    records = [scored(r) for run in args.runs for r in RecordStore(run).load()
+    held = [r for run in args.runs for r in RecordStore(run).load()]
+    if not held:
+        raise SystemExit(f"no episode records under {[str(r) for r in args.runs]}")
+    records = [scored(r) for r in held
                if (args.arms is None or r["arm"] in args.arms) and (args.seeds is None or r["seed"] in args.seeds)]
     if not records:
-        raise SystemExit(f"no episode records under {[str(r) for r in args.runs]}")
+        raise SystemExit(f"no episode records of arms {args.arms or 'any'} and seeds {args.seeds or 'any'} under "
+                         f"{[str(r) for r in args.runs]}: they hold arms {sorted({r['arm'] for r in held})}, "
+                         f"seeds {sorted({r['seed'] for r in held})}")
     present = {r["condition"] for r in records}
     arms_present = {r["arm"] for r in records}
     arms = [a for a in ARM_ORDER if a in arms_present]

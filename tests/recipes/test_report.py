@@ -3,6 +3,8 @@ import runpy
 import sys
 from pathlib import Path
 
+import pytest
+
 from sandwich_rl.evaluation import RecordStore
 
 SCRIPT = Path(__file__).resolve().parents[2] / "recipes" / "report.py"
@@ -92,6 +94,10 @@ def test_an_interim_report_marks_the_cells_still_running(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--seeds", "0", "--out", str(tmp_path / "z")])
     runpy.run_path(str(SCRIPT), run_name="__main__")
     assert "**Interim:** 3 of the 4 episodes the grids plan." in (tmp_path / "z" / "report.md").read_text()
+    # a filter that leaves nothing says what the runs do hold
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--seeds", "7", "--out", str(tmp_path / "n")])
+    with pytest.raises(SystemExit, match=r"seeds \[7\] under .*: they hold arms \['frozen', 'sandwich'\], seeds \[0, 1\]"):
+        runpy.run_path(str(SCRIPT), run_name="__main__")
 
 
 def test_push_records_of_the_old_block_only_test_are_rescored_and_shown_under_both(tmp_path, monkeypatch):
