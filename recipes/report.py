@@ -553,8 +553,10 @@ def main(argv=None):
         lines += table(stats, {"other": others}, arms, paper, "Other conditions", partial) + [""]
         lines += rescaled_note(others, paper)
     if "sandwich" in arms:
+        # each compound shift is a claim of its own (Table II), so it has its own row after their pool
+        each = {c: [c] for c in compound} if len(compound) > 1 else {}
         subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
-                   f"Compound ({len(compound)})": compound, f"Cube ({len(cube)})": cube, "Other": others}
+                   f"Compound ({len(compound)})": compound, **each, f"Cube ({len(cube)})": cube, "Other": others}
         lines += paired_table(records, subsets, arms) + [""]
         lines += paired_episodes_table(records, subsets, arms) + [""]
         if primary:

@@ -167,6 +167,12 @@ def test_compound_shifts_at_the_papers_blur_scale_are_table_ii_rows_with_the_pap
     # by episode (damping d, density D; seed, episode): Ours beats Frozen on d00, d01, D11 and loses none;
     # it beats predfirst on d01, d10, D00, D10, D11 and loses none. McNemar: 2 / 2^3, 2 / 2^5
     assert "| Compound (2) | +3 / −0 of 8 (0.25) | +5 / −0 of 8 (0.06) |" in report
+    # and each compound shift on a row of its own after their pool: damping d00, d01 won against Frozen;
+    # density D11; per seed, damping 100 - 0 and 50 - 50, density 50 - 50 and 100 - 50
+    assert "| medium_maze/blur0.57+damping50x | +2 / −0 of 4 (0.50) |" in report
+    assert "| medium_maze/blur0.57+density10x | +1 / −0 of 4 (1.00) |" in report
+    assert "| medium_maze/blur0.57+damping50x | +50.0 ± 50.0 |" in report
+    assert "| medium_maze/blur0.57+density10x | +25.0 ± 25.0 |" in report
     # averages: Sandwich 75.0, Frozen 37.5, predfirst 12.5; the paper's rows: 53.2 / 42.8 and 53.2 / 46.6
     assert "- compound: Sandwich ÷ Frozen = 2.00 over 2 conditions (the paper on the same rows: 1.24)" in report
     assert "- compound: Sandwich ÷ best AdaJEPA arm = 6.00 over 2 conditions (the paper: 1.14)" in report
