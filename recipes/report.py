@@ -86,6 +86,16 @@ def fmt_pairs(ours: dict, theirs: dict) -> str:
     return f"+{won} / −{lost} of {pairs} ({format_p(mcnemar_exact(won, lost))})" if pairs else "–"
 
 
+def core_time(seconds: float) -> str:
+    """Core time in the unit that keeps it readable: core-hours from one hour up, core-minutes below.
+
+    Examples:
+        >>> core_time(55_800), core_time(104)
+        ('15.5 core-hours', '1.7 core-minutes')
+    """
+    return f"{seconds / 3600:.1f} core-hours" if seconds >= 3600 else f"{seconds / 60:.1f} core-minutes"
+
+
 def planned_episodes(runs, seeds=None):
     """``(condition, arm) -> episodes`` that the runs' ``grid.json`` files plan (empty without them),
     over ``seeds`` only when given."""
@@ -592,7 +602,7 @@ def main(argv=None):
     wall = [r["wall_time"] for r in records]
     lines += [f"Cycles used per episode: mean {mean_std(cycles)[0]:.1f}; "
               f"adaptation steps skipped (non-finite): {sum(r['skipped_steps'] for r in records)}; "
-              f"wall time per episode: mean {mean_std(wall)[0]:.1f} s, {sum(wall) / 3600:.1f} core-hours in all.", ""]
+              f"wall time per episode: mean {mean_std(wall)[0]:.1f} s, {core_time(sum(wall))} in all.", ""]
     lines += (["![ours beside the paper, by shift type](benchmark.png)", ""] if primary or compound else [])
     lines += ["![success](success.png)", "", "![prediction error](prediction_error.png)", "",
               "![trajectories](trajectories.png)", ""]
