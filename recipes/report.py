@@ -120,13 +120,21 @@ def partial_cells(records, planned):
     return {k: (done[k], n) for k, n in planned.items() if 0 < done[k] < n}
 
 
+def best_mean(cells: dict):
+    """The mean to set in bold among ``arm -> (mean, std, seeds)`` cells: the highest, or ``None``
+    where fewer than two means differ (nothing is best)."""
+    means = {c[0] for c in cells.values() if c}
+    return max(means) if len(means) > 1 else None
+
+
 def success_rows(stats, conditions, arms, paper, partial=None):
-    """Markdown rows ``condition | arm ... | Δ | paper`` with the best arm in bold."""
+    """Markdown rows ``condition | arm ... | Δ | paper`` with the best arm in bold (every arm that
+    ties for it; none where all the arms tie or one arm is shown, as nothing is best)."""
     partial = partial or {}
     lines = []
     for cond in conditions:
         cells = {a: stats.get((cond, a)) for a in arms}
-        best = max((c[0] for c in cells.values() if c), default=None)
+        best = best_mean(cells)
         row = [cond] + [fmt(cells[a], bold=cells[a] is not None and cells[a][0] == best, partial=partial.get((cond, a)))
                         for a in arms]
         if cells.get("sandwich") and cells.get("frozen"):
@@ -354,7 +362,7 @@ def latex_table(stats, conditions, arms, caption):
            r"\toprule", "Condition & " + " & ".join(SHORT.get(a, a) for a in arms) + r" & $\Delta$ \\", r"\midrule"]
     for cond in conditions:
         cells = {a: stats.get((cond, a)) for a in arms}
-        best = max((c[0] for c in cells.values() if c), default=None)
+        best = best_mean(cells)
         row = []
         for a in arms:
             c = cells[a]

@@ -86,6 +86,7 @@ def test_an_interim_report_marks_the_cells_still_running(tmp_path, monkeypatch):
     runpy.run_path(str(SCRIPT), run_name="__main__")
     report = (tmp_path / "f" / "report.md").read_text()
     assert "4 episodes; seeds [0, 1]; arms ['frozen']" in report and "Interim" not in report
+    assert "| pusht/kv2x | 100.0 ± 0.0 | – |" in report  # one arm: nothing is best, nothing bold
     # --seeds reports those seeds alone, and what the grid plans for them
     monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--seeds", "1", "--arms", "frozen",
                                       "--out", str(tmp_path / "s")])
@@ -114,7 +115,7 @@ def test_push_records_of_the_old_block_only_test_are_rescored_and_shown_under_bo
     monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
     runpy.run_path(str(SCRIPT), run_name="__main__")
     report = (tmp_path / "report" / "report.md").read_text()
-    assert "| pusht/none | **25.0** |" in report  # AdaJEPA's test re-scored: only episode 0
+    assert "| pusht/none | 25.0 |" in report  # AdaJEPA's test re-scored: only episode 0; one arm, none bold
     assert "4 of these 4 episodes were recorded while the block-only test" in report and "lower bound" in report
     block = report.split("### Push conditions under the block-only test")[1]
     assert "| pusht/none | 50.0 |" in block  # the block-only test, as recorded
@@ -177,3 +178,13 @@ def test_compound_shifts_at_the_papers_blur_scale_are_table_ii_rows_with_the_pap
     # averages: Sandwich 75.0, Frozen 37.5, predfirst 12.5; the paper's rows: 53.2 / 42.8 and 53.2 / 46.6
     assert "- compound: Sandwich ÷ Frozen = 2.00 over 2 conditions (the paper on the same rows: 1.24)" in report
     assert "- compound: Sandwich ÷ best AdaJEPA arm = 6.00 over 2 conditions (the paper: 1.14)" in report
+
+
+def test_the_best_arm_is_bold_with_its_ties_and_a_row_where_all_tie_has_none():
+    success_rows = runpy.run_path(str(SCRIPT))["success_rows"]
+    stats = {("pusht/none", "frozen"): (0.0, 0.0, 2), ("pusht/none", "sandwich"): (0.0, 0.0, 2),
+             ("pusht/kv2x", "frozen"): (40.0, 5.0, 2), ("pusht/kv2x", "predfirst"): (60.0, 5.0, 2),
+             ("pusht/kv2x", "sandwich"): (60.0, 0.0, 2)}
+    none, kv = success_rows(stats, ["pusht/none", "pusht/kv2x"], ["frozen", "predfirst", "sandwich"], {})
+    assert none == "| pusht/none | 0.0 ± 0.0 | – | 0.0 ± 0.0 | +0.0 | – |"
+    assert kv == "| pusht/kv2x | 40.0 ± 5.0 | **60.0 ± 5.0** | **60.0 ± 0.0** | +20.0 | – |"
