@@ -71,14 +71,20 @@ def mcnemar_exact(won: int, lost: int) -> float:
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
 
 
-def format_p(p: float) -> str:
-    """A p-value to two decimals, ``< 0.01`` below them (never a p that reads as zero).
+def format_p(p: float, name: str = "") -> str:
+    """A p-value to two decimals, ``< 0.01`` below them (never a p that reads as zero); with a
+    ``name``, as a statement (``p = 0.23``, ``p < 0.01``).
 
     Examples:
         >>> format_p(mcnemar_exact(8, 3)), format_p(mcnemar_exact(82, 1))
         ('0.23', '< 0.01')
+        >>> format_p(mcnemar_exact(8, 3), "p"), format_p(mcnemar_exact(82, 1), "p")
+        ('p = 0.23', 'p < 0.01')
     """
-    return "< 0.01" if p < 0.005 else f"{p:.2f}"
+    relation, value = ("<", "0.01") if p < 0.005 else ("=", f"{p:.2f}")
+    if not name:
+        return f"< {value}" if relation == "<" else value
+    return f"{name} {relation} {value}"
 
 
 def paired_differences(

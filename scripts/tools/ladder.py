@@ -212,8 +212,7 @@ def success_count(out: dict) -> str:
 
 def paired_count(out: dict, base: dict) -> str:
     won, lost, n = discordant(out, base)
-    p = format_p(mcnemar_exact(won, lost))
-    return f"+{won} / −{lost} of {n} (p {p if p.startswith('<') else '= ' + p})"
+    return f"+{won} / −{lost} of {n} ({format_p(mcnemar_exact(won, lost), 'p')})"
 
 
 def markdown(rows: list[dict]) -> str:
