@@ -28,6 +28,16 @@ key                 shape        dtype     meaning
 ``layout``          ()           int64     maze: layout index in the env's list; push: index in ``SHAPES``
 ==================  ===========  ========  ==================================================
 
+Before any trajectory is played the disk the remaining rows need is estimated (:func:`row_bytes`;
+a 64 px push row is 12.4 kB, so 50,000 trajectories of 20 blocks are ~13 GB) and a file system
+without it is refused; a directory that holds a collection of another configuration is refused
+naming the settings that differ, and one of the same configuration resumes.
+
+A collection of 10⁶ blocks is grown side by side, one command per core, each its own ``--seed``
+and ``--out`` (e.g. ``--episodes 12000 --seed 1`` and ``--episodes 36000 --seed 2`` beside a
+``--seed 0`` collection); ``recipes/pretrain.py --extra-data`` and the state reference
+(``scripts.diagnostics.oracle_planning --data A B C``) read them together, row by row from disk.
+
 So ``SliceSampler(slice_len=K + 1, traj_key="episode")`` gives windows of ``K + 1`` frames that
 never cross trajectories. Trajectory ``i`` draws everything from ``numpy.random.default_rng((seed,
 i))``, and the held-out ids from ``default_rng(seed)``; an interrupted run restarted with the same
@@ -67,6 +77,7 @@ import contextlib
 import functools
 import json
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -139,6 +150,47 @@ def planner_player(checkpoint: Path, goals: Path, task: str, image_size: int):
         )
 
     return play
+
+
+DISK_MARGIN = 1.05  # the storage's metadata and the file system's own blocks, over the rows' bytes
+
+
+def row_bytes(env, image_size: int, planner: bool = False) -> int:
+    """Bytes one stored row of ``env``'s trajectories takes on disk (the keys of the module
+    docstring, as the memory-mapped storage holds them; ``planner``: and ``planner_success``).
+
+    Examples:
+        >>> from envs.push import PushEnv
+        >>> row_bytes(PushEnv(), 64)  # 64 x 64 x 3 frame, 4 + 7 + 10 floats, a bool, three int64
+        12397
+    """
+    floats = np.asarray(env.proprio()).size + np.asarray(env.get_state()).size + 5 * 2
+    return image_size * image_size * 3 + 4 * floats + 1 + 3 * 8 + int(planner)
+
+
+def check_disk(out: Path, need: int, trajectories: int) -> None:
+    """Refuses, before any trajectory is played, a collection whose ``need`` bytes (times
+    :data:`DISK_MARGIN`) do not fit on the file system of ``out``; logs the estimate otherwise."""
+    need_mb, free_mb = need * DISK_MARGIN / 2**20, shutil.disk_usage(out).free / 2**20
+    if need_mb > free_mb:
+        raise SystemExit(f"{out}: {trajectories} more trajectories need about {need_mb:,.0f} MiB on disk and its "
+                         f"file system has {free_mb:,.0f} MiB free: free some space, collect fewer --episodes, "
+                         "or collect into another --out (several collections train together)")
+    log.info("%d trajectories to collect: about %s MiB on disk (%s MiB free)", trajectories,
+             f"{need_mb:,.0f}", f"{free_mb:,.0f}")
+
+
+def config_difference(stored: dict, given: dict) -> str:
+    """The settings in which a stored collection's configuration and the given one differ.
+
+    Examples:
+        >>> config_difference({"seed": 0, "episodes": 10}, {"seed": 1, "episodes": 10, "push_speed": [3, 40]})
+        'seed 0 (now 1), push_speed not given (now [3, 40])'
+    """
+    shown = lambda d, k: repr(d[k]) if isinstance(d.get(k), str) else str(d[k]) if k in d else "not given"  # noqa: E731
+    return ", ".join(f"{k} {shown(stored, k)} (now {shown(given, k)})"
+                     for k in dict.fromkeys([*stored, *given]) if stored.get(k, None) != given.get(k, None)
+                     or (k in stored) != (k in given))
 
 
 def _make_buffer(path: Path, capacity: int) -> ReplayBuffer:
@@ -278,7 +330,8 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
     if progress_path.exists():
         progress = json.loads(progress_path.read_text())
         if progress["config"] != config:
-            raise ValueError(f"{args.out} holds a run with another config: {progress['config']}")
+            raise SystemExit(f"{args.out} holds a collection of another configuration ({config_difference(progress['config'], config)}): "
+                             "give the same arguments to resume it, or another --out")
         completed = progress["completed"]
         for split, rb in buffers.items():
             done_here = sum((i in heldout_ids) == (split == "heldout") for i in range(completed))
@@ -298,6 +351,9 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
         tmp = progress_path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"config": config, "completed": n_done}))
         tmp.replace(progress_path)
+
+    need = (args.episodes - completed) * rows_per_traj * row_bytes(envs[0], args.image_size, play is not None)
+    check_disk(args.out, need, args.episodes - completed)
 
     # ---- loop ----
     start_time, blocks, solved = time.perf_counter(), 0, 0

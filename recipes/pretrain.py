@@ -96,6 +96,11 @@ def parse_args(argv=None):
     p.add_argument("--freeze-encoder", action="store_true",
                    help="keep the image encoder as initialised (--init-from) and train the rest on its "
                         "latents, each frame encoded once")
+    p.add_argument("--extra-data", type=Path, nargs="+", default=None, metavar="BUFFER",
+                   help="more collections of --data's task and frames, trained on as one collection with it "
+                        "(windows drawn in proportion to their rows; e.g. collections grown side by side, one per "
+                        "core); needs --freeze-encoder: their frames are encoded once and held as latents, the "
+                        "frames themselves stay on disk")
     p.add_argument("--mix-data", type=Path, nargs="+", default=None, metavar="BUFFER",
                    help="more buffers of the same task (e.g. the planner's own trajectories, "
                         "recipes/collect.py --planner) that give --mix-fraction of every batch's windows")
@@ -161,13 +166,27 @@ def sample_windows(buffer, length, extra=(), mix=None):
 
 @torch.no_grad()
 def encoded_buffer(buffer, model, windows: int, length: int, extra=(), chunk: int = 1024) -> ReplayBuffer:
-    """An in-memory copy of a trajectory buffer with each frame's pixels replaced by the frozen
-    image encoder's ``z_v`` (encoded once, in chunks), sampled in windows of ``length`` frames."""
-    n = len(buffer)
-    rows = read_rows(buffer, ["proprio", "action", "episode", *extra])
-    rows["z_v"] = torch.cat([model.image_encoder(read_rows(buffer, ["pixels"], torch.arange(i, min(i + chunk, n)))["pixels"])
-                             for i in range(0, n, chunk)])
-    out = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SliceSampler(slice_len=length, traj_key="episode"),
+    """An in-memory copy of a trajectory buffer (or of several, pooled) with each frame's pixels
+    replaced by the frozen image encoder's ``z_v`` (encoded once, in chunks read from disk),
+    sampled in windows of ``length`` frames. Pooled buffers' trajectory ids are offset so that
+    no two trajectories share one."""
+    buffers = buffer if isinstance(buffer, (list, tuple)) else [buffer]
+    parts, offset = [], 0
+    bar = tqdm(total=sum(len(rb) for rb in buffers), desc="encode frames", unit="frame", unit_scale=True)
+    for rb in buffers:
+        n = len(rb)
+        rows = read_rows(rb, ["proprio", "action", "episode", *extra])
+        latents = []
+        for i in range(0, n, chunk):
+            latents.append(model.image_encoder(read_rows(rb, ["pixels"], torch.arange(i, min(i + chunk, n)))["pixels"]))
+            bar.update(len(latents[-1]))
+        rows["z_v"] = torch.cat(latents)
+        rows["episode"] = rows["episode"] + offset
+        offset = int(rows["episode"].max()) + 1
+        parts.append(rows)
+    bar.close()
+    rows = torch.cat(parts) if len(parts) > 1 else parts[0]
+    out = ReplayBuffer(storage=LazyTensorStorage(len(rows)), sampler=SliceSampler(slice_len=length, traj_key="episode"),
                        batch_size=windows * length)
     out.extend(rows)
     return out
@@ -359,6 +378,17 @@ def _pretrain(args, argv):
                for d in args.mix_data or []]
     train_rb = buffer(args.data, SliceSampler(slice_len=length, traj_key="episode"),
                       (args.batch_size - n_mix * len(mix_rbs)) * length)
+    extra_rbs = [buffer(d) for d in args.extra_data or []]
+    if extra_rbs and not args.freeze_encoder:
+        raise SystemExit("--extra-data pools collections as the latents of a frozen encoder: give --freeze-encoder "
+                         "(an encoder trains on --data's frames alone)")
+    for d, rb in zip(args.extra_data or [], extra_rbs):
+        mine, theirs = collect_config(args.data), collect_config(d)
+        differ = [k for k in ("task", "condition", "image_size") if mine.get(k) != theirs.get(k)]
+        if differ or rb.storage[0]["pixels"].shape != train_rb.storage[0]["pixels"].shape:
+            raise SystemExit(f"--extra-data {d}: another collection than --data {args.data} ("
+                             + ", ".join(f"{k} {theirs.get(k)!r}, not {mine.get(k)!r}" for k in differ or ["frames"])
+                             + "): pool collections of one task and frame size")
     val_rb = buffer(args.data / "heldout", SliceSampler(slice_len=length, traj_key="episode"), args.val_windows * length)
     goal_rb = val_rb
     if args.goal_data is not None:
@@ -413,7 +443,7 @@ def _pretrain(args, argv):
         model.image_encoder.requires_grad_(False)
         extra = [args.vcreg_groups] if args.vcreg_groups else []
         log.info("encoding every frame once with the frozen image encoder")
-        train_rb = encoded_buffer(train_rb, model, train_rb.batch_size // length, length, extra)
+        train_rb = encoded_buffer([train_rb, *extra_rbs], model, train_rb.batch_size // length, length, extra)
         val_rb = encoded_buffer(val_rb, model, args.val_windows, length)
         mix_rbs = [encoded_buffer(rb, model, rb.batch_size // length, length, extra) for rb in mix_rbs]
     trained = nn.ModuleList([model] + ([decoder] if decoder is not None else []))
@@ -511,6 +541,7 @@ def _pretrain(args, argv):
     last_train = [r["pred"] for r in rows if "pred" in r][-20:]
     metadata = {
         "data": str(args.data),
+        **({"extra_data": [str(d) for d in args.extra_data]} if args.extra_data else {}),
         "train_rows": len(train_rb),
         "heldout_rows": len(val_rb),
         "steps": args.steps,

@@ -348,15 +348,13 @@ def build_policy(arm, settings: EvalSettings, seed: int, planning: dict | None =
         (16, 3, 'all')
     """
     settings = settings.resolve()
+    search = dict(num_candidates=settings.num_candidates, top_k=settings.top_k, optim_steps=settings.optim_steps,
+                  horizon=settings.horizon)  # the preset's CEM, which ``planning`` may override (a stronger search)
     planner = LatentCEMPlanner(
         arm.model,
-        num_candidates=settings.num_candidates,
-        top_k=settings.top_k,
-        optim_steps=settings.optim_steps,
-        horizon=settings.horizon,
         autocast_dtype=settings.autocast_dtype,
         compile=settings.planning_compile,
-        **{**(planning or {}), **dict(settings.planning)},
+        **{**search, **(planning or {}), **dict(settings.planning)},
     )
     adapter = TestTimeAdapter(arm, reset=settings.reset, update=settings.online)
     return AdaptivePlanningPolicy(planner, adapter, seed=seed)

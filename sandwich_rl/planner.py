@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 
 import torch
@@ -13,9 +14,86 @@ from torchrl.modules.planners import MPCPlannerBase
 
 from sandwich_rl.world_model import JEPAWorldModel, check_finite, device_of
 
-__all__ = ["LatentCEMPlanner", "COSTS"]
+__all__ = ["LatentCEMPlanner", "COSTS", "PLAN_FROM", "ICEM", "colored_noise", "plan_noise", "population_sizes"]
 
 COSTS = ("all", "terminal", "staged")
+PLAN_FROM = ("mean", "best")  # what a cycle returns: the final CEM mean, or the cheapest candidate it scored
+# iCEM's pieces at the settings of Pinneri et al. (CoRL 2020, arXiv 2008.06389): colored noise of
+# exponent 2, 30% of the elites kept within and across cycles, a population shrinking by 1.25 per
+# iteration, the best candidate executed. Passed as planner keywords (``--planning`` of the grid).
+ICEM = {"noise_beta": 2.0, "keep_elites": 0.3, "shift_elites": True, "population_decay": 1.25, "plan_from": "best"}
+
+
+def colored_noise(beta: float, shape: tuple[int, ...], randn) -> torch.Tensor:
+    """Gaussian noise ``shape`` whose power spectrum along the last dimension falls as ``f^-beta``,
+    each sample of unit variance in expectation (Timmer & König's method, as iCEM samples).
+
+    ``randn(*size)`` draws standard normals (a seeded generator's), so the noise is reproducible
+    and ``beta = 0`` is that draw itself: white noise, exactly.
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> white = colored_noise(0.0, (2, 25), lambda *s: torch.randn(*s, generator=g))
+        >>> torch.equal(white, torch.randn(2, 25, generator=torch.Generator().manual_seed(0)))
+        True
+        >>> pink = colored_noise(2.0, (4000, 25), lambda *s: torch.randn(*s, generator=g))
+        >>> round(float(pink.var()), 1)
+        1.0
+    """
+    if beta < 0 or not math.isfinite(beta):
+        raise ValueError(f"noise_beta must be a finite number >= 0, got {beta}")
+    if beta == 0:
+        return randn(*shape)
+    steps = shape[-1]
+    freqs = torch.fft.rfftfreq(steps, dtype=torch.float64)
+    freqs[0] = 1.0 / steps  # the lowest frequency stands in for 0 (no infinite power at DC)
+    scale = freqs.pow(-beta / 2.0)
+    real, imag = randn(*shape[:-1], 2, len(freqs)).to(torch.float64).unbind(-2)
+    real, imag = real * scale, imag * scale
+    imag[..., 0] = 0.0  # the DC and (even length) Nyquist terms of a real signal are real
+    real[..., 0] *= math.sqrt(2.0)
+    if steps % 2 == 0:
+        imag[..., -1] = 0.0
+        real[..., -1] *= math.sqrt(2.0)
+    # the expected variance of the signal this spectrum makes, to normalise it to one
+    power = scale.pow(2)
+    power[1: -1 if steps % 2 == 0 else None] *= 2.0
+    sigma = math.sqrt(float(power.sum()) * 2.0) / steps
+    noise = torch.fft.irfft(torch.complex(real, imag), n=steps) / sigma
+    return noise.to(torch.get_default_dtype())
+
+
+def plan_noise(beta: float, count: int, horizon: int, block_shape: tuple[int, int], randn) -> torch.Tensor:
+    """CEM's noise for ``count`` plans ``(count, horizon, frameskip, action_dim)``: white for
+    ``beta = 0`` (the draw ``randn(count, horizon, frameskip, action_dim)``, as the paper's CEM
+    samples), else :func:`colored_noise` over the plan's ``horizon * frameskip`` low-level steps,
+    each action dimension its own signal (temporally correlated within a plan, not across dimensions).
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> plan_noise(1.0, 8, 5, (5, 2), lambda *s: torch.randn(*s, generator=g)).shape
+        torch.Size([8, 5, 5, 2])
+    """
+    frameskip, action_dim = block_shape
+    if beta == 0:
+        return randn(count, horizon, frameskip, action_dim)
+    noise = colored_noise(beta, (count, action_dim, horizon * frameskip), randn)
+    return noise.transpose(1, 2).reshape(count, horizon, frameskip, action_dim)
+
+
+def population_sizes(num_candidates: int, top_k: int, iterations: int, decay: float = 1.0) -> list[int]:
+    """Candidates per CEM iteration: ``num_candidates`` shrunk by ``decay`` each iteration, never
+    below ``2 * top_k`` (iCEM's schedule; ``decay = 1`` keeps the population, as the paper's CEM).
+
+    Examples:
+        >>> population_sizes(200, 30, 5, decay=1.25)
+        [200, 160, 128, 102, 82]
+        >>> population_sizes(200, 30, 3)
+        [200, 200, 200]
+    """
+    if decay < 1 or not math.isfinite(decay):
+        raise ValueError(f"population_decay must be a finite number >= 1, got {decay}")
+    return [max(int(round(num_candidates * decay ** -i)), min(2 * top_k, num_candidates)) for i in range(iterations)]
 
 
 class _TaskSpecs(EnvBase):
@@ -78,6 +156,16 @@ class LatentCEMPlanner(MPCPlannerBase):
         proprio_weight: α, the weight of the proprio term.
         terminal_cycles: calls that use the terminal cost under ``"staged"``.
         warm_start: reuse the previous plan as the initial mean.
+        noise_beta: exponent of the candidates' noise spectrum over a plan's low-level steps
+            (:func:`colored_noise`): 0 is white noise (the paper's CEM, exactly); iCEM uses 2-3.
+        keep_elites: fraction of the ``top_k`` elites carried into the next iteration in place
+            of the last samples (iCEM keeps 0.3; 0: none).
+        shift_elites: carry the last iteration's kept elites, shifted one block, into the next
+            cycle's first iteration (needs ``keep_elites``).
+        population_decay: candidates shrink by this factor each iteration, to no fewer than
+            ``2 top_k`` (:func:`population_sizes`; 1: a fixed population).
+        plan_from: ``"mean"`` returns the final CEM mean (the paper's CEM); ``"best"`` the cheapest
+            candidate scored in the cycle (iCEM). :data:`ICEM` holds the iCEM settings together.
         autocast_dtype: run the imagined rollouts under CPU autocast in this dtype (e.g.
             ``torch.bfloat16``; ``None``: full precision). Costs are compared in fp32.
         compile: run the imagined rollouts through :func:`torch.compile` (fixed shapes: one
@@ -112,6 +200,11 @@ class LatentCEMPlanner(MPCPlannerBase):
         proprio_weight: float = 0.0,
         terminal_cycles: int = 5,
         warm_start: bool = True,
+        noise_beta: float = 0.0,
+        keep_elites: float = 0.0,
+        shift_elites: bool = False,
+        population_decay: float = 1.0,
+        plan_from: str = "mean",
         autocast_dtype: torch.dtype | None = None,
         compile: bool = False,
         seed: int = 0,
@@ -126,6 +219,16 @@ class LatentCEMPlanner(MPCPlannerBase):
             raise ValueError(f"cost must be one of {COSTS}, got {cost!r}")
         if not 0 < top_k <= num_candidates:
             raise ValueError(f"need 0 < top_k <= num_candidates, got top_k={top_k}, num_candidates={num_candidates}")
+        if not (isinstance(noise_beta, (int, float)) and math.isfinite(noise_beta) and noise_beta >= 0):
+            raise ValueError(f"noise_beta must be a finite number >= 0 (0: white noise, the paper's CEM), got {noise_beta!r}")
+        if not (isinstance(keep_elites, (int, float)) and 0.0 <= keep_elites <= 1.0):
+            raise ValueError(f"keep_elites is the fraction of the top_k elites carried to the next iteration: it must "
+                             f"be in [0, 1], got {keep_elites!r}")
+        if shift_elites and not keep_elites:
+            raise ValueError("shift_elites carries the kept elites into the next cycle: it needs keep_elites > 0")
+        if plan_from not in PLAN_FROM:
+            raise ValueError(f"plan_from must be one of {PLAN_FROM}, got {plan_from!r}")
+        population_sizes(num_candidates, top_k, 1, population_decay)  # refuses a decay below 1
         self.keys = dict(
             pixels=pixels_key, proprio=proprio_key, goal_pixels=goal_pixels_key, goal_proprio=goal_proprio_key
         )
@@ -134,12 +237,15 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.num_candidates, self.top_k, self.optim_steps, self.horizon = num_candidates, top_k, optim_steps, horizon
         self.cost, self.proprio_weight, self.terminal_cycles = cost, proprio_weight, terminal_cycles
         self.warm_start = warm_start
+        self.noise_beta, self.keep_elites, self.shift_elites = float(noise_beta), float(keep_elites), shift_elites
+        self.population_decay, self.plan_from = float(population_decay), plan_from
         self.autocast_dtype = autocast_dtype
         self.compile = compile
         self._compiled = None  # (model, its compiled rollout)
         self.context_key = context_key
         self.generators = [torch.Generator().manual_seed(seed)]  # one per episode planned together
         self._plans: torch.Tensor | None = None  # (E, horizon, frameskip, action_in): the warm starts
+        self._elites: torch.Tensor | None = None  # (E, kept, horizon, ...) in planning units: shift_elites' memory
         self.cycle = 0
         self.last_costs = torch.full((1,), math.nan)  # per episode of the last cem() call: see last_cost
 
@@ -151,6 +257,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         sequential planner reset with that seed draws.
         """
         self._plans = None
+        self._elites = None
         self.cycle = 0
         if seeds is not None:
             self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
@@ -301,7 +408,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         Episodes that ended are simply left out of ``rows``.
         """
         mean = self.initial_means(None if self._plans is None else self._plans[rows], len(rows), z_v.device)
-        plans = self.cem(z_v, z_p, past_actions, goal_v, goal_p, mean, [self.generators[int(i)] for i in rows])
+        plans = self.cem(z_v, z_p, past_actions, goal_v, goal_p, mean, [self.generators[int(i)] for i in rows], rows)
         if self._plans is None:
             self._plans = torch.zeros(len(self.generators), *plans.shape[1:], device=plans.device)
         self._plans[rows] = plans
@@ -318,7 +425,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         return torch.cat([self.to_planning_units(plans[:, 1:]), pad], 1)
 
     def cem(self, z_v, z_p, past_actions, goal_v, goal_p, mean: torch.Tensor,
-            generators: list[torch.Generator]) -> torch.Tensor:
+            generators: list[torch.Generator], rows: torch.Tensor | None = None) -> torch.Tensor:
         """The CEM iterations for ``E = len(generators)`` episodes at once, with this planner's
         settings and cost; every episode's candidates share one predictor batch of ``E * N``.
 
@@ -329,15 +436,18 @@ class LatentCEMPlanner(MPCPlannerBase):
             mean: initial means ``(E, horizon, frameskip, action_in)`` in planning units.
             generators: episode ``i`` draws its noise from ``generators[i]`` (on the CPU, then
                 moved: the same noise on every device).
+            rows: which of the started episodes these are (their kept elites, with
+                ``shift_elites``); ``None``: no memory across calls.
 
         Returns:
-            The plans ``(E, horizon, frameskip, action_in)``, de-normalised and clipped; the cost
-            of each episode's cheapest candidate of the last iteration is left in
-            :attr:`last_costs` ``(E,)``. Updates neither the warm start nor the cycle count
+            The plans ``(E, horizon, frameskip, action_in)``, de-normalised and clipped: the final
+            mean, or with ``plan_from="best"`` the cheapest candidate scored in any iteration; the
+            cost of each episode's cheapest candidate of the last iteration (of any, with
+            ``"best"``) is left in :attr:`last_costs` ``(E,)``. Updates neither the warm start nor the cycle count
             (:meth:`optimize_episodes` does).
         """
         with torch.inference_mode(), self._low_precision_weights():
-            return self._cem(z_v, z_p, past_actions, goal_v, goal_p, mean, generators)
+            return self._cem(z_v, z_p, past_actions, goal_v, goal_p, mean, generators, rows)
 
     def _low_precision_weights(self):
         """Swaps in the predictor's matrices (``nn.Linear`` weights) cast once for this call.
@@ -391,7 +501,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         actions = torch.maximum(torch.minimum(loc + scale * units, high), low)
         return (actions - loc) / scale, actions
 
-    def _cem(self, z_v, z_p, past_actions, goal_v, goal_p, mean, generators) -> torch.Tensor:
+    def _cem(self, z_v, z_p, past_actions, goal_v, goal_p, mean, generators, rows=None) -> torch.Tensor:
         e, n, h = len(generators), self.num_candidates, self.horizon
         shape = self.action_spec.shape  # (frameskip, action_in)
         device = z_v.device
@@ -407,17 +517,64 @@ class LatentCEMPlanner(MPCPlannerBase):
         grouped = {"groups": e} if e > 1 else {}  # a one-episode model needs only rollout(z_v, z_p, z_a, h)
         pick = torch.arange(e, device=device)[:, None]
         rollout = self._rollout()
-        for _ in range(self.optim_steps):
-            noise = torch.stack([torch.randn(n, h, *shape, generator=g) for g in generators]).to(device)
+        kept = int(round(self.keep_elites * self.top_k))
+        carried = self._carried_elites(rows, e, device) if kept and self.shift_elites else None
+        best_cost = torch.full((e,), math.inf, device=device)
+        best_plan = mean.clone()
+        for n_i in population_sizes(n, self.top_k, self.optim_steps, self.population_decay):
+            draws = [plan_noise(self.noise_beta, n_i, h, shape, functools.partial(torch.randn, generator=g))
+                     for g in generators]
+            noise = torch.stack(draws).to(device)
             candidates = mean[:, None] + std[:, None] * noise  # (E, N, H, fs, ad); sample 0 is the mean
             candidates[:, 0] = mean
+            if carried is not None:  # elites of the last iteration (or cycle) take the last places
+                m = min(carried.shape[1], n_i - 1)
+                candidates[:, n_i - m:] = carried[:, :m]
             candidates, actions = self.to_actions(candidates)
-            z_a = torch.cat([past, self.model.encode_action_raw(actions.flatten(0, 1))], dim=1)  # (E N, T-1+H, Da)
+            rows_of = (lambda x: x) if n_i == n else (lambda x: _first_of_groups(x, e, n, n_i))  # noqa: E731
+            z_a = torch.cat([rows_of(past), self.model.encode_action_raw(actions.flatten(0, 1))], dim=1)  # (E N, T-1+H, Da)
             with autocast:
-                pred_v, pred_p = rollout(z_v, z_p, z_a, h, **grouped)
-            cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None, goal_v, goal_p)
-            best = torch.topk(cost.reshape(e, n), self.top_k, largest=False)
+                pred_v, pred_p = rollout(rows_of(z_v), rows_of(z_p), z_a, h, **grouped)
+            cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None,
+                                     rows_of(goal_v), rows_of(goal_p))
+            best = torch.topk(cost.reshape(e, n_i), self.top_k, largest=False)
             elites = candidates[pick, best.indices]
+            if self.plan_from == "best":  # no data-dependent indexing: any device, the meta one too
+                better = best.values[:, 0] < best_cost
+                best_cost = torch.where(better, best.values[:, 0], best_cost)
+                best_plan = torch.where(better.view(-1, *[1] * (best_plan.dim() - 1)), elites[:, 0], best_plan)
             mean, std = elites.mean(1), elites.std(1)
+            if kept:
+                carried = elites[:, :kept]
         self.last_costs = best.values[:, 0].float()  # (E,) the cheapest candidate of the last iteration
+        if kept and self.shift_elites:
+            self._remember_elites(rows, carried)
+        if self.plan_from == "best":
+            self.last_costs = best_cost.float()
+            return self.to_actions(best_plan)[1]
         return self.to_actions(mean)[1]
+
+    def _carried_elites(self, rows, e: int, device) -> torch.Tensor | None:
+        """The elites the last cycle kept for ``rows``, shifted one block and padded with the mean
+        block (zeros), to join this cycle's first iteration (None at an episode's first cycle)."""
+        if self._elites is None or rows is None:
+            return None
+        elites = self._elites[rows].to(device)
+        return torch.cat([elites[:, :, 1:], torch.zeros_like(elites[:, :, :1])], 2)
+
+    def _remember_elites(self, rows, elites: torch.Tensor) -> None:
+        if rows is None:
+            return
+        if self._elites is None:
+            self._elites = torch.zeros(len(self.generators), *elites.shape[1:], device=elites.device)
+        self._elites[rows] = elites
+
+
+def _first_of_groups(x: torch.Tensor | None, e: int, n: int, n_i: int) -> torch.Tensor | None:
+    """Rows ``(E * n, ...)`` grouped by episode → the first ``n_i`` of each group ``(E * n_i, ...)``
+    (a shrunk population's context; one episode's context broadcasts and is sliced alike)."""
+    if x is None:
+        return None
+    if x.shape[0] != e * n:  # one episode: (1, ...) contexts broadcast over the candidates
+        return x
+    return x.reshape(e, n, *x.shape[1:])[:, :n_i].flatten(0, 1)

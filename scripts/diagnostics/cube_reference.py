@@ -47,7 +47,7 @@ from sandwich_rl.data import load_buffer, trajectory_arrays
 from sandwich_rl.evaluation import RecordStore
 from scripts.diagnostics.cube_outcomes import IN_AIR, cube_place, lift_height
 from scripts.diagnostics.oracle_planning import (BLOCK, HORIZON, StateDynamics, cem_plan, fit_state_dynamics,
-                                                 receding_horizon, schedule_weights)
+                                                 receding_horizon, schedule_weights, search_settings)
 
 CENTRE, SCALE = np.array(TABLE_CENTRE), DM  # OGBench's state observation: positions about the table's centre, in dm
 SUCCESS_RADIUS = CubeEnv.success_radius  # m
@@ -255,9 +255,21 @@ def main(argv=None):
     parser.add_argument("--width", type=int, default=512, help="the state dynamics' hidden width")
     parser.add_argument("--cycles", type=int, default=20)
     parser.add_argument("--episodes", type=int, default=50, help="at most this many pairs per cell")
+    parser.add_argument("--search", type=json.loads, nargs="+", default=[{}], metavar="JSON",
+                        help="the planner's search in LatentCEMPlanner's keywords (default {}: the paper's CEM), e.g. "
+                             "'{\"noise_beta\": 2, \"keep_elites\": 0.3, \"shift_elites\": true, \"plan_from\": "
+                             "\"best\"}'; several: one run each (as oracle_planning --search)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the measurements and the per-episode outcomes here")
     args = parser.parse_args(argv)
+    searches = []
+    for search in args.search:
+        try:
+            if not isinstance(search, dict):
+                raise ValueError("give a JSON object of the planner's keywords")
+            searches.append((search, search_settings(search)))
+        except (TypeError, ValueError) as e:
+            parser.error(f"--search {json.dumps(search)}: {e}")
     torch.set_num_threads(1)
     pairs = read_pairs(args.pairs, args.episodes)
     if not pairs:
@@ -281,7 +293,7 @@ def main(argv=None):
               f"{e[f'cube_after_{HORIZON}{sub}']} / {e[f'cube_stays_after_{HORIZON}{sub}']}"
               for name, sub in (("all windows", ""), ("the cube moved 4 cm", "_moved"), ("lifted", "_lifted")))
           + f"; effector {e['effector_after_1']}, {e[f'effector_after_{HORIZON}']}", flush=True)
-    runs = [run_pairs(env, pairs, model, w, args, trajectories) for w in args.effector_weight]
+    runs = [run_pairs(env, pairs, model, w, args, trajectories, search) for search in searches for w in args.effector_weight]
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "data": data,
@@ -289,8 +301,10 @@ def main(argv=None):
                                         indent=1) + "\n")
 
 
-def run_pairs(env, pairs, model, effector_weight, args, trajectories) -> dict:
-    """Plays every pair with one cost; prints each episode and the totals, returns them."""
+def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}, {})) -> dict:
+    """Plays every pair with one cost and one ``search`` (the planner's keywords as given, and
+    ``search_settings`` of them); prints each episode and the totals, returns them."""
+    given, settings = search
     outcomes = []
     for record in pairs:
         start, goal = np.asarray(record["start_state"], float), np.asarray(record["goal_state"], float)
@@ -298,7 +312,7 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories) -> dict:
         cost = CubeReferenceCost(model, env_features(env), effector_weight, args.schedule)
         seed = args.seed + 1000 * record["seed"] + record["episode"]
         t0 = time.time()
-        out = reference_episode(env, start, goal, cost, cycles=args.cycles, seed=seed)
+        out = reference_episode(env, start, goal, cost, cycles=args.cycles, seed=seed, **settings)
         out.update(seed=record["seed"], episode=record["episode"], seconds=time.time() - t0,
                    kind=f"{cube_place(start[CUBE_QPOS][2])} -> {cube_place(goal[CUBE_QPOS][2])}",
                    recorded_success=bool(record["success"]))
@@ -331,7 +345,8 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories) -> dict:
               "seconds_per_failing_episode": float(np.mean(failing)) if failing else None,
               "cpu": torch.backends.cpu.get_cpu_capability()}
     n = totals["episodes"]
-    print(f"state reference of {args.data}, effector weight {effector_weight}, {args.schedule}: {totals['success']}/{n} "
+    print(f"state reference of {args.data}, effector weight {effector_weight}, {args.schedule}"
+          + (f", search {json.dumps(given)}" if given else "") + f": {totals['success']}/{n} "
           f"solved ({totals['success_within_10_cycles']}/{n} within 10 cycles), the cube lifted in {totals['lifted']}/{n}; "
           + ", ".join(f"{k} {v['success']}/{v['episodes']}" for k, v in sorted(kinds.items()))
           + f"; the recorded episodes: {totals['recorded_success']}/{n}", flush=True)
@@ -339,7 +354,8 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories) -> dict:
         print(f"expert's plans: {totals['expert_plan_played_success']}/{len(checked)} succeed played open loop, "
               f"{totals['expert_plan_cheaper_than_cem']}/{len(checked)} cheaper under the model than CEM's first plan",
               flush=True)
-    return {"effector_weight": effector_weight, "schedule": args.schedule, "totals": totals, "episodes": outcomes}
+    return {"effector_weight": effector_weight, "schedule": args.schedule, "search": given, "totals": totals,
+            "episodes": outcomes}
 
 
 if __name__ == "__main__":

@@ -133,15 +133,32 @@ def block_transitions(buffer_dir, features=push_row_features, keys=(), shape: st
     """Every (state, action block, next state) of a collected buffer, as ``features`` (a function
     of the buffer's rows, ``state`` and ``proprio`` and any other ``keys``, to ``(N, F)``; the push
     tasks' by default); with ``shape``, only those of that block (a PushObj buffer holds several:
-    the state has no shape, so a reference fitted on all of them would average their dynamics)."""
+    the state has no shape, so a reference fitted on all of them would average their dynamics).
+
+    ``buffer_dir`` may be a list of buffers (collections grown side by side, e.g. one per core):
+    their transitions are pooled. Only the keys named are read from disk, in chunks, so a buffer
+    of 10⁶ frames costs its states' memory, not its frames'.
+    """
+    dirs = [buffer_dir] if isinstance(buffer_dir, (str, Path)) else list(buffer_dir)
+    if not dirs:
+        raise ValueError("block_transitions needs at least one buffer")
+    parts = [_buffer_transitions(d, features, keys, shape) for d in dirs]
+    if shape is not None and not sum(len(x) for x, _, _ in parts):
+        raise ValueError(f"{', '.join(map(str, dirs))}: no block transitions of the shape {shape!r}")
+    return tuple(torch.cat(tensors) for tensors in zip(*parts))
+
+
+def _buffer_transitions(buffer_dir, features, keys, shape):
     rb = load_buffer(buffer_dir)
-    rows = read_rows(rb, ["state", "proprio", "action", "action_valid", "episode", *keys,
-                          *(["layout"] if shape is not None else [])])
+    wanted = ["state", "proprio", "action", "action_valid", "episode", *keys, *(["layout"] if shape is not None else [])]
+    missing = sorted(set(wanted) - set(rb.storage[0].keys()))
+    if missing:
+        raise ValueError(f"{buffer_dir}: its rows hold no {missing} (they hold {sorted(rb.storage[0].keys())}): the "
+                         "state reference learns from a buffer of recipes/collect.py, which records the simulator state")
+    rows = read_rows(rb, wanted)
     ok = rows["action_valid"][:-1] & (rows["episode"][:-1] == rows["episode"][1:])
     if shape is not None:
         ok &= rows["layout"][:-1] == SHAPES.index(shape)
-        if not ok.any():
-            raise ValueError(f"{buffer_dir}: no block transitions of the shape {shape!r}")
     feats = features(rows)
     return feats[:-1][ok], rows["action"][:-1][ok].float(), feats[1:][ok]
 
@@ -153,6 +170,7 @@ def fit_state_dynamics(buffer_dir, steps: int = 6000, batch: int = 512, seed: in
     torch.manual_seed(seed)
     x, a, y = block_transitions(buffer_dir, features, keys, shape)
     model = StateDynamics(width, x.shape[-1], a.shape[-1])
+    model.transitions = len(x)  # what it was fitted on, for its report
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     for _ in range(steps):
@@ -163,6 +181,38 @@ def fit_state_dynamics(buffer_dir, steps: int = 6000, batch: int = 512, seed: in
         opt.step()
         sched.step()
     return model.eval()
+
+
+def moving_windows(buffer, windows: int = 512, seed: int = 0, shape: str | None = None, length: int = HORIZON + 1):
+    """Up to ``windows`` windows ``(n, length)`` of a buffer's trajectories in which the block moves
+    (over 1 px from the first frame to the last; with ``shape``, of that block only), drawn with
+    ``seed``: the held-out windows on which the 5-block errors of the pushing docs are measured."""
+    from torchrl.data.replay_buffers import SliceSampler
+
+    rb = load_buffer(buffer, SliceSampler(slice_len=length, traj_key="episode"), 2 * windows * length)
+    torch.manual_seed(seed)
+    batch = rb.sample().reshape(-1, length)
+    keep = (batch["state"][:, -1, 2:4] - batch["state"][:, 0, 2:4]).norm(dim=-1) > 1.0
+    if shape is not None:
+        keep &= batch["layout"][:, 0] == SHAPES.index(shape)
+    batch = batch[keep][:windows]
+    if batch.shape[0] == 0:
+        raise ValueError(f"{buffer}: no held-out window in which the {shape or ''} block moves".replace("  ", " "))
+    return batch
+
+
+def heldout_errors(dynamics: StateDynamics, buffer, windows: int = 512, seed: int = 0, shape: str | None = None) -> dict:
+    """The state reference's open-loop error after 5 blocks on :func:`moving_windows` of a held-out
+    buffer: medians of the block's position error and the pusher's (px)."""
+    batch = moving_windows(buffer, windows, seed, shape)
+    with torch.no_grad():
+        pred = dynamics.rollout(state_features(batch["state"][:, 0].double()).float(),
+                                batch["action"][:, :HORIZON].float())[:, -1].double()
+    true = state_features(batch["state"][:, -1].double())
+    block = (feature_positions(pred) - feature_positions(true)).norm(dim=-1)
+    agent = (feature_pixels(pred[:, 0:2]) - feature_pixels(true[:, 0:2])).norm(dim=-1)
+    return {"windows": int(batch.shape[0]), "block_px": float(np.median(block.numpy())),
+            "agent_px": float(np.median(agent.numpy()))}
 
 
 def block_pose_errors(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -266,18 +316,74 @@ class LatentCost:
         return cost.numpy()
 
 
+SEARCH_KEYS = ("num_candidates", "top_k", "optim_steps", "noise_beta", "keep_elites", "shift_elites",
+               "population_decay", "plan_from")  # LatentCEMPlanner's names for the search's settings
+
+
+def search_settings(search: dict | None) -> dict:
+    """A search given with :class:`~sandwich_rl.LatentCEMPlanner`'s keywords (``num_candidates``,
+    ``top_k``, ``optim_steps`` and the iCEM pieces, e.g. :data:`sandwich_rl.planner.ICEM`) → the
+    keywords of :func:`cem_plan`; the paper's CEM (200 / 30 / 10, white noise) where not given.
+    Refuses an unknown setting, or a value the planner refuses, naming it.
+
+    Examples:
+        >>> search_settings({"num_candidates": 300, "optim_steps": 30})["iterations"]
+        30
+    """
+    search = dict(search or {})
+    unknown = sorted(set(search) - set(SEARCH_KEYS))
+    if unknown:
+        raise ValueError(f"unknown search setting(s) {unknown}: the search takes {list(SEARCH_KEYS)}")
+    from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
+
+    LatentCEMPlanner(JEPAWorldModel("tiny"), **search)  # the planner's own checks, word for word
+    out = {"candidates": search.pop("num_candidates", 200), "elites": search.pop("top_k", 30),
+           "iterations": search.pop("optim_steps", 10)}
+    return {**out, **search}
+
+
 def cem_plan(cost, mean: np.ndarray, rng: np.random.Generator, *, candidates=200, elites=30, iterations=10,
-             cycle: int = 1) -> np.ndarray:
+             cycle: int = 1, noise_beta: float = 0.0, keep_elites: float = 0.0, shift_elites: bool = False,
+             population_decay: float = 1.0, plan_from: str = "mean", memory: dict | None = None) -> np.ndarray:
     """One cycle of the evaluation's CEM around ``mean`` ``(H, 5, A)``: ``iterations`` refits of a
     Gaussian whose std starts at 1, the samples clipped to [-1, 1], sample 0 the mean; ``cost(plans
-    (N, H, 5, A), cycle) -> (N,)``. Returns the final mean."""
+    (N, H, 5, A), cycle) -> (N,)``. Returns the final mean (``plan_from="best"``: the cheapest plan
+    scored).
+
+    The iCEM pieces are :class:`~sandwich_rl.LatentCEMPlanner`'s, with its names: colored noise
+    (``noise_beta``, :func:`~sandwich_rl.planner.plan_noise`; 0 draws ``rng.normal`` as before),
+    ``keep_elites`` (a fraction of the elites in the next iteration's last places), ``shift_elites``
+    (the kept elites carried, shifted one block, into the next cycle through ``memory``, a dict
+    the episode keeps), ``population_decay`` (:func:`~sandwich_rl.planner.population_sizes`).
+    """
+    from sandwich_rl.planner import plan_noise, population_sizes
+
     std = np.ones_like(mean)
-    for _ in range(iterations):
-        plans = np.clip(mean + std * rng.normal(size=(candidates, *mean.shape)), -1.0, 1.0)
+    randn = lambda *size: torch.from_numpy(rng.normal(size=size))  # noqa: E731
+    kept = int(round(keep_elites * elites))
+    carried = None
+    if shift_elites and memory is not None and memory.get("elites") is not None:
+        previous = memory["elites"]
+        carried = np.concatenate([previous[:, 1:], np.zeros_like(previous[:, :1])], 1)
+    best_cost, best_plan = math.inf, mean
+    for n in population_sizes(candidates, elites, iterations, population_decay):
+        noise = plan_noise(noise_beta, n, mean.shape[0], mean.shape[1:], randn).double().numpy()
+        plans = np.clip(mean + std * noise, -1.0, 1.0)
         plans[0] = np.clip(mean, -1.0, 1.0)
-        elite = plans[np.argsort(cost(plans, cycle))[:elites]]
+        if carried is not None:
+            m = min(len(carried), n - 1)
+            plans[n - m:] = carried[:m]
+        costs = cost(plans, cycle)
+        order = np.argsort(costs)[:elites]
+        elite = plans[order]
+        if costs[order[0]] < best_cost:
+            best_cost, best_plan = float(costs[order[0]]), elite[0]
         mean, std = elite.mean(0), elite.std(0)
-    return mean
+        if kept:
+            carried = elite[:kept]
+    if shift_elites and memory is not None:
+        memory["elites"] = carried
+    return best_plan if plan_from == "best" else mean
 
 
 def receding_horizon(cost, step, block_shape, *, rng: np.random.Generator, cycles=20, **cem) -> int:
@@ -285,8 +391,9 @@ def receding_horizon(cost, step, block_shape, *, rng: np.random.Generator, cycle
     the previous plan shifted by one block and padded with zeros (warm start; zeros at first),
     and ``step(block) -> done`` executes its first block. Returns the cycles used."""
     mean = np.zeros((HORIZON, *block_shape))
+    memory: dict = {}
     for cycle in range(1, cycles + 1):
-        mean = cem_plan(cost, mean, rng, cycle=cycle, **cem)
+        mean = cem_plan(cost, mean, rng, cycle=cycle, memory=memory, **cem)
         if step(mean[0]):
             break
         mean = np.concatenate([mean[1:], np.zeros((1, *block_shape))])
@@ -294,8 +401,9 @@ def receding_horizon(cost, step, block_shape, *, rng: np.random.Generator, cycle
 
 
 def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30, iterations=10,
-                   cycles=20, seed=0) -> dict:
-    """One receding-horizon episode of CEM; returns both tests' success and the cycles used.
+                   cycles=20, seed=0, **search) -> dict:
+    """One receding-horizon episode of CEM (``search``: :func:`cem_plan`'s iCEM keywords); returns
+    both tests' success and the cycles used.
 
     Example::
 
@@ -318,7 +426,7 @@ def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30
 
     cycle = receding_horizon(lambda plans, cycle: cost_fn(sim, env.get_state(), goal, plans, cycle), step, (BLOCK, 2),
                              candidates=candidates, elites=elites, iterations=iterations, cycles=cycles,
-                             rng=np.random.default_rng(seed))
+                             rng=np.random.default_rng(seed), **search)
     final = env.get_state()
     return {"success": bool(push_success(final, goal)), "block_success": block_ok or bool(block_success(final, goal)),
             "cycles": cycle, "block_err_px": float(np.linalg.norm(final[2:4] - goal[2:4])),
@@ -327,10 +435,13 @@ def oracle_episode(start, goal, cost_fn, *, shape="T", candidates=200, elites=30
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--pairs", type=Path, required=True, help="one cell's records (records/<condition>/<arm>/seed<s>.jsonl)")
+    parser.add_argument("--pairs", type=Path, nargs="+", required=True,
+                        help="cells' records (records/<condition>/<arm>/seed<s>.jsonl); several: the first --episodes "
+                             "pairs of each, one cell after another")
     parser.add_argument("--cost", choices=["state", "latent", "reference"], required=True)
     parser.add_argument("--checkpoint", help="the world model whose latent cost is used (--cost latent)")
-    parser.add_argument("--data", type=Path, help="the collected buffer the state reference learns from (--cost reference)")
+    parser.add_argument("--data", type=Path, nargs="+", help="the collected buffer(s) the state reference learns "
+                        "from (--cost reference); several are pooled")
     parser.add_argument("--model-steps", type=int, default=6000, help="the state reference's training steps")
     parser.add_argument("--agent-weight", type=float, nargs="+", default=[1.0],
                         help="--cost reference: weights of the agent's position error (the push tasks' proprio "
@@ -346,23 +457,44 @@ def main(argv=None):
     parser.add_argument("--angle-weight", type=float, nargs="+", default=[1.0],
                         help="--cost reference: weights of the block angle's error, (deg / 20)^2; several: one run each")
     parser.add_argument("--proprio-weight", type=float, default=1.0)
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--episodes", type=int, default=20, help="pairs per cell of --pairs")
     parser.add_argument("--shape", default="T", help="the block the pairs push (PushObj: the condition's); the state "
                         "reference learns from that block's transitions only")
+    parser.add_argument("--search", type=json.loads, nargs="+", default=[{}], metavar="JSON",
+                        help="the planner's search, in LatentCEMPlanner's keywords (default {}: the paper's CEM, "
+                             "200 / 30 / 10); e.g. '{\"num_candidates\": 300, \"optim_steps\": 30}' or iCEM's "
+                             "'{\"noise_beta\": 2, \"keep_elites\": 0.3, \"shift_elites\": true, \"plan_from\": "
+                             "\"best\"}'; several: one run each, the model trained once")
+    parser.add_argument("--model-batch", type=int, default=512, help="the state reference's batch of transitions")
+    parser.add_argument("--heldout", type=Path, nargs="+", metavar="BUFFER",
+                        help="--cost reference: also measure its 5-block error on moving windows of these held-out "
+                             "buffers (e.g. data/pusht_mix/heldout)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the per-episode outcomes and the totals here")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    searches = []
+    for search in args.search:
+        try:
+            if not isinstance(search, dict):
+                raise ValueError("give a JSON object of the planner's keywords")
+            searches.append((search, search_settings(search)))
+        except (TypeError, ValueError) as e:
+            parser.error(f"--search {json.dumps(search)}: {e}")
     torch.set_num_threads(1)
-    if args.pairs.is_dir():  # a cell of the per-episode layout
-        found = [json.loads(p.read_text()) for p in sorted(args.pairs.glob("ep*.json"))]
-    else:
-        found = RecordStore.read_cell(args.pairs) if args.pairs.is_file() else []
-    records = sorted(found, key=lambda r: r["episode"])[: args.episodes]
+    records = []
+    for cell in args.pairs:  # each cell's first --episodes pairs, in episode order, one cell after another
+        if cell.is_dir():  # a cell of the per-episode layout
+            found = [json.loads(p.read_text()) for p in sorted(cell.glob("ep*.json"))]
+        else:
+            found = RecordStore.read_cell(cell) if cell.is_file() else []
+        if not found:
+            raise SystemExit(f"{cell}: no episode records of recipes/evaluate.py")
+        records += sorted(found, key=lambda r: r["episode"])[: args.episodes]
     if not records:
-        raise SystemExit(f"{args.pairs}: no episode records of recipes/evaluate.py")
-    wm, dynamics = None, None
+        raise SystemExit("--pairs: no episode records of recipes/evaluate.py")
+    wm, dynamics, heldout_report, fit_seconds = None, None, [], None
     if args.cost == "latent":
         if args.checkpoint is None:
             raise SystemExit("--cost latent needs --checkpoint")
@@ -373,17 +505,47 @@ def main(argv=None):
         if args.data is None:
             raise SystemExit("--cost reference needs --data (a buffer of recipes/collect.py)")
         t0 = time.time()
-        dynamics = fit_state_dynamics(args.data, steps=args.model_steps, seed=args.seed, shape=args.shape)
-        print(f"state reference trained on {args.data} in {time.time() - t0:.0f} s", flush=True)
+        try:
+            dynamics = fit_state_dynamics(args.data, steps=args.model_steps, batch=args.model_batch, seed=args.seed,
+                                          shape=args.shape)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"--data: {e}") from None
+        fit_seconds = time.time() - t0
+        print(f"state reference trained on {data_label(args.data)} in {fit_seconds:.0f} s", flush=True)
+        for heldout in args.heldout or []:
+            errors = heldout_errors(dynamics, heldout, shape=args.shape if args.shape != "T" else None)
+            heldout_report.append({"buffer": str(heldout), **errors})
+            print(f"its 5-block error on {errors['windows']} moving windows of {heldout}: the block "
+                  f"{errors['block_px']:.1f} px, the pusher {errors['agent_px']:.1f} px (medians)", flush=True)
+    elif args.heldout:
+        parser.error("--heldout measures the state reference: it needs --cost reference")
     variants = [None]
     if dynamics is not None:  # a zero velocity weight makes the velocity target moot: one run
         variants = list(dict.fromkeys(
             CostVariant(w, s, v, gv if v else "goal", a) for s in args.schedule for w in args.agent_weight
             for v in args.velocity_weight for gv in args.goal_velocity for a in args.angle_weight))
-    results = [run_pairs(records, args, wm, dynamics, variant) for variant in variants]
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "runs": results}, indent=1) + "\n")
+    reference = {"reference": {"transitions": int(dynamics.transitions), "fit_steps": args.model_steps,
+                               "fit_seconds": round(fit_seconds, 1), "heldout": heldout_report}} if dynamics is not None else {}
+    results = []
+    for search in searches:
+        for variant in variants:
+            results.append(run_pairs(records, args, wm, dynamics, variant, search))
+            if args.json is not None:  # rewritten after every run: a long sweep that stops keeps its finished runs
+                args.json.parent.mkdir(parents=True, exist_ok=True)
+                tmp = args.json.with_suffix(".tmp")
+                tmp.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, **reference,
+                                           "runs": results}, indent=1) + "\n")
+                tmp.replace(args.json)
+
+
+def data_label(dirs) -> str:
+    """How the buffers a reference learned from are named in its output (one, or several joined by ``+``).
+
+    Examples:
+        >>> data_label([Path("data/pusht_mix"), Path("data/pusht_x4")])
+        'data/pusht_mix+data/pusht_x4'
+    """
+    return "+".join(str(d) for d in dirs)
 
 
 def recorded_successes(records) -> str:
@@ -420,10 +582,12 @@ class CostVariant(NamedTuple):
                 + (f", angle weight {self.angle_weight}" if self.angle_weight != 1.0 else ""))
 
 
-def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None) -> dict:
-    """Plays every pair with one cost (``variant``: the reference's weights, with ``dynamics``);
-    prints each episode and the totals, returns them."""
+def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None, search=({}, {})) -> dict:
+    """Plays every pair with one cost (``variant``: the reference's weights, with ``dynamics``) and
+    one ``search`` (the planner's keywords as given, and :func:`search_settings` of them); prints
+    each episode and the totals, returns them."""
     variant = variant or CostVariant()
+    given, settings = search
     reference = ReferenceCost(dynamics, *variant) if dynamics is not None else None
     outcomes = []
     for record in records:
@@ -431,7 +595,7 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None) -
         cost_fn = (reference if reference is not None else
                    state_costs if wm is None else LatentCost(wm, goal, PushEnv(shape=args.shape), args.proprio_weight))
         t0 = time.time()
-        out = oracle_episode(start, goal, cost_fn, shape=args.shape, seed=args.seed + record["episode"])
+        out = oracle_episode(start, goal, cost_fn, shape=args.shape, seed=args.seed + record["episode"], **settings)
         out.update(episode=record["episode"], seed=record.get("seed"), seconds=time.time() - t0)
         outcomes.append(out)
         print(f"episode {record['episode']}: {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
@@ -444,12 +608,13 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None) -
               "seconds_per_failing_episode": float(np.mean(failing)) if failing else None,
               "cpu": torch.backends.cpu.get_cpu_capability()}
     label = {"state": "simulator, state cost", "latent": f"simulator, latent cost of {args.checkpoint}",
-             "reference": f"state reference of {args.data}, {variant.label()}"}[args.cost]
+             "reference": f"state reference of {data_label(args.data or [])}, {variant.label()}"}[args.cost]
+    label += f", search {json.dumps(given)}" if given else ""
     recorded = recorded_successes(records)
     print(f"{label}: {totals['success']}/{n} solved (AdaJEPA's test), {totals['block_success']}/{n} block-only; "
           f"the recorded episodes: {recorded}", flush=True)
     weights = variant._asdict() if dynamics is not None else {}
-    return {"cost": label, **weights, "totals": totals, "episodes": outcomes}
+    return {"cost": label, **weights, "search": given, "totals": totals, "episodes": outcomes}
 
 
 if __name__ == "__main__":

@@ -35,12 +35,11 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 import torch
-from torchrl.data.replay_buffers import SliceSampler
 
-from envs.push import SHAPES, PushEnv, feature_pixels, feature_units, velocity_pixels, velocity_units
+from envs.push import PushEnv, feature_pixels, feature_units, velocity_pixels, velocity_units
 from envs.registry import get_task, list_tasks
 from sandwich_rl import JEPAWorldModel
-from sandwich_rl.data import collect_config, load_buffer
+from sandwich_rl.data import collect_config
 
 HORIZON = 5
 NAMES = ("block x", "block y", "cos θ", "sin θ", "agent x", "agent y")
@@ -152,16 +151,9 @@ def pose_dynamics(wm, lin, buffer, windows: int = 512, seed: int = 0, reference=
     :func:`object_block_inputs`); the same for the pusher (``agent_*``: the probe's reading, the
     predicted proprio latent decoded, its velocity error in px/s). With ``shape``, the windows of
     that block only (a PushObj buffer holds several; the probe is fitted on one)."""
-    length = HORIZON + 1
-    rb = load_buffer(buffer, SliceSampler(slice_len=length, traj_key="episode"), 2 * windows * length)
-    torch.manual_seed(seed)
-    batch = rb.sample().reshape(-1, length)
-    keep = (batch["state"][:, -1, 2:4] - batch["state"][:, 0, 2:4]).norm(dim=-1) > 1.0
-    if shape is not None:
-        keep &= batch["layout"][:, 0] == SHAPES.index(shape)
-    batch = batch[keep][:windows]
-    if batch.shape[0] == 0:
-        raise ValueError(f"{buffer}: no held-out window in which the {shape or ''} block moves".replace("  ", " "))
+    from scripts.diagnostics.oracle_planning import moving_windows
+
+    batch = moving_windows(buffer, windows, seed, shape)
     n = batch.shape[0]
     z_v, z_p = wm.encode_obs(batch["pixels"], batch["proprio"] if wm.config.has_proprio else None)
     z_a = wm.encode_action_raw(batch["action"][:, :HORIZON])

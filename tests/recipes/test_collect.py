@@ -81,7 +81,7 @@ def test_action_noise_is_pinned_for_push_tasks_and_refused_elsewhere(tmp_path, m
     collect("pusht", tmp_path / "noisy", "--action-noise", "0.5", "1.0")
     progress = json.loads((tmp_path / "noisy" / "collect_progress.json").read_text())
     assert progress["config"]["action_noise"] == [0.5, 1.0] and progress["completed"] == 2
-    with pytest.raises(ValueError, match="another config"):
+    with pytest.raises(SystemExit, match=r"another configuration \(action_noise \[0.5, 1.0\] \(now \[0.0, 1.0\]\)\)"):
         collect("pusht", tmp_path / "noisy", "--action-noise", "0.0", "1.0")
     with pytest.raises(SystemExit):
         collect("medium_maze", tmp_path / "maze", "--action-noise", "0.5", "1.0")
@@ -117,3 +117,45 @@ def test_planner_collection_resumes_to_the_uninterrupted_buffer(tmp_path, monkey
     assert full["action"].abs().max() <= 1.0 and full["pixels"].shape == (9, 16, 16, 3)
     with pytest.raises(SystemExit):  # --planner needs its goal buffer
         collect("pusht", tmp_path / "other", "--episodes", "1", "--planner", str(tmp_path / "ckpt"))
+
+
+def _run(monkeypatch, *args) -> None:
+    monkeypatch.setattr(sys, "argv", ["collect.py", *map(str, args)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+
+
+def test_a_collection_of_another_configuration_is_refused_naming_the_difference(tmp_path, monkeypatch):
+    out = tmp_path / "pusht"
+    base = ["--task", "pusht", "--episodes", "2", "--blocks-per-episode", "2", "--image-size", "16", "--out", out]
+    _run(monkeypatch, *base)
+    with pytest.raises(SystemExit, match=r"another configuration \(seed 0 \(now 1\), push_speed not given "
+                                         r"\(now \[3.0, 40.0\]\)\): give the same arguments to resume it"):
+        _run(monkeypatch, *base, "--seed", "1", "--push-speed", "3", "40")
+    before = _rows(out)
+    _run(monkeypatch, *base)  # the same configuration resumes (here: finds it complete) and changes nothing
+    assert (_rows(out) == before).all()
+
+
+def test_the_disk_a_collection_needs_is_its_rows_bytes_and_too_little_is_refused_before_any_work(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    out = tmp_path / "pusht"
+    _run(monkeypatch, "--task", "pusht", "--episodes", "2", "--blocks-per-episode", "3", "--image-size", "16",
+         "--out", out)
+    stored = sum(f.stat().st_size for f in (out / "storage").rglob("*.memmap"))
+    from envs.push import PushEnv
+
+    row_bytes = runpy.run_path(str(SCRIPT))["row_bytes"]  # a recipe is run, never imported
+
+    assert stored == 2 * 4 * row_bytes(PushEnv(), 16)  # the memory-mapped files hold exactly the rows' bytes
+    Usage = namedtuple("Usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: Usage(2**40, 2**40 - 2**30, 2**30))  # 1 GiB free
+    played = []
+    monkeypatch.setattr(PushEnv, "step_low_level", lambda self, a: played.append(a))
+    # 5,000 trajectories of 21 rows of 12,397 bytes, and the margin: 1,303 MiB
+    with pytest.raises(SystemExit, match=r"5000 more trajectories need about 1,303 MiB on disk and its file system has "
+                                         r"1,024 MiB free: free some space"):
+        _run(monkeypatch, "--task", "pusht", "--episodes", "5000", "--blocks-per-episode", "20", "--image-size", "64",
+             "--out", tmp_path / "big")
+    assert played == []

@@ -512,3 +512,91 @@ def test_ladder_paired_count_never_prints_a_p_that_reads_as_zero():
     base = {e: False for e in range(12)}
     assert paired_count({e: True for e in range(12)}, base) == "+12 / −0 of 12 (p < 0.01)"
     assert paired_count({0: True, 1: True, **{e: False for e in range(2, 12)}}, base) == "+2 / −0 of 12 (p = 0.50)"
+
+
+def _papers_cem(cost, mean, rng, candidates=200, elites=30, iterations=10, cycle=1):
+    """The reference's CEM before its search had options: the specification its default keeps."""
+    std = np.ones_like(mean)
+    for _ in range(iterations):
+        plans = np.clip(mean + std * rng.normal(size=(candidates, *mean.shape)), -1.0, 1.0)
+        plans[0] = np.clip(mean, -1.0, 1.0)
+        elite = plans[np.argsort(cost(plans, cycle))[:elites]]
+        mean, std = elite.mean(0), elite.std(0)
+    return mean
+
+
+def test_the_references_cem_is_the_papers_by_default_and_takes_the_planners_search():
+    from scripts.diagnostics.oracle_planning import cem_plan, search_settings
+
+    target = np.full((3, 5, 2), 0.4)
+    cost = lambda plans, cycle: ((plans - target) ** 2).sum(axis=(1, 2, 3))  # noqa: E731
+    mean = np.zeros((3, 5, 2))
+    assert np.array_equal(cem_plan(cost, mean, np.random.default_rng(7), candidates=20, elites=5, iterations=3),
+                          _papers_cem(cost, mean, np.random.default_rng(7), 20, 5, 3))
+    icem = search_settings({"num_candidates": 20, "top_k": 5, "optim_steps": 3, "noise_beta": 2.0,
+                            "keep_elites": 0.4, "shift_elites": True, "plan_from": "best"})
+    assert (icem["candidates"], icem["elites"], icem["iterations"]) == (20, 5, 3)
+    scored = []
+    recording = lambda plans, cycle: scored.append(plans.copy()) or cost(plans, cycle)  # noqa: E731
+    memory = {}
+    best = cem_plan(recording, mean, np.random.default_rng(7), memory=memory, **icem)
+    assert cost(best[None], 1)[0] == min(cost(p, 1).min() for p in scored)  # never costlier than a kept elite
+    assert memory["elites"].shape == (2, 3, 5, 2)  # 40% of 5 elites, for the next cycle
+    with pytest.raises(ValueError, match=r"unknown search setting\(s\) \['sampler'\]"):
+        search_settings({"sampler": "icem"})
+    with pytest.raises(ValueError, match="noise_beta must be a finite number >= 0"):
+        search_settings({"noise_beta": -2})
+
+
+def test_the_reference_pools_several_buffers_and_refuses_one_without_simulator_states(tmp_path):
+    from tensordict import TensorDict
+    from torchrl.data import LazyMemmapStorage, ReplayBuffer
+
+    from scripts.diagnostics.oracle_planning import block_transitions, fit_state_dynamics, heldout_errors
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    collect("--task", "pusht", "--episodes", "3", "--blocks-per-episode", "4", "--image-size", "16", "--out", a)
+    collect("--task", "pusht", "--episodes", "2", "--blocks-per-episode", "6", "--image-size", "16", "--seed", "1",
+            "--heldout-fraction", "0.5", "--out", b)
+    xa, xb, pooled = block_transitions(a), block_transitions(b), block_transitions([a, b])
+    assert len(xa[0]) == 3 * 4 and len(xb[0]) == 1 * 6 and len(pooled[0]) == 18
+    assert all(torch.equal(p, torch.cat([x, y])) for p, x, y in zip(pooled, xa, xb))
+    model = fit_state_dynamics([a, b], steps=3, batch=8, width=8)
+    assert model.transitions == 18
+    errors = heldout_errors(model, b / "heldout", windows=4)
+    assert errors["windows"] >= 1 and errors["block_px"] >= 0 and errors["agent_px"] >= 0
+    stateless = tmp_path / "stateless"
+    rb = ReplayBuffer(storage=LazyMemmapStorage(2, scratch_dir=stateless / "storage"))
+    rb.extend(TensorDict(pixels=torch.zeros(2, 16, 16, 3, dtype=torch.uint8), proprio=torch.zeros(2, 4),
+                         action=torch.zeros(2, 5, 2), action_valid=torch.ones(2, dtype=torch.bool),
+                         episode=torch.zeros(2, dtype=torch.int64), batch_size=[2]))
+    rb.dumps(stateless)
+    with pytest.raises(ValueError, match=r"its rows hold no \['state'\].*records the simulator state"):
+        block_transitions([a, stateless])
+
+
+def test_reference_runs_pairs_the_runs_of_several_references_and_plots_them(tmp_path, capsys):
+    from scripts.tools.reference_runs import main as reference_runs
+
+    def write(name, transitions, searches):
+        runs = [{"search": search, "totals": {"episodes": 4, "success": sum(s), "block_success": sum(b),
+                                              "seconds_per_failing_episode": 2.0},
+                 "episodes": [{"seed": 0, "episode": i, "success": s[i], "block_success": b[i]} for i in range(4)]}
+                for search, s, b in searches]
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"reference": {"transitions": transitions, "fit_steps": 100, "fit_seconds": 1.0,
+                                                  "heldout": [{"block_px": 33.2, "agent_px": 5.8, "windows": 512}]},
+                                    "runs": runs}))
+        return path
+
+    small = write("x1", 1000, [({}, [1, 0, 0, 0], [1, 1, 0, 0]), ({"optim_steps": 30}, [1, 1, 0, 0], [1, 1, 1, 0])])
+    big = write("x4", 4000, [({}, [0, 1, 1, 1], [1, 1, 1, 1]), ({"optim_steps": 30}, [1, 1, 1, 1], [1, 1, 1, 1])])
+    reference_runs([str(small), str(big), "--plot", str(tmp_path / "curve.png")])
+    out = capsys.readouterr().out
+    assert "| 2 | 4,000 | 100 | 33 / 6 | the paper's CEM | 3/4 | 4/4 | +3 / −1 (p = 0.62); +2 / −0 (p = 0.50) | 2.0 |" in out
+    assert "| 1 | 1,000 | 100 | 33 / 6 | optim_steps 30 | 2/4 | 3/4 | +1 / −0" in out
+    assert (tmp_path / "curve.png").stat().st_size > 0
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"args": {}, "runs": []}))
+    with pytest.raises(SystemExit, match="not a state reference's runs"):
+        reference_runs([str(other)])

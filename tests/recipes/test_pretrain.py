@@ -458,3 +458,34 @@ def test_rest_scale_shrinks_a_frozen_encoders_z_v_around_its_object_block(monkey
         torch.save(state, tmp_path / "broken.pt")
         run(monkeypatch, "pretrain.py", *common, "--config-override", grounded, "--init-from", tmp_path / "broken.pt",
             "--freeze-encoder", "--steps", "2", "--run-dir", tmp_path / "e", "--out", tmp_path / "ckpt_e")
+
+
+def test_extra_collections_train_as_one_with_the_data_on_a_frozen_encoder(monkeypatch, tmp_path, data):
+    from sandwich_rl.data import load_buffer
+
+    encoded_buffer = runpy.run_path(str(RECIPES / "pretrain.py"))["encoded_buffer"]  # a recipe is run, never imported
+
+    more = tmp_path / "more"
+    run(monkeypatch, "collect.py", "--task", "pusht", "--episodes", "3", "--blocks-per-episode", "6",
+        "--image-size", "16", "--seed", "1", "--out", more)
+    pretrain(monkeypatch, data, tmp_path / "base_run", tmp_path / "base", 2)
+    base = JEPAWorldModel.from_checkpoint(tmp_path / "base")
+    pooled = encoded_buffer([load_buffer(data), load_buffer(more)], base, 2, 3)
+    rows = pooled.storage[: len(pooled)]
+    assert len(pooled) == len(load_buffer(data)) + len(load_buffer(more)) == (4 + 3) * 7
+    assert rows["episode"].unique().numel() == 4 + 3  # trajectory ids stay apart across the collections
+    with torch.no_grad():
+        frames = load_buffer(more).storage[:21]["pixels"]  # the second collection's rows follow the first's
+        torch.testing.assert_close(rows["z_v"][-21:], base.image_encoder(frames))
+    frozen = ["--init-from", tmp_path / "base", "--freeze-encoder", "--extra-data", more]
+    pretrain(monkeypatch, data, tmp_path / "run", tmp_path / "ckpt", 2, *frozen)
+    meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())["metadata"]
+    assert meta["extra_data"] == [str(more)] and meta["train_rows"] == (4 + 3) * 7
+    with pytest.raises(SystemExit, match="--extra-data pools collections as the latents of a frozen encoder"):
+        pretrain(monkeypatch, data, tmp_path / "run2", tmp_path / "ckpt2", 2, "--extra-data", more)
+    other = tmp_path / "maze"
+    run(monkeypatch, "collect.py", "--task", "medium_maze", "--episodes", "1", "--blocks-per-episode", "6",
+        "--image-size", "16", "--out", other)
+    with pytest.raises(SystemExit, match=r"--extra-data .*maze: another collection than --data .* \(task 'medium_maze', "
+                                         r"not 'pusht'\)"):
+        pretrain(monkeypatch, data, tmp_path / "run3", tmp_path / "ckpt3", 2, *frozen[:3], "--extra-data", other)

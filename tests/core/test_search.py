@@ -1,0 +1,163 @@
+"""The planner's search options (iCEM's pieces): colored noise, elite memory, population schedule."""
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sandwich_rl import JEPAWorldModel, LatentCEMPlanner, WorldModelConfig, make_arm
+from sandwich_rl.evaluation import EVAL_PRESETS, build_policy
+from sandwich_rl.planner import ICEM, colored_noise, plan_noise, population_sizes
+
+GOAL = torch.tensor([0.5, -0.3])
+
+
+class ToyModel:
+    """Predicted frame t = the mean low-level action of block t; the goal latent is GOAL. Notes
+    every batch of candidates it rolls out."""
+
+    config = WorldModelConfig.preset("tiny", proprio_in=0)
+
+    def __init__(self):
+        self.seen = []
+
+    def encode_obs(self, pixels, proprio=None):
+        return GOAL.expand(*pixels.shape[:-3], 2).clone(), None
+
+    def encode_action_raw(self, action):
+        return action.flatten(-2)
+
+    def rollout(self, z_v, z_p, z_a_raw, horizon, **kwargs):
+        self.seen.append(z_a_raw[:, -horizon:].unflatten(-1, (5, 2)).clone())
+        return self.seen[-1].mean(-2), None
+
+
+def task():
+    frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
+    return TensorDict({"pixels": frame, "goal_pixels": frame}, [])
+
+
+def toy_cost(planner, plans):
+    return planner.rollout_cost(plans.mean(-2), None, GOAL[None], None)
+
+
+def draw(seed):
+    g = torch.Generator().manual_seed(seed)
+    return lambda *size: torch.randn(*size, generator=g)
+
+
+def test_white_noise_is_the_papers_cem_draw_exactly():
+    """beta = 0 draws torch.randn of the seed, and a planner given the default search explicitly
+    plans bit for bit as the paper's CEM planner does."""
+    assert torch.equal(plan_noise(0.0, 7, 5, (5, 2), draw(3)),
+                       torch.randn(7, 5, 5, 2, generator=torch.Generator().manual_seed(3)))
+    wm = JEPAWorldModel("tiny").eval()
+    frame = torch.randint(0, 256, (16, 16, 3), dtype=torch.uint8)
+    td = TensorDict(pixels=frame, proprio=torch.randn(4), goal_pixels=frame.flip(0), goal_proprio=torch.randn(4))
+    kw = dict(num_candidates=16, top_k=4, optim_steps=3)
+    paper = LatentCEMPlanner(wm, **kw)
+    explicit = LatentCEMPlanner(wm, noise_beta=0.0, keep_elites=0.0, shift_elites=False, population_decay=1.0,
+                                plan_from="mean", **kw)
+    for _ in range(3):  # warm-started cycles too
+        assert torch.equal(paper(td.clone())["action"], explicit(td.clone())["action"])
+
+
+@pytest.mark.parametrize("beta", [0.5, 1.0, 2.0, 3.0])
+def test_the_noise_power_spectrum_falls_as_f_to_the_minus_beta(beta):
+    noise = colored_noise(beta, (2000, 256), draw(0))
+    assert noise.pow(2).mean() == pytest.approx(1.0, rel=0.1)  # unit variance per sample, in expectation
+    power = torch.fft.rfft(noise.double(), dim=-1).abs().pow(2).mean(0)[1:-1]  # no DC, no Nyquist
+    freqs = torch.fft.rfftfreq(256, dtype=torch.float64)[1:-1]
+    x, y = freqs.log(), power.log()
+    slope = float(((x - x.mean()) * (y - y.mean())).sum() / (x - x.mean()).pow(2).sum())
+    assert slope == pytest.approx(-beta, abs=0.1)
+
+
+def test_colored_plans_are_correlated_in_time_and_independent_across_action_dimensions():
+    noise = plan_noise(2.0, 4000, 5, (5, 2), draw(1)).reshape(4000, 25, 2)
+    steps = torch.corrcoef(torch.stack([noise[:, 0, 0], noise[:, 1, 0]]))[0, 1]
+    dims = torch.corrcoef(torch.stack([noise[:, 0, 0], noise[:, 0, 1]]))[0, 1]
+    assert steps > 0.8 and abs(dims) < 0.05
+    white = plan_noise(0.0, 4000, 5, (5, 2), draw(1)).reshape(4000, 25, 2)
+    assert abs(torch.corrcoef(torch.stack([white[:, 0, 0], white[:, 1, 0]]))[0, 1]) < 0.05
+
+
+def test_the_best_plan_is_the_cheapest_candidate_scored_so_a_kept_elite_is_never_beaten():
+    model = ToyModel()
+    planner = LatentCEMPlanner(model, num_candidates=24, top_k=6, optim_steps=4, horizon=3, noise_beta=2.0,
+                               keep_elites=0.5, plan_from="best")
+    planner(task())
+    scored = torch.cat(model.seen)
+    costs = toy_cost(planner, scored)
+    returned = toy_cost(planner, planner.plan[None])
+    assert float(returned) == pytest.approx(float(costs.min()), abs=1e-7)
+    assert planner.last_cost == pytest.approx(float(costs.min()), abs=1e-7)
+    # the elites kept from iteration i are scored again in iteration i + 1's last places
+    first = model.seen[0]
+    elites = first[torch.topk(toy_cost(planner, first), 6, largest=False).indices[:3]]
+    torch.testing.assert_close(model.seen[1][-3:], elites)
+
+
+def test_shifted_elites_start_the_next_cycle_and_reset_forgets_them():
+    model = ToyModel()
+    planner = LatentCEMPlanner(model, num_candidates=20, top_k=4, optim_steps=2, horizon=3, keep_elites=0.5,
+                               shift_elites=True)
+    planner(task())
+    last = model.seen[-1]
+    kept = last[torch.topk(toy_cost(planner, last), 4, largest=False).indices[:2]]
+    planner(task())
+    shifted = torch.cat([kept[:, 1:], torch.zeros(2, 1, 5, 2)], 1)
+    torch.testing.assert_close(model.seen[2][-2:], shifted)
+    planner.reset()
+    planner(task())
+    assert not torch.allclose(model.seen[4][-2:], model.seen[3][-2:])  # fresh noise, no memory
+
+
+def test_the_population_shrinks_by_the_decay_to_twice_the_elites():
+    model = ToyModel()
+    planner = LatentCEMPlanner(model, num_candidates=100, top_k=10, optim_steps=6, horizon=2, population_decay=1.5)
+    planner(task())
+    assert [len(s) for s in model.seen] == population_sizes(100, 10, 6, 1.5) == [100, 67, 44, 30, 20, 20]
+
+
+def test_episodes_planned_together_with_icem_plan_as_each_alone():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    cfg, kw = wm.config, dict(num_candidates=16, top_k=4, optim_steps=3, horizon=3, **ICEM)
+    z_v, z_p = torch.randn(2, 2, cfg.visual_dim), torch.randn(2, 2, cfg.proprio_dim)
+    past, goal_v, goal_p = torch.rand(2, 1, 5, 2) * 2 - 1, torch.randn(2, cfg.visual_dim), torch.randn(2, cfg.proprio_dim)
+    together = LatentCEMPlanner(wm, **kw)
+    together.reset(seeds=[5, 6])
+    plans = [together.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(2)) for _ in range(2)]
+    for i, seed in enumerate([5, 6]):
+        alone = LatentCEMPlanner(wm, **kw)
+        alone.reset(seed=seed)
+        for cycle in range(2):  # the second cycle starts from the shifted elites of the first
+            plan = alone.optimize(z_v[i : i + 1], z_p[i : i + 1], past[i], goal_v[i : i + 1], goal_p[i : i + 1])
+            torch.testing.assert_close(plans[cycle][i], plan, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("setting, message", [
+    ({"noise_beta": -1.0}, "noise_beta must be a finite number >= 0"),
+    ({"noise_beta": math.inf}, "noise_beta must be a finite number >= 0"),
+    ({"keep_elites": 1.5}, "keep_elites is the fraction of the top_k elites carried to the next iteration"),
+    ({"keep_elites": -0.1}, "keep_elites is the fraction"),
+    ({"shift_elites": True}, "shift_elites carries the kept elites into the next cycle: it needs keep_elites > 0"),
+    ({"plan_from": "median"}, "plan_from must be one of ('mean', 'best')"),
+    ({"population_decay": 0.8}, "population_decay must be a finite number >= 1"),
+])
+def test_bad_search_settings_are_refused_naming_the_setting(setting, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        LatentCEMPlanner(JEPAWorldModel("tiny"), **setting)
+
+
+def test_the_grids_planning_settings_may_set_a_stronger_search():
+    arm = make_arm("frozen", JEPAWorldModel("tiny"))
+    policy = build_policy(arm, EVAL_PRESETS["smoke"], seed=0, planning={"cost": "all"})
+    assert (policy.planner.num_candidates, policy.planner.optim_steps) == (16, 2)
+    from dataclasses import replace
+
+    settings = replace(EVAL_PRESETS["smoke"], planning=(("num_candidates", 30), ("optim_steps", 4), ("noise_beta", 2.0)))
+    policy = build_policy(arm, settings, seed=0, planning={"cost": "all"})
+    assert (policy.planner.num_candidates, policy.planner.optim_steps, policy.planner.noise_beta) == (30, 4, 2.0)
+    assert policy.planner.top_k == 4 and policy.planner.cost == "all"
