@@ -47,7 +47,7 @@ from sandwich_rl.data import load_buffer, trajectory_arrays
 from sandwich_rl.evaluation import RecordStore
 from scripts.diagnostics.cube_outcomes import IN_AIR, cube_place, lift_height
 from scripts.diagnostics.oracle_planning import (BLOCK, HORIZON, StateDynamics, cem_plan, fit_state_dynamics,
-                                                 receding_horizon, schedule_weights, search_settings)
+                                                 parsed_searches, receding_horizon, schedule_weights)
 
 CENTRE, SCALE = np.array(TABLE_CENTRE), DM  # OGBench's state observation: positions about the table's centre, in dm
 SUCCESS_RADIUS = CubeEnv.success_radius  # m
@@ -262,14 +262,7 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the measurements and the per-episode outcomes here")
     args = parser.parse_args(argv)
-    searches = []
-    for search in args.search:
-        try:
-            if not isinstance(search, dict):
-                raise ValueError("give a JSON object of the planner's keywords")
-            searches.append((search, search_settings(search)))
-        except (TypeError, ValueError) as e:
-            parser.error(f"--search {json.dumps(search)}: {e}")
+    searches = parsed_searches(parser, args.search)
     torch.set_num_threads(1)
     pairs = read_pairs(args.pairs, args.episodes)
     if not pairs:

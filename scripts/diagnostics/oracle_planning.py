@@ -342,6 +342,20 @@ def search_settings(search: dict | None) -> dict:
     return {**out, **search}
 
 
+def parsed_searches(parser: argparse.ArgumentParser, given: list) -> list[tuple[dict, dict]]:
+    """``--search`` values (parsed JSON) → ``(search as given, search_settings of it)`` pairs;
+    a value that is not an object, or a setting the planner refuses, is a parser error naming it."""
+    searches = []
+    for search in given:
+        try:
+            if not isinstance(search, dict):
+                raise ValueError("give a JSON object of the planner's keywords")
+            searches.append((search, search_settings(search)))
+        except (TypeError, ValueError) as e:
+            parser.error(f"--search {json.dumps(search)}: {e}")
+    return searches
+
+
 def cem_plan(cost, mean: np.ndarray, rng: np.random.Generator, *, candidates=200, elites=30, iterations=10,
              cycle: int = 1, noise_beta: float = 0.0, keep_elites: float = 0.0, shift_elites: bool = False,
              population_decay: float = 1.0, plan_from: str = "mean", memory: dict | None = None) -> np.ndarray:
@@ -474,14 +488,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
-    searches = []
-    for search in args.search:
-        try:
-            if not isinstance(search, dict):
-                raise ValueError("give a JSON object of the planner's keywords")
-            searches.append((search, search_settings(search)))
-        except (TypeError, ValueError) as e:
-            parser.error(f"--search {json.dumps(search)}: {e}")
+    searches = parsed_searches(parser, args.search)
     torch.set_num_threads(1)
     records = []
     for cell in args.pairs:  # each cell's first --episodes pairs, in episode order, one cell after another

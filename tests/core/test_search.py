@@ -5,31 +5,20 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sandwich_rl import JEPAWorldModel, LatentCEMPlanner, WorldModelConfig, make_arm
+from sandwich_rl import JEPAWorldModel, LatentCEMPlanner, make_arm
 from sandwich_rl.evaluation import EVAL_PRESETS, build_policy
 from sandwich_rl.planner import ICEM, colored_noise, plan_noise, population_sizes
+from tests.core.test_planner import GOAL, ToyLatentModel
 
-GOAL = torch.tensor([0.5, -0.3])
 
-
-class ToyModel:
-    """Predicted frame t = the mean low-level action of block t; the goal latent is GOAL. Notes
-    every batch of candidates it rolls out."""
-
-    config = WorldModelConfig.preset("tiny", proprio_in=0)
-
-    def __init__(self):
-        self.seen = []
-
-    def encode_obs(self, pixels, proprio=None):
-        return GOAL.expand(*pixels.shape[:-3], 2).clone(), None
-
-    def encode_action_raw(self, action):
-        return action.flatten(-2)
+class ToyModel(ToyLatentModel):
+    """test_planner's toy model (predicted frame t = the mean low-level action of block t, goal
+    GOAL), noting every batch of candidates it rolls out as plans ``(N, H, 5, 2)``."""
 
     def rollout(self, z_v, z_p, z_a_raw, horizon, **kwargs):
-        self.seen.append(z_a_raw[:, -horizon:].unflatten(-1, (5, 2)).clone())
-        return self.seen[-1].mean(-2), None
+        pred_v, _ = super().rollout(z_v, z_p, z_a_raw, horizon)
+        self.seen[-1] = z_a_raw[:, -horizon:].unflatten(-1, (5, 2)).clone()
+        return pred_v, None
 
 
 def task():
