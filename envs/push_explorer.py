@@ -4,6 +4,10 @@
 :func:`push_explorer` is the push tasks' collection explorer (``recipes/collect.py``), and
 :class:`ExploratoryGoalSource` is :class:`~envs.push.PushEnv`'s default ``goal_source``: a
 trajectory of the pusher from a random state.
+
+It plans on the table, controller and geometry of ``envs.push_physics`` and never imports
+``envs.push`` (which imports this module for its default ``goal_source``): an env is anything with
+the env's ``get_state``, ``geometry`` and ``dynamics_value``.
 """
 from __future__ import annotations
 
@@ -11,8 +15,8 @@ import math
 
 import numpy as np
 
-from envs.push import (ACTION_SCALE, AGENT_RADIUS, CANVAS, FRAMESKIP, GOAL_OFFSET, K_P, K_V, WALL_HI, WALL_LO,
-                       _TARGET_HI, _TARGET_LO, BlockGeometry, PushEnv, _pd_low_level_step)
+from envs.push_physics import (ACTION_SCALE, AGENT_RADIUS, CANVAS, FRAMESKIP, GOAL_OFFSET, K_P, K_V, WALL_HI,
+                               WALL_LO, _TARGET_HI, _TARGET_LO, BlockGeometry, _pd_low_level_step)
 
 __all__ = ["DEFAULT_PUSH_SPEED", "ExploratoryGoalSource", "ExploratoryPusher", "push_explorer"]
 
@@ -61,6 +65,7 @@ class ExploratoryPusher:
             in the data the jittery, fast action blocks that CEM's candidates are made of.
 
     Examples:
+        >>> from envs.push import PushEnv
         >>> env = PushEnv(shape="T", seed=0)
         >>> env.set_state(env.random_state())
         >>> pusher = ExploratoryPusher(seed=0)
@@ -105,9 +110,9 @@ class ExploratoryPusher:
         self._expected_pos = None
 
     def actions(self, env_or_state, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Next action block, ``(5, 2)`` in [-1, 1], for a :class:`PushEnv` or a ``(7,)`` state."""
+        """Next action block, ``(5, 2)`` in [-1, 1], for a :class:`~envs.push.PushEnv` or a ``(7,)`` state."""
         rng = self._rng if rng is None else rng
-        if isinstance(env_or_state, PushEnv):
+        if hasattr(env_or_state, "get_state"):  # an env; a state is array-like
             env = env_or_state
             state, geom = env.get_state(), env.geometry
             k_p, k_v = env.dynamics_value("k_p"), env.dynamics_value("k_v")
@@ -250,6 +255,7 @@ class ExploratoryGoalSource:
             gets pairs as far apart as a shape with them.
 
     Examples:
+        >>> from envs.push import PushEnv
         >>> env = PushEnv(seed=0)
         >>> ExploratoryGoalSource(n_steps=30)(env, np.random.default_rng(0)).shape
         (1, 31, 7)
@@ -262,7 +268,7 @@ class ExploratoryGoalSource:
         self.p_push = p_push
         self.push_speed = (float(push_speed[0]), float(push_speed[1]))
 
-    def __call__(self, env: PushEnv, rng: np.random.Generator) -> np.ndarray:
+    def __call__(self, env, rng: np.random.Generator) -> np.ndarray:
         gains = dict(env._gains)
         env._gains = dict(env._nominal)
         pusher = ExploratoryPusher(shape=env.block_shape, p_push=self.p_push, push_speed=self.push_speed)

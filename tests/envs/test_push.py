@@ -1,4 +1,8 @@
+import ast
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -322,3 +326,34 @@ def test_proprio_pixels_is_where_the_agent_is_drawn(env):
         rows, cols = np.nonzero(np.abs(frame - np.array(env.render_colors["agent"])).sum(-1) < 60)
         centroid = (cols.mean() + 0.5, rows.mean() + 0.5)
         assert np.abs(env.proprio_pixels(env.proprio()) - centroid).max() < 0.75
+
+
+def test_the_push_modules_import_one_way():
+    """``envs.push`` -> ``envs.push_explorer`` -> ``envs.push_physics``, never back: the explorer and
+    the physics import no module above them, at any depth (function-level imports too)."""
+    code = (
+        "import sys, envs.push_physics\n"
+        "print(sorted(m for m in ('envs.push', 'envs.push_explorer') if m in sys.modules))\n"
+        "import envs.push_explorer\n"
+        "print('envs.push' in sys.modules)\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
+    assert out.stdout.split("\n")[:2] == ["[]", "False"], out.stdout
+    above = {"push_explorer": {"envs.push"}, "push_physics": {"envs.push", "envs.push_explorer"}}
+    for module, forbidden in above.items():
+        for node in ast.walk(ast.parse((root / "envs" / f"{module}.py").read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            assert not forbidden & set(names), f"envs/{module}.py imports {forbidden & set(names)}"
+
+
+def test_the_shared_physics_is_defined_once():
+    import envs.push
+    import envs.push_explorer
+    import envs.push_physics
+
+    assert envs.push.BlockGeometry is envs.push_physics.BlockGeometry
+    assert envs.push.SHAPES is envs.push_physics.SHAPES
+    assert envs.push.PushEnv(seed=0).goal_source.__class__ is envs.push_explorer.ExploratoryGoalSource
