@@ -9,7 +9,7 @@ from torch import nn
 from sandwich_rl.adapter import encode_frames, latent_prediction_errors
 from sandwich_rl.data import window_frames
 
-__all__ = ["vcreg", "straightening", "rollout_error", "pretraining_loss", "PixelDecoder"]
+__all__ = ["vcreg", "straightening", "rollout_error", "pretraining_loss", "PixelDecoder", "mlp_dynamics_loss"]
 
 
 class PixelDecoder(nn.Module):
@@ -209,4 +209,43 @@ def pretraining_loss(
         recon = reconstruction_loss(decoder, z_v[pick], frames["pixels"][pick])
         loss = loss + reconstruction_weight * recon
         parts["recon"] = float(recon.detach())
+    return loss, parts
+
+
+def mlp_dynamics_loss(predictor: nn.Module, obj: torch.Tensor, z_p: torch.Tensor, z_a: torch.Tensor,
+                      next_obj: torch.Tensor, next_z_p: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """One-step loss of a predictor's MLP dynamics on block transitions of frozen latents.
+
+    ``obj (N, object_dims)`` is the object block as ``z_v`` holds it (scaled), ``z_p (N, Dp)``,
+    ``z_a (N, Da)`` the encoded action block, ``next_*`` the latents one block later. The object
+    MLP (:class:`~sandwich_rl.networks.ObjectDynamics`) is scored on the block's change in its
+    grounded units (divided by the scale, as the state reference learns the state's change), the
+    proprio MLP (``object_dynamics == "mlp+proprio"``), when the predictor has one, on ``z_p``'s
+    change. Neither reads the transformer, so the pair is fitted on transitions alone, as cheaply
+    as the state reference (``recipes/fit_dynamics.py``).
+
+    Returns the summed loss and its parts (``object``, ``proprio``).
+
+    Examples:
+        >>> from sandwich_rl import WorldModelConfig
+        >>> from sandwich_rl.networks import Predictor
+        >>> cfg = WorldModelConfig.preset("tiny", object_dims=2, object_dynamics="mlp+proprio")
+        >>> pred = Predictor(cfg)
+        >>> obj, z_p, z_a = torch.zeros(8, 2), torch.zeros(8, cfg.proprio_dim), torch.zeros(8, cfg.action_dim)
+        >>> loss, parts = mlp_dynamics_loss(pred, obj, z_p, z_a, obj, z_p)
+        >>> sorted(parts), bool(loss >= 0)
+        (['object', 'proprio'], True)
+    """
+    dyn = getattr(predictor, "object_dynamics", None)
+    if dyn is None:
+        raise ValueError("this predictor has no MLP dynamics to fit (its config's object_dynamics is 'transformer')")
+    scale = dyn.scale.to(obj.dtype)
+    parts = {}
+    object_loss = ((dyn(obj, torch.cat([z_p, z_a], -1)) - next_obj) / scale).pow(2).mean()  # as readout calls it
+    loss, parts["object"] = object_loss, float(object_loss.detach())
+    proprio = getattr(predictor, "proprio_dynamics", None)
+    if proprio is not None:
+        proprio_loss = (proprio(z_p, torch.cat([obj / scale, z_a], -1)) - next_z_p).pow(2).mean()
+        loss = loss + proprio_loss
+        parts["proprio"] = float(proprio_loss.detach())
     return loss, parts
