@@ -228,7 +228,7 @@ def _fit(args, argv):
         if val is None:
             return None
         with torch.no_grad():
-            return {k: v for k, v in mlp_dynamics_loss(model.predictor, *(val[k] for k in KEYS))[1].items()}
+            return mlp_dynamics_loss(model.predictor, *(val[k] for k in KEYS))[1]
 
     t0 = time.time() - elapsed
     logf = open(run_dir / "log.jsonl", "a")
