@@ -58,9 +58,7 @@ def play_episodes(envs, arm: Arm, planner: LatentCEMPlanner, seeds: list[int], *
         raise ValueError(f"{copies} envs but {len(seeds)} seeds")
     require_batchable(arm)
     adapter = TestTimeAdapter(arm, update=online, episodes=copies)  # E copies of the arm's parameters
-    kw = {k: getattr(planner, k) for k in ("num_candidates", "top_k", "optim_steps", "horizon", "cost",
-                                             "proprio_weight", "terminal_cycles", "warm_start", "autocast_dtype")}
-    policy = AdaptivePlanningPolicy(LatentCEMPlanner(adapter.model, **kw), adapter)
+    policy = AdaptivePlanningPolicy(LatentCEMPlanner(adapter.model, **planner.settings()), adapter)
     policy.reset(seeds=seeds)
     t0 = time.perf_counter()
     tds = []

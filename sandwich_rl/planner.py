@@ -266,6 +266,28 @@ class LatentCEMPlanner(MPCPlannerBase):
         else:
             self.generators = self.generators[:1]
 
+    def settings(self) -> dict:
+        """The keyword arguments that build this planner again on another model: every
+        constructor argument but ``model`` and ``seed`` (the noise is reseeded by :meth:`reset`).
+
+        Examples:
+            >>> from sandwich_rl import JEPAWorldModel
+            >>> wm = JEPAWorldModel("tiny").eval()
+            >>> planner = LatentCEMPlanner(wm, num_candidates=8, top_k=2, noise_beta=2.0, plan_from="best")
+            >>> copy = LatentCEMPlanner(wm, **planner.settings())
+            >>> copy.noise_beta, copy.plan_from, copy.num_candidates
+            (2.0, 'best', 8)
+        """
+        keys = {f"{name}_key": key for name, key in self.keys.items()}
+        return dict(
+            num_candidates=self.num_candidates, top_k=self.top_k, optim_steps=self.optim_steps, horizon=self.horizon,
+            cost=self.cost, proprio_weight=self.proprio_weight, terminal_cycles=self.terminal_cycles,
+            warm_start=self.warm_start, noise_beta=self.noise_beta, keep_elites=self.keep_elites,
+            shift_elites=self.shift_elites, population_decay=self.population_decay, plan_from=self.plan_from,
+            autocast_dtype=self.autocast_dtype, compile=self.compile, action_key=self.out_keys[0],
+            context_key=self.context_key, **keys,
+        )
+
     @property
     def generator(self) -> torch.Generator:
         """The noise generator of the (first) episode."""

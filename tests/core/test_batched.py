@@ -141,3 +141,21 @@ def test_batched_episodes_give_the_records_of_sequential_ones(tmp_path, checkpoi
         _close(a, b)
     if arm != "frozen":
         assert all(x is not None for r in bat for x in r["adapt_loss"][1:])
+
+
+def test_a_grids_icem_settings_reach_the_batched_planner(tmp_path, checkpoints):
+    """The planning settings a grid records are the ones its batched episodes plan with: with
+    iCEM's, batched episodes give the sequential ones' records, and not the paper CEM's."""
+    from dataclasses import replace
+
+    from sandwich_rl.planner import ICEM
+
+    settings = replace(EVAL_PRESETS["smoke"], seeds=(0,), episodes=2, cycles=3)
+    icem = replace(settings, planning=tuple(sorted(ICEM.items())))
+    run_cell("pusht/kv2x", "frozen", 0, settings, checkpoints, tmp_path / "cem", batch_episodes=2)
+    run_cell("pusht/kv2x", "frozen", 0, icem, checkpoints, tmp_path / "seq")
+    run_cell("pusht/kv2x", "frozen", 0, icem, checkpoints, tmp_path / "bat", batch_episodes=2)
+    cem, seq, bat = (RecordStore(tmp_path / d).load() for d in ("cem", "seq", "bat"))
+    for a, b in zip(seq, bat):
+        _close(a, b)
+    assert all(a["states"] != c["states"] for a, c in zip(bat, cem))

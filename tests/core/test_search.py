@@ -150,3 +150,18 @@ def test_the_grids_planning_settings_may_set_a_stronger_search():
     policy = build_policy(arm, settings, seed=0, planning={"cost": "all"})
     assert (policy.planner.num_candidates, policy.planner.optim_steps, policy.planner.noise_beta) == (30, 4, 2.0)
     assert policy.planner.top_k == 4 and policy.planner.cost == "all"
+
+
+def test_a_planners_settings_build_it_again_with_every_option():
+    """``settings()`` covers every constructor argument but the model and the seed, so a copy on
+    another model (the batched player's) plans as the original was asked to."""
+    import inspect
+
+    wm = JEPAWorldModel("tiny")
+    changed = dict(num_candidates=40, top_k=5, optim_steps=3, horizon=4, cost="staged", proprio_weight=2.0,
+                   terminal_cycles=2, warm_start=False, noise_beta=1.5, keep_elites=0.4, shift_elites=True,
+                   population_decay=1.25, plan_from="best", autocast_dtype=torch.bfloat16, compile=True,
+                   action_key="act", pixels_key="px", proprio_key="pp", goal_pixels_key="gpx",
+                   goal_proprio_key="gpp", context_key="ctx")
+    assert set(changed) == set(inspect.signature(LatentCEMPlanner).parameters) - {"model", "seed"}
+    assert LatentCEMPlanner(wm, **LatentCEMPlanner(wm, **changed).settings()).settings() == changed
