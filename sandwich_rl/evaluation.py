@@ -11,6 +11,7 @@ are ``envs.benchmark.run_cell``.
 """
 from __future__ import annotations
 
+import gzip
 import json
 import logging
 import math
@@ -216,7 +217,9 @@ class RecordStore:
     it off, and the interrupted episode is played again. One process writes a cell at a time (a
     run directory is locked: :class:`~sandwich_rl.locking.RunLock`). Directories written before
     this layout (one ``seed<s>/ep<e>.json`` file per episode) are read as well;
-    ``python -m scripts.maintenance.pack_records DIR`` packs them.
+    ``python -m scripts.maintenance.pack_records DIR`` packs them. A finished cell may be archived
+    as ``seed<s>.jsonl.gz`` (``pack_records --archive``, a third of the bytes): it reads as before,
+    and episodes played after it go to the plain file beside it.
 
     Examples:
         >>> import tempfile
@@ -244,28 +247,50 @@ class RecordStore:
         return self.root / "records" / condition.replace("/", "__") / arm / f"seed{seed}" / f"ep{episode:04d}.json"
 
     @staticmethod
-    def read_cell(file: Path) -> list[dict]:
-        """The records of one cell file, in the order written (a torn last line left out)."""
+    def archive_file(file: str | Path) -> Path:
+        """Where a cell file's archived (gzip-compressed) records lie: ``seed<s>.jsonl.gz``."""
+        return Path(f"{file}.gz")
+
+    @staticmethod
+    def has_cell(file: str | Path) -> bool:
+        """Whether the cell file ``file`` (``.../seed<s>.jsonl``) or its archive holds records."""
+        return Path(file).is_file() or RecordStore.archive_file(file).is_file()
+
+    @staticmethod
+    def read_cell(file: str | Path, archived: bool = True) -> list[dict]:
+        """The records of one cell file, in the order written (a torn last line left out): its
+        archive's first (:meth:`archive_file`, written by ``python -m scripts.maintenance.pack_records
+        --archive``; not with ``archived=False``), then the file's own (episodes played after it was
+        archived). A ``.gz`` path reads that archive alone."""
+        file = Path(file)
+        texts = []
+        if file.name.endswith(".gz"):
+            texts.append(gzip.decompress(file.read_bytes()).decode())
+        else:
+            archive = RecordStore.archive_file(file)
+            if archived and archive.is_file():
+                texts.append(gzip.decompress(archive.read_bytes()).decode())
+            if file.is_file():
+                texts.append(file.read_text())
         records = []
-        for line in file.read_text().splitlines():
-            try:
-                records.append(json.loads(line))
-            except ValueError:
-                continue  # a line torn by a kill mid-write: that episode is played again
+        for text in texts:
+            for line in text.splitlines():
+                try:
+                    records.append(json.loads(line))
+                except ValueError:
+                    continue  # a line torn by a kill mid-write: that episode is played again
         return records
 
     def cell(self, condition: str, arm: str, seed: int) -> dict[int, dict]:
-        """The cell's records by episode (packed and legacy ones)."""
+        """The cell's records by episode (archived, packed and legacy ones)."""
         out = {}
         legacy = self.cell_file(condition, arm, seed).with_suffix("")
         if legacy.is_dir():
             for p in sorted(legacy.glob("ep*.json")):
                 record = json.loads(p.read_text())
                 out[record["episode"]] = record
-        file = self.cell_file(condition, arm, seed)
-        if file.is_file():
-            for record in self.read_cell(file):
-                out[record["episode"]] = record
+        for record in self.read_cell(self.cell_file(condition, arm, seed)):
+            out[record["episode"]] = record
         return out
 
     def exists(self, condition, arm, seed, episode) -> bool:
@@ -294,9 +319,9 @@ class RecordStore:
         per-episode layout's sorted paths had (so reports read records in the same order)."""
         seen = {}
         for p in (self.root / "records").glob("*/*/seed*"):
-            packed = p.suffix == ".jsonl" and p.is_file()
+            packed = p.is_file() and p.name.endswith((".jsonl", ".jsonl.gz"))
             if packed or p.is_dir():
-                name = p.name[: -len(".jsonl")] if packed else p.name
+                name = p.name[: p.name.index(".jsonl")] if packed else p.name
                 seen[(p.parent.parent.name, p.parent.name, name)] = int(name[len("seed"):])
         return [(cond, arm, seed) for (cond, arm, _), seed in sorted(seen.items())]  # pathlib's order: by parts
 

@@ -235,7 +235,7 @@ def read_pairs(paths, episodes: int) -> list[dict]:
     """The first ``episodes`` records of each cell (``recipes/evaluate.py``'s), in file then episode order."""
     pairs = []
     for path in paths:
-        found = RecordStore.read_cell(path) if Path(path).is_file() else []
+        found = RecordStore.read_cell(path) if RecordStore.has_cell(path) else []
         pairs += sorted(found, key=lambda r: r["episode"])[:episodes]
     return pairs
 

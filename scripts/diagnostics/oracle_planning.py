@@ -495,7 +495,7 @@ def main(argv=None):
         if cell.is_dir():  # a cell of the per-episode layout
             found = [json.loads(p.read_text()) for p in sorted(cell.glob("ep*.json"))]
         else:
-            found = RecordStore.read_cell(cell) if cell.is_file() else []
+            found = RecordStore.read_cell(cell) if RecordStore.has_cell(cell) else []
         if not found:
             raise SystemExit(f"{cell}: no episode records of recipes/evaluate.py")
         records += sorted(found, key=lambda r: r["episode"])[: args.episodes]

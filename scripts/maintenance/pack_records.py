@@ -2,13 +2,19 @@
 into one JSON-lines file per cell (``records/<condition>/<arm>/seed<s>.jsonl``, the current layout).
 
     python -m scripts.maintenance.pack_records results/cpu/medium_maze results/frozen/pusht ...
+    python -m scripts.maintenance.pack_records --archive results/candidates/pusht_object ...
 
 Each cell is checked before its episode files are removed: the packed file must read back as
 exactly the records it replaces, in the same order. Every cell file is also rewritten with the
 floats at float32 precision (:func:`sandwich_rl.evaluation.record_line`, as new records are
 written), checked to read back as the same records with every float equal in float32.
+With ``--archive``, every cell file is then compressed into ``seed<s>.jsonl.gz`` (about a third of
+its bytes), which :class:`~sandwich_rl.evaluation.RecordStore` and the scripts that take cell files
+(``--pairs``) read as the plain file; a run that plays more episodes of an archived cell appends
+them to a new plain file beside it, and archiving again folds them in.
 """
 import argparse
+import gzip
 import json
 import os
 from pathlib import Path
@@ -60,7 +66,7 @@ def compact(root: Path) -> int:
     """Rewrites every cell file under ``root`` with float32-precision floats; returns the bytes saved."""
     saved = 0
     for file in sorted((root / "records").glob("*/*/seed*.jsonl")):
-        records = RecordStore.read_cell(file)
+        records = RecordStore.read_cell(file, archived=False)
         text = "".join(record_line(r) + "\n" for r in records)
         if text.encode() == file.read_bytes():
             continue
@@ -73,14 +79,43 @@ def compact(root: Path) -> int:
     return saved
 
 
+def archive(root: Path) -> int:
+    """Compresses every cell file under ``root`` into its archive (``seed<s>.jsonl.gz``, gzip
+    level 9, no timestamp: the same records give the same bytes); returns the bytes saved. Each
+    archive must read back as exactly the cell's records before the plain file is removed."""
+    store, saved = RecordStore(root), 0
+    before = store.load()
+    for file in sorted((root / "records").glob("*/*/seed*.jsonl")):
+        records = RecordStore.read_cell(file)  # an earlier archive's records first, then the file's
+        target = RecordStore.archive_file(file)
+        old = file.stat().st_size + (target.stat().st_size if target.is_file() else 0)
+        tmp = target.with_name(file.name + ".tmp.gz")  # read as an archive, not taken for a cell
+        with open(tmp, "wb") as f:
+            f.write(gzip.compress("".join(json.dumps(r) + "\n" for r in records).encode(), compresslevel=9, mtime=0))
+            f.flush()
+            os.fsync(f.fileno())
+        if RecordStore.read_cell(tmp) != records:
+            tmp.unlink()
+            raise SystemExit(f"{target} would not read back as the records of {file}")
+        tmp.replace(target)
+        file.unlink()
+        saved += old - target.stat().st_size
+    if store.load() != before:
+        raise SystemExit(f"{root}: the archived records differ from the originals")
+    return saved
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", type=Path, nargs="+", help="run directories (holding records/)")
+    p.add_argument("--archive", action="store_true", help="then compress every cell file into seed<s>.jsonl.gz")
     args = p.parse_args(argv)
     for root in args.runs:
         if not (root / "records").is_dir():
             raise SystemExit(f"{root} holds no records/ directory")
         print(f"{root}: {pack(root)} episode files packed, {compact(root) / 1e6:.2f} MB saved at float32 precision")
+        if args.archive:
+            print(f"{root}: cells archived, {archive(root) / 1e6:.2f} MB saved")
 
 
 if __name__ == "__main__":

@@ -76,7 +76,7 @@ def reference_row(rung: dict, first: int | None = None) -> dict:
     episodes = [e for e in run["episodes"] if first is None or e["episode"] < first]
     if any(e.get("seed") is None for e in episodes):
         pairs = ROOT / found["args"]["pairs"]
-        seeds = {r["episode"]: r["seed"] for r in RecordStore.read_cell(pairs)} if pairs.is_file() else {}
+        seeds = {r["episode"]: r["seed"] for r in RecordStore.read_cell(pairs)} if RecordStore.has_cell(pairs) else {}
         if not all(e["episode"] in seeds for e in episodes):
             raise SystemExit(f"{path}: its episodes name no seed and {pairs} does not give them")
         episodes = [{**e, "seed": seeds[e["episode"]]} for e in episodes]
