@@ -44,7 +44,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.cli import at_least  # noqa: E402
-from sandwich_rl.data import collect_config, load_buffer, read_rows  # noqa: E402
+from sandwich_rl.data import collection_differences, load_buffer, read_rows  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.pretraining import mlp_dynamics_loss  # noqa: E402
 
@@ -134,15 +134,12 @@ def cached_transitions(model: JEPAWorldModel, buffer_dir: Path, cache: Path, chu
 
 
 def check_collections(dirs: list[Path]) -> None:
-    """Refuses collections of another task or frame size than the first, naming the difference."""
-    first = collect_config(dirs[0])
+    """Refuses collections of another task, condition or frame size than the first, naming the difference."""
     for d in dirs[1:]:
-        other = collect_config(d)
-        differ = [k for k in ("task", "image_size") if first.get(k) != other.get(k)]
+        differ = collection_differences(dirs[0], d)
         if differ:
-            raise SystemExit(f"--data {d}: another collection than {dirs[0]} ("
-                             + ", ".join(f"{k} {other.get(k)!r}, not {first.get(k)!r}" for k in differ)
-                             + "): pool collections of one task and frame size")
+            raise SystemExit(f"--data {d}: another collection than {dirs[0]} ({', '.join(differ)}): "
+                             "pool collections of one task and frame size")
 
 
 def main(argv=None):

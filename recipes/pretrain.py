@@ -58,7 +58,9 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.cli import at_least  # noqa: E402
-from sandwich_rl.data import action_statistics, collect_config, load_buffer, proprio_statistics, read_rows  # noqa: E402
+from sandwich_rl.data import (  # noqa: E402
+    action_statistics, collect_config, collection_differences, load_buffer, proprio_statistics, read_rows,
+)
 from envs.benchmark import GOAL_TRAJECTORIES, goal_push_speed, save_goal_trajectories  # noqa: E402
 from envs.registry import get_task, list_tasks, resolve  # noqa: E402
 from sandwich_rl.hardware import choose_dtype  # noqa: E402
@@ -383,12 +385,12 @@ def _pretrain(args, argv):
         raise SystemExit("--extra-data pools collections as the latents of a frozen encoder: give --freeze-encoder "
                          "(an encoder trains on --data's frames alone)")
     for d, rb in zip(args.extra_data or [], extra_rbs):
-        mine, theirs = collect_config(args.data), collect_config(d)
-        differ = [k for k in ("task", "condition", "image_size") if mine.get(k) != theirs.get(k)]
-        if differ or rb.storage[0]["pixels"].shape != train_rb.storage[0]["pixels"].shape:
-            raise SystemExit(f"--extra-data {d}: another collection than --data {args.data} ("
-                             + ", ".join(f"{k} {theirs.get(k)!r}, not {mine.get(k)!r}" for k in differ or ["frames"])
-                             + "): pool collections of one task and frame size")
+        differ = collection_differences(args.data, d)
+        if not differ and rb.storage[0]["pixels"].shape != train_rb.storage[0]["pixels"].shape:
+            differ = [f"frames {tuple(rb.storage[0]['pixels'].shape)}, not {tuple(train_rb.storage[0]['pixels'].shape)}"]
+        if differ:
+            raise SystemExit(f"--extra-data {d}: another collection than --data {args.data} ({', '.join(differ)}): "
+                             "pool collections of one task and frame size")
     val_rb = buffer(args.data / "heldout", SliceSampler(slice_len=length, traj_key="episode"), args.val_windows * length)
     goal_rb = val_rb
     if args.goal_data is not None:

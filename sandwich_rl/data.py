@@ -56,6 +56,27 @@ def collect_config(path: str | Path) -> dict:
     return {}
 
 
+POOLED_KEYS = ("task", "condition", "image_size")
+
+
+def collection_differences(reference: str | Path, other: str | Path, keys: tuple[str, ...] = POOLED_KEYS) -> list[str]:
+    """What makes collection ``other`` another collection than ``reference`` for pooling: for
+    each of ``keys`` of their :func:`collect_config` that differ, ``"key 'theirs', not 'ours'"``
+    (empty when they may be pooled: one task, shift condition and frame size).
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> a, b = Path(tempfile.mkdtemp()), Path(tempfile.mkdtemp())
+        >>> _ = (a / "collect_progress.json").write_text(json.dumps({"config": {"task": "pusht", "image_size": 64}}))
+        >>> _ = (b / "collect_progress.json").write_text(json.dumps({"config": {"task": "pusht", "image_size": 32}}))
+        >>> collection_differences(a, b)
+        ['image_size 32, not 64']
+    """
+    ours, theirs = collect_config(reference), collect_config(other)
+    return [f"{k} {theirs.get(k)!r}, not {ours.get(k)!r}" for k in keys if ours.get(k) != theirs.get(k)]
+
+
 def read_rows(buffer: ReplayBuffer, keys: list[str], index: torch.Tensor | None = None) -> TensorDictBase:
     """Rows ``index`` (all by default, in that order) of ``keys`` from the buffer's storage.
 
