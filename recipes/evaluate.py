@@ -36,6 +36,7 @@ import importlib.util
 import json
 import logging
 import os
+import shlex
 import shutil
 import sys
 import threading
@@ -231,7 +232,9 @@ def main(argv=None):
                        planning=tuple(sorted(args.planning.items())))
     settings = replace(settings, planning_dtype=planning_dtype(settings.planning_dtype, args.out / "grid.json"))
     try:
-        LatentCEMPlanner(JEPAWorldModel("tiny"), **dict(settings.planning))  # refuse a typo now
+        preset = dict(num_candidates=settings.num_candidates, top_k=settings.top_k, optim_steps=settings.optim_steps,
+                      horizon=settings.horizon)  # the search build_policy starts from
+        LatentCEMPlanner(JEPAWorldModel("tiny"), **{**preset, **dict(settings.planning)})  # refuse a typo now
     except (TypeError, ValueError) as e:
         raise SystemExit(f"--planning {json.dumps(args.planning)}: {e}") from None
     if args.init_params is not None:
@@ -288,7 +291,7 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
                              "Use another --out, or the same arguments to resume.")
         spec = grown
     grid_file.write_text(json.dumps(spec, indent=2))
-    command = "python recipes/evaluate.py " + " ".join(sys.argv[1:] if argv is None else map(str, argv))
+    command = "python recipes/evaluate.py " + shlex.join(sys.argv[1:] if argv is None else map(str, argv))  # pastes back
     commands = (args.out / "command.txt").read_text().splitlines() if (args.out / "command.txt").exists() else []
     if command not in commands:  # a directory grown by several commands lists each, oldest first
         (args.out / "command.txt").write_text("\n".join([*commands, command]) + "\n")

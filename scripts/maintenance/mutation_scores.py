@@ -44,6 +44,10 @@ TESTS = {  # module → the fast tests that exercise it
     "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
     "networks": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
     "pretraining": ["tests/core/test_pretraining.py"],
+    "hardware": ["tests/core/test_hardware.py"],
+    "locking": ["tests/core/test_locking.py"],
+    "batched": ["tests/core/test_batched.py"],
+    "policy": ["tests/core/test_policy.py", "tests/core/test_batched.py"],
 }
 SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), where not the whole module
     # the world model's rollout path: what planning and adaptation call every cycle

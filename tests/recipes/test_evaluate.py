@@ -91,6 +91,16 @@ def test_a_grid_grows_by_seeds_and_lists_every_command(monkeypatch, tmp_path, ch
     assert len(commands) == 2 and commands[0].endswith("--seeds 0") and commands[1].endswith("--seeds 1")
 
 
+def test_the_listed_command_pastes_back_with_its_planning_json(monkeypatch, tmp_path, checkpoints):
+    import shlex
+
+    planning = '{"num_candidates": 20, "noise_beta": 2}'
+    evaluate(monkeypatch, "--conditions", "medium_maze/none", "--arms", "frozen", "--preset", "smoke", "--episodes", "1",
+             "--seeds", "0", "--planning", planning, "--checkpoints", checkpoints, "--out", tmp_path)
+    words = shlex.split((tmp_path / "command.txt").read_text().splitlines()[0])
+    assert words[:2] == ["python", "recipes/evaluate.py"] and words[words.index("--planning") + 1] == planning
+
+
 def test_resuming_after_the_checkpoint_changed_is_refused(tmp_path):
     import torch
 
