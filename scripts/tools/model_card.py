@@ -33,7 +33,8 @@ def main():
         f"{n_params:,} parameters; checkpoint hash `{wm.checkpoint_hash}`.", "",
         *([f"**Status:** {args.status}", ""] if args.status else []),
         "## Training", "",
-        f"- data: `{meta.get('data')}`: {meta.get('train_rows'):,} training rows (frames), "
+        f"- data: `{meta.get('data')}`" + "".join(f" + `{d}`" for d in meta.get("extra_data") or [])
+        + f": {meta.get('train_rows'):,} training rows (frames), "
         f"{meta.get('heldout_rows'):,} held-out rows",
         f"- {meta.get('steps')} steps of {meta.get('batch_windows')} windows of 4 frames, "
         f"{meta.get('train_seconds', 0) / 60:.0f} min on this project's 2-core CPU machine"
@@ -42,7 +43,17 @@ def main():
         f"- final latent prediction MSE (visual + proprio): train {meta.get('final_train_pred_mse'):.3f}, "
         f"held-out {meta.get('final_val_pred_mse'):.3f}",
         f"- command: `python {meta.get('recipe')}`",
+        *(["- the collections after the first pooled as the frozen encoder's latents (`--extra-data`)"]
+          if meta.get("extra_data") else []),
     ]
+    fit = meta.get("dynamics_fit")
+    if fit:
+        lines += [f"- then its MLP dynamics ({', '.join(fit.get('fresh') or []) or 'refitted'} new) fitted on "
+                  f"{fit['transitions']:,} block transitions of `{'`, `'.join(fit['data'])}` as frozen latents, "
+                  f"{fit['steps']:,} steps of {fit['batch']}, from `{fit['source']}` (hash `{fit['source_hash']}`); "
+                  f"held-out one-step loss: object {fit['val_object']:.4f}"
+                  + (f", proprio {fit['val_proprio']:.4f}" if fit.get("val_proprio") is not None else "")
+                  + f"; command: `python {fit['recipe']}`"]
     progress = Path(meta.get("data", "")) / "collect_progress.json"
     if progress.is_file():
         cfg = json.loads(progress.read_text())["config"]
@@ -59,16 +70,27 @@ def main():
     for run in args.eval:
         records = RecordStore(run).load()
         grid = json.loads((run / "grid.json").read_text())
-        lines += [f"## Planning success ({run})", "", "| condition | arm | success (%) | episodes |", "|---|---|---|---|"]
-        counts = {}
+        block = any("block" in (r.get("success_tests") or {}) for r in records)
+        lines += [f"## Planning success ({run})", "",
+                  "| condition | arm | success (%) | episodes |" + (" block-only (%) |" if block else ""),
+                  "|---|---|---|---|" + ("---|" if block else "")]
+        counts, blocks = {}, {}
         for r in records:
             counts[(r["condition"], r["arm"])] = counts.get((r["condition"], r["arm"]), 0) + 1
+            blocks[(r["condition"], r["arm"])] = blocks.get((r["condition"], r["arm"]), 0) + bool(
+                (r.get("success_tests") or {}).get("block"))
         for (cond, arm), (mean, std, seeds) in sorted(condition_stats(records).items()):
-            lines.append(f"| `{cond}` | {arm} | {mean:.1f}" + (f" ± {std:.1f}" if seeds > 1 else "") + f" | {counts[(cond, arm)]} |")
+            n = counts[(cond, arm)]
+            lines.append(f"| `{cond}` | {arm} | {mean:.1f}" + (f" ± {std:.1f}" if seeds > 1 else "") + f" | {n} |"
+                         + (f" {100 * blocks[(cond, arm)] / n:.1f} |" if block else ""))
         s = grid["settings"]
         command = (run / "command.txt").read_text().strip() if (run / "command.txt").exists() else "?"
+        planning = s.get("planning") or {}
         lines += ["", f"Measured with `{command}`.", "", f"Settings: {s['num_candidates']} candidates, {s['top_k']} elites, {s['optim_steps']} iterations, "
-                  f"horizon {s['horizon']}, {s['cycles']} cycles, seeds {s['seeds']}.", ""]
+                  f"horizon {s['horizon']}, {s['cycles']} cycles, seeds {s['seeds']}"
+                  + (f"; planner options over them `{json.dumps(planning)}`" if planning else "")
+                  + (", success under the task's test (for the push tasks AdaJEPA's: pusher and block jointly) with the "
+                     "block-only test beside it" if block else "") + ".", ""]
     (args.checkpoint / "README.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
