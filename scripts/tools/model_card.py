@@ -15,13 +15,13 @@ from sandwich_rl.evaluation import RecordStore
 from sandwich_rl.metrics import condition_stats
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--eval", type=Path, nargs="*", default=[], help="evaluation run directories")
     p.add_argument("--curves", type=Path, help="learning-curve PNG to copy beside the card")
     p.add_argument("--status", help="a sentence on what the model is fit for, shown under the title")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint)
     meta = json.loads((args.checkpoint / "config.json").read_text())["metadata"]
     n_params = sum(x.numel() for x in wm.parameters())

@@ -600,3 +600,35 @@ def test_reference_runs_pairs_the_runs_of_several_references_and_plots_them(tmp_
     other.write_text(json.dumps({"args": {}, "runs": []}))
     with pytest.raises(SystemExit, match="not a state reference's runs"):
         reference_runs([str(other)])
+
+
+def test_a_model_card_names_the_pooled_data_the_fitted_dynamics_and_both_push_tests(tmp_path, capsys):
+    import json
+
+    from scripts.tools.model_card import main as model_card
+    from sandwich_rl import JEPAWorldModel
+    from sandwich_rl.evaluation import RecordStore
+
+    meta = {"data": "data/a", "extra_data": ["data/b"], "train_rows": 1000, "heldout_rows": 50, "steps": 10,
+            "batch_windows": 4, "train_seconds": 60, "final_train_pred_mse": 0.5, "final_val_pred_mse": 0.6,
+            "recipe": "recipes/pretrain.py --data data/a",
+            "dynamics_fit": {"fresh": ["proprio_dynamics"], "transitions": 1234, "data": ["data/a", "data/b"],
+                             "steps": 100, "batch": 512, "source": "ckpt/src", "source_hash": "abc",
+                             "val_object": 0.0123, "val_proprio": 0.0045, "recipe": "recipes/fit_dynamics.py --proprio"}}
+    JEPAWorldModel("tiny").save(tmp_path / "pusht", metadata=meta)
+    run = tmp_path / "eval"
+    store = RecordStore(run)
+    for e, (joint, block) in enumerate([(True, True), (False, True), (False, False), (False, True)]):
+        store.write({"condition": "pusht/none", "arm": "frozen", "seed": 0, "episode": e, "success": joint,
+                     "success_tests": {"block": block}, "checkpoint_hash": "h"})
+    settings = {"num_candidates": 200, "top_k": 30, "optim_steps": 10, "horizon": 5, "cycles": 20, "seeds": [0],
+                "planning": {"noise_beta": 2}}
+    (run / "grid.json").write_text(json.dumps({"settings": settings}))
+    (run / "command.txt").write_text("python recipes/evaluate.py --planning '{\"noise_beta\": 2}'\n")
+    model_card([str(tmp_path / "pusht"), "--eval", str(run)])
+    card = (tmp_path / "pusht" / "README.md").read_text()
+    assert "- data: `data/a` + `data/b`: 1,000 training rows" in card
+    assert ("fitted on 1,234 block transitions of `data/a`, `data/b` as frozen latents, 100 steps of 512, from "
+            "`ckpt/src` (hash `abc`); held-out one-step loss: object 0.0123, proprio 0.0045") in card
+    assert "| `pusht/none` | frozen | 25.0 | 4 | 75.0 |" in card
+    assert "planner options over them `{\"noise_beta\": 2}`" in card
