@@ -45,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.cli import at_least  # noqa: E402
 from sandwich_rl.data import collection_differences, load_buffer, read_rows  # noqa: E402
+from sandwich_rl.hardware import describe  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.pretraining import mlp_dynamics_loss  # noqa: E402
 
@@ -262,7 +263,7 @@ def _fit(args, argv):
         "dynamics_fit": {
             "source": str(args.checkpoint), "source_hash": source.checkpoint_hash,
             "data": [str(d) for d in args.data], "transitions": n, "steps": args.steps, "batch": args.batch_size,
-            "seconds": round(final["time"], 1), "fresh": fresh,
+            "seconds": round(final["time"], 1), "machine": describe(), "fresh": fresh,
             **{k: v for k, v in final.items() if k.startswith("val_")},
             "recipe": shlex.join(["recipes/fit_dynamics.py", *map(str, sys.argv[1:] if argv is None else argv)]),
         },

@@ -63,7 +63,7 @@ from sandwich_rl.data import (  # noqa: E402
 )
 from envs.benchmark import GOAL_TRAJECTORIES, goal_push_speed, save_goal_trajectories  # noqa: E402
 from envs.registry import get_task, list_tasks, resolve  # noqa: E402
-from sandwich_rl.hardware import choose_dtype  # noqa: E402
+from sandwich_rl.hardware import choose_dtype, describe  # noqa: E402
 from sandwich_rl.locking import command_lock  # noqa: E402
 from sandwich_rl.loggers import LOGGERS, make_logger, read_csv, truncate_csv  # noqa: E402
 from sandwich_rl.pretraining import PixelDecoder, pretraining_loss  # noqa: E402
@@ -555,6 +555,7 @@ def _pretrain(args, argv):
         "batch_windows": args.batch_size,
         **({"autocast": args.autocast} if args.autocast != "none" else {}),
         "train_seconds": round(last_val["time"], 1),
+        "machine": describe(),
         "final_train_pred_mse": sum(last_train) / len(last_train),
         "final_val_pred_mse": last_val["val_pred"],
         "recipe": shlex.join(["recipes/pretrain.py", *map(str, sys.argv[1:] if argv is None else argv)]),

@@ -4,6 +4,8 @@
 
 Training facts come from the checkpoint's ``config.json`` (written by ``recipes/pretrain.py``);
 success rates from the evaluation run's records (``recipes/evaluate.py``), with that run's command.
+``--notes FILE`` appends a hand-written Markdown file (what the model departs from, its
+diagnostics), so the whole card regenerates from the repository.
 """
 import argparse
 import json
@@ -21,7 +23,10 @@ def main(argv=None):
     p.add_argument("--eval", type=Path, nargs="*", default=[], help="evaluation run directories")
     p.add_argument("--curves", type=Path, help="learning-curve PNG to copy beside the card")
     p.add_argument("--status", help="a sentence on what the model is fit for, shown under the title")
+    p.add_argument("--notes", type=Path, help="a Markdown file appended to the card as it is")
     args = p.parse_args(argv)
+    if args.notes is not None and not args.notes.is_file():
+        p.error(f"--notes {args.notes}: no such file")
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint)
     meta = json.loads((args.checkpoint / "config.json").read_text())["metadata"]
     n_params = sum(x.numel() for x in wm.parameters())
@@ -37,7 +42,8 @@ def main(argv=None):
         + f": {meta.get('train_rows'):,} training rows (frames), "
         f"{meta.get('heldout_rows'):,} held-out rows",
         f"- {meta.get('steps')} steps of {meta.get('batch_windows')} windows of 4 frames, "
-        f"{meta.get('train_seconds', 0) / 60:.0f} min on this project's 2-core CPU machine"
+        f"{meta.get('train_seconds', 0) / 60:.0f} min on "
+        + (f"{meta['machine']} (2 cores)" if meta.get("machine") else "this project's 2-core CPU machine")
         + (f", continued from `{meta['init_from']}` ({meta.get('init_steps', '?')} steps before)"
            if meta.get("init_from") else ""),
         f"- final latent prediction MSE (visual + proprio): train {meta.get('final_train_pred_mse'):.3f}, "
@@ -50,7 +56,10 @@ def main(argv=None):
     if fit:
         lines += [f"- then its MLP dynamics ({', '.join(fit.get('fresh') or []) or 'refitted'} new) fitted on "
                   f"{fit['transitions']:,} block transitions of `{'`, `'.join(fit['data'])}` as frozen latents, "
-                  f"{fit['steps']:,} steps of {fit['batch']}, from `{fit['source']}` (hash `{fit['source_hash']}`); "
+                  f"{fit['steps']:,} steps of {fit['batch']}"
+                  + (f" ({fit['seconds'] / 60:.0f} min" + (f" on {fit['machine']}" if fit.get("machine") else "") + ")"
+                     if fit.get("seconds") is not None else "")
+                  + f", from `{fit['source']}` (hash `{fit['source_hash']}`); "
                   f"held-out one-step loss: object {fit['val_object']:.4f}"
                   + (f", proprio {fit['val_proprio']:.4f}" if fit.get("val_proprio") is not None else "")
                   + f"; command: `python {fit['recipe']}`"]
@@ -91,6 +100,8 @@ def main(argv=None):
                   + (f"; planner options over them `{json.dumps(planning)}`" if planning else "")
                   + (", success under the task's test (for the push tasks AdaJEPA's: pusher and block jointly) with the "
                      "block-only test beside it" if block else "") + ".", ""]
+    if args.notes is not None:
+        lines += [args.notes.read_text().rstrip(), ""]
     (args.checkpoint / "README.md").write_text("\n".join(lines))
     print("\n".join(lines))
 

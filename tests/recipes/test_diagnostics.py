@@ -632,3 +632,25 @@ def test_a_model_card_names_the_pooled_data_the_fitted_dynamics_and_both_push_te
             "`ckpt/src` (hash `abc`); held-out one-step loss: object 0.0123, proprio 0.0045") in card
     assert "| `pusht/none` | frozen | 25.0 | 4 | 75.0 |" in card
     assert "planner options over them `{\"noise_beta\": 2}`" in card
+
+
+def test_a_model_card_names_the_machine_each_stage_ran_on_and_appends_its_notes(tmp_path):
+    from scripts.tools.model_card import main as model_card
+    from sandwich_rl import JEPAWorldModel
+
+    meta = {"data": "data/a", "train_rows": 1000, "heldout_rows": 50, "steps": 10, "batch_windows": 4,
+            "train_seconds": 600, "machine": "AMD EPYC: native bf16 (AVX-512 BF16, AVX512)",
+            "final_train_pred_mse": 0.5, "final_val_pred_mse": 0.6, "recipe": "recipes/pretrain.py --data data/a",
+            "dynamics_fit": {"fresh": [], "transitions": 10, "data": ["data/a"], "steps": 100, "batch": 512,
+                             "seconds": 1200, "machine": "Intel Xeon: native bf16 (AMX)", "source": "s",
+                             "source_hash": "abc", "val_object": 0.01, "recipe": "recipes/fit_dynamics.py"}}
+    JEPAWorldModel("tiny").save(tmp_path / "pusht", metadata=meta)
+    notes = tmp_path / "notes.md"
+    notes.write_text("## Departures\n\nThe object block is grounded in the simulator state.\n")
+    model_card([str(tmp_path / "pusht"), "--notes", str(notes)])
+    card = (tmp_path / "pusht" / "README.md").read_text()
+    assert "10 min on AMD EPYC: native bf16 (AVX-512 BF16, AVX512) (2 cores)" in card
+    assert "100 steps of 512 (20 min on Intel Xeon: native bf16 (AMX)), from `s`" in card
+    assert card.rstrip().endswith("## Departures\n\nThe object block is grounded in the simulator state.")
+    with pytest.raises(SystemExit):
+        model_card([str(tmp_path / "pusht"), "--notes", str(tmp_path / "missing.md")])
