@@ -1,7 +1,7 @@
 """How each arm moved the agent and the block in push episodes, from evaluation records.
 
-    python -m scripts.diagnostics.push_motion results/cpu/pusht
-    python -m scripts.diagnostics.push_motion results/cpu/pushobj --starts
+    python -m scripts.diagnostics.push_motion results/history/cpu_pusht
+    python -m scripts.diagnostics.push_motion results/history/cpu_pushobj --starts
 
 Success and the mean final distance can disagree (an arm that succeeds more often can still
 end farther from the goal on average). This reads the executed states of every PushT / PushObj
