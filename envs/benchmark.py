@@ -26,6 +26,7 @@ from sandwich_rl.batched import can_batch, play_episodes
 from sandwich_rl.data import collect_config, trajectory_arrays
 from sandwich_rl.evaluation import (EvalSettings, RecordStore, build_policy, code_version, episode_seed,
                                     run_episode)
+from sandwich_rl.hardware import describe
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.world_model import JEPAWorldModel
 
@@ -202,7 +203,7 @@ def run_cell(condition: Condition | str, arm_name: str, seed: int, settings: Eva
         env.append_transform(InitTracker())
         return env
 
-    version = code_version()
+    version, machine = code_version(), describe()
 
     def finish(episode: int, measured: dict) -> None:
         record = {"condition": condition_name, "arm": arm_name, "seed": seed, "episode": episode, **measured}
@@ -210,7 +211,7 @@ def run_cell(condition: Condition | str, arm_name: str, seed: int, settings: Eva
         if tests:
             record["success_tests"] = tests
         record.update(num_trainable=arm.num_trainable, checkpoint_hash=wm.checkpoint_hash, code_version=version,
-                      planning_dtype=settings.planning_dtype,
+                      planning_dtype=settings.planning_dtype, machine=machine,
                       **({"planning_compile": True} if settings.planning_compile else {}),
                       **({"update_schedule": arm.update_schedule} if arm.adapts else {}))
         record = store.write(record)  # as stored: loggers and progress bars see what the records hold

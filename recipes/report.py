@@ -96,6 +96,29 @@ def core_time(seconds: float) -> str:
     return f"{seconds / 3600:.1f} core-hours" if seconds >= 3600 else f"{seconds / 60:.1f} core-minutes"
 
 
+def cost_by_machine(records) -> str:
+    """Where the core time went, by the CPU kind and planning dtype each record names (records written
+    before they named their machine are counted as "machine not recorded"); empty when no record
+    names one. A record's wall time is one thread's (batched episodes: the batch's time over its
+    episodes), so these sums are core time for one-thread cells.
+
+    Examples:
+        >>> cost_by_machine([{"wall_time": 90.0, "machine": "AMD EPYC", "planning_dtype": "bfloat16"},
+        ...                  {"wall_time": 30.0}])
+        ' By CPU: 1.5 core-minutes on AMD EPYC (bfloat16 planning), 0.5 core-minutes machine not recorded (float32 planning).'
+        >>> cost_by_machine([{"wall_time": 1.0}])
+        ''
+    """
+    if not any("machine" in r for r in records):
+        return ""
+    spent = defaultdict(float)
+    for r in records:
+        spent[(r.get("machine"), r.get("planning_dtype", "float32"))] += r["wall_time"]
+    parts = [f"{core_time(t)} {'on ' + m if m else 'machine not recorded'} ({d} planning)"
+             for (m, d), t in sorted(spent.items(), key=lambda kv: -kv[1])]
+    return " By CPU: " + ", ".join(parts) + "."
+
+
 def planned_episodes(runs, seeds=None):
     """``(condition, arm) -> episodes`` that the runs' ``grid.json`` files plan (empty without them),
     over ``seeds`` only when given."""
@@ -610,7 +633,8 @@ def main(argv=None):
     wall = [r["wall_time"] for r in records]
     lines += [f"Cycles used per episode: mean {mean_std(cycles)[0]:.1f}; "
               f"adaptation steps skipped (non-finite): {sum(r['skipped_steps'] for r in records)}; "
-              f"wall time per episode: mean {mean_std(wall)[0]:.1f} s, {core_time(sum(wall))} in all.", ""]
+              f"wall time per episode: mean {mean_std(wall)[0]:.1f} s, {core_time(sum(wall))} in all."
+              + cost_by_machine(records), ""]
     lines += (["![ours beside the paper, by shift type](benchmark.png)", ""] if primary or compound else [])
     lines += ["![success](success.png)", "", "![prediction error](prediction_error.png)", "",
               "![trajectories](trajectories.png)", ""]

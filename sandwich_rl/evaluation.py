@@ -166,7 +166,7 @@ RECORD_FIELDS = (
     "condition", "arm", "seed", "episode", "success", "cycles_used", "final_distance",
     "adapt_loss", "prediction_error", "wall_time", "num_trainable", "skipped_steps",
     "checkpoint_hash", "code_version", "start_state", "goal_state", "states", "planning_dtype",
-    "plan_cost", "update_schedule", "planning_compile", "success_tests",
+    "plan_cost", "update_schedule", "planning_compile", "success_tests", "machine",
 )
 
 

@@ -175,6 +175,9 @@ def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypat
     evaluate(monkeypatch, *base[:-1], tmp_path / "bf16", "--planning-dtype", "bfloat16")
     assert [r["planning_dtype"] for r in RecordStore(tmp_path).load()] == ["float32"]
     assert [r["planning_dtype"] for r in RecordStore(tmp_path / "bf16").load()] == ["bfloat16"]
+    from sandwich_rl.hardware import describe
+
+    assert {r["machine"] for r in RecordStore(tmp_path).load()} == {describe()}  # what the time was spent on
 
 
 def test_the_default_dtype_follows_the_cpu_and_a_grid_resumes_in_the_one_it_pins(

@@ -81,6 +81,7 @@ def test_an_interim_report_marks_the_cells_still_running(tmp_path, monkeypatch):
     assert "**Interim:** 5 of the 8 episodes the grids plan." in report
     assert "| pusht/kv2x | **100.0 ± 0.0** | 0.0 (1/4) | -100.0 |" in report  # finished cells carry no mark
     assert "wall time per episode: mean 1.0 s, 0.1 core-minutes in all." in report  # a short run in minutes
+    assert "By CPU" not in report  # these records name no machine
     # --arms reports the finished arms alone: no interim mark, no column for the running arm
     monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--arms", "frozen", "--out", str(tmp_path / "f")])
     runpy.run_path(str(SCRIPT), run_name="__main__")
