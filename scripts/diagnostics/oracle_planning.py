@@ -2,6 +2,7 @@
 
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost state [--episodes 20]
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost latent --checkpoint checkpoints/pusht
+    python -m scripts.diagnostics.oracle_planning --pairs CELL --cost simulator [--agent-weight 1] [--episodes 50]
     python -m scripts.diagnostics.oracle_planning --pairs CELL --cost reference --data data/pusht_mix \
         [--agent-weight 1] [--schedule staged] [--velocity-weight 0] [--goal-velocity goal] [--angle-weight 1]
         [--episodes 50] [--json OUT.json]
@@ -10,7 +11,7 @@ Replays the start/goal pairs of an evaluation cell (``CELL``: one arm's records 
 ``recipes/evaluate.py``, e.g. ``results/frozen/pusht/records/pusht__none/frozen/seed0.jsonl``)
 with the evaluation's CEM (200 candidates, 30 elites, 10 iterations, horizon 5 blocks, warm
 start, std reset each cycle, sample 0 the mean, 20 cycles, sticky success), every candidate
-rolled out in a copy of the simulator instead of the world model. Two costs:
+rolled out in a copy of the simulator instead of the world model. The costs:
 
 - ``state``: the success predicate's own terms, ``(block error / 20 px)² + (angle error / 20°)²
   + 0.1 (pusher error / 100 px)²`` after every block, weighted ∝ 2^t. True dynamics, true cost:
@@ -29,6 +30,10 @@ rolled out in a copy of the simulator instead of the world model. Two costs:
   planner; the chosen block is executed in the simulator and the next cycle starts from its
   true state. The cube's state reference is ``scripts.diagnostics.cube_reference``, on the same
   dynamics model and CEM loop.
+- ``simulator``: the reference's cost (its weights and schedule, the same flags) on the states
+  the simulator itself reaches: every candidate rolled out in a copy of the simulator. Perfect
+  dynamics with the reference's pricing: what the protocol's search allows on a pair at all
+  (~90 s a failing episode on one thread).
 
 Every episode is scored with both tests: the benchmark's (AdaJEPA's joint agent + block test,
 :func:`envs.push.push_success`; the episode stops there) and the block-only one
@@ -258,10 +263,14 @@ class ReferenceCost:
         self.model, self.agent_weight, self.schedule = model, agent_weight, schedule
         self.velocity_weight, self.goal_velocity, self.angle_weight = velocity_weight, goal_velocity, angle_weight
 
+    def predict(self, sim, start, plans) -> torch.Tensor:
+        """The features ``(N, H, 8)`` after each block of every plan ``(N, H, 5, 2)`` from ``start``."""
+        feats = state_features(torch.as_tensor(np.asarray(start), dtype=torch.float64)).float()
+        return self.model.rollout(feats.expand(len(plans), -1), torch.as_tensor(plans, dtype=torch.float32))
+
     def __call__(self, sim, start, goal, plans, cycle: int = 1) -> np.ndarray:
         with torch.no_grad():
-            feats = state_features(torch.as_tensor(np.asarray(start), dtype=torch.float64)).float()
-            pred = self.model.rollout(feats.expand(len(plans), -1), torch.as_tensor(plans, dtype=torch.float32))
+            pred = self.predict(sim, start, plans)
             g = state_features(torch.as_tensor(np.asarray(goal), dtype=torch.float64)).float()
             px, deg = block_pose_errors(pred, g.expand_as(pred))
             agent = (pred[..., 0:2] - g[0:2]).norm(dim=-1) * 100
@@ -272,6 +281,34 @@ class ReferenceCost:
             per_block = pose_price(px, deg, agent, velocity, angle_weight=self.angle_weight,
                                    agent_weight=self.agent_weight, velocity_weight=self.velocity_weight)
         return (per_block * schedule_weights(self.schedule, per_block.shape[1], cycle)).sum(-1).numpy()
+
+
+class SimulatorCost(ReferenceCost):
+    """``simulator`` cost: the state reference's price (:class:`ReferenceCost`'s weights and
+    schedule) on the states the simulator itself reaches, every candidate rolled out in a copy
+    of it: what the protocol's CEM reaches with perfect dynamics and the reference's cost.
+
+    Example::
+
+        >>> env = PushEnv(seed=0)
+        >>> start = env.random_state(np.random.default_rng(0))
+        >>> SimulatorCost()(env, start, start, np.zeros((2, 3, BLOCK, 2))).round(6).tolist()  # no push: no error
+        [0.0, 0.0]
+    """
+
+    def __init__(self, agent_weight: float = 1.0, schedule: str = "staged", velocity_weight: float = 0.0,
+                 goal_velocity: str = "goal", angle_weight: float = 1.0):
+        super().__init__(None, agent_weight, schedule, velocity_weight, goal_velocity, angle_weight)
+
+    def predict(self, sim, start, plans) -> torch.Tensor:
+        states = np.empty((len(plans), plans.shape[1], len(start)))
+        for n, plan in enumerate(plans):
+            sim.set_state(start)
+            for h, block in enumerate(plan):
+                for action in block:
+                    sim.step_low_level(action)
+                states[n, h] = sim.get_state()
+        return state_features(torch.as_tensor(states, dtype=torch.float64)).float()
 
 
 def schedule_weights(schedule: str, horizon: int, cycle: int) -> torch.Tensor:
@@ -452,7 +489,10 @@ def main(argv=None):
     parser.add_argument("--pairs", type=Path, nargs="+", required=True,
                         help="cells' records (records/<condition>/<arm>/seed<s>.jsonl); several: the first --episodes "
                              "pairs of each, one cell after another")
-    parser.add_argument("--cost", choices=["state", "latent", "reference"], required=True)
+    parser.add_argument("--cost", choices=["state", "latent", "reference", "simulator"], required=True,
+                        help="state: the simulator, the success terms' cost; latent: the simulator, a world model's "
+                             "cost; reference: a learned state model, the reference's cost; simulator: the "
+                             "simulator, the reference's cost (its --agent-weight, --schedule, ... apply)")
     parser.add_argument("--checkpoint", help="the world model whose latent cost is used (--cost latent)")
     parser.add_argument("--data", type=Path, nargs="+", help="the collected buffer(s) the state reference learns "
                         "from (--cost reference); several are pooled")
@@ -527,7 +567,7 @@ def main(argv=None):
     elif args.heldout:
         parser.error("--heldout measures the state reference: it needs --cost reference")
     variants = [None]
-    if dynamics is not None:  # a zero velocity weight makes the velocity target moot: one run
+    if dynamics is not None or args.cost == "simulator":  # a zero velocity weight makes its target moot: one run
         variants = list(dict.fromkeys(
             CostVariant(w, s, v, gv if v else "goal", a) for s in args.schedule for w in args.agent_weight
             for v in args.velocity_weight for gv in args.goal_velocity for a in args.angle_weight))
@@ -595,7 +635,8 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None, s
     each episode and the totals, returns them."""
     variant = variant or CostVariant()
     given, settings = search
-    reference = ReferenceCost(dynamics, *variant) if dynamics is not None else None
+    reference = (ReferenceCost(dynamics, *variant) if dynamics is not None else
+                 SimulatorCost(*variant) if args.cost == "simulator" else None)
     outcomes = []
     for record in records:
         start, goal = np.asarray(record["start_state"]), np.asarray(record["goal_state"])
@@ -615,12 +656,13 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None, s
               "seconds_per_failing_episode": float(np.mean(failing)) if failing else None,
               "cpu": torch.backends.cpu.get_cpu_capability()}
     label = {"state": "simulator, state cost", "latent": f"simulator, latent cost of {args.checkpoint}",
-             "reference": f"state reference of {data_label(args.data or [])}, {variant.label()}"}[args.cost]
+             "reference": f"state reference of {data_label(args.data or [])}, {variant.label()}",
+             "simulator": f"simulator, the reference's cost ({variant.label()})"}[args.cost]
     label += f", search {json.dumps(given)}" if given else ""
     recorded = recorded_successes(records)
     print(f"{label}: {totals['success']}/{n} solved (AdaJEPA's test), {totals['block_success']}/{n} block-only; "
           f"the recorded episodes: {recorded}", flush=True)
-    weights = variant._asdict() if dynamics is not None else {}
+    weights = variant._asdict() if reference is not None else {}
     return {"cost": label, **weights, "search": given, "totals": totals, "episodes": outcomes}
 
 

@@ -120,6 +120,8 @@ def test_grouped_rollout_equals_one_rollout_per_episode():
 def _close(a: dict, b: dict) -> None:
     assert a["success"] == b["success"] and a["cycles_used"] == b["cycles_used"]
     assert a["start_state"] == b["start_state"] and a["goal_state"] == b["goal_state"]
+    assert a["skipped_steps"] == b["skipped_steps"] and a.get("excluded_starts") == b.get("excluded_starts")
+    assert a["final_distance"] == pytest.approx(b["final_distance"], rel=1e-4, abs=1e-4)
     assert len(a["states"]) == len(b["states"])
     torch.testing.assert_close(torch.tensor(a["states"]), torch.tensor(b["states"]), rtol=1e-4, atol=1e-4)
     for key in ("adapt_loss", "prediction_error", "plan_cost"):
@@ -159,3 +161,30 @@ def test_a_grids_icem_settings_reach_the_batched_planner(tmp_path, checkpoints):
     for a, b in zip(seq, bat):
         _close(a, b)
     assert all(a["states"] != c["states"] for a, c in zip(bat, cem))
+
+
+@pytest.mark.parametrize("early_stop, online", [(False, True), (True, False)])
+def test_batched_episodes_play_every_cycle_or_adapt_offline_as_sequential_ones(tmp_path, checkpoints, early_stop, online):
+    """Without early stopping every episode plays its whole budget; with ``online=False`` the
+    loss is measured and nothing steps: both as the sequential episodes do."""
+    from dataclasses import replace
+
+    settings = replace(EVAL_PRESETS["smoke"], seeds=(0,), episodes=2, cycles=3, early_stop=early_stop, online=online)
+    run_cell("pusht/kv2x", "sandwich", 0, settings, checkpoints, tmp_path / "seq")
+    run_cell("pusht/kv2x", "sandwich", 0, settings, checkpoints, tmp_path / "bat", batch_episodes=2)
+    seq, bat = RecordStore(tmp_path / "seq").load(), RecordStore(tmp_path / "bat").load()
+    for a, b in zip(seq, bat):
+        _close(a, b)
+        assert b["wall_time"] > 0
+    if not early_stop:
+        assert all(r["cycles_used"] == 3 and len(r["states"]) == 4 for r in bat)
+
+
+def test_batched_episodes_refuse_seeds_that_do_not_match_the_envs(checkpoints):
+    from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
+    from sandwich_rl.arms import make_arm
+    from sandwich_rl.batched import play_episodes
+
+    arm = make_arm("frozen", JEPAWorldModel.from_checkpoint(checkpoints / "pusht"))
+    with pytest.raises(ValueError, match=r"^2 envs but 3 seeds$"):
+        play_episodes([None, None], arm, LatentCEMPlanner(arm.model), [0, 1, 2], cycles=1)

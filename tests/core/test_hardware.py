@@ -55,3 +55,80 @@ def test_auto_is_never_recorded():
     with pytest.raises(ValueError, match="resolve"):
         EvalSettings(episodes=1, seeds=(0,), planning_dtype="auto").autocast_dtype
     assert EvalSettings(episodes=1, seeds=(0,), planning_dtype="bfloat16").resolve().planning_dtype == "bfloat16"
+
+
+def test_the_cpu_is_described_by_its_model_name_or_what_the_platform_says(cpu_reports, monkeypatch):
+    import sandwich_rl.hardware as hardware
+
+    cpu_reports("AVX512", avx512_bf16=True)
+
+    class CpuInfo:
+        text = "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9R14 96-Core\nflags\t: fpu\n"
+
+        def __init__(self, path):
+            assert str(path) == "/proc/cpuinfo"
+
+        def read_text(self):
+            if self.text is None:
+                raise OSError("no /proc here")
+            return self.text
+
+    monkeypatch.setattr(hardware, "Path", CpuInfo)
+    assert describe("cpu") == "AMD EPYC 9R14 96-Core: native bf16 (AVX-512 BF16, AVX512)"
+    CpuInfo.text = None  # no /proc (macOS): the platform's name, or "unknown CPU" where it has none
+    monkeypatch.setattr(hardware.platform, "processor", lambda: "arm")
+    assert describe("cpu") == "arm: native bf16 (AVX-512 BF16, AVX512)"
+    monkeypatch.setattr(hardware.platform, "processor", lambda: "")
+    cpu_reports("AVX2")
+    assert describe("cpu") == "unknown CPU: no native bf16 (AVX2, without AVX-512 BF16 or AMX)"
+
+
+@pytest.mark.parametrize("native, emulated", [(True, True), (False, True), (False, False)])
+def test_a_gpu_is_native_where_torch_says_so_without_emulation(monkeypatch, native, emulated):
+    calls = []
+
+    def supported(including_emulation=True):
+        calls.append(including_emulation)
+        return emulated if including_emulation else native
+
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", supported)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "NVIDIA H100")
+    reason = "NVIDIA H100 has native bf16" if native else "NVIDIA H100 has no native bf16"
+    assert native_bf16("cuda") == (native, reason) and describe("cuda") == reason
+    assert default_dtype("cuda") == (torch.bfloat16 if native else torch.float32)
+    if native:
+        assert choose_dtype("bfloat16", "cuda") == torch.bfloat16
+    elif emulated:
+        with pytest.warns(UserWarning, match="training autocast in bfloat16 although NVIDIA H100 has no native bf16"):
+            assert choose_dtype("bfloat16", "cuda", purpose="training autocast") == torch.bfloat16
+    else:
+        with pytest.raises(ValueError, match=r"^planning in bfloat16: the device cuda cannot run bf16 "
+                                             r"\(NVIDIA H100 has no native bf16\); use float32$"):
+            choose_dtype("bfloat16", "cuda")
+    assert False in calls  # nativeness is asked without emulation
+
+
+def test_an_explicit_bf16_where_it_is_native_runs_without_a_warning(cpu_reports):
+    import warnings
+
+    cpu_reports("AVX512", amx=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert choose_dtype("bfloat16") == torch.bfloat16
+    cpu_reports("AVX2")
+    with pytest.warns(UserWarning) as caught:
+        choose_dtype("bfloat16", purpose="training autocast")
+    assert str(caught[0].message) == (
+        "training autocast in bfloat16 although this CPU has no native bf16 (AVX2, without AVX-512 BF16 or AMX): "
+        "expect it several times slower than float32 (on an AVX2 CPU a CEM cycle took ~7x its fp32 time and a "
+        "bf16 matrix product ~80x)")  # no hint: nothing appended
+    assert caught[0].filename == __file__  # the warning points at the caller's line
+
+
+def test_a_device_without_a_cuda_or_cpu_backend_runs_bf16_where_autocast_is_available(monkeypatch):
+    import sandwich_rl.hardware as hardware
+
+    monkeypatch.setattr(torch.amp, "is_autocast_available", lambda kind: kind == "xpu")
+    with pytest.warns(UserWarning, match="no native bf16 on xpu"):
+        assert choose_dtype("bfloat16", "xpu") == torch.bfloat16
+    assert not hardware._can_run_bf16(torch.device("meta"))

@@ -115,3 +115,101 @@ def test_a_disk_that_fills_up_mid_run_keeps_the_records_and_says_how_to_resume(t
     with pytest.raises(ValueError):  # other errors pass through unchanged
         with command_lock(tmp_path, "evaluation"):
             raise ValueError("not a disk problem")
+
+
+def test_the_lock_file_names_its_holder_and_the_refusal_says_it_word_for_word(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["recipes/evaluate.py", "--out", str(tmp_path)])
+    with RunLock(tmp_path, "evaluation") as lock:
+        holder = json.loads((tmp_path / LOCK_FILE).read_text())
+        assert set(holder) == {"pid", "host", "start_time", "started", "command"}
+        assert holder["pid"] == os.getpid() and holder["host"] == socket.gethostname()
+        assert holder["start_time"] == _start_time(os.getpid()) and holder["command"] == f"recipes/evaluate.py --out {tmp_path}"
+        assert time.strptime(holder["started"], "%Y-%m-%d %H:%M:%S")
+        assert (tmp_path / LOCK_FILE).stat().st_mode & 0o777 == 0o644
+        holder.update(pid=os.getpid() + 10**6, host="elsewhere")  # another machine's run: cannot tell, so live
+        (tmp_path / LOCK_FILE).write_text(json.dumps(holder))
+        with pytest.raises(RunLockedError) as refused:
+            RunLock(tmp_path, "training").acquire()
+        assert str(refused.value) == (
+            f"{tmp_path} is in use by pid {os.getpid() + 10**6} on elsewhere since {holder['started']} "
+            f"(recipes/evaluate.py --out {tmp_path}): wait for that training to end, or use another directory "
+            f"(a dead holder's {tmp_path / LOCK_FILE} is reclaimed on its own)")
+        lock.release()  # the file is another holder's now: left in place
+        assert json.loads((tmp_path / LOCK_FILE).read_text())["host"] == "elsewhere"
+        lock.release()  # twice: nothing more
+
+
+def test_a_live_holder_without_a_recorded_start_time_is_refused(tmp_path):
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        _write_lock(tmp_path, child.pid, start_time=None)
+        with pytest.raises(RunLockedError, match=f"in use by pid {child.pid}"):
+            RunLock(tmp_path).acquire()
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_the_start_time_is_the_processs_start_in_clock_ticks_since_boot():
+    if not Path("/proc/self/stat").is_file():
+        pytest.skip("needs Linux's /proc")
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        started = int(_start_time(child.pid)) / os.sysconf("SC_CLK_TCK")
+        assert abs(uptime - started) < 5.0  # it started just now
+        assert _start_time(child.pid) == _start_time(child.pid)
+    finally:
+        child.kill()
+        child.wait()
+    assert _start_time(child.pid) is None  # gone
+
+
+def test_a_half_written_lock_is_waited_for_while_young_and_reclaimed_after_the_grace(tmp_path):
+    from sandwich_rl import locking
+
+    for name, age, taken in (("young", locking._PARTIAL_GRACE_S - 5, False), ("old", locking._PARTIAL_GRACE_S + 5, True)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / LOCK_FILE).write_text('{"pid": ')
+        then = time.time() - age
+        os.utime(tmp_path / name / LOCK_FILE, (then, then))
+        if taken:
+            with RunLock(tmp_path / name):
+                assert json.loads((tmp_path / name / LOCK_FILE).read_text())["pid"] == os.getpid()
+        else:
+            t0 = time.monotonic()
+            with pytest.raises(RunLockedError, match=f"^could not take {tmp_path / name / LOCK_FILE}: it keeps changing hands$"):
+                RunLock(tmp_path / name).acquire()
+            assert time.monotonic() - t0 >= 5 * 0.2 - 0.05  # five tries, 0.2 s apart
+            assert (tmp_path / name / LOCK_FILE).read_text() == '{"pid": '  # not taken from its writer
+
+
+def test_the_free_space_floor_and_the_probe(tmp_path, monkeypatch):
+    import shutil
+
+    from sandwich_rl.locking import RunDirectoryError, check_run_directory
+
+    run = check_run_directory(tmp_path / "a" / "b", min_free_mb=1)
+    assert run == tmp_path / "a" / "b" and list(run.iterdir()) == []  # created, the probe removed
+    free = shutil.disk_usage(tmp_path).free / 2**20
+    with pytest.raises(RunDirectoryError) as refused:
+        check_run_directory(tmp_path, min_free_mb=free * 4)
+    assert refused.value.errno == errno.ENOSPC and str(refused.value).endswith(
+        f"needs at least {free * 4:.0f} MiB: free some space or use another directory ($SANDWICH_RL_MIN_FREE_MB sets "
+        "the floor)")
+    monkeypatch.setenv(MIN_FREE_MB_ENV, "0")  # the variable overrides the command's floor, both ways
+    assert check_run_directory(tmp_path, min_free_mb=free * 4) == tmp_path
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT, errno.EROFS])
+def test_every_disk_error_mid_run_ends_the_command_with_how_to_resume(tmp_path, code):
+    with pytest.raises(SystemExit) as stopped:
+        with command_lock(tmp_path, "collection"):
+            raise OSError(code, os.strerror(code))
+    assert str(stopped.value) == (
+        f"the collection in {tmp_path} stopped: {os.strerror(code)}. What was written before is intact (records are "
+        "whole lines, checkpoints are replaced atomically): free some space and run the same command again to resume")
+    assert not (tmp_path / LOCK_FILE).exists()
+    with pytest.raises(OSError, match="Permission denied"):  # not a disk's: passes through
+        with command_lock(tmp_path, "collection"):
+            raise OSError(errno.EACCES, os.strerror(errno.EACCES))

@@ -74,6 +74,30 @@ def test_oracle_replays_recorded_pairs(tmp_path, capsys):
         main(["--pairs", str(cell), "--cost", "latent"])
 
 
+def test_the_simulator_cost_prices_the_states_the_simulator_reaches_as_the_reference_prices_them(tmp_path, capsys):
+    from scripts.diagnostics.oracle_planning import SimulatorCost, main, pose_price
+
+    start, plan, goal = expert_pair(4)
+    sim = PushEnv()
+    costs = SimulatorCost(agent_weight=1.0, schedule="terminal")(sim, start, goal, np.stack([plan, np.zeros_like(plan)]))
+    assert costs[0] == pytest.approx(0.0, abs=1e-6)  # the expert's plan ends on its own goal
+    still = SimulatorCost(agent_weight=1.0, schedule="terminal")(sim, start, start, np.zeros((1, 5, 5, 2)))
+    assert still[0] == pytest.approx(0.0, abs=1e-6)  # standing still where it started
+    angle = np.degrees(abs((goal[4] - start[4] + np.pi) % (2 * np.pi) - np.pi))
+    expected = pose_price(np.linalg.norm(goal[2:4] - start[2:4]), angle, np.linalg.norm(goal[0:2] - start[0:2]))
+    assert costs[1] == pytest.approx(expected, rel=1e-3)  # zero actions: the start's error to the goal
+    cell = tmp_path / "seed0.jsonl"
+    near = start.copy()
+    near[2] += 15.0  # within 20 px of the block, the pusher where it is: solved at once
+    cell.write_text(json.dumps({"episode": 0, "success": False, "start_state": start.tolist(),
+                                "goal_state": near.tolist(), "success_tests": {"block": False}}) + "\n")
+    main(["--pairs", str(cell), "--cost", "simulator", "--episodes", "1", "--search",
+          '{"num_candidates": 4, "top_k": 2, "optim_steps": 1}', "--json", str(tmp_path / "out.json")])
+    assert "simulator, the reference's cost (agent weight 1.0, staged), search" in capsys.readouterr().out
+    run = json.loads((tmp_path / "out.json").read_text())["runs"][0]
+    assert run["totals"]["block_success"] == 1 and run["agent_weight"] == 1.0
+
+
 def test_probe_cost_reports_both_cost_terms_per_perturbation():
     from scripts.diagnostics.probe_cost import PERTURBATIONS, cost_sensitivity
 
