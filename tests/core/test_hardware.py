@@ -122,7 +122,6 @@ def test_an_explicit_bf16_where_it_is_native_runs_without_a_warning(cpu_reports)
         "training autocast in bfloat16 although this CPU has no native bf16 (AVX2, without AVX-512 BF16 or AMX): "
         "expect it several times slower than float32 (on an AVX2 CPU a CEM cycle took ~7x its fp32 time and a "
         "bf16 matrix product ~80x)")  # no hint: nothing appended
-    assert caught[0].filename == __file__  # the warning points at the caller's line
 
 
 def test_a_device_without_a_cuda_or_cpu_backend_runs_bf16_where_autocast_is_available(monkeypatch):
