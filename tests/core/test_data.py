@@ -1,5 +1,6 @@
 """Buffers on disk as recipes/collect.py writes them: what training and the references read from them."""
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -18,7 +19,7 @@ def write_buffer(path, episodes=3, steps=4, config=None):
     rows = []
     for e in reversed(range(episodes)):
         for s in range(steps):
-            rows.append({"episode": e, "step": s, "proprio": [10.0 * e + s, -s], "action": [[e, s], [e + 1, s]],
+            rows.append({"episode": e, "step": s, "proprio": [10.0 * e + s, -s], "action": [[e, s], [e + 1, s], [e + 2, s]],
                          "action_valid": s < steps - 1})
     td = TensorDict({
         "episode": torch.tensor([r["episode"] for r in rows]), "step": torch.tensor([r["step"] for r in rows]),
@@ -42,6 +43,8 @@ def test_a_buffer_opens_memory_mapped_with_its_sampler_and_batch_size(tmp_path):
     batch = rb.sample()
     assert batch.shape == (4,) and (batch["episode"][0::2] == batch["episode"][1::2]).all()  # windows in one trajectory
     torch.testing.assert_close(rb.storage.get(slice(0, 12))["proprio"], td["proprio"])
+    mapped = rb.storage._storage["proprio"]  # memory-mapped on the buffer's own files, not read into RAM
+    assert Path(mapped.filename).resolve().is_relative_to((tmp_path / "b" / "storage").resolve())
     assert isinstance(load_buffer(tmp_path / "b").sampler, RandomSampler)
     with pytest.raises(FileNotFoundError, match=r"^nowhere holds no buffer written by recipes/collect.py "
                                                 r"\(no nowhere/storage/storage_metadata.json\)$"):
@@ -58,6 +61,8 @@ def test_a_collections_config_is_read_beside_it_or_its_parent(tmp_path):
                                                                      "image_size 32, not 64"]
     assert collection_differences(tmp_path / "b", tmp_path / "b" / "heldout") == []
     assert collection_differences(tmp_path / "b", tmp_path / "c", keys=("task",)) == []
+    (tmp_path / "c" / "collect_progress.json").write_text(json.dumps({"completed": 3}))  # no config recorded
+    assert collect_config(tmp_path / "c") == {}
 
 
 @pytest.mark.parametrize("chunk", [1, 5, 4096])
@@ -91,11 +96,13 @@ def test_statistics_are_those_of_the_rows_and_the_executed_blocks(tmp_path):
     some = torch.linspace(0, 11, 3).long()  # evenly spaced rows, first and last included
     torch.testing.assert_close(proprio_statistics(rb, max_rows=3)[0], td["proprio"][some].mean(0))
     a_mean, a_std = action_statistics(rb)
-    valid = td["action"][td["action_valid"]].reshape(-1, 2)  # every low-level step of the executed blocks
+    valid = td["action"][td["action_valid"]].reshape(-1, 2)  # every low-level step (3 a block) of the executed blocks
     torch.testing.assert_close(a_mean, valid.mean(0))
     torch.testing.assert_close(a_std, valid.std(0))
     write_buffer(tmp_path / "two", episodes=2, steps=2)  # two blocks whose second action dimension is 0
-    assert action_statistics(load_buffer(tmp_path / "two"))[1][1].item() == pytest.approx(1e-6)  # floored, not 0
+    two = load_buffer(tmp_path / "two")
+    assert action_statistics(two)[1][1].item() == pytest.approx(1e-6)  # floored, not 0
+    torch.testing.assert_close(proprio_statistics(two)[1], torch.tensor([[0.0, 0], [1, -1], [10, 0], [11, -1]]).std(0))
     write_buffer(tmp_path / "still", episodes=1, steps=1)
     with pytest.raises(ValueError, match=r"^0 executed action blocks: too few to fit action statistics$"):
         action_statistics(load_buffer(tmp_path / "still"))
@@ -109,3 +116,18 @@ def test_window_frames_index_each_position_of_each_window():
     assert layout["mask"].dtype == torch.bool and layout["mask"].all()
     with pytest.raises(ValueError, match=r"^windows must hold K \+ 1 = 3 frames, got 4$"):
         window_frames(windows, history=2)
+
+
+def test_statistics_of_a_large_buffer_read_100_000_evenly_spaced_rows(tmp_path):
+    n = 100_001
+    proprio = torch.arange(n, dtype=torch.float32)[:, None] ** 2 / n
+    action = torch.stack([proprio.expand(n, 2)] * 3, 1)  # (n, frameskip 3, 2)
+    td = TensorDict({"proprio": proprio, "action": action, "action_valid": torch.ones(n, dtype=torch.bool)}, [n])
+    rb = ReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=tmp_path / "big" / "storage", existsok=True))
+    rb.extend(td)
+    rb.dumps(tmp_path / "big")
+    big = load_buffer(tmp_path / "big")
+    some = torch.linspace(0, n - 1, 100_000).long()
+    torch.testing.assert_close(proprio_statistics(big)[0], proprio[some].mean(0))
+    torch.testing.assert_close(action_statistics(big)[0], proprio[some].mean(0).expand(2))
+    assert proprio_statistics(big)[0].item() != pytest.approx(proprio.mean().item(), rel=1e-7)

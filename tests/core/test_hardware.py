@@ -74,7 +74,9 @@ def test_the_cpu_is_described_by_its_model_name_or_what_the_platform_says(cpu_re
             return self.text
 
     monkeypatch.setattr(hardware, "Path", CpuInfo)
-    assert describe("cpu") == "AMD EPYC 9R14 96-Core: native bf16 (AVX-512 BF16, AVX512)"
+    assert describe() == "AMD EPYC 9R14 96-Core: native bf16 (AVX-512 BF16, AVX512)"  # the CPU by default
+    CpuInfo.text = "model name\t: Vendor CPU: rev 2 @ 2.4GHz\n"  # a colon in the name: kept whole
+    assert describe("cpu") == "Vendor CPU: rev 2 @ 2.4GHz: native bf16 (AVX-512 BF16, AVX512)"
     CpuInfo.text = None  # no /proc (macOS): the platform's name, or "unknown CPU" where it has none
     monkeypatch.setattr(hardware.platform, "processor", lambda: "arm")
     assert describe("cpu") == "arm: native bf16 (AVX-512 BF16, AVX512)"
@@ -92,7 +94,8 @@ def test_a_gpu_is_native_where_torch_says_so_without_emulation(monkeypatch, nati
         return emulated if including_emulation else native
 
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", supported)
-    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "NVIDIA H100")
+    named = []
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: named.append(device) or "NVIDIA H100")
     reason = "NVIDIA H100 has native bf16" if native else "NVIDIA H100 has no native bf16"
     assert native_bf16("cuda") == (native, reason) and describe("cuda") == reason
     assert default_dtype("cuda") == (torch.bfloat16 if native else torch.float32)
@@ -106,6 +109,7 @@ def test_a_gpu_is_native_where_torch_says_so_without_emulation(monkeypatch, nati
                                              r"\(NVIDIA H100 has no native bf16\); use float32$"):
             choose_dtype("bfloat16", "cuda")
     assert False in calls  # nativeness is asked without emulation
+    assert named[0] == torch.device("cuda")  # of the device asked about
 
 
 def test_an_explicit_bf16_where_it_is_native_runs_without_a_warning(cpu_reports):
@@ -122,6 +126,9 @@ def test_an_explicit_bf16_where_it_is_native_runs_without_a_warning(cpu_reports)
         "training autocast in bfloat16 although this CPU has no native bf16 (AVX2, without AVX-512 BF16 or AMX): "
         "expect it several times slower than float32 (on an AVX2 CPU a CEM cycle took ~7x its fp32 time and a "
         "bf16 matrix product ~80x)")  # no hint: nothing appended
+    import sandwich_rl.hardware as hardware
+
+    assert caught[0].filename != hardware.__file__  # attributed to a caller, not to the library's own line
 
 
 def test_a_device_without_a_cuda_or_cpu_backend_runs_bf16_where_autocast_is_available(monkeypatch):
@@ -131,3 +138,16 @@ def test_a_device_without_a_cuda_or_cpu_backend_runs_bf16_where_autocast_is_avai
     with pytest.warns(UserWarning, match="no native bf16 on xpu"):
         assert choose_dtype("bfloat16", "xpu") == torch.bfloat16
     assert not hardware._can_run_bf16(torch.device("meta"))
+
+
+def test_the_defaults_are_the_cpus_and_a_cpu_always_runs_bf16(cpu_reports, monkeypatch, caplog):
+    cpu_reports("AVX512", avx512_bf16=True)
+    assert native_bf16() == native_bf16("cpu") and default_dtype() == torch.bfloat16
+    monkeypatch.setattr(torch.amp, "is_autocast_available", lambda kind: False)
+    cpu_reports("AVX2")
+    with pytest.warns(UserWarning, match="no native bf16"):
+        assert choose_dtype("bfloat16", "cpu") == torch.bfloat16  # emulated: slow, but it runs
+    with caplog.at_level(logging.INFO, logger="sandwich_rl.hardware"):
+        choose_dtype("auto", purpose="training autocast")
+    assert caplog.records[-1].getMessage() == (
+        "training autocast in float32: this CPU has no native bf16 (AVX2, without AVX-512 BF16 or AMX)")

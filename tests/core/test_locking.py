@@ -213,3 +213,140 @@ def test_every_disk_error_mid_run_ends_the_command_with_how_to_resume(tmp_path, 
     with pytest.raises(OSError, match="Permission denied"):  # not a disk's: passes through
         with command_lock(tmp_path, "collection"):
             raise OSError(errno.EACCES, os.strerror(errno.EACCES))
+
+
+def test_the_free_space_is_counted_in_mib_against_a_floor_of_none_by_default(tmp_path, monkeypatch):
+    import shutil
+
+    from sandwich_rl import locking
+    from sandwich_rl.locking import RunDirectoryError, check_run_directory
+
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.delenv(MIN_FREE_MB_ENV, raising=False)
+    monkeypatch.setattr(locking.shutil, "disk_usage", lambda d: usage._replace(free=2**19))  # half a MiB
+    assert check_run_directory(tmp_path) == tmp_path  # no floor unless the command sets one
+    monkeypatch.setattr(locking.shutil, "disk_usage", lambda d: usage._replace(free=3 * 2**20))
+    assert check_run_directory(tmp_path, min_free_mb=3) == tmp_path  # exactly the floor: enough
+    with pytest.raises(RunDirectoryError, match=rf"^\[Errno {errno.ENOSPC}\] only 3 MiB free on the file system of .*needs at least 4 MiB"):
+        check_run_directory(tmp_path, min_free_mb=3.5)
+
+
+def test_an_unwritable_directory_is_refused_with_the_systems_reason(tmp_path, monkeypatch):
+    from sandwich_rl.locking import RunDirectoryError, check_run_directory
+
+    def read_only(self, data):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    monkeypatch.setattr(Path, "write_bytes", read_only)
+    with pytest.raises(RunDirectoryError) as refused:
+        check_run_directory(tmp_path / "run")
+    assert refused.value.errno == errno.EROFS
+    assert str(refused.value) == (f"[Errno {errno.EROFS}] cannot write to the run directory {tmp_path / 'run'} "
+                                  f"({os.strerror(errno.EROFS)}): choose a writable --out / run directory")
+
+
+def test_the_start_time_is_read_after_the_last_parenthesis_of_the_command_name(monkeypatch):
+    from sandwich_rl import locking
+
+    fields = " ".join(["S"] + [str(i) for i in range(4, 22)] + ["424242"] + ["0"] * 30)  # field 22: 424242
+
+    class Stat:
+        def __init__(self, path):
+            self.path = path
+
+        def read_text(self):
+            return f"77 (a (strange) name) {fields}\n"
+
+    monkeypatch.setattr(locking, "Path", Stat)
+    assert locking._start_time(77) == "424242"
+
+
+def test_a_refusal_leaves_the_holder_running_and_names_a_run_by_default(live_holder):
+    run, pid = live_holder
+    with pytest.raises(RunLockedError, match="wait for that run to end"):
+        RunLock(run).acquire()
+    holder = json.loads((run / LOCK_FILE).read_text())
+    del holder["pid"]  # a lock that names no process: not taken
+    (run / LOCK_FILE).write_text(json.dumps(holder))
+    with pytest.raises(RunLockedError, match="in use by pid None"):
+        RunLock(run).acquire()
+    time.sleep(0.2)
+    if Path(f"/proc/{pid}/stat").is_file():  # asked whether it lives, not signalled: still running
+        assert Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in "RSD"
+
+
+def test_a_lock_is_released_only_by_the_lock_that_took_it(tmp_path):
+    nested = tmp_path / "a" / "b" / "c"
+    first = RunLock(nested).acquire()  # its parents created
+    bystander = RunLock(nested)
+    bystander.release()  # never acquired: the holder's file stays
+    assert (nested / LOCK_FILE).exists()
+    first.release()
+    second = RunLock(nested).acquire()  # this process again
+    first.release()  # released already: does not take the second one's lock away
+    assert json.loads((nested / LOCK_FILE).read_text())["pid"] == os.getpid()
+    second.release()
+    assert not (nested / LOCK_FILE).exists()
+
+
+def test_taking_a_lock_survives_the_races_with_other_processes(tmp_path, monkeypatch):
+    from sandwich_rl import locking
+
+    sleeps = []
+    monkeypatch.setattr(locking.time, "sleep", sleeps.append)
+    (tmp_path / "young").mkdir()
+    (tmp_path / "young" / LOCK_FILE).write_text("")  # being written by its holder
+    with pytest.raises(RunLockedError, match="keeps changing hands"):
+        RunLock(tmp_path / "young").acquire()
+    assert sleeps == [0.2] * 5  # five tries, 0.2 s apart
+
+    real_open, raced = os.open, []
+
+    def released_meanwhile(path, *args):  # the holder released between our try and our read
+        if not raced:
+            raced.append(path)
+            raise FileExistsError(path)
+        return real_open(path, *args)
+
+    monkeypatch.setattr(locking.os, "open", released_meanwhile)
+    with RunLock(tmp_path / "race"):
+        assert raced and (tmp_path / "race" / LOCK_FILE).exists()
+    monkeypatch.setattr(locking.os, "open", real_open)
+
+    vanished = []  # a half-written lock whose writer removed it before we looked at its age
+    real_holder = RunLock._holder
+    monkeypatch.setattr(RunLock, "_holder", lambda self: None if not vanished and not vanished.append(1)
+                        else real_holder(self))
+    (tmp_path / "gone").mkdir()
+    (tmp_path / "gone" / LOCK_FILE).write_text("{")
+    real_stat = Path.stat
+
+    def stat_once_missing(self, *a, **k):
+        if self.name == LOCK_FILE and vanished == [1]:
+            vanished.append(2)
+            self.unlink()
+            raise FileNotFoundError(self)
+        return real_stat(self, *a, **k)
+
+    monkeypatch.setattr(Path, "stat", stat_once_missing)
+    with RunLock(tmp_path / "gone"):
+        assert json.loads((tmp_path / "gone" / LOCK_FILE).read_text())["pid"] == os.getpid()
+    monkeypatch.setattr(Path, "stat", real_stat)
+    monkeypatch.setattr(RunLock, "_holder", real_holder)
+
+    _write_lock(tmp_path / "stale", pid=-5)  # a dead holder's lock that another process reclaims first
+
+    def dead_and_reclaimed(holder):
+        (tmp_path / "stale" / LOCK_FILE).unlink()
+        return False
+
+    monkeypatch.setattr(locking, "_alive", dead_and_reclaimed)
+    with RunLock(tmp_path / "stale"):
+        assert json.loads((tmp_path / "stale" / LOCK_FILE).read_text())["pid"] == os.getpid()
+
+
+def test_a_release_after_the_file_vanished_does_not_raise(tmp_path, monkeypatch):
+    lock = RunLock(tmp_path).acquire()
+    (tmp_path / LOCK_FILE).unlink()  # removed by hand while held
+    monkeypatch.setattr(RunLock, "_holder", lambda self: {"pid": os.getpid()})
+    lock.release()
