@@ -6,7 +6,7 @@ A mutant is a copy of the code with one small change (``<`` for ``<=``, a consta
 string altered, an argument dropped); a test suite that still passes on it has not pinned that
 behaviour. For each module this copies the tracked tree to a scratch directory, points
 ``mutmut`` (3.x) at the module and the test files that exercise it (:data:`TESTS`), runs it and
-counts the outcomes (for ``world_model`` and ``networks``, the rollout path only: :data:`SCOPES`): killed (a test failed, or the mutant timed out), survived, and "no tests"
+counts the outcomes (for ``world_model``, the rollout path only: :data:`SCOPES`): killed (a test failed, or the mutant timed out), survived, and "no tests"
 (no listed test calls the mutated function). The score is killed / all mutants. Nothing is written
 to the repository.
 
@@ -42,7 +42,8 @@ TESTS = {  # module → the fast tests that exercise it
     "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py", "tests/core/test_devices.py",
                 "tests/core/test_bad_inputs.py"],
     "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
-    "networks": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
+    "networks": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py",
+                 "tests/core/test_networks.py"],
     "pretraining": ["tests/core/test_pretraining.py"],
     "hardware": ["tests/core/test_hardware.py"],
     "locking": ["tests/core/test_locking.py"],
@@ -55,7 +56,6 @@ SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), wher
     "world_model": ["*ǁJEPAWorldModelǁrollout__mutmut_*", "*ǁJEPAWorldModelǁ_correct_prediction__mutmut_*",
                     "*ǁJEPAWorldModelǁcorrect_action__mutmut_*", "*ǁJEPAWorldModelǁencode_action_raw__mutmut_*",
                     "*ǁJEPAWorldModelǁpredict__mutmut_*", "*x__all_equal__mutmut_*"],
-    "networks": ["*ǁPredictorǁ*", "*ǁAttentionǁ*", "*ǁBlockǁ*"],  # the predictor the rollout calls
 }
 KILLED = {"killed", "timeout", "segfault"}
 
