@@ -50,6 +50,7 @@ TESTS = {  # module → the fast tests that exercise it
     "batched": ["tests/core/test_batched.py"],
     "policy": ["tests/core/test_policy.py", "tests/core/test_batched.py"],
     "data": ["tests/core/test_data.py"],
+    "evaluation": ["tests/core/test_evaluation.py", "tests/core/test_batched.py", "tests/core/test_policy.py"],
 }
 SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), where not the whole module
     # the world model's rollout path: what planning and adaptation call every cycle

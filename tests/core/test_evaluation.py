@@ -1,0 +1,196 @@
+"""The protocol's settings and the record store: what a grid pins, writes and reads back."""
+import gzip
+import json
+import math
+import re
+import subprocess
+
+import pytest
+import torch
+
+from sandwich_rl import evaluation
+from sandwich_rl.evaluation import (EVAL_PRESETS, RECORD_FIELDS, EvalSettings, RecordStore, build_policy,
+                                    code_version, episode_record, record_line)
+
+
+def test_settings_refuse_unknown_dtypes_and_schedules_word_for_word():
+    with pytest.raises(ValueError) as refused:
+        EvalSettings(episodes=1, seeds=(0,), planning_dtype="float16")
+    assert str(refused.value) == "planning_dtype must be one of ('auto', 'float32', 'bfloat16'), got 'float16'"
+    with pytest.raises(ValueError) as refused:
+        EvalSettings(episodes=1, seeds=(0,), update_schedule="sometimes")
+    assert str(refused.value) == "update_schedule must be one of ('adajepa', 'episode'), got 'sometimes'"
+    assert EvalSettings(episodes=1, seeds=(0,)).autocast_dtype is None
+    assert EvalSettings(episodes=1, seeds=(0,), planning_dtype="bfloat16").autocast_dtype is torch.bfloat16
+    with pytest.raises(ValueError, match=r'^planning_dtype "auto" is made a dtype by EvalSettings.resolve\(\) when a run starts$'):
+        EvalSettings(episodes=1, seeds=(0,), planning_dtype="auto").autocast_dtype
+
+
+def test_the_paper_protocol_is_the_default_and_the_presets_are_its_sizes():
+    s = EvalSettings(episodes=1, seeds=(0,))
+    assert (s.cycles, s.num_candidates, s.top_k, s.optim_steps, s.horizon) == (20, 200, 30, 10, 5)
+    assert (s.early_stop, s.reset, s.threads, s.init_params, s.online) == (True, "episode", 1, None, True)
+    assert (s.planning, s.planning_dtype, s.planning_compile, s.update_schedule) == ((), "float32", False, "adajepa")
+    assert EVAL_PRESETS["paper"].episodes == 50 and EVAL_PRESETS["paper"].seeds == (0, 1, 2, 3, 4)
+    assert EVAL_PRESETS["cpu"].episodes == 10 and EVAL_PRESETS["cpu"].seeds == (0, 1)
+    assert EVAL_PRESETS["cpu"].planning_dtype == "auto"
+    smoke = EVAL_PRESETS["smoke"]
+    assert (smoke.episodes, smoke.seeds, smoke.cycles, smoke.num_candidates, smoke.top_k, smoke.optim_steps,
+            smoke.horizon) == (2, (0,), 3, 16, 4, 2, 3)
+    assert RECORD_FIELDS[-1] == "machine" and len(set(RECORD_FIELDS)) == len(RECORD_FIELDS) == 23
+
+
+def test_auto_resolves_to_the_devices_dtype_and_an_explicit_one_is_kept(cpu_reports):
+    cpu_reports("AVX512", amx=True)
+    assert EVAL_PRESETS["cpu"].resolve().planning_dtype == "bfloat16"
+    cpu_reports("AVX2")
+    resolved = EVAL_PRESETS["cpu"].resolve()
+    assert resolved.planning_dtype == "float32" and resolved.episodes == 10  # the rest unchanged
+    explicit = EvalSettings(episodes=1, seeds=(0,), planning_dtype="bfloat16")
+    assert explicit.resolve() is explicit
+
+
+def test_to_dict_leaves_out_only_the_values_grids_were_pinned_with_before_an_option_existed():
+    base = EvalSettings(episodes=3, seeds=(0, 1))
+    d = base.to_dict()
+    assert d["seeds"] == [0, 1] and d["update_schedule"] == "adajepa"  # not the pinned "episode": kept
+    for key in ("init_params", "online", "planning", "planning_dtype", "planning_compile"):
+        assert key not in d
+    full = EvalSettings(episodes=3, seeds=(0,), init_params="p", online=False, planning=(("proprio_weight", 2.0),),
+                        planning_dtype="bfloat16", planning_compile=True, update_schedule="episode").to_dict()
+    assert full["planning"] == {"proprio_weight": 2.0} and full["init_params"] == "p" and full["online"] is False
+    assert full["planning_dtype"] == "bfloat16" and full["planning_compile"] is True and "update_schedule" not in full
+    assert json.loads(json.dumps(full)) == full
+
+
+def test_the_code_version_names_the_commit_or_only_the_package_without_git(monkeypatch):
+    from sandwich_rl import __version__
+
+    assert re.fullmatch(re.escape(__version__) + r"\+[0-9a-f]{4,40}(\.dirty)?", code_version())
+
+    def no_git(*args, **kwargs):
+        raise OSError("git: not found")
+
+    monkeypatch.setattr(evaluation.subprocess, "run", no_git)
+    assert code_version() == __version__
+
+    def failing(cmd, **kwargs):
+        raise subprocess.CalledProcessError(128, cmd)
+
+    monkeypatch.setattr(evaluation.subprocess, "run", failing)
+    assert code_version() == __version__
+
+    class Done:
+        def __init__(self, out):
+            self.stdout = out
+
+    answers = iter([Done("abc1234\n"), Done(" M sandwich_rl/x.py\n")])
+    monkeypatch.setattr(evaluation.subprocess, "run", lambda cmd, **kw: next(answers))
+    assert code_version() == f"{__version__}+abc1234.dirty"
+    answers = iter([Done("abc1234\n"), Done("")])
+    assert code_version() == f"{__version__}+abc1234"
+
+
+def test_records_are_written_at_float32_precision_all_the_way_down():
+    record = {"d": 0.10000000149011612, "nested": {"xs": [0.30000001192092896, (0.5, 2)]}, "n": 3, "ok": True,
+              "nan": math.nan, "inf": math.inf, "s": "0.10000000149011612"}
+    line = record_line(record)
+    back = json.loads(line)
+    assert back["d"] == 0.1 and back["nested"] == {"xs": [0.3, [0.5, 2]]} and back["n"] == 3 and back["ok"] is True
+    assert math.isnan(back["nan"]) and back["inf"] == math.inf and back["s"] == "0.10000000149011612"
+    assert type(back["n"]) is int
+
+
+def test_the_store_lays_out_cells_and_reads_archives_then_plain_lines(tmp_path):
+    store = RecordStore(tmp_path)
+    file = store.cell_file("pusht/kv2x", "sandwich", 2)
+    assert file == tmp_path / "records" / "pusht__kv2x" / "sandwich" / "seed2.jsonl"
+    assert store.legacy_path("pusht/kv2x", "sandwich", 2, 7) == file.with_suffix("") / "ep0007.json"
+    assert RecordStore.archive_file(file) == file.parent / "seed2.jsonl.gz"
+    assert not RecordStore.has_cell(file)
+    file.parent.mkdir(parents=True)
+    RecordStore.archive_file(file).write_bytes(gzip.compress(b'{"episode": 0, "v": "archived"}\n'))
+    assert RecordStore.has_cell(file) and not file.exists()
+    file.write_text('{"episode": 1, "v": "plain"}\n{"episode": 2, "v": "to')  # the last line torn by a kill
+    assert [r["v"] for r in RecordStore.read_cell(file)] == ["archived", "plain"]
+    assert [r["v"] for r in RecordStore.read_cell(file, archived=False)] == ["plain"]
+    assert [r["v"] for r in RecordStore.read_cell(RecordStore.archive_file(file))] == ["archived"]
+    assert RecordStore.read_cell(tmp_path / "none.jsonl") == []
+
+
+def test_a_write_cuts_a_torn_line_and_is_fsynced_before_it_returns(tmp_path, monkeypatch):
+    synced = []
+    real_fsync = evaluation.os.fsync
+    monkeypatch.setattr(evaluation.os, "fsync", lambda fd: synced.append(fd) or real_fsync(fd))
+    store = RecordStore(tmp_path)
+    rec = {"condition": "medium_maze/none", "arm": "frozen", "seed": 0, "episode": 0, "x": 0.10000000149011612}
+    assert store.write(rec)["x"] == 0.1 and len(synced) == 1
+    file = store.cell_file("medium_maze/none", "frozen", 0)
+    with open(file, "ab") as f:
+        f.write(b'{"condition": "medium_maze/none", "episo')  # killed mid-line
+    store.write({**rec, "episode": 1})
+    assert file.read_bytes().count(b"\n") == 2 and file.read_bytes().endswith(b"\n")
+    assert [json.loads(line)["episode"] for line in file.read_text().splitlines()] == [0, 1]
+    store.write({**rec, "episode": 2})  # a whole file: nothing cut
+    assert [r["episode"] for r in store.load()] == [0, 1, 2] and len(synced) == 3
+
+
+def test_cells_merge_legacy_packed_and_archived_records_in_episode_order(tmp_path):
+    store = RecordStore(tmp_path)
+    legacy = store.legacy_path("medium_maze/none", "frozen", 1, 0)
+    legacy.parent.mkdir(parents=True)
+    for e, v in ((0, "legacy"), (3, "legacy")):
+        store.legacy_path("medium_maze/none", "frozen", 1, e).write_text(json.dumps({"episode": e, "v": v}))
+    store.write({"condition": "medium_maze/none", "arm": "frozen", "seed": 1, "episode": 3, "v": "packed"})
+    store.write({"condition": "medium_maze/none", "arm": "frozen", "seed": 1, "episode": 1, "v": "packed"})
+    store.write({"condition": "medium_maze/none", "arm": "frozen", "seed": 10, "episode": 0, "v": "ten"})
+    store.write({"condition": "medium_maze/none", "arm": "adajepa", "seed": 0, "episode": 0, "v": "other arm"})
+    cell = store.cell("medium_maze/none", "frozen", 1)
+    assert {e: r["v"] for e, r in cell.items()} == {0: "legacy", 3: "packed", 1: "packed"}  # packed wins
+    assert store.exists("medium_maze/none", "frozen", 1, 1) and not store.exists("medium_maze/none", "frozen", 1, 2)
+    assert store._cells() == [("medium_maze__none", "adajepa", 0), ("medium_maze__none", "frozen", 1),
+                              ("medium_maze__none", "frozen", 10)]
+    assert [(r["episode"], r["v"]) for r in store.load()] == [(0, "other arm"), (0, "legacy"), (1, "packed"),
+                                                            (3, "packed"), (0, "ten")]
+
+
+def test_a_condition_keeps_one_checkpoint_and_a_mix_is_refused_word_for_word(tmp_path):
+    store = RecordStore(tmp_path)
+    assert store.checkpoint_hash("pusht/kv2x") is None
+    store.write({"condition": "pusht/none", "arm": "frozen", "seed": 0, "episode": 0, "checkpoint_hash": "aaa"})
+    assert store.checkpoint_hash("pusht/kv2x") is None  # another condition's records say nothing
+    store.write({"condition": "pusht/kv2x", "arm": "sandwich", "seed": 1, "episode": 0, "checkpoint_hash": "bbb"})
+    assert store.checkpoint_hash("pusht/kv2x") == "bbb"
+    store.require_checkpoint("pusht/kv2x", "bbb", "checkpoints/pusht")
+    store.require_checkpoint("medium_maze/none", "zzz", "checkpoints/medium_maze")  # nothing recorded yet
+    with pytest.raises(ValueError) as refused:
+        store.require_checkpoint("pusht/kv2x", "ccc", "checkpoints/pusht")
+    assert str(refused.value) == (f"{tmp_path} holds pusht/kv2x episodes of checkpoint bbb, but checkpoints/pusht is "
+                                  "now ccc: finishing the grid would mix two models' records; evaluate into another directory")
+
+
+def test_an_episode_record_counts_cycles_to_the_first_success_and_keeps_optional_fields_optional():
+    r = episode_record([False, True, True], 0.25, [math.nan, 0.5, math.nan], [math.nan, 0.4, 0.3],
+                       [[0.0], [1.0], [2.0], [3.0]], [3.0], wall_time=2.0, skipped_steps=1)
+    assert r == {"success": True, "cycles_used": 2, "final_distance": 0.25, "adapt_loss": [None, 0.5, None],
+                 "prediction_error": [None, 0.4, 0.3], "wall_time": 2.0, "skipped_steps": 1, "start_state": [0.0],
+                 "goal_state": [3.0], "states": [[0.0], [1.0], [2.0], [3.0]]}
+    failed = episode_record([False, False], 1.0, [math.nan, 0.1], [math.nan, 0.2], [[0.0]] * 3, [1.0],
+                            wall_time=1.0, skipped_steps=0, excluded_starts=0, plan_cost=[0.5, 0.25])
+    assert failed["success"] is False and failed["cycles_used"] == 2
+    assert failed["excluded_starts"] == 0 and failed["plan_cost"] == [0.5, 0.25]
+
+
+def test_the_policy_plans_with_the_presets_cem_the_tasks_cost_and_the_grids_overrides():
+    from dataclasses import replace
+
+    from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+
+    arm = make_arm("sandwich", JEPAWorldModel(WorldModelConfig.preset("tiny")))
+    settings = replace(EVAL_PRESETS["smoke"], planning=(("top_k", 3),), online=False, reset="never",
+                       planning_dtype="bfloat16")
+    policy = build_policy(arm, settings, seed=7, planning={"cost": "all", "top_k": 2, "num_candidates": 12})
+    planner = policy.planner
+    assert (planner.num_candidates, planner.top_k, planner.optim_steps, planner.horizon) == (12, 3, 2, 3)
+    assert planner.cost == "all" and planner.autocast_dtype is torch.bfloat16 and policy.seed == 7
+    assert policy.adapter.reset_mode == "never" and policy.adapter.update is False
