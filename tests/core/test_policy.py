@@ -134,3 +134,80 @@ def test_missing_is_init_has_a_clear_error():
     env = MockGoalEnv()
     with pytest.raises(KeyError, match="InitTracker"):
         policy(env.reset())
+
+
+def test_the_frames_an_env_gives_before_the_start_enter_the_first_plans_history():
+    from tensordict import TensorDict
+
+    from sandwich_rl.policy import context_history
+
+    frames = torch.randint(0, 255, (2, 16, 16, 3), dtype=torch.uint8)
+    td = TensorDict({"context_pixels": frames, "context_action": torch.randn(2, 5, 2),
+                     "context_proprio": torch.randn(2, 4)}, [])
+    pairs = context_history(td, has_proprio=True)
+    assert len(pairs) == 2
+    for j, (obs, action) in enumerate(pairs):
+        assert torch.equal(obs["pixels"], frames[j]) and torch.equal(obs["proprio"], td["context_proprio"][j])
+        assert torch.equal(action, td["context_action"][j])
+        assert obs["pixels"].data_ptr() != frames[j].data_ptr()  # copies: the env may reuse its buffers
+    assert set(context_history(td, has_proprio=False)[0][0].keys()) == {"pixels"}
+    assert context_history(TensorDict({"pixels": frames[0]}, []), has_proprio=True) == []
+
+    policy, _ = make_policy("frozen")
+    env = make_env(max_steps=2)
+    start = env.reset()
+    start.update(td)
+    policy(start)  # the context, then the start's own frame: the history keeps the last K - 1 = 2
+    kept = [a for _, a in policy._history]
+    assert len(kept) == 2 and torch.equal(kept[0], td["context_action"][1])
+
+
+def test_an_explicit_reset_is_not_undone_by_the_is_init_that_follows():
+    policy, _ = make_policy("frozen", seed=3)
+    policy.reset(seed=99)
+    env = make_env(max_steps=2)
+    env.set_seed(0)
+    td = policy(env.reset())
+    assert policy.planner.generator.initial_seed() == 99 and policy.episode == 0
+    assert td["plan_cost"].shape == (1,) and td["plan_cost"][0] == policy.planner.last_costs[0].float()
+    assert math.isnan(float(td["adapt_loss"])) and math.isnan(float(td["prediction_error"]))
+    assert policy.out_keys == ["action", "adapt_loss", "prediction_error", "plan_cost"]
+    assert policy.in_keys[-1] == "is_init" and "goal_pixels" in policy.in_keys
+
+
+def test_the_frozen_arm_never_adapts_and_a_batch_of_episodes_counts_as_many():
+    from sandwich_rl import LatentCEMPlanner
+
+    policy, _ = make_policy("frozen")
+    frozen = AdaptivePlanningPolicy(policy.planner, None)
+    assert frozen.episodes == 1 and frozen.adapter is None
+    rollout = make_env(max_steps=3).rollout(3, frozen)
+    assert torch.isnan(rollout["adapt_loss"]).all() and torch.isnan(rollout["prediction_error"]).all()
+    arm = make_arm("sandwich", JEPAWorldModel("tiny").eval())
+    adapter = TestTimeAdapter(arm, episodes=3)
+    together = AdaptivePlanningPolicy(LatentCEMPlanner(adapter.model, num_candidates=8, top_k=2, optim_steps=1), adapter)
+    together.reset(seeds=[4, 5, 6])
+    assert together.episode == 2  # episodes 0, 1 and 2 have started
+    together.reset(seeds=[7, 8, 9])
+    assert together.episode == 5
+
+
+def test_the_measured_loss_and_error_are_the_adapters_and_the_action_is_in_the_envs_bounds():
+    policy, _ = make_policy("sandwich")
+    rollout = make_env(max_steps=3).rollout(3, policy)
+    assert float(rollout["prediction_error"][-1]) == pytest.approx(policy.adapter.last_prediction_errors[0], rel=1e-6)
+    assert rollout["action"].abs().max() <= 1.0
+    assert rollout["adapt_loss"].dtype == torch.float32 and rollout["adapt_loss"].shape == (3, 1)
+
+
+def test_imagining_decodes_the_proprio_along_the_whole_plan():
+    policy, _ = make_policy("frozen")
+    policy.imagine = True
+    env = make_env(max_steps=2)
+    first = policy(env.reset())
+    assert first["imagined_proprio"].shape == (3, 4)  # horizon 3 blocks, the raw proprio's 4 numbers
+    _, pred_p = policy.planner.predict_sequences(first.select(*policy.planner.in_keys).clone(False),
+                                                 policy.planner.plan.unsqueeze(0))
+    torch.testing.assert_close(first["imagined_proprio"], policy.planner.model.decode_proprio(pred_p[0]))
+    policy.imagine = False
+    assert "imagined_proprio" not in policy(make_env(max_steps=2).reset()).keys()
