@@ -51,6 +51,7 @@ TESTS = {  # module → the fast tests that exercise it
     "policy": ["tests/core/test_policy.py", "tests/core/test_batched.py"],
     "data": ["tests/core/test_data.py"],
     "evaluation": ["tests/core/test_evaluation.py", "tests/core/test_batched.py", "tests/core/test_policy.py"],
+    "offline": ["tests/core/test_offline.py"],
 }
 SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), where not the whole module
     # the world model's rollout path: what planning and adaptation call every cycle

@@ -294,3 +294,118 @@ def test_default_settings_serialise_as_before():
     assert "init_params" not in keys and "online" not in keys
     fixed = replace(EVAL_PRESETS["cpu"], init_params="runs/fit", online=False).to_dict()
     assert fixed["init_params"] == "runs/fit" and fixed["online"] is False
+
+
+def test_a_split_needs_two_trajectories_and_a_fraction_strictly_between_0_and_1():
+    with pytest.raises(ValueError) as refused:
+        split_trajectories(torch.zeros(5, dtype=torch.long), val_fraction=0.2, seed=0)
+    assert str(refused.value) == "need at least 2 trajectories to split into fit and validation sets, got 1"
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError) as refused:
+            split_trajectories(torch.arange(4), val_fraction=bad, seed=0)
+        assert str(refused.value) == f"val_fraction must be in (0, 1), got {bad}"
+    three = torch.arange(3).repeat_interleave(5)
+    assert len(split_trajectories(three, val_fraction=0.99, seed=0).val_episodes) == 2  # one always fits
+    assert len(split_trajectories(three, val_fraction=0.01, seed=0).val_episodes) == 1  # one always validates
+    assert len(split_trajectories(torch.arange(10).repeat_interleave(2), val_fraction=0.25, seed=0).val_episodes) == 2
+
+
+def test_a_transition_budget_keeps_whole_trajectories_in_permuted_order_and_at_least_one():
+    lengths = [3, 5, 4, 6, 2, 7]  # rows: 2, 4, 3, 5, 1, 6 transitions
+    episodes = torch.cat([torch.full((n,), e) for e, n in enumerate(lengths)])
+    full = split_trajectories(episodes, val_fraction=0.34, seed=1)
+    order = torch.randperm(6, generator=torch.Generator().manual_seed(1))
+    assert full.val_episodes == tuple(sorted(order[:2].tolist()))
+    fit_order = order[2:].tolist()
+    assert full.fit_transitions == sum(lengths[e] - 1 for e in fit_order)
+    assert full.val_transitions == sum(lengths[e] - 1 for e in full.val_episodes)
+    first_two = sum(lengths[e] - 1 for e in fit_order[:2])
+    budget = split_trajectories(episodes, val_fraction=0.34, seed=1, max_transitions=first_two)
+    assert budget.fit_episodes == tuple(sorted(fit_order[:2])) and budget.fit_transitions == first_two
+    assert budget.val_episodes == full.val_episodes  # the same held-out trajectories at any budget
+    tiny = split_trajectories(episodes, val_fraction=0.34, seed=1, max_transitions=0)
+    assert tiny.fit_episodes == (fit_order[0],)
+
+
+def test_windows_follow_steps_within_a_trajectory_whatever_the_row_order():
+    from sandwich_rl.offline import _windows_of
+
+    rows = trajectories(2, 6, NOMINAL_GAIN, seed=0)
+    keep = torch.tensor([i for i in range(12) if i != 3])  # trajectory 0 misses step 3
+    shuffled = keep[torch.randperm(len(keep), generator=torch.Generator().manual_seed(0))]
+    rb = in_memory(rows[shuffled])
+    meta = rb.storage.get(torch.arange(len(rb))).select("episode", "step")
+    frames, starts = _windows_of(rb, torch.arange(len(rb)), meta, ["pixels", "step", "episode"], history=2)
+    assert frames["episode"].tolist() == [0] * 5 + [1] * 6 and frames["step"].tolist() == [0, 1, 2, 4, 5] + list(range(6))
+    assert starts.tolist() == [0, 5, 6, 7, 8]  # steps 0-2, then none across the gap; trajectory 1: four of 3
+    few = _windows_of(rb, torch.arange(2), meta, ["pixels"], history=2)[1]
+    assert few.dtype == torch.long and few.numel() == 0
+
+
+def test_a_buffer_without_the_keys_or_rows_a_fit_reads_is_refused_word_for_word():
+    from sandwich_rl.offline import _check_keys
+
+    with pytest.raises(ValueError, match="^the buffer is empty$"):
+        _check_keys(ReplayBuffer(storage=LazyTensorStorage(4)), ["pixels"])
+    rb = in_memory(trajectories(2, 4, NOMINAL_GAIN, seed=0).exclude("proprio"))
+    with pytest.raises(KeyError) as refused:
+        _check_keys(rb, ["pixels", "proprio", "action", "episode", "step"])
+    assert refused.value.args[0] == ("the buffer lacks ['proprio']: fit_arm reads ['pixels', 'proprio', 'action', "
+                                     "'episode', 'step'] (see sandwich_rl.offline)")
+
+
+def test_a_fit_refuses_what_it_cannot_fit_and_what_has_no_windows():
+    wm = JEPAWorldModel("tiny").eval()
+    rb = in_memory(trajectories(4, 6, NOMINAL_GAIN, seed=0))
+    with pytest.raises(ValueError, match=r"^arm 'frozen' has no parameters to fit$"):
+        fit_arm(make_arm("frozen", wm), rb, progress=False)
+    for history in (0, 4):
+        with pytest.raises(ValueError, match=rf"^history must be in 1..3 \(the predictor's context\), got {history}$"):
+            fit_arm(make_arm("sandwich", wm), rb, history=history, progress=False)
+    short = in_memory(trajectories(4, 3, NOMINAL_GAIN, seed=0))
+    with pytest.raises(ValueError, match=r"^no window of 4 consecutive frames in the fit or validation trajectories$"):
+        fit_arm(make_arm("sandwich", wm), short, progress=False)
+    with pytest.raises(ValueError, match=r"^no window of 4 consecutive frames in episodes \[0, 1\]$"):
+        score_arm(make_arm("frozen", wm), short, [0, 1])
+
+
+def test_a_fit_that_never_improves_stops_after_its_patience_and_keeps_the_initial_parameters():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").train()  # the caller's modes are given back
+    arm = make_arm("sandwich", wm)
+    for group in arm.param_groups:
+        group["lr"] = 0.0  # Adam moves nothing: no epoch is better than the start
+    before = {k: v.clone() for k, v in arm.state_dict().items()}
+    rng = torch.random.get_rng_state()
+    result = fit_arm(arm, in_memory(trajectories(6, 6, NOMINAL_GAIN, seed=0)), epochs=10, batch_size=4,
+                     patience=2, progress=False)
+    assert torch.equal(torch.random.get_rng_state(), rng)  # the global RNG untouched
+    assert result.epochs_run == 2 and result.best_epoch == 0 and len(result.train_losses) == 2
+    assert result.final_val_error == result.frozen_val_error == result.val_errors[0]
+    assert all(torch.equal(v, arm.state_dict()[k]) for k, v in before.items())
+    assert all(m.training for m in wm.modules())
+    summary = result.summary()
+    assert summary["epochs"] == 2 and summary["best_epoch"] == 0 and summary["skipped_steps"] == 0
+    assert summary["final_relative_error"] == result.final_val_error / result.final_target_variance
+    assert summary["frozen_relative_error"] == result.frozen_val_error / result.frozen_target_variance
+    assert summary["settings"] == {"history": 3, "epochs": 10, "batch_size": 4, "val_fraction": 0.2, "patience": 2,
+                                   "seed": 0, "max_transitions": None}
+    assert summary["fit_episodes"] == list(result.split.fit_episodes) and summary["num_val_windows"] == result.num_val_windows
+    assert json.loads(json.dumps(summary)) == summary
+
+
+def test_saved_parameters_are_found_or_refused_with_what_is_missing(tmp_path):
+    wm = JEPAWorldModel("tiny")
+    wm.save(tmp_path / "ckpt")
+    with pytest.raises(ValueError, match=r"^arm 'frozen' has no parameters to save$"):
+        save_arm_parameters(make_arm("frozen", wm), tmp_path / "f")
+    save_arm_parameters(make_arm("sandwich", wm), tmp_path / "fit")
+    (tmp_path / "fit" / "arm.safetensors").unlink()
+    with pytest.raises(FileNotFoundError) as missing:
+        read_provenance(tmp_path / "fit")
+    assert str(missing.value) == f"{tmp_path / 'fit'} holds no saved arm parameters (expected arm.safetensors and arm.json)"
+    assert read_provenance(tmp_path / "fit", require_params=False)["arm"] == "sandwich"  # a fit's record
+    with pytest.raises(FileNotFoundError):
+        read_provenance(tmp_path / "nothing", require_params=False)
+    prov = json.loads((tmp_path / "fit" / "arm.json").read_text())
+    assert prov["num_parameters"] == make_arm("sandwich", wm).num_trainable and prov["checkpoint_hash"] == wm.checkpoint_hash
