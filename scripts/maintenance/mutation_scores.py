@@ -42,6 +42,7 @@ TESTS = {  # module → the fast tests that exercise it
     "planner": ["tests/core/test_planner.py", "tests/core/test_fast_planning.py", "tests/core/test_devices.py",
                 "tests/core/test_bad_inputs.py"],
     "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
+    "world_model_rest": ["tests/core/test_world_model.py", "tests/core/test_checkpoints.py"],
     "networks": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py",
                  "tests/core/test_networks.py"],
     "pretraining": ["tests/core/test_pretraining.py"],
@@ -52,6 +53,7 @@ TESTS = {  # module → the fast tests that exercise it
     "data": ["tests/core/test_data.py"],
     "evaluation": ["tests/core/test_evaluation.py", "tests/core/test_batched.py", "tests/core/test_policy.py"],
     "offline": ["tests/core/test_offline.py"],
+    "patch_model": ["tests/core/test_patch_model.py"],
 }
 SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), where not the whole module
     # the world model's rollout path: what planning and adaptation call every cycle
@@ -59,11 +61,28 @@ SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), wher
                     "*ǁJEPAWorldModelǁcorrect_action__mutmut_*", "*ǁJEPAWorldModelǁencode_action_raw__mutmut_*",
                     "*ǁJEPAWorldModelǁpredict__mutmut_*", "*x__all_equal__mutmut_*"],
 }
+SCOPES["world_model_rest"] = ["!" + pattern for pattern in SCOPES["world_model"]]  # its stages and checkpoints
+SOURCE = {"world_model_rest": "world_model"}  # a second scoring of a module, in another scope
 KILLED = {"killed", "timeout", "segfault"}
 
 
+def in_scope(name: str, scope: list[str]) -> bool:
+    """Whether mutant ``name`` is scored under ``scope``: it matches one of its patterns (any, if it
+    has none but exclusions) and none of its ``!`` exclusions.
+
+    Examples:
+        >>> in_scope("m.xǁAǁf__mutmut_1", ["*ǁAǁ*"]), in_scope("m.xǁAǁf__mutmut_1", ["!*ǁAǁ*"]), in_scope("m.x_g__mutmut_2", [])
+        (True, False, True)
+    """
+    keep = [p for p in scope if not p.startswith("!")]
+    drop = [p[1:] for p in scope if p.startswith("!")]
+    return ((not keep or any(fnmatch.fnmatch(name, p) for p in keep))
+            and not any(fnmatch.fnmatch(name, p) for p in drop))
+
+
 def score(module: str, children: int, timeout_multiplier: float = 5.0, workdir: Path | None = None) -> Counter:
-    """Runs mutmut on ``sandwich_rl/<module>.py`` in a scratch copy; the outcome counts."""
+    """Runs mutmut on ``sandwich_rl/<module>.py`` (:data:`SOURCE`'s file for an alias) in a scratch copy;
+    the outcome counts."""
     if workdir is None:
         with tempfile.TemporaryDirectory(prefix=f"mutmut-{module}-") as scratch:
             return _score_in(Path(scratch), module, children, timeout_multiplier)
@@ -73,6 +92,7 @@ def score(module: str, children: int, timeout_multiplier: float = 5.0, workdir: 
 
 def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: float, keep: bool = False) -> Counter:
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    tests_of, module = module, SOURCE.get(module, module)  # the tests and scope are the alias's, the file its source's
     if not keep:  # a fresh copy; a kept one resumes with the mutants it has already tested
         scratch.mkdir(parents=True, exist_ok=True)
         for f in files:
@@ -81,7 +101,7 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
                 shutil.copy2(ROOT / f, scratch / f)
         others = sorted(f'"{p}"' for p in files if re.fullmatch(r"sandwich_rl/\w+\.py", p)
                         and p != f"sandwich_rl/{module}.py")
-        tests = ", ".join(f'"{t}"' for t in TESTS[module])
+        tests = ", ".join(f'"{t}"' for t in TESTS[tests_of])
         with open(scratch / "pyproject.toml", "a") as f:
             f.write(f'\n[tool.mutmut]\nsource_paths = ["sandwich_rl/"]\ndo_not_mutate = [{", ".join(others)}]\n'
                     f'pytest_add_cli_args_test_selection = [{tests}]\n'
@@ -102,12 +122,12 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     def results() -> dict:
         return json.loads(meta.read_text())["exit_code_by_key"]
 
-    scope = SCOPES.get(module, [])
+    scope = SCOPES.get(tests_of, [])
     meta = scratch / "mutants" / "sandwich_rl" / f"{module}.py.meta"
     if not meta.exists():  # collect the coverage in a process of its own (see the retry below)
         run(f"sandwich_rl.{module}.*__mutmut_1")
     # named mutants are always retested: a scoped module names only its untested ones
-    names = [k for k, v in results().items() if v is None and any(fnmatch.fnmatch(k, pat) for pat in scope)]
+    names = [k for k, v in results().items() if v is None and in_scope(k, scope)]
     if names or not scope:
         run(*names)
         # Timeouts are retried once in a fresh mutmut process. The run that collects the tests'
@@ -125,7 +145,7 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
                              capture_output=True, text=True, check=True).stdout
     lines = [line.strip() for line in listing.splitlines() if "__mutmut_" in line]
     if scope:
-        lines = [line for line in lines if any(fnmatch.fnmatch(line.rsplit(":", 1)[0].strip(), pat) for pat in scope)]
+        lines = [line for line in lines if in_scope(line.rsplit(":", 1)[0].strip(), scope)]
     return Counter(line.rsplit(":", 1)[1].strip() for line in lines)
 
 

@@ -1,0 +1,141 @@
+"""The world model beyond its rollout: its stages, its object block and its checkpoint format, byte for byte."""
+import hashlib
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from sandwich_rl import JEPAWorldModel, SandwichResiduals, WorldModelConfig
+from sandwich_rl.world_model import CheckpointError, check_finite, device_of, file_hash
+
+
+def residuals_for(wm):
+    """Sandwich-Residuals sized for ``wm`` (as ``make_arm("sandwich", wm)`` builds them)."""
+    cfg = wm.config
+    return SandwichResiduals(cfg.visual_dim, cfg.proprio_dim if cfg.has_proprio else 0, cfg.action_dim)
+
+
+def test_a_module_with_only_buffers_is_on_their_device():
+    module = torch.nn.Module()
+    module.register_buffer("x", torch.zeros(1, device="meta"))
+    assert device_of(module) == torch.device("meta")
+    assert device_of(torch.nn.Linear(1, 1).to("meta")) == torch.device("meta")
+
+
+def test_a_non_finite_input_is_refused_with_its_count_and_shape():
+    x = torch.zeros(2, 3)
+    x[0, 1], x[1, 2] = float("nan"), float("inf")
+    with pytest.raises(ValueError) as refused:
+        check_finite("proprio", x)
+    assert str(refused.value) == "proprio holds 2 non-finite value(s) (NaN or inf) in a tensor of shape (2, 3)"
+    check_finite("pixels", torch.zeros(2, dtype=torch.uint8))
+    check_finite("proprio", None)
+    check_finite("proprio", torch.full((2,), float("nan"), device="meta"))  # nothing to read
+
+
+def test_the_stages_are_named_in_data_flow_order_with_and_without_residuals():
+    wm = JEPAWorldModel("tiny")
+    assert wm.stage_names == ("image_encoder", "proprio_encoder", "action_encoder", "predictor")
+    adapted = wm.with_residuals(residuals_for(wm))
+    assert adapted.stage_names == ("image_encoder", "r_v_in", "proprio_encoder", "action_encoder", "r_a", "predictor",
+                                   "r_v_out", "r_p_out")
+    assert adapted.image_encoder is wm.image_encoder and adapted.predictor is wm.predictor
+    wm.checkpoint_hash = "abc"
+    assert wm.with_residuals(None).checkpoint_hash == "abc"
+    blind = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0))
+    assert blind.stage_names == ("image_encoder", "action_encoder", "predictor") and blind.proprio_encoder is None
+    assert "r_p_out" not in blind.with_residuals(residuals_for(blind)).stage_names
+
+
+def test_the_stages_encode_with_the_residuals_and_refuse_what_they_lack():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    residuals = residuals_for(wm)
+    with torch.no_grad():
+        for p in residuals.parameters():
+            p.normal_(0, 0.1)
+    adapted = wm.with_residuals(residuals)
+    pixels, proprio = torch.randint(0, 256, (2, 16, 16, 3), dtype=torch.uint8), torch.randn(2, 4)
+    z_v, z_p = wm.encode_obs(pixels, proprio)
+    z_v2, z_p2 = adapted.encode_obs(None, proprio, z_v=z_v)  # encoded beforehand: pixels not read
+    torch.testing.assert_close(z_v2, residuals.visual_in(z_v))
+    torch.testing.assert_close(z_p2, z_p)
+    block = torch.rand(2, 5, 2)
+    torch.testing.assert_close(adapted.encode_action(block, z_p), residuals.action_in(wm.encode_action_raw(block), z_p))
+    torch.testing.assert_close(wm.encode_action(block, z_p), wm.encode_action_raw(block))
+    torch.testing.assert_close(wm.correct_action(z_p[:, :10], None), z_p[:, :10])
+    with pytest.raises(ValueError, match="^this world model needs proprio observations$"):
+        wm.encode_obs(pixels)
+    blind = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0))
+    assert blind.encode_obs(pixels)[1] is None
+    with pytest.raises(ValueError, match=r"^this world model has no proprio encoder \(proprio_in = 0\)$"):
+        blind.decode_proprio(torch.zeros(10))
+    with pytest.raises(ValueError, match=r"^this model's latent has no object block \(its config has object_dims = 0\)$"):
+        wm.object_block(z_v)
+    assert set(wm.pretrained_modules()) == {"image_encoder", "proprio_encoder", "action_encoder", "predictor"}
+
+
+def test_a_checkpoint_is_a_flat_state_and_the_config_with_its_metadata(tmp_path):
+    wm = JEPAWorldModel("tiny")
+    wm.save(tmp_path / "ckpt", metadata={"task": "pusht", "steps": 3})
+    weights = tmp_path / "ckpt" / "model.safetensors"
+    state = load_file(str(weights))
+    own = {f"{name}.{k}" for name, m in wm.pretrained_modules().items() for k in m.state_dict()}
+    assert set(state) == own and "action_encoder.mean" in state
+    payload = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert payload == {"config": wm.config.to_dict(), "metadata": {"task": "pusht", "steps": 3}}
+    assert wm.checkpoint_hash == hashlib.sha256(weights.read_bytes()).hexdigest()[:16] == file_hash(weights)
+    wm.save(tmp_path / "bare")
+    assert json.loads((tmp_path / "bare" / "config.json").read_text())["metadata"] == {}
+    loaded = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt", config=wm.config)
+    assert not loaded.training and loaded.checkpoint_hash == wm.checkpoint_hash
+
+
+def test_a_large_file_is_hashed_whole():
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.mkdtemp()) / "big.bin"
+    data = bytes(range(256)) * (3 * 4096 + 17)  # over 3 MiB: several chunks
+    path.write_bytes(data)
+    assert file_hash(path) == hashlib.sha256(data).hexdigest()[:16]
+
+
+def test_checkpoint_refusals_say_which_file_and_what_differs(tmp_path):
+    wm = JEPAWorldModel("tiny")
+    wm.save(tmp_path / "ckpt")
+    (tmp_path / "half").mkdir()
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "half" / "model.safetensors"))
+    with pytest.raises(CheckpointError) as refused:
+        JEPAWorldModel.from_checkpoint(tmp_path / "half")
+    assert str(refused.value) == f"{tmp_path / 'half'} is not a checkpoint: expected model.safetensors and config.json in it"
+    (tmp_path / "half" / "config.json").write_text(json.dumps({"settings": {}}))
+    with pytest.raises(CheckpointError, match=r"config.json does not hold a valid world-model config: 'config'"):
+        JEPAWorldModel.from_checkpoint(tmp_path / "half")
+    other = WorldModelConfig.preset("tiny", depth=2)
+    with pytest.raises(CheckpointError) as refused:
+        JEPAWorldModel.from_checkpoint(tmp_path / "ckpt", config=other)
+    assert str(refused.value) == (f"checkpoint {tmp_path / 'ckpt'} was made with another config; (expected, stored): "
+                                  f"{{'depth': (2, {wm.config.depth})}}")
+
+
+def test_weights_that_do_not_fit_are_refused_naming_the_first_five_and_the_shapes():
+    wm = JEPAWorldModel("tiny")
+    state = {f"{n}.{k}": v.clone() for n, m in wm.pretrained_modules().items() for k, v in m.state_dict().items()}
+    missing = sorted(state)[:7]
+    partial = {k: v for k, v in state.items() if k not in missing}
+    partial.update({"extra.a": torch.zeros(1), "extra.b": torch.zeros(1)})
+    with pytest.raises(CheckpointError) as refused:
+        wm.load_weights(partial, source="w.safetensors")
+    assert str(refused.value) == (f"w.safetensors does not match this world model: missing {missing[:5]}..., "
+                                  "unexpected ['extra.a', 'extra.b']")
+    key = "action_encoder.mean"
+    bad = {**state, key: torch.zeros(3)}
+    with pytest.raises(CheckpointError) as refused:
+        wm.load_weights(bad)
+    assert str(refused.value) == f"state dict: parameter {key} has shape (3,), this model expects (10,)"
+    assert torch.equal(wm.action_encoder.mean, state[key])  # refused before anything was copied
+    state[key] = torch.full((10,), 0.5)
+    wm.load_weights(state)
+    assert torch.equal(wm.action_encoder.mean, torch.full((10,), 0.5))
