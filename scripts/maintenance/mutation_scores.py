@@ -146,7 +146,28 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     lines = [line.strip() for line in listing.splitlines() if "__mutmut_" in line]
     if scope:
         lines = [line for line in lines if in_scope(line.rsplit(":", 1)[0].strip(), scope)]
-    return Counter(line.rsplit(":", 1)[1].strip() for line in lines)
+    outcomes = {line.rsplit(":", 1)[0].strip(): line.rsplit(":", 1)[1].strip() for line in lines}
+    # A mutant that times out in mutmut's forked workers twice may still be a hang of the fork
+    # itself (a worker forked after its parent rendered with MuJoCo's EGL hangs on it): its
+    # tests run once more in a fresh interpreter, which decides.
+    for name in [k for k, v in outcomes.items() if v == "timeout"]:
+        outcomes[name] = fresh_outcome(scratch / "mutants", name, TESTS[tests_of], env)
+    return Counter(outcomes.values())
+
+
+FRESH_TIMEOUT_S = 600  # a fresh interpreter's run of a module's tests under one mutant
+
+
+def fresh_outcome(mutants: Path, name: str, tests: list[str], env: dict) -> str:
+    """``killed``, ``survived`` or ``timeout``: the module's tests under mutant ``name`` (mutmut's
+    ``MUTANT_UNDER_TEST``) in a fresh pytest process, not a forked worker."""
+    try:
+        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+                              cwd=mutants, env={**env, "MUTANT_UNDER_TEST": name}, capture_output=True,
+                              timeout=FRESH_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return "timeout"
+    return "survived" if done.returncode == 0 else "killed"
 
 
 def main(argv=None) -> dict:

@@ -3,12 +3,15 @@ import math
 
 import pytest
 import torch
+from torchrl.data import Bounded, Unbounded
+from torchrl.envs import InitTracker, TransformedEnv
 
 from sandwich_rl import JEPAWorldModel, WorldModelConfig
 from sandwich_rl.stacked import EpisodeAdam, StackedResiduals
 from envs.benchmark import run_cell
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore
 from sandwich_rl.residuals import SandwichResiduals
+from tests.core.mock_env import MockGoalEnv
 
 
 def _randomised(res: SandwichResiduals, seed: int) -> SandwichResiduals:
@@ -133,14 +136,18 @@ def _close(a: dict, b: dict) -> None:
 @pytest.mark.parametrize("arm", ["frozen", "sandwich", "sandwich-no-in"])
 @pytest.mark.parametrize("condition", ["medium_maze/damping50x", "pusht/kv2x"])
 def test_batched_episodes_give_the_records_of_sequential_ones(tmp_path, checkpoints, arm, condition):
-    settings = EVAL_PRESETS["smoke"]
-    settings = type(settings)(**{**settings.to_dict(), "seeds": (0,), "episodes": 3, "cycles": 4})
+    from dataclasses import replace
+
+    # one Adam per episode: the schedule under which the Sandwich arms batch (AdaJEPA's loop plays one at a time)
+    settings = replace(EVAL_PRESETS["smoke"], seeds=(0,), episodes=3, cycles=4, update_schedule="episode")
     run_cell(condition, arm, 0, settings, checkpoints, tmp_path / "seq")
     run_cell(condition, arm, 0, settings, checkpoints, tmp_path / "bat", batch_episodes=2)  # a batch of 2, then 1
     seq, bat = RecordStore(tmp_path / "seq").load(), RecordStore(tmp_path / "bat").load()
     assert len(seq) == len(bat) == 3
     for a, b in zip(seq, bat):
         _close(a, b)
+    assert bat[0]["wall_time"] == bat[1]["wall_time"] > 0  # played together: the batch's time, shared
+    assert seq[0]["wall_time"] != seq[1]["wall_time"]
     if arm != "frozen":
         assert all(x is not None for r in bat for x in r["adapt_loss"][1:])
 
@@ -169,13 +176,14 @@ def test_batched_episodes_play_every_cycle_or_adapt_offline_as_sequential_ones(t
     loss is measured and nothing steps: both as the sequential episodes do."""
     from dataclasses import replace
 
-    settings = replace(EVAL_PRESETS["smoke"], seeds=(0,), episodes=2, cycles=3, early_stop=early_stop, online=online)
+    settings = replace(EVAL_PRESETS["smoke"], seeds=(0,), episodes=2, cycles=3, early_stop=early_stop, online=online,
+                       update_schedule="episode")
     run_cell("pusht/kv2x", "sandwich", 0, settings, checkpoints, tmp_path / "seq")
     run_cell("pusht/kv2x", "sandwich", 0, settings, checkpoints, tmp_path / "bat", batch_episodes=2)
     seq, bat = RecordStore(tmp_path / "seq").load(), RecordStore(tmp_path / "bat").load()
     for a, b in zip(seq, bat):
         _close(a, b)
-        assert b["wall_time"] > 0
+    assert bat[0]["wall_time"] == bat[1]["wall_time"] > 0  # one batch
     if not early_stop:
         assert all(r["cycles_used"] == 3 and len(r["states"]) == 4 for r in bat)
 
@@ -188,3 +196,49 @@ def test_batched_episodes_refuse_seeds_that_do_not_match_the_envs(checkpoints):
     arm = make_arm("frozen", JEPAWorldModel.from_checkpoint(checkpoints / "pusht"))
     with pytest.raises(ValueError, match=r"^2 envs but 3 seeds$"):
         play_episodes([None, None], arm, LatentCEMPlanner(arm.model), [0, 1, 2], cycles=1)
+
+
+class ReachEnv(MockGoalEnv):
+    """A :class:`MockGoalEnv` that reports what the evaluation records (state, goal, distance,
+    success within ``radius``, the starts it redrew) and ends at a success."""
+
+    def __init__(self, radius: float):
+        super().__init__()
+        self.radius = radius
+        for key, shape in (("state", (2,)), ("goal_state", (2,)), ("distance", (1,))):
+            self.observation_spec[key] = Unbounded(shape)
+        self.observation_spec["success"] = Bounded(0, 1, (1,), dtype=torch.bool)
+        self.observation_spec["excluded_starts"] = Unbounded((), dtype=torch.int64)
+
+    def _obs(self):
+        d = (self.pos - self.goal).norm().reshape(1)
+        return {**super()._obs(), "state": self.pos.clone(), "goal_state": self.goal.clone(), "distance": d,
+                "success": d < self.radius, "excluded_starts": torch.tensor(2)}
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict)
+        out["done"] = out["terminated"] = out["success"].clone()
+        return out
+
+
+def reach_envs(radius: float, n: int = 2) -> list:
+    return [TransformedEnv(ReachEnv(radius), InitTracker()) for _ in range(n)]
+
+
+def test_played_together_episodes_end_at_their_first_success_unless_told_otherwise():
+    from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
+    from sandwich_rl.arms import make_arm
+    from sandwich_rl.batched import play_episodes
+
+    arm = make_arm("frozen", JEPAWorldModel("tiny").eval())
+    planner = LatentCEMPlanner(arm.model, num_candidates=8, top_k=2, optim_steps=1, horizon=2)
+    ended = play_episodes(reach_envs(10.0), arm, planner, [1, 2], cycles=4)
+    assert [r["cycles_used"] for r in ended] == [1, 1] and all(r["success"] for r in ended)
+    assert all(len(r["states"]) == 2 and r["excluded_starts"] == 2 for r in ended)
+    assert ended[0]["final_distance"] == pytest.approx(float(torch.tensor(ended[0]["states"][-1]).sub(
+        torch.tensor(ended[0]["goal_state"])).norm()), rel=1e-5)
+    full = play_episodes(reach_envs(10.0), arm, planner, [1, 2], cycles=4,
+                         early_stop=False)
+    assert [len(r["states"]) for r in full] == [5, 5] and [r["cycles_used"] for r in full] == [1, 1]
+    never = play_episodes(reach_envs(0.0), arm, planner, [1, 2], cycles=3)
+    assert [r["cycles_used"] for r in never] == [3, 3] and not any(r["success"] for r in never)
