@@ -102,7 +102,7 @@ def trajectory_arrays(buffer: ReplayBuffer, keys: list[str]) -> dict[str, np.nda
     Only ``keys`` (and ``episode``, ``step``) are read from disk, in chunks: no frames unless asked.
     """
     rows = read_rows(buffer, [*dict.fromkeys([*keys, "episode", "step"])])
-    rows = rows[torch.argsort(rows["episode"] * 10_000 + rows["step"])]
+    rows = rows[torch.argsort(rows["episode"] * (int(rows["step"].max()) + 1) + rows["step"])]  # by id, then step
     n_traj = int(rows["episode"].unique().numel())
     return {k: rows[k].reshape(n_traj, -1, *rows[k].shape[1:]).numpy() for k in keys}
 

@@ -91,7 +91,9 @@ def _start_time(pid: int) -> str | None:
 def _alive(holder: dict) -> bool:
     if holder.get("host") != socket.gethostname():
         return True  # cannot tell: another machine's process (a shared file system)
-    pid = int(holder.get("pid", -1))
+    pid = holder.get("pid")
+    if not isinstance(pid, int) or pid <= 0:
+        return True  # names no process: cannot tell (and a signal to pid -1 or 0 would reach a group)
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

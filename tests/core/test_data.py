@@ -131,3 +131,15 @@ def test_statistics_of_a_large_buffer_read_100_000_evenly_spaced_rows(tmp_path):
     torch.testing.assert_close(proprio_statistics(big)[0], proprio[some].mean(0))
     torch.testing.assert_close(action_statistics(big)[0], proprio[some].mean(0).expand(2))
     assert proprio_statistics(big)[0].item() != pytest.approx(proprio.mean().item(), rel=1e-7)
+
+
+def test_trajectories_of_any_length_come_back_in_step_order(tmp_path):
+    steps = torch.tensor([30_000, 0, 15_000, 15_000, 30_000, 0])  # long trajectories' steps, out of order
+    episode = torch.tensor([0, 0, 0, 1, 1, 1])
+    td = TensorDict({"episode": episode, "step": steps, "proprio": (episode * 100 + steps // 15_000)[:, None].float()},
+                    [6])
+    rb = ReplayBuffer(storage=LazyMemmapStorage(6, scratch_dir=tmp_path / "b" / "storage", existsok=True))
+    rb.extend(td)
+    rb.dumps(tmp_path / "b")
+    arrays = trajectory_arrays(load_buffer(tmp_path / "b"), ["proprio"])
+    assert arrays["proprio"][..., 0].tolist() == [[0, 1, 2], [100, 101, 102]]

@@ -25,7 +25,9 @@ def _write_lock(directory: Path, pid: int, start_time=None) -> None:
 @pytest.fixture
 def live_holder(tmp_path):
     """A run directory locked by another live process."""
-    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    # SIGHUP at its default (a run under nohup would pass its SIG_IGN on): a signal sent to it shows
+    child = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGHUP, "
+                              "signal.SIG_DFL); time.sleep(60)"])
     try:
         _write_lock(tmp_path / "run", child.pid, _start_time(child.pid))
         yield tmp_path / "run", child.pid
