@@ -7,6 +7,7 @@ from torch import nn
 from sandwich_rl import WorldModelConfig
 from sandwich_rl.networks import (ImageEncoder, ObjectBlockHead, ObjectDynamics, ObjectToken, ResBlock, VectorEncoder,
                                   check_trailing_shape, conv_stage, image_batch)
+from tests.core.configs import config_with
 
 
 def test_a_tensor_of_the_wrong_trailing_shape_is_refused_naming_both_shapes():
@@ -104,17 +105,7 @@ def test_the_image_encoder_normalises_frames_and_ends_in_its_head(object_dims):
         assert [type(m) for m in enc.head] == [nn.Linear, nn.GELU, nn.Linear, nn.LayerNorm]
         assert enc.head[0].in_features == cfg.encoder_channels[-1] * cfg.encoder_grid**2
     with pytest.raises(ValueError, match=r"^encoder 'patch' gives patch tokens: build a sandwich_rl.PatchWorldModel$"):
-        ImageEncoder(_with(cfg, encoder="patch"))
-
-
-def _with(cfg, **changes):
-    """``cfg`` with ``changes``, past the config's own validation (the encoder is what is tested)."""
-    import copy
-
-    other = copy.copy(cfg)
-    for k, v in changes.items():
-        object.__setattr__(other, k, v)
-    return other
+        ImageEncoder(config_with(cfg, encoder="patch"))
 
 
 def test_a_vector_encoder_standardises_projects_and_normalises():

@@ -10,6 +10,7 @@ from torch import nn
 from sandwich_rl import ARMS, JEPAWorldModel, LatentCEMPlanner, PatchWorldModel, WorldModelConfig, load_dinov2, make_arm
 from sandwich_rl.patch_model import DINOv2ViT
 from sandwich_rl.world_model import CheckpointError
+from tests.core.configs import config_with
 
 
 @pytest.fixture(scope="module")
@@ -205,3 +206,129 @@ def test_a_model_with_an_object_token_plans_and_adapts(arm_name):
         adapter = TestTimeAdapter(arm)
         adapter.observe(TensorDict(pixels=frame()), action, TensorDict(pixels=frame()))
         assert math.isfinite(adapter.step())
+
+
+def test_a_file_that_is_not_a_plain_state_dict_is_refused_naming_why(tmp_path, vit_state):
+    from sandwich_rl.patch_model import _read_state_dict
+
+    (tmp_path / "w.npz").write_bytes(b"x")
+    with pytest.raises(CheckpointError, match=r"w.npz: expected a .pth, .pt, .bin or .safetensors file$"):
+        _read_state_dict(tmp_path / "w.npz")
+    torch.save({"model": {"a": torch.zeros(1)}, "epoch": 3}, tmp_path / "wrapped.pt")  # a training checkpoint
+    assert set(_read_state_dict(tmp_path / "wrapped.pt")) == {"a"}
+    for wrapper in ("state_dict", "teacher"):
+        torch.save({wrapper: {"b": torch.ones(1)}}, tmp_path / f"{wrapper}.pt")
+        assert set(_read_state_dict(tmp_path / f"{wrapper}.pt")) == {"b"}
+    torch.save({"model": {"a": torch.zeros(1)}, "1": 1, "2": 2, "3": 3}, tmp_path / "big.pt")  # not a wrapper
+    with pytest.raises(CheckpointError, match=r"big.pt does not hold a state dict of tensors$"):
+        _read_state_dict(tmp_path / "big.pt")
+    torch.save([torch.zeros(1)], tmp_path / "list.pt")
+    with pytest.raises(CheckpointError, match="does not hold a state dict of tensors"):
+        _read_state_dict(tmp_path / "list.pt")
+    (tmp_path / "junk.pth").write_bytes(b"not a pickle")
+    with pytest.raises(CheckpointError, match=r"junk.pth is not a plain torch state dict: "):
+        _read_state_dict(tmp_path / "junk.pth")
+
+
+def test_a_vit_state_is_checked_for_width_names_counts_and_shapes_word_for_word(vit_state):
+    from sandwich_rl.patch_model import _check_vit_state
+
+    own = DINOv2ViT(depth=12).state_dict()
+    state = {k: v for k, v in vit_state.items()}
+    _check_vit_state(state, own, "f")  # the mask token is ignored
+    with pytest.raises(CheckpointError) as refused:
+        _check_vit_state({**state, "patch_embed.proj.weight": torch.zeros(1024, 3, 14, 14)}, own, "f")
+    assert str(refused.value) == "f is a ViT-L (patch_embed.proj.weight (1024, 3, 14, 14)), not the ViT-S/14 (width 384) this encoder is"
+    with pytest.raises(CheckpointError, match=r"^f is a width 100 \(patch_embed"):
+        _check_vit_state({**state, "patch_embed.proj.weight": torch.zeros(100, 3, 14, 14)}, own, "f")
+    gone = sorted(own)[:6]
+    extra = {f"extra.{i}": torch.zeros(1) for i in range(2)}
+    with pytest.raises(CheckpointError) as refused:
+        _check_vit_state({**{k: v for k, v in state.items() if k not in gone}, **extra}, own, "f")
+    assert str(refused.value) == ("f is not a DINOv2 ViT-S/14 state dict (torch-hub or Hugging Face Dinov2Model names, "
+                                  f"no registers): missing {gone[:5]}... (6), unexpected ['extra.0', 'extra.1'] (2)")
+    with pytest.raises(CheckpointError) as refused:
+        _check_vit_state({**state, "norm.bias": torch.zeros(3)}, own, "f")
+    assert str(refused.value) == "f: wrong shapes (key, file, expected): [('norm.bias', (3,), (384,))]"
+
+
+def test_hugging_face_names_become_torch_hub_names_and_an_incomplete_qkv_is_left_to_the_check():
+    from sandwich_rl.patch_model import _hf_to_hub
+
+    q, k, v = (torch.full((2, 4), float(i)) for i in range(3))
+    out = _hf_to_hub({"dinov2.encoder.layer.3.attention.attention.query.weight": q,
+                      "encoder.layer.3.attention.attention.key.weight": k,
+                      "encoder.layer.3.attention.attention.value.weight": v,
+                      "encoder.layer.0.attention.attention.query.bias": q[0],  # its key and value missing
+                      "encoder.layer.1.norm1.weight": q[0], "encoder.layer.1.layer_scale2.lambda1": k[0],
+                      "encoder.layer.2.mlp.fc1.bias": v[0], "encoder.layer.2.something.else": v[0],
+                      "embeddings.position_embeddings": q, "layernorm.bias": k[0], "pooler.dense.weight": v})
+    assert torch.equal(out["blocks.3.attn.qkv.weight"], torch.cat([q, k, v]))
+    assert "encoder.layer.0.attention.attention.query.bias" in out and "blocks.0.attn.qkv.bias" not in out
+    assert torch.equal(out["blocks.1.norm1.weight"], q[0]) and torch.equal(out["blocks.1.ls2.gamma"], k[0])
+    assert torch.equal(out["blocks.2.mlp.fc1.bias"], v[0]) and "encoder.layer.2.something.else" in out
+    assert torch.equal(out["pos_embed"], q) and torch.equal(out["norm.bias"], k[0]) and "pooler.dense.weight" in out
+
+
+def test_the_vit_resizes_its_position_embedding_and_runs_pre_norm_blocks_with_layer_scale():
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    vit = DINOv2ViT(depth=1, pos_grid=4).eval()
+    assert vit.position_embedding(4, 4) is vit.pos_embed
+    resized = vit.position_embedding(2, 3)
+    assert resized.shape == (1, 1 + 6, 384) and torch.equal(resized[:, :1], vit.pos_embed[:, :1])
+    grid = vit.pos_embed[:, 1:].reshape(1, 4, 4, 384).permute(0, 3, 1, 2)
+    want = F.interpolate(grid, size=(2, 3), mode="bicubic", align_corners=False).permute(0, 2, 3, 1).reshape(1, 6, 384)
+    torch.testing.assert_close(resized[:, 1:], want)
+    block = vit.blocks[0]
+    with torch.no_grad():
+        block.ls1.gamma.fill_(0.5)
+        block.ls2.gamma.fill_(2.0)
+    x = torch.randn(2, 5, 384)
+    h = x + 0.5 * block.attn(block.norm1(x))
+    torch.testing.assert_close(block(x), h + 2.0 * block.mlp(block.norm2(h)))
+    assert block.norm1.eps == 1e-6 and vit.norm.eps == 1e-6 and block.mlp.fc1.out_features == 4 * 384
+    assert torch.allclose(DINOv2ViT(depth=1).blocks[0].ls1.gamma, torch.full((384,), 1e-5))
+    q, k, v = block.attn.qkv(x).reshape(2, 5, 3, 6, 64).permute(2, 0, 3, 1, 4)
+    attn = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(2, 5, 384)
+    torch.testing.assert_close(block.attn(x), block.attn.proj(attn))
+    pixels = torch.randn(1, 3, 28, 42)
+    tok = vit.patch_embed(pixels)
+    assert tok.shape == (1, 6, 384)
+    torch.testing.assert_close(tok[0, 4], vit.patch_embed.proj(pixels)[0, :, 1, 1])  # row-major cells
+    seq = torch.cat([vit.cls_token, tok], 1) + vit.position_embedding(2, 3)
+    torch.testing.assert_close(vit(pixels), vit.norm(vit.blocks[0](seq))[:, 1:])
+
+
+def test_the_patch_encoders_normalise_their_frames_as_their_weights_were_trained():
+    from sandwich_rl.patch_model import IMAGENET_MEAN, IMAGENET_STD, ConvPatchEncoder, DINOv2Encoder
+
+    torch.manual_seed(0)
+    cfg = WorldModelConfig.preset("paper-cube", depth=1)
+    enc = DINOv2Encoder(cfg)
+    assert "mean" not in enc.state_dict() and not any(p.requires_grad for p in enc.parameters())
+    frames = torch.randint(0, 256, (2, 28, 28, 3), dtype=torch.uint8)
+    enc.image_size = 28
+    x = frames.float().permute(0, 3, 1, 2) / 255
+    want = enc.vit((x - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
+    torch.testing.assert_close(enc(frames), want)
+    with pytest.raises(ValueError, match=r"^DINOv2 ViT-S/14 tokens are 384-d, config.visual_dim is 64$"):
+        DINOv2Encoder(config_with(cfg, visual_dim=64))
+    small = WorldModelConfig.preset("tiny-cube")
+    conv = ConvPatchEncoder(small).eval()
+    frames = torch.randint(0, 256, (3, 2, 16, 16, 3), dtype=torch.uint8)
+    x = frames.reshape(6, 16, 16, 3).float().permute(0, 3, 1, 2) / 255
+    h = conv.backbone(x * 2 - 1)
+    want = conv.norm(conv.proj(h.flatten(2).transpose(1, 2)))
+    torch.testing.assert_close(conv(frames), want.reshape(3, 2, 16, 384))
+    assert conv.object_token is None
+
+
+def test_a_patch_model_refuses_proprio_other_encoders_and_dinov2_weights_it_cannot_hold(tmp_path):
+    with pytest.raises(ValueError, match=r"^a patch-token world model has no proprio input: set proprio_in=0$"):
+        PatchWorldModel._build_parts(config_with(WorldModelConfig.preset("tiny-cube"), proprio_in=4))
+    with pytest.raises(ValueError, match=r"^PatchWorldModel needs encoder 'dinov2' or 'patch', got 'resnet'$"):
+        PatchWorldModel._build_parts(config_with(WorldModelConfig.preset("tiny-cube"), encoder="resnet"))
+    with pytest.raises(ValueError, match=r"^this model's encoder is 'patch', not 'dinov2'$"):
+        PatchWorldModel("tiny-cube").load_dinov2(tmp_path / "x.pth")
