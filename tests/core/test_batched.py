@@ -242,3 +242,27 @@ def test_played_together_episodes_end_at_their_first_success_unless_told_otherwi
     assert [len(r["states"]) for r in full] == [5, 5] and [r["cycles_used"] for r in full] == [1, 1]
     never = play_episodes(reach_envs(0.0), arm, planner, [1, 2], cycles=3)
     assert [r["cycles_used"] for r in never] == [3, 3] and not any(r["success"] for r in never)
+
+
+def test_played_together_episodes_adapt_online_by_default_and_share_the_batchs_time():
+    import time
+
+    from sandwich_rl import LatentCEMPlanner
+    from sandwich_rl.arms import make_arm
+    from sandwich_rl.batched import play_episodes
+
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    arm = make_arm("sandwich", wm, update_schedule="episode")
+    with torch.no_grad():
+        for p in arm.parameters():
+            p.normal_(0, 0.05)  # a correction whose gradient moves the plans
+    planner = LatentCEMPlanner(arm.model, num_candidates=8, top_k=2, optim_steps=1, horizon=2)
+    t0 = time.perf_counter()
+    default = play_episodes(reach_envs(0.0), arm, planner, [1, 2], cycles=4)
+    elapsed = time.perf_counter() - t0
+    online = play_episodes(reach_envs(0.0), arm, planner, [1, 2], cycles=4, online=True)
+    offline = play_episodes(reach_envs(0.0), arm, planner, [1, 2], cycles=4, online=False)
+    assert [r["adapt_loss"] for r in default] == [r["adapt_loss"] for r in online]
+    assert [r["adapt_loss"][2:] for r in default] != [r["adapt_loss"][2:] for r in offline]  # no steps: other losses
+    assert 0 < default[0]["wall_time"] == default[1]["wall_time"] <= elapsed / 2

@@ -27,13 +27,15 @@ def live_holder(tmp_path):
     """A run directory locked by another live process."""
     # SIGHUP at its default (a run under nohup would pass its SIG_IGN on): a signal sent to it shows
     child = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGHUP, "
-                              "signal.SIG_DFL); time.sleep(60)"])
+                              "signal.SIG_DFL); print('ready', flush=True); time.sleep(60)"], stdout=subprocess.PIPE)
+    assert child.stdout.readline() == b"ready\n"  # its handler is set before anyone can signal it
     try:
         _write_lock(tmp_path / "run", child.pid, _start_time(child.pid))
         yield tmp_path / "run", child.pid
     finally:
         child.kill()
         child.wait()
+        child.stdout.close()
 
 
 def test_a_held_directory_is_refused_with_the_holders_name(live_holder):
@@ -352,3 +354,14 @@ def test_a_release_after_the_file_vanished_does_not_raise(tmp_path, monkeypatch)
     (tmp_path / LOCK_FILE).unlink()  # removed by hand while held
     monkeypatch.setattr(RunLock, "_holder", lambda self: {"pid": os.getpid()})
     lock.release()
+
+
+def test_a_pid_that_now_belongs_to_an_older_process_is_reclaimed_even_for_pid_1(tmp_path):
+    if _start_time(1) is None:
+        pytest.skip("needs Linux's /proc")
+    _write_lock(tmp_path, pid=1, start_time="-5")  # pid 1 started at boot, not at the lock's "-5"
+    with RunLock(tmp_path):
+        assert json.loads((tmp_path / LOCK_FILE).read_text())["pid"] == os.getpid()
+    _write_lock(tmp_path, pid=0)
+    with pytest.raises(RunLockedError, match="in use by pid 0"):  # names no process: cannot tell
+        RunLock(tmp_path).acquire()
