@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
+from tensordict import TensorDict
 
 from sandwich_rl import JEPAWorldModel, SandwichResiduals, WorldModelConfig
 from sandwich_rl.world_model import CheckpointError, check_finite, device_of, file_hash
@@ -139,3 +140,104 @@ def test_weights_that_do_not_fit_are_refused_naming_the_first_five_and_the_shape
     state[key] = torch.full((10,), 0.5)
     wm.load_weights(state)
     assert torch.equal(wm.action_encoder.mean, torch.full((10,), 0.5))
+
+
+def test_the_tensordict_forward_is_the_stages_composed_with_every_residual():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    assert wm.checkpoint_hash is None  # a model not saved nor loaded names no checkpoint
+    residuals = residuals_for(wm)
+    with torch.no_grad():
+        for p in residuals.parameters():
+            p.normal_(0, 0.1)
+    adapted = wm.with_residuals(residuals)
+    td = TensorDict({"pixels": torch.randint(0, 256, (2, 3, 16, 16, 3), dtype=torch.uint8),
+                     "proprio": torch.randn(2, 3, 4), "action": torch.rand(2, 3, 5, 2)}, [2, 3])
+    with torch.no_grad():
+        out = adapted(td.clone())
+        z_v, z_p = adapted.encode_obs(td["pixels"], td["proprio"])
+        z_a = adapted.encode_action(td["action"], z_p)
+        pred_v, pred_p = adapted.predict(z_v, z_p, z_a)
+    for key, want in (("z_v", z_v), ("z_p", z_p), ("z_a", z_a), ("pred_z_v", pred_v), ("pred_z_p", pred_p)):
+        torch.testing.assert_close(out[key], want, msg=key)
+    blind = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).eval()
+    blind_res = residuals_for(blind)
+    with torch.no_grad():
+        for p in blind_res.parameters():
+            p.normal_(0, 0.1)
+    adapted = blind.with_residuals(blind_res)
+    out = adapted(td.exclude("proprio"))
+    with torch.no_grad():
+        z_v, _ = adapted.encode_obs(td["pixels"])
+        pred_v, pred_p = adapted.predict(z_v, None, adapted.encode_action(td["action"]))
+    assert "pred_z_p" not in out.keys() and pred_p is None
+    torch.testing.assert_close(out["pred_z_v"], pred_v)
+    torch.testing.assert_close(blind(td.exclude("proprio"))["pred_z_v"], blind.predict(
+        blind.encode_obs(td["pixels"])[0], None, blind.encode_action(td["action"]))[0])
+
+
+def test_a_checkpoint_goes_into_a_new_nested_directory_with_a_sorted_indented_config(tmp_path):
+    wm = JEPAWorldModel("tiny")
+    path = wm.save(tmp_path / "a" / "b" / "ckpt", metadata={"z": 1, "a": 2})
+    assert path == tmp_path / "a" / "b" / "ckpt"
+    text = (path / "config.json").read_text()
+    assert text == json.dumps({"config": wm.config.to_dict(), "metadata": {"z": 1, "a": 2}}, indent=2, sort_keys=True)
+
+
+def test_weights_missing_or_unexpected_alone_are_refused_and_five_names_are_not_cut(tmp_path):
+    wm = JEPAWorldModel("tiny")
+    state = {f"{n}.{k}": v.clone() for n, m in wm.pretrained_modules().items() for k, v in m.state_dict().items()}
+    five = sorted(state)[:5]
+    with pytest.raises(CheckpointError) as refused:
+        wm.load_weights({k: v for k, v in state.items() if k not in five})
+    assert str(refused.value) == f"state dict does not match this world model: missing {five}, unexpected []"
+    extra = {f"extra.{i}": torch.zeros(1) for i in range(6)}
+    with pytest.raises(CheckpointError) as refused:
+        wm.load_weights({**state, **extra})
+    assert str(refused.value) == ("state dict does not match this world model: missing [], unexpected "
+                                  f"{sorted(extra)[:5]}...")
+    wm.save(tmp_path / "ckpt")
+    weights = tmp_path / "ckpt" / "model.safetensors"
+    bad = load_file(str(weights))
+    bad["action_encoder.std"] = torch.ones(3)
+    save_file(bad, str(weights))
+    with pytest.raises(CheckpointError, match=rf"^{weights}: parameter action_encoder.std has shape \(3,\)"):
+        JEPAWorldModel.from_checkpoint(tmp_path / "ckpt")  # the file is named
+
+
+def test_a_patch_model_is_built_and_loaded_for_its_config_and_reads_its_object_token(tmp_path):
+    from sandwich_rl import PatchWorldModel
+
+    cfg = WorldModelConfig.preset("tiny-cube", object_dims=3, object_scale=(2.0, 4.0, 8.0))
+    assert type(JEPAWorldModel.for_config(cfg)) is PatchWorldModel
+    assert type(PatchWorldModel.for_config(cfg)) is PatchWorldModel
+    assert type(JEPAWorldModel.for_config(WorldModelConfig.preset("tiny"))) is JEPAWorldModel
+    wm = PatchWorldModel(cfg)
+    wm.save(tmp_path / "cube")
+    assert type(JEPAWorldModel.from_checkpoint(tmp_path / "cube")) is PatchWorldModel
+    z_v = torch.zeros(2, 17, cfg.visual_dim)
+    z_v[:, -1, -3:] = torch.tensor([2.0, 4.0, 8.0])  # the object token, last of the frame's tokens
+    z_v[:, -2, -3:] = 100.0  # a cell's token: not read
+    assert wm.object_block(z_v).tolist() == [[1.0, 1.0, 1.0]] * 2
+    flat = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2, object_scale=5.0))
+    z = torch.arange(float(flat.config.visual_dim)).expand(3, -1)
+    torch.testing.assert_close(flat.object_block(z), z[:, -2:] / 5.0)
+    assert flat.object_block(z.bfloat16()).dtype == torch.bfloat16
+
+
+def test_action_statistics_are_stored_in_float32_whatever_they_are_given_in():
+    wm = JEPAWorldModel("tiny")
+    wm.set_action_statistics(torch.tensor([0.1, -0.2], dtype=torch.float64), [0.5, 0.25])
+    mean, std = wm.action_statistics
+    assert mean.dtype == std.dtype == torch.float32 and std[:, 1].tolist() == [0.25] * 5
+    with pytest.raises(ValueError, match=r"^action must have trailing shape \(5, 2\)"):
+        wm.encode_action_raw(torch.zeros(3, 2))
+    with pytest.raises(ValueError, match=r"^proprio must have trailing shape \(4,\)"):
+        wm.encode_obs(torch.zeros(1, 16, 16, 3, dtype=torch.uint8), torch.zeros(1, 3))
+
+
+def test_an_object_without_parameters_or_buffers_is_on_the_cpu():
+    class Stand:  # a rollout stand-in: no tensors at all
+        pass
+
+    assert device_of(Stand()) == torch.device("cpu") and device_of(torch.nn.ReLU()) == torch.device("cpu")
