@@ -241,3 +241,24 @@ def test_an_object_without_parameters_or_buffers_is_on_the_cpu():
         pass
 
     assert device_of(Stand()) == torch.device("cpu") and device_of(torch.nn.ReLU()) == torch.device("cpu")
+
+
+def test_finite_inputs_pass_and_an_unreadable_weights_file_is_named(tmp_path):
+    from sandwich_rl.world_model import read_safetensors
+
+    check_finite("proprio", torch.zeros(3))  # finite floats pass
+    bad = tmp_path / "model.safetensors"
+    bad.write_bytes(b"\x00\x01")
+    with pytest.raises(CheckpointError, match=rf"^{bad} is not a readable safetensors file \(truncated, empty or another format\): "):
+        read_safetensors(bad)
+
+
+def test_six_missing_names_are_cut_and_five_unexpected_are_not():
+    wm = JEPAWorldModel("tiny")
+    state = {f"{n}.{k}": v.clone() for n, m in wm.pretrained_modules().items() for k, v in m.state_dict().items()}
+    six = sorted(state)[:6]
+    extra = {f"extra.{i}": torch.zeros(1) for i in range(5)}
+    with pytest.raises(CheckpointError) as refused:
+        wm.load_weights({**{k: v for k, v in state.items() if k not in six}, **extra})
+    assert str(refused.value) == (f"state dict does not match this world model: missing {six[:5]}..., "
+                                  f"unexpected {sorted(extra)}")
