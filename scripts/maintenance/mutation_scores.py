@@ -155,7 +155,7 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     return Counter(outcomes.values())
 
 
-FRESH_TIMEOUT_S = 300  # a fresh interpreter's run of a module's tests under one mutant (each module's take < 1 min)
+FRESH_TIMEOUT_S = 300  # a fresh interpreter's run of a module's tests under one mutant (most modules' take under a minute)
 
 
 def fresh_outcome(mutants: Path, name: str, tests: list[str], env: dict) -> str:
