@@ -60,26 +60,39 @@ def rung_dir(directory: Path, rung: dict) -> Path:
     return ROOT / rung["run"] if "run" in rung else directory / rung["rung"]
 
 
-def reference_row(rung: dict, first: int | None = None) -> dict:
-    """The facts of a state-reference rung: one cost's episodes of an ``oracle_planning`` JSON.
-    The episodes' seeds are the evaluation seed of the pairs they replayed (read from the pairs'
-    records when the JSON predates storing them)."""
-    path = ROOT / rung["reference"]
+def reference_files(rung: dict) -> list[Path]:
+    """The ``oracle_planning --json`` file(s) of a reference rung (``"reference"``: a path or a list)."""
+    named = rung["reference"]
+    return [ROOT / f for f in ([named] if isinstance(named, str) else named)]
+
+
+def reference_run(path: Path, index: int) -> tuple[dict, dict]:
+    """An ``oracle_planning --json`` file's contents and its ``index``-th cost's run."""
     if not path.is_file():
         raise SystemExit(f"{path}: no state-reference JSON (python -m scripts.diagnostics.oracle_planning ... --json {path})")
     found = json.loads(path.read_text())
     runs = found["runs"]
-    index = rung.get("cost", 0)
     if not 0 <= index < len(runs):
         raise SystemExit(f"{path}: \"cost\": {index} out of range, the file holds {len(runs)} costs")
-    run = runs[index]
-    episodes = [e for e in run["episodes"] if first is None or e["episode"] < first]
-    if any(e.get("seed") is None for e in episodes):
-        pairs = ROOT / found["args"]["pairs"]
-        seeds = {r["episode"]: r["seed"] for r in RecordStore.read_cell(pairs)} if RecordStore.has_cell(pairs) else {}
-        if not all(e["episode"] in seeds for e in episodes):
-            raise SystemExit(f"{path}: its episodes name no seed and {pairs} does not give them")
-        episodes = [{**e, "seed": seeds[e["episode"]]} for e in episodes]
+    return found, runs[index]
+
+
+def reference_row(rung: dict, first: int | None = None) -> dict:
+    """The facts of a state-reference rung: one cost's episodes of an ``oracle_planning`` JSON (or of
+    several, pooled: ``"reference"`` a list).
+    The episodes' seeds are the evaluation seed of the pairs they replayed (read from the pairs'
+    records when the JSON predates storing them)."""
+    episodes = []
+    for path in reference_files(rung):  # several files: one run's pairs split between processes, pooled
+        found, run = reference_run(path, rung.get("cost", 0))
+        mine = [e for e in run["episodes"] if first is None or e["episode"] < first]
+        if any(e.get("seed") is None for e in mine):
+            pairs = ROOT / found["args"]["pairs"]
+            seeds = {r["episode"]: r["seed"] for r in RecordStore.read_cell(pairs)} if RecordStore.has_cell(pairs) else {}
+            if not all(e["episode"] in seeds for e in mine):
+                raise SystemExit(f"{path}: its episodes name no seed and {pairs} does not give them")
+            mine = [{**e, "seed": seeds[e["episode"]]} for e in mine]
+        episodes += mine
     failing = [e["seconds"] for e in episodes if not e["success"]]
     key = lambda e: (e["seed"], e["episode"])  # noqa: E731
     return {
@@ -263,7 +276,7 @@ def main(argv=None):
         raise SystemExit(f"{args.directory}: no ladder.json (the rungs, in order)")
     ladder = json.loads(spec.read_text())
     rungs = [r for r in ladder["rungs"]
-             if ((ROOT / r["reference"]).is_file() if "reference" in r else (rung_dir(args.directory, r) / "records").is_dir())]
+             if (all(f.is_file() for f in reference_files(r)) if "reference" in r else (rung_dir(args.directory, r) / "records").is_dir())]
     rows = [rung_row(args.directory, r, ladder["condition"], args.first) for r in rungs]
     print(markdown(rows))
     if all(row["ends"] is not None for row in rows):

@@ -291,6 +291,15 @@ def test_ladder_pairs_a_state_reference_run_and_reads_the_endgame(tmp_path, caps
         {"rung": "ref", "reference": str(tmp_path / "ref.json"), "cost": 3}]}))
     with pytest.raises(SystemExit, match="out of range, the file holds 1 costs"):
         main([str(tmp_path)])
+    # one run's pairs split between two processes' files, pooled into one rung
+    for name, part in (("a.json", episodes[:2]), ("b.json", episodes[2:])):
+        (tmp_path / name).write_text(json.dumps({"args": {"pairs": str(pairs), "data": "d", "model_steps": "6"},
+                                                 "runs": [{"cost": "c", "episodes": part}]}))
+    (tmp_path / "ladder.json").write_text(json.dumps({"condition": "pusht/none", "rungs": [
+        {"rung": "model"}, {"rung": "ref", "reference": [str(tmp_path / "a.json"), str(tmp_path / "b.json")]}]}))
+    main([str(tmp_path)])
+    pooled = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| `ref` | c |"))
+    assert "1/3 (33%) | `model`: +1 / −0 of 3" in pooled
 
 
 def test_rollout_errors_score_every_checkpoint_on_the_same_windows(tmp_path, capsys):
