@@ -33,7 +33,7 @@ rolled out in a copy of the simulator instead of the world model. The costs:
 - ``simulator``: the reference's cost (its weights and schedule, the same flags) on the states
   the simulator itself reaches: every candidate rolled out in a copy of the simulator. Perfect
   dynamics with the reference's pricing: what the protocol's search allows on a pair at all
-  (~90 s a failing episode on one thread).
+  (a failing episode on one thread: ~40 s on an AMD EPYC with AVX-512 BF16, ~90 s on an AVX2 one).
 
 Every episode is scored with both tests: the benchmark's (AdaJEPA's joint agent + block test,
 :func:`envs.push.push_success`; the episode stops there) and the block-only one
@@ -70,17 +70,26 @@ def _angle_error(a, b):
     return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
 
 
-def state_costs(sim: PushEnv, start: np.ndarray, goal: np.ndarray, plans: np.ndarray, cycle: int = 1) -> np.ndarray:
-    """``state`` cost of each plan ``(N, H, 5, 2)`` rolled out from ``start`` (any cycle alike)."""
-    weights = 2.0 ** np.arange(plans.shape[1])
-    weights /= weights.sum()
-    costs = np.zeros(len(plans))
+def simulated_states(sim: PushEnv, start: np.ndarray, plans: np.ndarray) -> np.ndarray:
+    """The states ``(N, H, 7)`` the simulator ``sim`` reaches after each block of every plan
+    ``(N, H, 5, 2)``, each rolled out from ``start``."""
+    states = np.empty((len(plans), plans.shape[1], len(start)))
     for n, plan in enumerate(plans):
         sim.set_state(start)
         for h, block in enumerate(plan):
             for action in block:
                 sim.step_low_level(action)
-            s = sim.get_state()
+            states[n, h] = sim.get_state()
+    return states
+
+
+def state_costs(sim: PushEnv, start: np.ndarray, goal: np.ndarray, plans: np.ndarray, cycle: int = 1) -> np.ndarray:
+    """``state`` cost of each plan ``(N, H, 5, 2)`` rolled out from ``start`` (any cycle alike)."""
+    weights = 2.0 ** np.arange(plans.shape[1])
+    weights /= weights.sum()
+    costs = np.zeros(len(plans))
+    for n, states in enumerate(simulated_states(sim, start, plans)):
+        for h, s in enumerate(states):
             costs[n] += weights[h] * ((np.linalg.norm(s[2:4] - goal[2:4]) / 20.0) ** 2
                                       + (_angle_error(s[4], goal[4]) / (math.pi / 9)) ** 2
                                       + 0.1 * (np.linalg.norm(s[0:2] - goal[0:2]) / 100.0) ** 2)
@@ -301,14 +310,7 @@ class SimulatorCost(ReferenceCost):
         super().__init__(None, agent_weight, schedule, velocity_weight, goal_velocity, angle_weight)
 
     def predict(self, sim, start, plans) -> torch.Tensor:
-        states = np.empty((len(plans), plans.shape[1], len(start)))
-        for n, plan in enumerate(plans):
-            sim.set_state(start)
-            for h, block in enumerate(plan):
-                for action in block:
-                    sim.step_low_level(action)
-                states[n, h] = sim.get_state()
-        return state_features(torch.as_tensor(states, dtype=torch.float64)).float()
+        return state_features(torch.as_tensor(simulated_states(sim, start, plans), dtype=torch.float64)).float()
 
 
 def schedule_weights(schedule: str, horizon: int, cycle: int) -> torch.Tensor:
@@ -342,12 +344,7 @@ class LatentCost:
         self.goal_v, self.goal_p = encode_states(wm, sim, [goal])
 
     def __call__(self, sim: PushEnv, start, goal, plans, cycle: int = 1) -> np.ndarray:
-        ends = []
-        for plan in plans:
-            sim.set_state(start)
-            for action in plan.reshape(-1, 2):
-                sim.step_low_level(action)
-            ends.append(sim.get_state())
+        ends = simulated_states(sim, start, plans)[:, -1]
         z_v, z_p = encode_states(self.wm, self.sim, ends)
         cost = ((z_v - self.goal_v) ** 2).mean(-1) + self.proprio_weight * ((z_p - self.goal_p) ** 2).mean(-1)
         return cost.numpy()
