@@ -7,14 +7,15 @@ import torch
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 
-from sandwich_rl import JEPAWorldModel, SandwichResiduals, WorldModelConfig
+from sandwich_rl import JEPAWorldModel, WorldModelConfig
 from sandwich_rl.world_model import CheckpointError, check_finite, device_of, file_hash
 
 
 def residuals_for(wm):
-    """Sandwich-Residuals sized for ``wm`` (as ``make_arm("sandwich", wm)`` builds them)."""
-    cfg = wm.config
-    return SandwichResiduals(cfg.visual_dim, cfg.proprio_dim if cfg.has_proprio else 0, cfg.action_dim)
+    """Sandwich-Residuals sized for ``wm``: the ones ``make_arm("sandwich", wm)`` builds."""
+    from sandwich_rl import make_arm
+
+    return make_arm("sandwich", wm).model.residuals
 
 
 def test_a_module_with_only_buffers_is_on_their_device():
