@@ -10,7 +10,9 @@ with error bars over seeds, per arm), ``prediction_error.png`` (one-step predict
 cycle, per arm) and ``trajectories.png`` (start, goal and executed path of every arm from the
 same start). Table I/II: mean ± std over seeds, group averages, Δ = Sandwich − Frozen, best in
 bold; Table III: paired differences, mean ± standard error over (condition, seed) pairs, and the
-same pairs by episode (won / lost, exact McNemar p); the mean final distance to the goal per cell.
+same pairs by episode (won / lost, exact McNemar p), pooled over all primary conditions, per task, over a
+task's unseen variants (PushObj's I, small T and square) and, with ``--per-condition``, per primary condition;
+the mean final distance to the goal per cell.
 The paper's figures (``docs/paper_tables.csv``) are shown beside ours; the paper's compound shifts
 at another blur scale (``blur0.57`` on 64 px frames is the paper's σ = 2 px on 224 px frames) are
 Table II rows beside the paper's blurred row. While a grid runs, cells not finished are marked
@@ -536,6 +538,9 @@ def main(argv=None):
                    help="report these arms only (default: every arm the runs hold), e.g. the finished ones of a growing grid")
     p.add_argument("--seeds", nargs="+", type=int, default=None,
                    help="report these seeds only (default: every seed the runs hold), e.g. the finished ones of a growing grid")
+    p.add_argument("--per-condition", action="store_true",
+                   help="also give every primary condition its own row of the paired tables (Table III and the "
+                        "paired episodes), after the pools")
     args = p.parse_args(argv)
     out = args.out or args.runs[0] / "report"
     out.mkdir(parents=True, exist_ok=True)
@@ -596,7 +601,11 @@ def main(argv=None):
     if "sandwich" in arms:
         # each compound shift is a claim of its own (Table II), so it has its own row after their pool
         each = {c: [c] for c in compound} if len(compound) > 1 else {}
-        subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()},
+        # a group's variants its training data never covered (PushObj's I, small T and square) pooled apart
+        unseen = {f"{g}, unseen variants ({len(u)})": u for g, c in by_group.items()
+                  if 0 < len(u := [x for x in c if envs.get_condition(x).kind == "task"]) < len(c)}
+        rows = {f"{c} (row)": [c] for c in primary} if args.per_condition else {}
+        subsets = {f"All {len(primary)} primary": primary, **{g: c for g, c in by_group.items()}, **unseen, **rows,
                    f"Compound ({len(compound)})": compound, **each, f"Cube ({len(cube)})": cube, "Other": others}
         lines += paired_table(records, subsets, arms) + [""]
         lines += paired_episodes_table(records, subsets, arms) + [""]

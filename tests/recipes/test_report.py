@@ -189,3 +189,29 @@ def test_the_best_arm_is_bold_with_its_ties_and_a_row_where_all_tie_has_none():
     none, kv = success_rows(stats, ["pusht/none", "pusht/kv2x"], ["frozen", "predfirst", "sandwich"], {})
     assert none == "| pusht/none | 0.0 ± 0.0 | – | 0.0 ± 0.0 | +0.0 | – |"
     assert kv == "| pusht/kv2x | 40.0 ± 5.0 | **60.0 ± 5.0** | **60.0 ± 0.0** | +20.0 | – |"
+
+
+def test_pushobj_unseen_shapes_are_pooled_apart_and_each_row_is_paired_on_request(tmp_path, monkeypatch):
+    store = RecordStore(tmp_path)
+    outcomes = {  # (condition, arm) -> one seed of episodes
+        ("pushobj/T", "frozen"): [False, False], ("pushobj/T", "sandwich"): [True, True],
+        ("pushobj/I", "frozen"): [True, False], ("pushobj/I", "sandwich"): [False, True],
+        ("pushobj/square", "frozen"): [False, False], ("pushobj/square", "sandwich"): [True, False],
+    }
+    for (cond, arm), eps in outcomes.items():
+        for e, ok in enumerate(eps):
+            store.write(fake_record(cond, arm, 0, e, ok))
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path)])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    # T is a training shape; I and square are not. Unseen pairs: I (+1 on episode 1, −1 on 0), square (+1)
+    # -> +2 / −1 of 4; per (condition, seed): I 50 − 50 = 0, square 50 − 0 = 50 -> +25.0 ± 25.0
+    assert "| pushobj, unseen variants (2) | +2 / −1 of 4 (1.00) |" in report
+    assert "| pushobj, unseen variants (2) | +25.0 ± 25.0 | 2 |" in report
+    assert "(row)" not in report  # per-condition rows only on request
+    monkeypatch.setattr(sys, "argv", ["report.py", "--runs", str(tmp_path), "--per-condition"])
+    runpy.run_path(str(SCRIPT), run_name="__main__")
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "| pushobj/T (row) | +2 / −0 of 2 (0.50) |" in report
+    assert "| pushobj/I (row) | +1 / −1 of 2 (1.00) |" in report
+    assert "| pushobj/T (row) | +100.0 | 1 |" in report
