@@ -39,6 +39,12 @@ Every episode is scored with both tests: the benchmark's (AdaJEPA's joint agent 
 :func:`envs.push.push_success`; the episode stops there) and the block-only one
 (:func:`envs.push.block_success`, sticky as well).
 
+A sweep (several ``--search`` values or cost weights) rewrites ``--json`` after every run; with
+``--resume`` it reads that file back and plays only the runs it lacks, refusing a file made with
+other settings (naming them) and, for the state reference, one whose refitted model is not the
+model the finished runs planned with (its held-out error and transition count are compared; the
+seeded fit is deterministic on one machine and dtype).
+
 With the CEM of the evaluation these separate three failures: the protocol's (``state`` fails),
 the cost's (``latent`` fails), and the model's dynamics (both succeed but the evaluation fails).
 Rollouts start from the block at rest (the simulator state has no block velocity), so the
@@ -522,10 +528,13 @@ def main(argv=None):
                              "buffers (e.g. data/pusht_mix/heldout)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the per-episode outcomes and the totals here")
+    parser.add_argument("--resume", action="store_true",
+                        help="--json holds the finished runs of this command: play only the runs it lacks")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
     searches = parsed_searches(parser, args.search)
+    finished = resumed_runs(args) if args.resume else None
     torch.set_num_threads(1)
     records = []
     for cell in args.pairs:  # each cell's first --episodes pairs, in episode order, one cell after another
@@ -570,16 +579,72 @@ def main(argv=None):
             for v in args.velocity_weight for gv in args.goal_velocity for a in args.angle_weight))
     reference = {"reference": {"transitions": int(dynamics.transitions), "fit_steps": args.model_steps,
                                "fit_seconds": round(fit_seconds, 1), "heldout": heldout_report}} if dynamics is not None else {}
+    if finished is not None and dynamics is not None:
+        same_reference(finished, reference["reference"], args.json)
     results = []
     for search in searches:
         for variant in variants:
-            results.append(run_pairs(records, args, wm, dynamics, variant, search))
+            done = finished and finished["runs"].get(run_key(search[0], variant))
+            if done is not None:
+                print(f"{done['cost']}: finished in {args.json}, kept", flush=True)
+            results.append(done if done is not None else run_pairs(records, args, wm, dynamics, variant, search))
             if args.json is not None:  # rewritten after every run: a long sweep that stops keeps its finished runs
                 args.json.parent.mkdir(parents=True, exist_ok=True)
                 tmp = args.json.with_suffix(".tmp")
                 tmp.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, **reference,
                                            "runs": results}, indent=1) + "\n")
                 tmp.replace(args.json)
+
+
+def run_key(search: dict, variant: CostVariant | None) -> str:
+    """What names one run of a sweep: its search as given and its cost weights (``None``: the
+    costs without weights), whatever the order of their keys."""
+    return json.dumps([search, variant._asdict() if variant is not None else None], sort_keys=True)
+
+
+# the arguments a resumed file may differ in: what it is named, and which runs the sweep lists
+RESUMABLE = {"json", "resume", "search", "agent_weight", "schedule", "velocity_weight", "goal_velocity", "angle_weight"}
+
+
+def resumed_runs(args) -> dict:
+    """``--resume``: the finished runs of ``args.json`` by :func:`run_key`, and the reference it
+    recorded. A missing file starts afresh; one written with other settings is refused, naming them."""
+    if args.json is None:
+        raise SystemExit("--resume reads the finished runs of --json: name the file")
+    if not args.json.exists():
+        print(f"--resume: {args.json} does not exist yet; every run is played", flush=True)
+        return {"runs": {}, "reference": None}
+    saved = json.loads(args.json.read_text())
+    ours = {k: str(v) for k, v in vars(args).items()}
+    differ = sorted(k for k in set(ours) | set(saved.get("args", {}))
+                    if k not in RESUMABLE and ours.get(k) != saved.get("args", {}).get(k))
+    if differ:
+        raise SystemExit(f"--resume: {args.json} was written with other settings: "
+                         + "; ".join(f"{k} {saved.get('args', {}).get(k)} there, {ours.get(k)} here" for k in differ))
+    runs = {}
+    for run in saved.get("runs", []):
+        weights = {k: run[k] for k in CostVariant._fields if k in run}
+        runs[run_key(run.get("search", {}), CostVariant(**weights) if weights else None)] = run
+    return {"runs": runs, "reference": saved.get("reference")}
+
+
+def same_reference(finished: dict, fitted: dict, path) -> None:
+    """Refuses to resume when the refitted state reference is not the one ``path``'s runs planned
+    with: another transition count, or another held-out error (to 1e-6 px)."""
+    saved = finished.get("reference")
+    if saved is None or not finished["runs"]:
+        return
+    ours = [(h["buffer"], h["block_px"], h["agent_px"]) for h in fitted["heldout"]]
+    theirs = [(h["buffer"], h["block_px"], h["agent_px"]) for h in saved.get("heldout", [])]
+    same_errors = len(ours) == len(theirs) and all(
+        a[0] == b[0] and abs(a[1] - b[1]) < 1e-6 and abs(a[2] - b[2]) < 1e-6 for a, b in zip(ours, theirs))
+    if saved.get("transitions") != fitted["transitions"] or not same_errors:
+        raise SystemExit(f"--resume: the refitted state reference differs from the one {path}'s runs planned with "
+                         f"({fitted['transitions']:,} transitions and held-out errors {ours} here; "
+                         f"{saved.get('transitions'):,} and {theirs} there): another machine, dtype or collection; "
+                         "rerun without --resume into a new file")
+    if not ours:
+        print("--resume: without --heldout the refitted reference is checked by its transition count only", flush=True)
 
 
 def data_label(dirs) -> str:

@@ -98,6 +98,41 @@ def test_the_simulator_cost_prices_the_states_the_simulator_reaches_as_the_refer
     assert run["totals"]["block_success"] == 1 and run["agent_weight"] == 1.0
 
 
+def test_a_resumed_sweep_plays_only_the_runs_its_file_lacks_and_refuses_other_settings(tmp_path, capsys):
+    from scripts.diagnostics.oracle_planning import main, same_reference
+
+    start, _, _ = expert_pair(4)
+    near = start.copy()
+    near[2] += 15.0  # solved at once: each run is one cycle
+    cell = tmp_path / "seed0.jsonl"
+    cell.write_text(json.dumps({"episode": 0, "success": False, "start_state": start.tolist(),
+                                "goal_state": near.tolist(), "success_tests": {"block": False}}) + "\n")
+    out, small, other = tmp_path / "sweep.json", '{"num_candidates": 4, "top_k": 2, "optim_steps": 1}', \
+        '{"num_candidates": 6, "top_k": 2, "optim_steps": 1}'
+    common = ["--pairs", str(cell), "--cost", "simulator", "--episodes", "1", "--json", str(out)]
+    main(common + ["--search", small])
+    first = json.loads(out.read_text())["runs"][0]
+    capsys.readouterr()
+    main(common + ["--search", other, small, "--resume"])
+    printed = capsys.readouterr().out
+    assert printed.count("kept") == 1 and f"finished in {out}, kept" in printed
+    runs = json.loads(out.read_text())["runs"]
+    assert [r["search"]["num_candidates"] for r in runs] == [6, 4]  # in the order asked, the finished one as it was
+    assert runs[1] == first
+    with pytest.raises(SystemExit, match=r"--resume: .* was written with other settings: episodes 1 there, 2 here"):
+        main(common[:4] + ["--episodes", "2", "--json", str(out), "--search", small, "--resume"])
+    with pytest.raises(SystemExit, match="--resume reads the finished runs of --json"):
+        main(common[:-2] + ["--search", small, "--resume"])
+    saved = {"runs": {"k": {}}, "reference": {"transitions": 10, "heldout": [
+        {"buffer": "h", "block_px": 26.5, "agent_px": 2.7}]}}
+    same_reference(saved, {"transitions": 10, "heldout": [{"buffer": "h", "block_px": 26.5, "agent_px": 2.7}]}, out)
+    with pytest.raises(SystemExit, match=r"the refitted state reference differs .*\(10 transitions and held-out errors "
+                                         r"\[\('h', 26.6, 2.7\)\] here"):
+        same_reference(saved, {"transitions": 10, "heldout": [{"buffer": "h", "block_px": 26.6, "agent_px": 2.7}]}, out)
+    with pytest.raises(SystemExit, match="11 transitions"):
+        same_reference(saved, {"transitions": 11, "heldout": saved["reference"]["heldout"]}, out)
+
+
 def test_probe_cost_reports_both_cost_terms_per_perturbation():
     from scripts.diagnostics.probe_cost import PERTURBATIONS, cost_sensitivity
 
