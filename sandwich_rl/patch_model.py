@@ -227,7 +227,8 @@ def _check_vit_state(state: dict[str, torch.Tensor], own: dict[str, torch.Tensor
         )
     wrong = [(k, tuple(state[k].shape), tuple(v.shape)) for k, v in own.items() if state[k].shape != v.shape]
     if wrong:
-        raise CheckpointError(f"{source}: wrong shapes (key, file, expected): {wrong[:5]}")
+        raise CheckpointError(f"{source}: wrong shapes (key, file, expected): {wrong[:5]}"
+                              f"{'...' if len(wrong) > 5 else ''} ({len(wrong)})")
 
 
 def load_dinov2(path: str | Path, model: DINOv2ViT | None = None) -> DINOv2ViT:

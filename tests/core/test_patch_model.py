@@ -249,7 +249,7 @@ def test_a_vit_state_is_checked_for_width_names_counts_and_shapes_word_for_word(
                                   f"no registers): missing {gone[:5]}... (6), unexpected ['extra.0', 'extra.1'] (2)")
     with pytest.raises(CheckpointError) as refused:
         _check_vit_state({**state, "norm.bias": torch.zeros(3)}, own, "f")
-    assert str(refused.value) == "f: wrong shapes (key, file, expected): [('norm.bias', (3,), (384,))]"
+    assert str(refused.value) == "f: wrong shapes (key, file, expected): [('norm.bias', (3,), (384,))] (1)"
 
 
 def test_hugging_face_names_become_torch_hub_names_and_an_incomplete_qkv_is_left_to_the_check():
@@ -332,3 +332,176 @@ def test_a_patch_model_refuses_proprio_other_encoders_and_dinov2_weights_it_cann
         PatchWorldModel._build_parts(config_with(WorldModelConfig.preset("tiny-cube"), encoder="resnet"))
     with pytest.raises(ValueError, match=r"^this model's encoder is 'patch', not 'dinov2'$"):
         PatchWorldModel("tiny-cube").load_dinov2(tmp_path / "x.pth")
+
+
+def test_both_layer_norms_of_a_vit_block_use_dinov2s_eps_on_small_features():
+    import torch.nn.functional as F
+
+    block = DINOv2ViT(depth=1).blocks[0].eval()
+    with torch.no_grad():
+        block.ls2.gamma.fill_(1.0)  # ls1 keeps its 1e-5: the MLP's input stays the small x
+    x = 1e-3 * torch.randn(2, 5, 384)  # variance 1e-6, where eps 1e-6 and 1e-5 normalise differently
+    ln = lambda norm, t: F.layer_norm(t, (384,), norm.weight, norm.bias, eps=1e-6)  # noqa: E731
+    h = x + block.ls1(block.attn(ln(block.norm1, x)))
+    torch.testing.assert_close(block(x), h + block.mlp(ln(block.norm2, h)))
+
+
+def test_an_unloaded_vit_starts_at_dinov2s_init_scales():
+    vit = DINOv2ViT(depth=1)
+    assert 0.5e-6 < vit.cls_token.std() < 2e-6 and 0.015 < vit.pos_embed.std() < 0.025
+
+
+def test_keys_the_hugging_face_renaming_does_not_know_keep_their_values():
+    from sandwich_rl.patch_model import _hf_to_hub
+
+    pooler, other = torch.full((2, 2), 3.0), torch.arange(3.0)
+    out = _hf_to_hub({"encoder.layer.0.norm1.weight": torch.ones(4), "pooler.dense.weight": pooler,
+                      "encoder.layer.2.something.else": other})
+    assert torch.equal(out["pooler.dense.weight"], pooler) and torch.equal(out["encoder.layer.2.something.else"], other)
+
+
+def test_a_state_dict_saved_on_a_gpu_loads_onto_the_cpu(tmp_path, monkeypatch):
+    import torch.serialization as ser
+    from sandwich_rl.patch_model import _read_state_dict
+
+    with monkeypatch.context() as m:  # tag every storage as CUDA's, as torch.save does on a GPU
+        m.setattr(ser, "_package_registry", [(0, lambda storage: "cuda:0", lambda storage, location: None),
+                                             *ser._package_registry])
+        torch.save({"a": torch.arange(3.0)}, tmp_path / "gpu.pt")
+    state = _read_state_dict(tmp_path / "gpu.pt")
+    assert state["a"].device.type == "cpu" and torch.equal(state["a"], torch.arange(3.0))
+
+
+class _MakesADirectory:
+    """Unpickles by calling ``os.makedirs(path)``: the code a full pickle load would run."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        import os
+
+        return os.makedirs, (self.path,)
+
+
+@pytest.mark.parametrize("force_no_weights_only", [False, True])
+def test_a_file_whose_pickle_would_run_code_is_refused_without_running_it(tmp_path, monkeypatch, force_no_weights_only):
+    from sandwich_rl.patch_model import _read_state_dict
+
+    if force_no_weights_only:  # torch's switch for loads that do not ask for weights_only themselves
+        monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    torch.save({"a": torch.zeros(1), "b": _MakesADirectory(tmp_path / "ran")}, tmp_path / "code.pth")
+    with pytest.raises(CheckpointError, match=f"^{re.escape(str(tmp_path / 'code.pth'))} is not a plain torch state dict: "):
+        _read_state_dict(tmp_path / "code.pth")
+    assert not (tmp_path / "ran").exists()
+
+
+def test_a_training_checkpoint_of_three_entries_is_unwrapped(tmp_path):
+    from sandwich_rl.patch_model import _read_state_dict
+
+    torch.save({"model": {"a": torch.zeros(1)}, "epoch": 3, "optimizer": {"lr": 0.1}}, tmp_path / "ckpt.pt")
+    assert set(_read_state_dict(tmp_path / "ckpt.pt")) == {"a"}
+
+
+def test_a_vit_s_with_registers_or_without_its_last_norm_is_refused_naming_the_file(tmp_path):
+    state = DINOv2ViT(depth=1).state_dict()
+    torch.save({**state, "register_tokens": torch.zeros(1, 4, 384)}, tmp_path / "dinov2_vits14_reg.pth")
+    with pytest.raises(CheckpointError) as refused:
+        load_dinov2(tmp_path / "dinov2_vits14_reg.pth", DINOv2ViT(depth=1))
+    assert str(refused.value) == (f"{tmp_path / 'dinov2_vits14_reg.pth'} is not a DINOv2 ViT-S/14 state dict (torch-hub "
+                                  "or Hugging Face Dinov2Model names, no registers): missing [] (0), "
+                                  "unexpected ['register_tokens'] (1)")
+    torch.save({k: v for k, v in state.items() if not k.startswith("norm.")}, tmp_path / "no_norm.pth")
+    with pytest.raises(CheckpointError) as refused:
+        load_dinov2(tmp_path / "no_norm.pth", DINOv2ViT(depth=1))
+    assert str(refused.value) == (f"{tmp_path / 'no_norm.pth'} is not a DINOv2 ViT-S/14 state dict (torch-hub "
+                                  "or Hugging Face Dinov2Model names, no registers): missing ['norm.bias', "
+                                  "'norm.weight'] (2), unexpected [] (0)")
+
+
+def test_a_refusal_lists_five_keys_and_marks_more_with_an_ellipsis():
+    from sandwich_rl.patch_model import _check_vit_state
+
+    own = DINOv2ViT(depth=1).state_dict()
+    first = "['blocks.0.attn.proj.bias', 'blocks.0.attn.proj.weight', 'blocks.0.attn.qkv.bias', 'blocks.0.attn.qkv.weight', 'blocks.0.ls1.gamma']"
+    extras = "['extra.0', 'extra.1', 'extra.2', 'extra.3', 'extra.4']"
+    for n, more in ((5, ""), (6, "...")):
+        gone = sorted(own)[:n]
+        state = {**{k: v for k, v in own.items() if k not in gone}, **{f"extra.{i}": torch.zeros(1) for i in range(n)}}
+        with pytest.raises(CheckpointError) as refused:
+            _check_vit_state(state, own, "f")
+        assert str(refused.value) == ("f is not a DINOv2 ViT-S/14 state dict (torch-hub or Hugging Face Dinov2Model "
+                                      f"names, no registers): missing {first}{more} ({n}), unexpected {extras}{more} ({n})")
+    with pytest.raises(CheckpointError) as refused:  # an MLP of ratio 2: 3 wrong shapes a block
+        _check_vit_state(DINOv2ViT(depth=2, mlp_ratio=2).state_dict(), DINOv2ViT(depth=2).state_dict(), "f")
+    assert str(refused.value) == (
+        "f: wrong shapes (key, file, expected): [('blocks.0.mlp.fc1.weight', (768, 384), (1536, 384)), "
+        "('blocks.0.mlp.fc1.bias', (768,), (1536,)), ('blocks.0.mlp.fc2.weight', (384, 768), (384, 1536)), "
+        "('blocks.1.mlp.fc1.weight', (768, 384), (1536, 384)), ('blocks.1.mlp.fc1.bias', (768,), (1536,))]... (6)")
+
+
+def test_hugging_face_weights_under_a_dinov2_prefix_load(tmp_path):
+    torch.manual_seed(1)
+    state = DINOv2ViT(depth=1).state_dict()
+    torch.save({f"dinov2.{k}": v for k, v in hf_names(state).items()}, tmp_path / "classifier.bin")
+    vit = load_dinov2(tmp_path / "classifier.bin", DINOv2ViT(depth=1))
+    for key, value in vit.state_dict().items():
+        assert torch.equal(value, state[key]), key
+
+
+def test_a_partial_hugging_face_file_is_refused_in_torch_hub_names(tmp_path):
+    hf = hf_names(DINOv2ViT(depth=1).state_dict())
+    head = "is not a DINOv2 ViT-S/14 state dict (torch-hub or Hugging Face Dinov2Model names, no registers): missing"
+    torch.save({k: v for k, v in hf.items() if not k.startswith("encoder.layer.")}, tmp_path / "embeddings.pth")
+    with pytest.raises(CheckpointError) as refused:
+        load_dinov2(tmp_path / "embeddings.pth", DINOv2ViT(depth=1))
+    assert str(refused.value) == (f"{tmp_path / 'embeddings.pth'} {head} ['blocks.0.attn.proj.bias', "
+                                  "'blocks.0.attn.proj.weight', 'blocks.0.attn.qkv.bias', 'blocks.0.attn.qkv.weight', "
+                                  "'blocks.0.ls1.gamma']... (14), unexpected [] (0)")
+    torch.save({k: v for k, v in hf.items() if not k.startswith("embeddings.")}, tmp_path / "layers.pth")
+    with pytest.raises(CheckpointError) as refused:
+        load_dinov2(tmp_path / "layers.pth", DINOv2ViT(depth=1))
+    assert str(refused.value) == (f"{tmp_path / 'layers.pth'} {head} ['cls_token', 'patch_embed.proj.bias', "
+                                  "'patch_embed.proj.weight', 'pos_embed'] (4), unexpected [] (0)")
+
+
+def test_weights_load_into_the_vit_given_and_into_a_patch_models_encoder(tmp_path, vit_state):
+    shifted = {k: v + 1 for k, v in vit_state.items()}  # unlike any seeded random init
+    torch.save(shifted, tmp_path / "dinov2.pth")
+    vit = DINOv2ViT()
+    assert load_dinov2(tmp_path / "dinov2.pth", vit) is vit
+    wm = PatchWorldModel(WorldModelConfig.preset("paper-cube", depth=1))
+    assert wm.load_dinov2(tmp_path / "dinov2.pth") is wm
+    for model in (vit, wm.image_encoder.vit):
+        for key, value in model.state_dict().items():
+            assert torch.equal(value, shifted[key]), key
+
+
+def test_a_dinov2_encoder_saves_the_vit_weights_only():
+    from sandwich_rl.patch_model import DINOv2Encoder
+
+    enc = DINOv2Encoder(WorldModelConfig.preset("paper-cube"))
+    assert set(enc.state_dict()) == {f"vit.{k}" for k in DINOv2ViT(depth=12).state_dict()}  # no ImageNet mean or std
+
+
+def test_the_cpu_default_conv_encoder_widens_its_stages_and_heads_the_object_token_with_a_gelu_mlp():
+    import torch.nn.functional as F
+    from sandwich_rl.patch_model import ConvPatchEncoder
+
+    cfg = WorldModelConfig.preset("cpu-cube", object_dims=10, object_scale=3.0)
+    assert cfg.encoder_channels == (32, 64, 128, 256)
+    enc = ConvPatchEncoder(cfg).eval()
+    frames = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        tokens = enc(frames)
+        h = enc.backbone(frames.permute(0, 3, 1, 2).float() / 255 * 2 - 1)  # (2, 256, 4, 4)
+        first, last = (m for m in enc.object_token.mlp if isinstance(m, nn.Linear))
+        obj = 3.0 * last(F.gelu(first(h.flatten(1))))
+    assert tokens.shape == (2, 17, 384)
+    torch.testing.assert_close(tokens[:, :16], enc.norm(enc.proj(h.flatten(2).transpose(1, 2))))
+    torch.testing.assert_close(tokens[:, 16, -10:], obj)
+
+
+def test_a_wrong_action_shape_is_refused_naming_the_action(wm):
+    with pytest.raises(ValueError, match=r"^action must have trailing shape \(5, 5\), got tensor of shape \(2, 3, 5, 4\)$"):
+        wm.encode_action_raw(torch.zeros(2, 3, 5, 4))
