@@ -403,20 +403,25 @@ def test_a_training_checkpoint_of_three_entries_is_unwrapped(tmp_path):
     assert set(_read_state_dict(tmp_path / "ckpt.pt")) == {"a"}
 
 
+NOT_A_VIT_S = "is not a DINOv2 ViT-S/14 state dict (torch-hub or Hugging Face Dinov2Model names, no registers): missing"
+
+
+def refusal(state: dict, path) -> str:
+    """The message ``load_dinov2`` refuses ``state``, saved at ``path``, with (into a one-block ViT)."""
+    torch.save(state, path)
+    with pytest.raises(CheckpointError) as refused:
+        load_dinov2(path, DINOv2ViT(depth=1))
+    return str(refused.value)
+
+
 def test_a_vit_s_with_registers_or_without_its_last_norm_is_refused_naming_the_file(tmp_path):
     state = DINOv2ViT(depth=1).state_dict()
-    torch.save({**state, "register_tokens": torch.zeros(1, 4, 384)}, tmp_path / "dinov2_vits14_reg.pth")
-    with pytest.raises(CheckpointError) as refused:
-        load_dinov2(tmp_path / "dinov2_vits14_reg.pth", DINOv2ViT(depth=1))
-    assert str(refused.value) == (f"{tmp_path / 'dinov2_vits14_reg.pth'} is not a DINOv2 ViT-S/14 state dict (torch-hub "
-                                  "or Hugging Face Dinov2Model names, no registers): missing [] (0), "
-                                  "unexpected ['register_tokens'] (1)")
-    torch.save({k: v for k, v in state.items() if not k.startswith("norm.")}, tmp_path / "no_norm.pth")
-    with pytest.raises(CheckpointError) as refused:
-        load_dinov2(tmp_path / "no_norm.pth", DINOv2ViT(depth=1))
-    assert str(refused.value) == (f"{tmp_path / 'no_norm.pth'} is not a DINOv2 ViT-S/14 state dict (torch-hub "
-                                  "or Hugging Face Dinov2Model names, no registers): missing ['norm.bias', "
-                                  "'norm.weight'] (2), unexpected [] (0)")
+    path = tmp_path / "dinov2_vits14_reg.pth"
+    assert refusal({**state, "register_tokens": torch.zeros(1, 4, 384)}, path) == (
+        f"{path} {NOT_A_VIT_S} [] (0), unexpected ['register_tokens'] (1)")
+    path = tmp_path / "no_norm.pth"
+    assert refusal({k: v for k, v in state.items() if not k.startswith("norm.")}, path) == (
+        f"{path} {NOT_A_VIT_S} ['norm.bias', 'norm.weight'] (2), unexpected [] (0)")
 
 
 def test_a_refusal_lists_five_keys_and_marks_more_with_an_ellipsis():
@@ -451,18 +456,14 @@ def test_hugging_face_weights_under_a_dinov2_prefix_load(tmp_path):
 
 def test_a_partial_hugging_face_file_is_refused_in_torch_hub_names(tmp_path):
     hf = hf_names(DINOv2ViT(depth=1).state_dict())
-    head = "is not a DINOv2 ViT-S/14 state dict (torch-hub or Hugging Face Dinov2Model names, no registers): missing"
-    torch.save({k: v for k, v in hf.items() if not k.startswith("encoder.layer.")}, tmp_path / "embeddings.pth")
-    with pytest.raises(CheckpointError) as refused:
-        load_dinov2(tmp_path / "embeddings.pth", DINOv2ViT(depth=1))
-    assert str(refused.value) == (f"{tmp_path / 'embeddings.pth'} {head} ['blocks.0.attn.proj.bias', "
-                                  "'blocks.0.attn.proj.weight', 'blocks.0.attn.qkv.bias', 'blocks.0.attn.qkv.weight', "
-                                  "'blocks.0.ls1.gamma']... (14), unexpected [] (0)")
-    torch.save({k: v for k, v in hf.items() if not k.startswith("embeddings.")}, tmp_path / "layers.pth")
-    with pytest.raises(CheckpointError) as refused:
-        load_dinov2(tmp_path / "layers.pth", DINOv2ViT(depth=1))
-    assert str(refused.value) == (f"{tmp_path / 'layers.pth'} {head} ['cls_token', 'patch_embed.proj.bias', "
-                                  "'patch_embed.proj.weight', 'pos_embed'] (4), unexpected [] (0)")
+    path = tmp_path / "embeddings.pth"
+    assert refusal({k: v for k, v in hf.items() if not k.startswith("encoder.layer.")}, path) == (
+        f"{path} {NOT_A_VIT_S} ['blocks.0.attn.proj.bias', 'blocks.0.attn.proj.weight', 'blocks.0.attn.qkv.bias', "
+        "'blocks.0.attn.qkv.weight', 'blocks.0.ls1.gamma']... (14), unexpected [] (0)")
+    path = tmp_path / "layers.pth"
+    assert refusal({k: v for k, v in hf.items() if not k.startswith("embeddings.")}, path) == (
+        f"{path} {NOT_A_VIT_S} ['cls_token', 'patch_embed.proj.bias', 'patch_embed.proj.weight', 'pos_embed'] (4), "
+        "unexpected [] (0)")
 
 
 def test_weights_load_into_the_vit_given_and_into_a_patch_models_encoder(tmp_path, vit_state):
