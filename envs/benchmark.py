@@ -30,7 +30,7 @@ from sandwich_rl.hardware import describe
 from sandwich_rl.offline import load_arm_parameters
 from sandwich_rl.world_model import JEPAWorldModel
 
-__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "goal_push_speed", "goal_source", "push_goals", "run_cell",
+__all__ = ["GOAL_TRAJECTORIES", "cube_goals", "episode_pairs", "goal_push_speed", "goal_source", "push_goals", "run_cell",
            "save_goal_trajectories", "scored", "success_tests", "video_path"]
 
 log = logging.getLogger(__name__)
@@ -149,6 +149,47 @@ def goal_source(condition, checkpoint: Path) -> dict:
     ``goal_source``; none: the env draws its own)."""
     source = get_task(condition.task).goal_source
     return {} if source is None else resolve(source)(condition, checkpoint)
+
+
+def episode_pairs(condition: Condition | str, checkpoints: str | Path, seed: int, episodes: int,
+                  image_size: int | None = None) -> list[dict]:
+    """The start/goal pairs episodes ``0 … episodes - 1`` of ``seed`` are played from, without
+    playing them: each episode's env seeded as :func:`run_cell` seeds it (``episode_seed``, the
+    goal source beside ``checkpoints/<model>``) and reset once. Every arm of a grid starts its
+    episode ``e`` from pair ``e``, so a state reference or a planner study can replay as many
+    pairs as it needs before any pixel model has played them.
+
+    Returns records ``{condition, arm: "pairs", seed, episode, start_state, goal_state}`` (and
+    ``excluded_starts`` where the env redraws starts already at their goal), the fields the
+    diagnostics' ``--pairs`` read. ``image_size`` defaults to the checkpoint's (it only sizes the
+    frames the reset renders).
+
+    Examples:
+        >>> pairs = episode_pairs("pusht/none", "checkpoints", seed=0, episodes=2)
+        >>> [p["episode"] for p in pairs], len(pairs[0]["start_state"])
+        ([0, 1], 7)
+    """
+    if isinstance(condition, str):
+        condition = get_condition(condition)
+    ckpt = Path(checkpoints) / condition.model
+    if image_size is None:
+        image_size = JEPAWorldModel.read_config(ckpt).image_size
+    env = make_env(condition, image_size=image_size, **goal_source(condition, ckpt))
+    pairs = []
+    try:
+        for episode in range(episodes):
+            s = episode_seed(seed, episode)
+            torch.manual_seed(s)  # as run_episode seeds it before the reset
+            env.set_seed(s)
+            td = env.reset()
+            pair = {"condition": condition.name, "arm": "pairs", "seed": seed, "episode": episode,
+                    "start_state": td["state"].tolist(), "goal_state": td["goal_state"].tolist()}
+            if "excluded_starts" in td.keys():
+                pair["excluded_starts"] = int(td["excluded_starts"])
+            pairs.append(pair)
+    finally:
+        env.close()
+    return pairs
 
 
 def video_path(out: str | Path, condition: str, arm: str, seed: int, episode: int) -> Path:

@@ -434,13 +434,8 @@ class JEPAWorldModel(TensorDictSequential):
             config: if given, the checkpoint must have been made with this configuration.
         """
         path = Path(path)
-        weights, cfg_file = path / WEIGHTS_FILE, path / CONFIG_FILE
-        if not weights.is_file() or not cfg_file.is_file():
-            raise CheckpointError(f"{path} is not a checkpoint: expected {WEIGHTS_FILE} and {CONFIG_FILE} in it")
-        try:
-            stored = WorldModelConfig.from_dict(json.loads(cfg_file.read_text())["config"])
-        except (KeyError, ValueError, TypeError) as err:
-            raise CheckpointError(f"{cfg_file} does not hold a valid world-model config: {err}") from err
+        weights = path / WEIGHTS_FILE
+        stored = cls.read_config(path)
         if config is not None and config != stored:
             diff = {k: (v, stored.to_dict()[k]) for k, v in config.to_dict().items() if stored.to_dict()[k] != v}
             raise CheckpointError(f"checkpoint {path} was made with another config; (expected, stored): {diff}")
@@ -448,6 +443,24 @@ class JEPAWorldModel(TensorDictSequential):
         model.load_weights(read_safetensors(weights), source=str(weights))
         model.checkpoint_hash = file_hash(weights)
         return model.eval()
+
+    @staticmethod
+    def read_config(path: str | Path) -> WorldModelConfig:
+        """The configuration a checkpoint directory written by :meth:`save` was made with, read
+        without its weights (refused as :meth:`from_checkpoint` refuses a directory that is not one).
+
+        Examples:
+            >>> JEPAWorldModel.read_config("checkpoints/pusht").image_size
+            64
+        """
+        path = Path(path)
+        weights, cfg_file = path / WEIGHTS_FILE, path / CONFIG_FILE
+        if not weights.is_file() or not cfg_file.is_file():
+            raise CheckpointError(f"{path} is not a checkpoint: expected {WEIGHTS_FILE} and {CONFIG_FILE} in it")
+        try:
+            return WorldModelConfig.from_dict(json.loads(cfg_file.read_text())["config"])
+        except (KeyError, ValueError, TypeError) as err:
+            raise CheckpointError(f"{cfg_file} does not hold a valid world-model config: {err}") from err
 
     def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
         """Loads a flat state dict keyed ``<part>.<param>``, checking names and shapes."""

@@ -308,7 +308,7 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}
         out = reference_episode(env, start, goal, cost, cycles=args.cycles, seed=seed, **settings)
         out.update(seed=record["seed"], episode=record["episode"], seconds=time.time() - t0,
                    kind=f"{cube_place(start[CUBE_QPOS][2])} -> {cube_place(goal[CUBE_QPOS][2])}",
-                   recorded_success=bool(record["success"]))
+                   recorded_success=record.get("success"))  # None: a pairs file's pair, never played
         plan = expert_plan(trajectories, start)
         check = ""
         if plan is not None:
@@ -331,7 +331,8 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}
     totals = {"episodes": len(outcomes), "success": sum(o["success"] for o in outcomes),
               "success_within_10_cycles": sum(o["success"] and o["cycles"] <= 10 for o in outcomes),
               "lifted": sum(o["lifted"] for o in outcomes), "kinds": kinds,
-              "recorded_success": sum(o["recorded_success"] for o in outcomes),
+              "recorded_success": sum(bool(o["recorded_success"]) for o in outcomes),
+              "recorded_played": sum(o["recorded_success"] is not None for o in outcomes),
               "expert_plans_found": len(checked),
               "expert_plan_played_success": sum(c["expert"]["played_error"] <= SUCCESS_RADIUS for c in checked),
               "expert_plan_cheaper_than_cem": sum(c["expert"]["cost"] < c["cem"]["cost"] for c in checked),
@@ -342,7 +343,8 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}
           + (f", search {json.dumps(given)}" if given else "") + f": {totals['success']}/{n} "
           f"solved ({totals['success_within_10_cycles']}/{n} within 10 cycles), the cube lifted in {totals['lifted']}/{n}; "
           + ", ".join(f"{k} {v['success']}/{v['episodes']}" for k, v in sorted(kinds.items()))
-          + f"; the recorded episodes: {totals['recorded_success']}/{n}", flush=True)
+          + (f"; the recorded episodes: {totals['recorded_success']}/{totals['recorded_played']}"
+             if totals["recorded_played"] else "; the pairs were never played"), flush=True)
     if checked:
         print(f"expert's plans: {totals['expert_plan_played_success']}/{len(checked)} succeed played open loop, "
               f"{totals['expert_plan_cheaper_than_cem']}/{len(checked)} cheaper under the model than CEM's first plan",

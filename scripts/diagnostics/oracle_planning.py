@@ -667,7 +667,13 @@ def recorded_successes(records) -> str:
         1/2 (AdaJEPA's test), 2/2 block-only
         >>> print(recorded_successes([{"success": True}, {"success": False}]))
         1/2 (block-only: records made before AdaJEPA's test)
+        >>> print(recorded_successes([{"start_state": [0.0], "goal_state": [1.0]}]))
+        none, the pairs were never played (scripts.tools.pairs)
     """
+    n = len(records)
+    if not any("success" in r for r in records):
+        return "none, the pairs were never played (scripts.tools.pairs)"
+    records = [r for r in records if "success" in r]
     n = len(records)
     if all("success_tests" in r for r in records):
         block = sum(bool(r["success_tests"]["block"]) for r in records)

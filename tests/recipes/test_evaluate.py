@@ -301,6 +301,18 @@ def test_paired_design_same_starts_and_goals_across_arms(tmp_path, checkpoints):
     assert by_arm["frozen"] == by_arm["sandwich"] == by_arm["predfirst"]
     starts = [v[0] for v in by_arm["frozen"].values()]
     assert starts[0] != starts[1]
+    # the pairs written without playing them are the played ones, in the records' float32
+    from scripts.tools.pairs import main as pairs
+
+    pairs(["--conditions", "pusht/kv2x", "--episodes", str(settings.episodes), "--checkpoints", str(checkpoints),
+           "--out", str(tmp_path / "pairs")])
+    written = RecordStore(tmp_path / "pairs").cell("pusht/kv2x", "pairs", 0)
+    assert {e: (p["start_state"], p["goal_state"]) for e, p in written.items()} == by_arm["frozen"]
+    assert set(written[0]) == {"condition", "arm", "seed", "episode", "start_state", "goal_state"}
+    before = (tmp_path / "pairs" / "records" / "pusht__kv2x" / "pairs" / "seed0.jsonl").read_bytes()
+    pairs(["--conditions", "pusht/kv2x", "--episodes", str(settings.episodes), "--checkpoints", str(checkpoints),
+           "--out", str(tmp_path / "pairs")])  # a cell already written is kept as it is
+    assert (tmp_path / "pairs" / "records" / "pusht__kv2x" / "pairs" / "seed0.jsonl").read_bytes() == before
 
 
 def test_process_backend_gives_the_same_records(monkeypatch, tmp_path, checkpoints):
