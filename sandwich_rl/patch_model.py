@@ -205,6 +205,26 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
             state = state[wrapper]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{path} does not hold a state dict of tensors")
+    return _backbone_of(state)
+
+
+# DINOv2's own training checkpoints (``teacher_checkpoint.pth``) hold the teacher's backbone beside its heads
+TRAINING_HEADS = ("dino_head.", "ibot_head.")
+
+
+def _backbone_of(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A DINOv2 training state ``backbone.* / dino_head.* / ibot_head.*`` → the backbone's weights
+    under their own names (the heads dropped); any other state as it is.
+
+    Examples:
+        >>> sorted(_backbone_of({"backbone.pos_embed": torch.zeros(1), "dino_head.mlp.0.weight": torch.zeros(1)}))
+        ['pos_embed']
+        >>> sorted(_backbone_of({"pos_embed": torch.zeros(1), "backbone.x": torch.zeros(1)}))
+        ['backbone.x', 'pos_embed']
+    """
+    if state and all(k.startswith(("backbone.", *TRAINING_HEADS)) for k in state) and any(
+            k.startswith("backbone.") for k in state):
+        return {k.removeprefix("backbone."): v for k, v in state.items() if k.startswith("backbone.")}
     return state
 
 
@@ -235,7 +255,8 @@ def load_dinov2(path: str | Path, model: DINOv2ViT | None = None) -> DINOv2ViT:
     """Loads DINOv2 ViT-S/14 weights from a local file into ``model`` (a new one by default).
 
     Reads ``.pth``/``.pt``/``.bin`` (``torch.load(weights_only=True)``) or ``.safetensors``, with
-    torch-hub names (``blocks.0.attn.qkv.weight``, ``blocks.0.ls1.gamma``, ``pos_embed``) or
+    torch-hub names (``blocks.0.attn.qkv.weight``, ``blocks.0.ls1.gamma``, ``pos_embed``; also
+    under ``backbone.`` beside DINOv2's training heads, as its ``teacher_checkpoint.pth`` holds them) or
     Hugging Face ``Dinov2Model`` names (``encoder.layer.0.attention.attention.query.weight``,
     ``...layer_scale1.lambda1``, optionally under ``dinov2.``). ``mask_token`` is ignored.
 

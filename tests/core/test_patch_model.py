@@ -414,6 +414,20 @@ def refusal(state: dict, path) -> str:
     return str(refused.value)
 
 
+def test_dinov2s_own_teacher_checkpoint_loads_its_backbone_and_drops_its_heads(tmp_path):
+    torch.manual_seed(2)
+    state = DINOv2ViT(depth=1).state_dict()
+    teacher = {**{f"backbone.{k}": v for k, v in state.items()}, "backbone.mask_token": torch.zeros(1, 384),
+               "dino_head.mlp.0.weight": torch.ones(8, 384), "ibot_head.last_layer.weight_g": torch.ones(8, 1)}
+    torch.save({"teacher": teacher}, tmp_path / "teacher_checkpoint.pth")
+    vit = load_dinov2(tmp_path / "teacher_checkpoint.pth", DINOv2ViT(depth=1))
+    for key, value in vit.state_dict().items():
+        assert torch.equal(value, state[key]), key
+    path = tmp_path / "half.pth"  # a backbone prefix on some names only is not a training checkpoint
+    assert refusal({**state, "backbone.extra": torch.zeros(1)}, path) == (
+        f"{path} {NOT_A_VIT_S} [] (0), unexpected ['backbone.extra'] (1)")
+
+
 def test_a_vit_s_with_registers_or_without_its_last_norm_is_refused_naming_the_file(tmp_path):
     state = DINOv2ViT(depth=1).state_dict()
     path = tmp_path / "dinov2_vits14_reg.pth"
