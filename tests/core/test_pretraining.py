@@ -47,6 +47,24 @@ def test_vcreg_with_one_group_is_plain_vcreg():
     torch.testing.assert_close(grouped, plain)
 
 
+def test_vcreg_on_hand_computed_batches_with_and_without_groups():
+    # centred: (-0.5, 0), (0, 0.5), (0.5, -0.5); variances 0.25 over 2 dof; std sqrt(0.25 + 1e-4) in both dims
+    z = torch.tensor([[0.0, 0.0], [0.5, 0.5], [1.0, -0.5]], dtype=torch.float64)
+    variance, covariance = vcreg(z)
+    assert variance.item() == pytest.approx(1.0 - (0.25 + 1e-4) ** 0.5, rel=1e-12)
+    assert covariance.item() == pytest.approx(2 * 0.125**2 / 2, rel=1e-12)  # off-diagonal -0.25 / 2, squared, / D
+    assert vcreg(z, eps=0.75)[0].item() == pytest.approx(0.0, abs=1e-12)  # std 1: the hinge is flat
+    # two scenes: each centred on its own mean, 4 frames - 2 scenes = 2 dof
+    z = torch.tensor([[0.0, 0.0], [1.0, 1.0], [10.0, 10.0], [10.0, 12.0]], dtype=torch.float64)
+    variance, covariance = vcreg(z, groups=torch.tensor([0, 0, 1, 1]))
+    std = torch.tensor([0.5 / 2, 2.5 / 2], dtype=torch.float64).add(1e-4).sqrt()  # squares summed per dim / dof
+    assert variance.item() == pytest.approx(torch.relu(1.0 - std).mean().item(), rel=1e-12)
+    assert covariance.item() == pytest.approx(2 * (0.5 / 2) ** 2 / 2, rel=1e-12)
+    # unsorted, non-contiguous scene ids are the same scenes
+    same = vcreg(z[[0, 2, 1, 3]], groups=torch.tensor([7, 3, 7, 3]))
+    assert same[0].item() == pytest.approx(variance.item()) and same[1].item() == pytest.approx(covariance.item())
+
+
 def test_vcreg_groups_measure_spread_within_scenes():
     torch.manual_seed(0)
     scenes = torch.arange(64) // 16  # 4 scenes of 16 frames
@@ -69,7 +87,7 @@ def test_straightening_term_on_a_hand_computed_window(model_and_windows):
     z = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 1.0]]])
     assert straightening(z).item() == pytest.approx(0.5)
     assert straightening(torch.tensor([[[0.0], [1.0], [0.0]]])).item() == pytest.approx(2.0)  # turns back
-    with pytest.raises(ValueError, match="at least 3 frames"):
+    with pytest.raises(ValueError, match=r"^straightening needs at least 3 frames per trajectory, got shape \(1, 2, 2\)$"):
         straightening(z[:, :2])
     wm, windows = model_and_windows
     wm.eval()
@@ -97,7 +115,7 @@ def test_rollout_error_scores_the_models_own_open_loop_predictions(model_and_win
         # one step from a true frame is the teacher-forced prediction of position 0
         tf = latent_prediction_errors(wm, *window_frames(windows, wm.config.history))[:, 0].mean()
         assert rollout_error(wm, windows, 1).item() == pytest.approx(tf.item(), rel=1e-5)
-    with pytest.raises(ValueError, match="windows of"):
+    with pytest.raises(ValueError, match=f"^a {h + 1}-step rollout needs windows of {h + 2} frames, got {h + 1}$"):
         rollout_error(wm, windows, h + 1)
     loss, parts = pretraining_loss(wm, windows, rollout_steps=h, rollout_weight=2.0)
     base, _ = pretraining_loss(wm, windows)
@@ -150,7 +168,7 @@ def test_the_pixel_decoder_reconstructs_frames_in_the_unit_range_and_its_loss_is
     z = torch.randn(3, 12)
     expected = (decoder(z) - pixels.permute(0, 3, 1, 2).float() / 255).pow(2).mean()
     assert reconstruction_loss(decoder, z, pixels).item() == pytest.approx(expected.item(), rel=1e-6)
-    with pytest.raises(ValueError, match="multiple of 8, got 12"):
+    with pytest.raises(ValueError, match="^image_size must be a multiple of 8, got 12$"):
         PixelDecoder(12, 12)
     assert PixelDecoder(12, 16).inp.out_features == 128 * 4  # default widths (128, 64, 32)
 
@@ -172,5 +190,5 @@ def test_the_object_term_regresses_the_scaled_block_and_stays_out_of_vcreg(model
     var_p, cov_p = vcreg(wm.encode_obs(None, windows["proprio"].reshape(-1, windows["proprio"].shape[-1]),
                                        z_v=z_v)[1])
     assert base_parts["var"] == pytest.approx((var_rest + var_p).item(), rel=1e-5)
-    with pytest.raises(ValueError, match="needs a model with an object block"):
+    with pytest.raises(ValueError, match="^object_weight needs a model with an object block and 'object' targets in the windows$"):
         pretraining_loss(JEPAWorldModel("tiny"), windows, object_weight=1.0)
