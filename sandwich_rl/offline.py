@@ -142,13 +142,13 @@ class FitResult:
         }
 
 
-def _check_keys(buffer: ReplayBuffer, needed: list[str]) -> None:
+def _check_keys(buffer: ReplayBuffer, needed: list[str], reader: str) -> None:
     if len(buffer) == 0:
         raise ValueError("the buffer is empty")
     have = set(buffer.storage.get(torch.zeros(1, dtype=torch.long)).keys())
     missing = [k for k in needed if k not in have]
     if missing:
-        raise KeyError(f"the buffer lacks {missing}: fit_arm reads {needed} (see sandwich_rl.offline)")
+        raise KeyError(f"the buffer lacks {missing}: {reader} reads {needed} (see sandwich_rl.offline)")
 
 
 def split_trajectories(
@@ -290,7 +290,7 @@ def score_arm(
     model = arm.model
     history = model.config.history if history is None else history
     keys = ["pixels", "action"] + (["proprio"] if model.config.has_proprio else [])
-    _check_keys(buffer, keys + ["episode", "step"])
+    _check_keys(buffer, keys + ["episode", "step"], "score_arm")
     meta = _read(buffer, ["episode", "step"])
     rows = torch.nonzero(torch.isin(meta["episode"], torch.as_tensor(list(episodes)))).squeeze(-1)
     frames, starts = _windows_of(buffer, rows, meta, keys, history)
@@ -372,7 +372,7 @@ def fit_arm(
     if not 1 <= history <= model.config.history:
         raise ValueError(f"history must be in 1..{model.config.history} (the predictor's context), got {history}")
     keys = ["pixels", "action"] + (["proprio"] if model.config.has_proprio else [])
-    _check_keys(buffer, keys + ["episode", "step"])
+    _check_keys(buffer, keys + ["episode", "step"], "fit_arm")
     meta = _read(buffer, ["episode", "step"])
     split = split_trajectories(meta["episode"], val_fraction=val_fraction, seed=seed, max_transitions=max_transitions)
     sets = {}
@@ -505,7 +505,7 @@ def load_arm_parameters(arm: Arm, path: str | Path) -> dict:
         raise ValueError(f"{path} holds parameters of arm {provenance['arm']!r}, not of arm {arm.name!r}")
     if provenance["checkpoint_hash"] != arm.model.checkpoint_hash:
         raise ValueError(
-            f"{path} was fitted on world model {provenance['checkpoint_hash']}, but this arm's world model "
+            f"{path} holds parameters of an arm on world model {provenance['checkpoint_hash']}, but this arm's world model "
             f"has checkpoint hash {arm.model.checkpoint_hash}: fit the arm again on this checkpoint"
         )
     arm.load_state_dict(read_safetensors(Path(path) / PARAMS_FILE))

@@ -194,3 +194,55 @@ def test_the_policy_plans_with_the_presets_cem_the_tasks_cost_and_the_grids_over
     assert (planner.num_candidates, planner.top_k, planner.optim_steps, planner.horizon) == (12, 3, 2, 3)
     assert planner.cost == "all" and planner.autocast_dtype is torch.bfloat16 and policy.seed == 7
     assert policy.adapter.reset_mode == "never" and policy.adapter.update is False
+
+
+def test_an_episode_is_seeded_whole_ends_at_its_first_success_and_films_nothing_by_default():
+    """``run_episode`` seeds the env, the global RNG and the planner with the episode's seed, ends at
+    the first success unless ``early_stop`` is off (then it plays every cycle), and records the
+    start, each cycle's state and the plan costs; it leaves the policy not imagining."""
+    from dataclasses import replace
+
+    from torchrl.data import Bounded, Unbounded
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+    from sandwich_rl.evaluation import run_episode
+    from tests.core.mock_env import MockGoalEnv
+
+    class ReachEnv(MockGoalEnv):
+        def __init__(self, radius, terminate_on_success=True):  # as the benchmark's envs are built
+            super().__init__()
+            self.radius, self.terminate_on_success = radius, terminate_on_success
+            for key, shape in (("state", (2,)), ("goal_state", (2,)), ("distance", (1,))):
+                self.observation_spec[key] = Unbounded(shape)
+            self.observation_spec["success"] = Bounded(0, 1, (1,), dtype=torch.bool)
+
+        def _obs(self):
+            d = (self.pos - self.goal).norm().reshape(1)
+            return {**super()._obs(), "state": self.pos.clone(), "goal_state": self.goal.clone(), "distance": d,
+                    "success": d < self.radius}
+
+        def _step(self, tensordict):
+            out = super()._step(tensordict)
+            if self.terminate_on_success:
+                out["done"] = out["terminated"] = out["success"].clone()
+            return out
+
+    arm = make_arm("frozen", JEPAWorldModel(WorldModelConfig.preset("tiny")).eval())
+    settings = replace(EVAL_PRESETS["smoke"], cycles=2, num_candidates=8, top_k=2, optim_steps=1)
+    policy = build_policy(arm, settings, seed=0)
+    reached = run_episode(TransformedEnv(ReachEnv(10.0), InitTracker()), policy, 5, settings)
+    assert torch.initial_seed() == 5 and policy.planner.generator.initial_seed() == 5 and policy.imagine is False
+    assert reached["success"] is True and reached["cycles_used"] == 1 and len(reached["states"]) == 2
+    assert reached["adapt_loss"] == [None] and len(reached["plan_cost"]) == 1 and "excluded_starts" not in reached
+    assert reached["goal_state"] == [0.5, -0.5] and reached["skipped_steps"] == 0 and reached["wall_time"] > 0
+    again = run_episode(TransformedEnv(ReachEnv(10.0), InitTracker()), policy, 5, settings)
+    assert again["states"] == reached["states"] and again["plan_cost"] == reached["plan_cost"]
+    full = run_episode(TransformedEnv(ReachEnv(10.0, terminate_on_success=False), InitTracker()), policy, 5,
+                       replace(settings, early_stop=False))
+    assert full["cycles_used"] == 1 and len(full["states"]) == 3 and full["states"][:2] == reached["states"]
+    never = run_episode(TransformedEnv(ReachEnv(0.0), InitTracker()), policy, 5, settings)
+    assert never["success"] is False and never["cycles_used"] == 2 and len(never["states"]) == 3
+    assert never["start_state"] == reached["start_state"] == never["states"][0]
+    assert never["final_distance"] == pytest.approx(float(torch.tensor(never["states"][-1]).sub(
+        torch.tensor([0.5, -0.5])).norm()), rel=1e-5)

@@ -5,8 +5,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from sandwich_rl import WorldModelConfig
-from sandwich_rl.networks import (ImageEncoder, ObjectBlockHead, ObjectDynamics, ObjectToken, ResBlock, VectorEncoder,
-                                  check_trailing_shape, conv_stage, image_batch)
+from sandwich_rl.networks import (ImageEncoder, ObjectBlockHead, ObjectDynamics, ObjectToken, Predictor, ResBlock,
+                                  VectorEncoder, check_trailing_shape, conv_stage, image_batch)
 from tests.core.configs import config_with
 
 
@@ -35,7 +35,7 @@ def test_frames_become_channels_first_floats_in_the_unit_range():
             image_batch(bad, 4)
         assert str(refused.value) == (f"float pixels must lie in [0, 1], got values in [{low:.4g}, {high:.4g}] "
                                       "(frames of 0-255 intensities: pass them as uint8)")
-    with pytest.raises(ValueError, match=r"pixels must have trailing shape \(4, 4, 3\)"):
+    with pytest.raises(ValueError, match=r"^pixels must have trailing shape \(4, 4, 3\), got tensor of shape \(1, 8, 8, 3\)$"):
         image_batch(torch.zeros(1, 8, 8, 3), 4)
 
 
@@ -116,7 +116,7 @@ def test_a_vector_encoder_standardises_projects_and_normalises():
     x = torch.randn(4, 5, 2, 3)
     torch.testing.assert_close(enc(x), enc.norm(enc.proj((x.reshape(4, 5, 6) - enc.mean) / enc.std)))
     assert enc(x.double()).dtype == torch.float32
-    with pytest.raises(ValueError, match=r"action must have trailing shape \(2, 3\)"):
+    with pytest.raises(ValueError, match=r"^action must have trailing shape \(2, 3\), got tensor of shape \(4, 6\)$"):
         enc(torch.zeros(4, 6))
 
 
@@ -137,10 +137,45 @@ def test_a_vector_encoder_is_inverted_exactly_and_keeps_its_function_under_new_u
     torch.testing.assert_close(enc.invert(enc(x)), x, rtol=1e-3, atol=1e-3)
     for mean, std in ((torch.zeros(3), torch.tensor([1.0, 0.0, 1.0])), (torch.tensor([0.0, float("nan"), 0.0]), torch.ones(3)),
                       (torch.zeros(3), torch.tensor([1.0, float("inf"), 1.0]))):
-        with pytest.raises(ValueError, match="^proprio statistics must be finite with std > 0"):
+        with pytest.raises(ValueError) as refused:
             enc.restandardise(mean, std)
+        assert str(refused.value) == f"proprio statistics must be finite with std > 0, got mean {mean}, std {std}"
     assert enc.std.tolist() == [1.0, 3.0, 0.25]  # a refused change changes nothing
     narrow = VectorEncoder((3,), 4, "proprio")
     with pytest.raises(ValueError, match=r"^proprio encoder of width 4 cannot be inverted for 3 inputs \(needs 5\)$"):
         narrow.invert(torch.zeros(4))
     assert VectorEncoder((3,), 5, "proprio").invert(torch.zeros(2, 5)).shape == (2, 3)  # n + 2 is enough
+
+
+def test_a_predictor_predicts_every_frame_from_the_frames_up_to_it_and_refuses_a_longer_context():
+    torch.manual_seed(0)
+    cfg = WorldModelConfig.preset("tiny")
+    predictor = Predictor(cfg).eval()
+    z_v, z_p, z_a = (torch.randn(2, cfg.history, d) for d in (cfg.visual_dim, cfg.proprio_dim, cfg.action_dim))
+    pred_v, pred_p = predictor(z_v, z_p, z_a)  # by default, one prediction per frame
+    assert pred_v.shape == (2, cfg.history, cfg.visual_dim) and pred_p.shape == (2, cfg.history, cfg.proprio_dim)
+    later = z_a.clone()
+    later[:, -1] += 1.0  # the last frame's action changes only the last frame's prediction
+    other_v, other_p = predictor(z_v, z_p, later)
+    torch.testing.assert_close(other_v[:, :-1], pred_v[:, :-1])
+    torch.testing.assert_close(other_p[:, :-1], pred_p[:, :-1])
+    assert not torch.allclose(other_v[:, -1], pred_v[:, -1])
+    first_v, first_p = predictor(z_v[:, :2], z_p[:, :2], z_a[:, :2])  # a shorter context: the same first predictions
+    torch.testing.assert_close(first_v, pred_v[:, :2], atol=1e-5, rtol=0)
+    torch.testing.assert_close(first_p, pred_p[:, :2], atol=1e-5, rtol=0)
+    last_v, last_p = predictor(z_v, z_p, z_a, last_only=True)
+    assert last_v.shape == (2, 1, cfg.visual_dim)
+    torch.testing.assert_close(last_v[:, 0], pred_v[:, -1], atol=1e-5, rtol=0)
+    torch.testing.assert_close(last_p[:, 0], pred_p[:, -1], atol=1e-5, rtol=0)
+    longer = (torch.cat([z, z[:, :1]], 1) for z in (z_v, z_p, z_a))  # K + 1 = 4 frames
+    with pytest.raises(ValueError, match=rf"^predictor context is at most {cfg.history} frames, got {cfg.history + 1}$"):
+        predictor(*longer)
+
+
+def test_an_object_dynamics_readout_without_the_input_tokens_is_refused_word_for_word():
+    cfg = WorldModelConfig.preset("tiny", object_dims=4, object_dynamics="mlp", object_dynamics_width=16)
+    predictor = Predictor(cfg).eval()
+    x = torch.randn(2, 3, 1, cfg.token_dim)
+    with pytest.raises(ValueError, match=r"^a predictor with object_dynamics 'mlp' reads the input tokens: pass tok$"):
+        predictor.readout(x)
+    assert predictor.readout(x, torch.randn(2, 3, 1, cfg.token_dim))[0].shape == (2, 3, cfg.visual_dim)

@@ -1,4 +1,5 @@
 import json
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -237,12 +238,20 @@ def test_saved_parameters_refuse_another_checkpoint_or_arm(pretrained, tmp_path)
     save_arm_parameters(make_arm("sandwich", wm), tmp_path / "fit")
     other = JEPAWorldModel("tiny").eval()
     other.save(tmp_path / "other")
-    with pytest.raises(ValueError, match=f"{wm.checkpoint_hash}.*{other.checkpoint_hash}"):
+    with pytest.raises(ValueError) as refused:
         load_arm_parameters(make_arm("sandwich", other), tmp_path / "fit")
-    with pytest.raises(ValueError, match="arm 'sandwich', not of arm 'predlast'"):
+    assert str(refused.value) == (f"{tmp_path / 'fit'} holds parameters of an arm on world model {wm.checkpoint_hash}, but this arm's "
+                                  f"world model has checkpoint hash {other.checkpoint_hash}: fit the arm again on this "
+                                  "checkpoint")
+    with pytest.raises(ValueError) as refused:
         load_arm_parameters(make_arm("predlast", wm), tmp_path / "fit")
-    with pytest.raises(ValueError, match="no checkpoint_hash"):
+    assert str(refused.value) == f"{tmp_path / 'fit'} holds parameters of arm 'sandwich', not of arm 'predlast'"
+    with pytest.raises(ValueError) as refused:
         save_arm_parameters(make_arm("sandwich", JEPAWorldModel("tiny")), tmp_path / "unsaved")
+    assert str(refused.value) == ("the arm's world model has no checkpoint_hash: load it with "
+                                  "JEPAWorldModel.from_checkpoint (or save it) first, so the saved parameters name "
+                                  "the model they belong to")
+    assert not (tmp_path / "unsaved").exists()  # refused before anything is written
 
 
 def test_a_fixed_correction_measures_but_never_steps(pretrained):
@@ -343,15 +352,15 @@ def test_windows_follow_steps_within_a_trajectory_whatever_the_row_order():
 
 
 def test_a_buffer_without_the_keys_or_rows_a_fit_reads_is_refused_word_for_word():
-    from sandwich_rl.offline import _check_keys
-
+    arm = make_arm("sandwich", JEPAWorldModel("tiny").eval())
     with pytest.raises(ValueError, match="^the buffer is empty$"):
-        _check_keys(ReplayBuffer(storage=LazyTensorStorage(4)), ["pixels"])
+        fit_arm(arm, ReplayBuffer(storage=LazyTensorStorage(4)), progress=False)
     rb = in_memory(trajectories(2, 4, NOMINAL_GAIN, seed=0).exclude("proprio"))
-    with pytest.raises(KeyError) as refused:
-        _check_keys(rb, ["pixels", "proprio", "action", "episode", "step"])
-    assert refused.value.args[0] == ("the buffer lacks ['proprio']: fit_arm reads ['pixels', 'proprio', 'action', "
-                                     "'episode', 'step'] (see sandwich_rl.offline)")
+    for reader, call in (("fit_arm", lambda: fit_arm(arm, rb, progress=False)), ("score_arm", lambda: score_arm(arm, rb, [0]))):
+        with pytest.raises(KeyError) as refused:  # each names itself: the function the user called
+            call()
+        assert refused.value.args[0] == (f"the buffer lacks ['proprio']: {reader} reads ['pixels', 'action', 'proprio', "
+                                         "'episode', 'step'] (see sandwich_rl.offline)")
 
 
 def test_a_fit_refuses_what_it_cannot_fit_and_what_has_no_windows():
@@ -409,3 +418,44 @@ def test_saved_parameters_are_found_or_refused_with_what_is_missing(tmp_path):
         read_provenance(tmp_path / "nothing", require_params=False)
     prov = json.loads((tmp_path / "fit" / "arm.json").read_text())
     assert prov["num_parameters"] == make_arm("sandwich", wm).num_trainable and prov["checkpoint_hash"] == wm.checkpoint_hash
+
+
+def test_a_fit_logs_its_sizes_and_every_epoch_and_stops_after_3_epochs_without_improvement_by_default(caplog):
+    """The defaults: up to 20 epochs of 64-window batches, 20 % of the trajectories held out,
+    seed 0, the model's context, stopping after 3 epochs without a lower validation error."""
+    import logging
+
+    caplog.set_level(logging.INFO, logger="sandwich_rl.offline")
+    arm = make_arm("sandwich", JEPAWorldModel("tiny").eval())
+    for group in arm.param_groups:
+        group["lr"] = 0.0  # nothing moves: no epoch improves on the start
+    rb = in_memory(trajectories(10, 5, NOMINAL_GAIN, seed=0))
+    result = fit_arm(arm, rb, progress=False)
+    assert result.settings == {"history": 3, "epochs": 20, "batch_size": 64, "val_fraction": 0.2, "patience": 3,
+                               "seed": 0, "max_transitions": None}
+    assert result.epochs_run == 3 and result.best_epoch == 0 and result.skipped_steps == 0
+    assert result.split == split_trajectories(rb.storage.get(torch.arange(50))["episode"], val_fraction=0.2, seed=0)
+    assert (result.num_fit_windows, result.split.fit_transitions, result.num_val_windows) == (16, 32, 4)
+    messages = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "sandwich_rl.offline"]
+    assert messages == [("INFO", f"fit sandwich on 16 windows (32 transitions), validate on 4; frozen val error "
+                                 f"{result.frozen_val_error:.5f}")] + [
+        ("INFO", f"epoch {e}: train {result.train_losses[e - 1]:.5f}, val {result.val_errors[e]:.5f}") for e in (1, 2, 3)]
+
+
+def test_steps_on_a_non_finite_loss_are_skipped_counted_and_warned_of_word_for_word(caplog):
+    """A fitting trajectory with NaN proprio (a corrupt recording) gives no step, and the fit says so."""
+    import logging
+
+    rows = trajectories(6, 6, NOMINAL_GAIN, seed=0)
+    split = split_trajectories(rows["episode"], val_fraction=0.2, seed=0)
+    rows["proprio"][torch.isin(rows["episode"], torch.tensor(split.fit_episodes))] = float("nan")
+    arm = make_arm("sandwich", JEPAWorldModel("tiny").eval())
+    before = {k: v.clone() for k, v in arm.state_dict().items()}
+    caplog.set_level(logging.INFO, logger="sandwich_rl.offline")
+    result = fit_arm(arm, in_memory(rows), epochs=1, batch_size=4, progress=False)
+    assert result.num_fit_windows == 15 and result.skipped_steps == 4 == result.summary()["skipped_steps"]
+    assert math.isnan(result.train_losses[0]) and math.isfinite(result.val_errors[1])
+    assert all(torch.equal(v, arm.state_dict()[k]) for k, v in before.items())
+    messages = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "sandwich_rl.offline"]
+    assert messages[-2:] == [("INFO", f"epoch 1: train nan, val {result.val_errors[1]:.5f}"),
+                             ("WARNING", "4 offline steps skipped for a non-finite loss or gradient")]

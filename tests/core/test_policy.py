@@ -123,17 +123,35 @@ def test_episodes_played_together_follow_the_episodes_played_alone():
         for (a, loss), (a_alone, loss_alone) in zip(together[i], expected):
             torch.testing.assert_close(a, a_alone, atol=1e-4, rtol=0)
             assert loss == pytest.approx(loss_alone, rel=1e-4, nan_ok=True)
-    with pytest.raises(KeyError, match="episode_row"):
+    with pytest.raises(KeyError) as refused:
         policy(torch.stack(tds))
-    with pytest.raises(ValueError, match="2 episodes together, got 3 seeds"):
+    assert refused.value.args[0] == "a batched tensordict needs an 'episode_row' entry: which episode each row is"
+    with pytest.raises(ValueError, match=r"^this policy plays 2 episodes together, got 3 seeds$"):
         policy.reset(seeds=[1, 2, 3])
 
 
 def test_missing_is_init_has_a_clear_error():
     policy, _ = make_policy()
     env = MockGoalEnv()
-    with pytest.raises(KeyError, match="InitTracker"):
+    with pytest.raises(KeyError) as refused:
         policy(env.reset())
+    assert refused.value.args[0] == ("AdaptivePlanningPolicy needs an 'is_init' entry to detect episode starts; "
+                                     "append torchrl.envs.InitTracker() to the environment's transforms")
+
+
+def test_a_policy_is_seeded_from_0_per_episode_and_imagines_nothing_by_default():
+    """Without ``seed`` episode ``e`` draws its noise from ``episode_seed(0, e)``; a seed is
+    ``seed * 100000 + episode``; no ``imagined_proprio`` is written unless asked for."""
+    assert episode_seed(1, 7) == 100007 and episode_seed(0, 3) == 3 and episode_seed(2, 0) == 200000
+    wm = JEPAWorldModel("tiny").eval()
+    arm = make_arm("frozen", wm)
+    policy = AdaptivePlanningPolicy(LatentCEMPlanner(arm.model, num_candidates=8, top_k=2, optim_steps=1, horizon=3))
+    assert policy.seed == 0 and policy.imagine is False
+    td = policy(make_env(max_steps=2).reset())  # the is_init of the first step starts episode 0
+    assert policy.episode == 0 and policy.planner.generator.initial_seed() == 0
+    assert "imagined_proprio" not in td.keys()
+    policy.reset()
+    assert policy.planner.generator.initial_seed() == 1
 
 
 def test_the_frames_an_env_gives_before_the_start_enter_the_first_plans_history():
