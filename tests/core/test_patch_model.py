@@ -457,6 +457,11 @@ def test_a_refusal_lists_five_keys_and_marks_more_with_an_ellipsis():
         "f: wrong shapes (key, file, expected): [('blocks.0.mlp.fc1.weight', (768, 384), (1536, 384)), "
         "('blocks.0.mlp.fc1.bias', (768,), (1536,)), ('blocks.0.mlp.fc2.weight', (384, 768), (384, 1536)), "
         "('blocks.1.mlp.fc1.weight', (768, 384), (1536, 384)), ('blocks.1.mlp.fc1.bias', (768,), (1536,))]... (6)")
+    own = DINOv2ViT(depth=1).state_dict()
+    five = sorted(own)[:5]  # exactly five wrong: all listed, no ellipsis
+    with pytest.raises(CheckpointError) as refused:
+        _check_vit_state({k: torch.zeros(7) if k in five else v for k, v in own.items()}, own, "f")
+    assert str(refused.value).endswith("] (5)") and "..." not in str(refused.value)
 
 
 def test_hugging_face_weights_under_a_dinov2_prefix_load(tmp_path):
