@@ -178,9 +178,7 @@ def episode_pairs(condition: Condition | str, checkpoints: str | Path, seed: int
     pairs = []
     try:
         for episode in range(episodes):
-            s = episode_seed(seed, episode)
-            torch.manual_seed(s)  # as run_episode seeds it before the reset
-            env.set_seed(s)
+            env.set_seed(episode_seed(seed, episode))  # the env's seed alone draws the pair, as batched play seeds it
             td = env.reset()
             pair = {"condition": condition.name, "arm": "pairs", "seed": seed, "episode": episode,
                     "start_state": td["state"].tolist(), "goal_state": td["goal_state"].tolist()}

@@ -584,7 +584,7 @@ def main(argv=None):
     results = []
     for search in searches:
         for variant in variants:
-            done = finished and finished["runs"].get(run_key(search[0], variant))
+            done = finished["runs"].get(run_key(search[0], variant)) if finished is not None else None
             if done is not None:
                 print(f"{done['cost']}: finished in {args.json}, kept", flush=True)
             results.append(done if done is not None else run_pairs(records, args, wm, dynamics, variant, search))
