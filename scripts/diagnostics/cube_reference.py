@@ -31,6 +31,10 @@ goal, against the first cycle's plan, each with the cube's terminal error the mo
 the one the simulator gives when the plan is played open loop. A cheaper predicted cost for the
 expert's plan than for CEM's is a search failure; a predicted error far from the played one, the
 model's. An episode of 20 failing cycles takes ~3 s of a free core (Xeon, fp32), the fit under 10 minutes.
+
+``--json`` is rewritten after every episode; ``--resume`` keeps its finished runs and the
+episodes of the run it stopped in, refits the reference and refuses to go on if the refit's
+held-out errors differ from the file's (the fit is seeded: one machine and dtype give the same).
 """
 from __future__ import annotations
 
@@ -48,6 +52,7 @@ from sandwich_rl.evaluation import RecordStore
 from scripts.diagnostics.cube_outcomes import IN_AIR, cube_place, lift_height
 from scripts.diagnostics.oracle_planning import (BLOCK, HORIZON, StateDynamics, cem_plan, fit_state_dynamics,
                                                  parsed_searches, receding_horizon, schedule_weights)
+from scripts.diagnostics.sweep_file import SweepFile, run_key
 
 CENTRE, SCALE = np.array(TABLE_CENTRE), DM  # OGBench's state observation: positions about the table's centre, in dm
 SUCCESS_RADIUS = CubeEnv.success_radius  # m
@@ -260,9 +265,13 @@ def main(argv=None):
                              "'{\"noise_beta\": 2, \"keep_elites\": 0.3, \"shift_elites\": true, \"plan_from\": "
                              "\"best\"}'; several: one run each (as oracle_planning --search)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", type=Path, help="write the measurements and the per-episode outcomes here")
+    parser.add_argument("--json", type=Path, help="write the measurements and the per-episode outcomes here "
+                        "(rewritten after every episode)")
+    parser.add_argument("--resume", action="store_true",
+                        help="--json holds runs of this command: keep its finished runs and episodes, play the rest")
     args = parser.parse_args(argv)
     searches = parsed_searches(parser, args.search)
+    sweep = SweepFile(args.json, args, RESUMABLE, key_of=lambda run: run_key(run["search"], run["effector_weight"]))
     torch.set_num_threads(1)
     pairs = read_pairs(args.pairs, args.episodes)
     if not pairs:
@@ -286,20 +295,52 @@ def main(argv=None):
               f"{e[f'cube_after_{HORIZON}{sub}']} / {e[f'cube_stays_after_{HORIZON}{sub}']}"
               for name, sub in (("all windows", ""), ("the cube moved 4 cm", "_moved"), ("lifted", "_lifted")))
           + f"; effector {e['effector_after_1']}, {e[f'effector_after_{HORIZON}']}", flush=True)
-    runs = [run_pairs(env, pairs, model, w, args, trajectories, search) for search in searches for w in args.effector_weight]
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "data": data,
-                                         "fit_seconds": fit_seconds, "heldout_errors": errors, "runs": runs},
-                                        indent=1) + "\n")
+    if sweep.saved is not None:
+        same_fit(sweep.saved, data, errors, args.json)
+    sweep.fixed = {"data": data, "fit_seconds": fit_seconds, "heldout_errors": errors}
+    for search in searches:
+        for w in args.effector_weight:
+            key = run_key(search[0], w)
+            done = sweep.finished(key)
+            if done is not None:
+                print(f"effector weight {w}, search {json.dumps(search[0])}: finished in {args.json}, kept", flush=True)
+            else:
+                done = run_pairs(env, pairs, model, w, args, trajectories, search, sweep=sweep, key=key)
+            sweep.run_done(key, done)
 
 
-def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}, {})) -> dict:
+# the arguments a resumed file may differ in: what it is named, and which runs the sweep lists
+RESUMABLE = {"json", "resume", "search", "effector_weight"}
+
+
+def same_fit(saved: dict, data: dict, errors: dict, path) -> None:
+    """Refuses to resume when the refitted reference is not the one ``path``'s runs planned with:
+    another collection (its summary), or other held-out errors (to a micrometre)."""
+    if not (saved.get("runs") or saved.get("unfinished")):
+        return
+    theirs = saved.get("heldout_errors", {})
+    same = set(theirs) == set(errors) and all(
+        (a is None) == (b is None) and (a is None or abs(a - b) < 1e-6) for a, b in ((errors[k], theirs[k]) for k in errors))
+    if saved.get("data") != json.loads(json.dumps(data)) or not same:
+        raise SystemExit(f"--resume: the refitted cube reference differs from the one {path}'s runs planned with "
+                         "(another collection, machine or dtype): rerun without --resume into a new file")
+
+
+def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}, {}),
+              sweep: SweepFile | None = None, key: str | None = None) -> dict:
     """Plays every pair with one cost and one ``search`` (the planner's keywords as given, and
-    ``search_settings`` of them); prints each episode and the totals, returns them."""
+    ``search_settings`` of them); prints each episode and the totals, returns them. With a
+    ``sweep`` file each episode is written to it as it ends, and those its unfinished run ``key``
+    already holds are kept, not replayed (each episode is seeded by its pair alone)."""
     given, settings = search
     outcomes = []
+    played = {(o["seed"], o["episode"]): o for o in (sweep.started(key) if sweep is not None else [])}
     for record in pairs:
+        kept = played.get((record["seed"], record["episode"]))
+        if kept is not None:
+            outcomes.append(kept)
+            print(f"seed {record['seed']} episode {record['episode']}: played before, kept", flush=True)
+            continue
         start, goal = np.asarray(record["start_state"], float), np.asarray(record["goal_state"], float)
         env.set_state(goal)
         cost = CubeReferenceCost(model, env_features(env), effector_weight, args.schedule)
@@ -317,6 +358,8 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}
             check = (f"; cube error (mm) predicted / played: expert's plan {1e3 * e['predicted_error']:.0f} / "
                      f"{1e3 * e['played_error']:.0f}, CEM's first {1e3 * c['predicted_error']:.0f} / {1e3 * c['played_error']:.0f}")
         outcomes.append(out)
+        if sweep is not None:
+            sweep.episode_done(key, out)
         print(f"seed {out['seed']} episode {out['episode']} ({out['kind']}): {'solved' if out['success'] else 'failed'} "
               f"in {out['cycles']} cycles, cube {1e3 * out['final_distance']:.0f} mm off, "
               f"{'lifted' if out['lifted'] else 'never lifted'}{check}; {out['seconds']:.1f} s", flush=True)

@@ -67,6 +67,7 @@ from envs.push import (SHAPES, SUCCESS_ANGLE_TOL, SUCCESS_POS_TOL, PushEnv, bloc
                        feature_units, object_features, push_success, velocity_units)
 from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
+from scripts.diagnostics.sweep_file import SweepFile, run_key
 
 HORIZON, BLOCK = 5, 5
 TERMINAL_CYCLES = 5  # the staged cost's cycles on the last block alone (LatentCEMPlanner)
@@ -534,7 +535,7 @@ def main(argv=None):
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
     searches = parsed_searches(parser, args.search)
-    finished = resumed_runs(args) if args.resume else None
+    sweep = SweepFile(args.json, args, RESUMABLE, key_of=saved_run_key)
     torch.set_num_threads(1)
     records = []
     for cell in args.pairs:  # each cell's first --episodes pairs, in episode order, one cell after another
@@ -579,60 +580,41 @@ def main(argv=None):
             for v in args.velocity_weight for gv in args.goal_velocity for a in args.angle_weight))
     reference = {"reference": {"transitions": int(dynamics.transitions), "fit_steps": args.model_steps,
                                "fit_seconds": round(fit_seconds, 1), "heldout": heldout_report}} if dynamics is not None else {}
-    if finished is not None and dynamics is not None:
-        same_reference(finished, reference["reference"], args.json)
-    results = []
+    if sweep.saved is not None and dynamics is not None:
+        same_reference(sweep.saved, reference["reference"], args.json)
+    sweep.fixed = reference
     for search in searches:
-        for variant in variants:
-            done = finished["runs"].get(run_key(search[0], variant)) if finished is not None else None
+        for variant in variants:  # the file is rewritten after every episode: a sweep that stops keeps them
+            key = sweep_key(search[0], variant)
+            done = sweep.finished(key)
             if done is not None:
                 print(f"{done['cost']}: finished in {args.json}, kept", flush=True)
-            results.append(done if done is not None else run_pairs(records, args, wm, dynamics, variant, search))
-            if args.json is not None:  # rewritten after every run: a long sweep that stops keeps its finished runs
-                args.json.parent.mkdir(parents=True, exist_ok=True)
-                tmp = args.json.with_suffix(".tmp")
-                tmp.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, **reference,
-                                           "runs": results}, indent=1) + "\n")
-                tmp.replace(args.json)
+            else:
+                done = run_pairs(records, args, wm, dynamics, variant, search, sweep=sweep, key=key)
+            sweep.run_done(key, done)
 
 
-def run_key(search: dict, variant: CostVariant | None) -> str:
+def sweep_key(search: dict, variant: CostVariant | None) -> str:
     """What names one run of a sweep: its search as given and its cost weights (``None``: the
     costs without weights), whatever the order of their keys."""
-    return json.dumps([search, variant._asdict() if variant is not None else None], sort_keys=True)
+    return run_key(search, variant._asdict() if variant is not None else None)
+
+
+def saved_run_key(run: dict) -> str:
+    """:func:`sweep_key` of a run as its file holds it."""
+    weights = {k: run[k] for k in CostVariant._fields if k in run}
+    return sweep_key(run.get("search", {}), CostVariant(**weights) if weights else None)
 
 
 # the arguments a resumed file may differ in: what it is named, and which runs the sweep lists
 RESUMABLE = {"json", "resume", "search", "agent_weight", "schedule", "velocity_weight", "goal_velocity", "angle_weight"}
 
 
-def resumed_runs(args) -> dict:
-    """``--resume``: the finished runs of ``args.json`` by :func:`run_key`, and the reference it
-    recorded. A missing file starts afresh; one written with other settings is refused, naming them."""
-    if args.json is None:
-        raise SystemExit("--resume reads the finished runs of --json: name the file")
-    if not args.json.exists():
-        print(f"--resume: {args.json} does not exist yet; every run is played", flush=True)
-        return {"runs": {}, "reference": None}
-    saved = json.loads(args.json.read_text())
-    ours = {k: str(v) for k, v in vars(args).items()}
-    differ = sorted(k for k in set(ours) | set(saved.get("args", {}))
-                    if k not in RESUMABLE and ours.get(k) != saved.get("args", {}).get(k))
-    if differ:
-        raise SystemExit(f"--resume: {args.json} was written with other settings: "
-                         + "; ".join(f"{k} {saved.get('args', {}).get(k)} there, {ours.get(k)} here" for k in differ))
-    runs = {}
-    for run in saved.get("runs", []):
-        weights = {k: run[k] for k in CostVariant._fields if k in run}
-        runs[run_key(run.get("search", {}), CostVariant(**weights) if weights else None)] = run
-    return {"runs": runs, "reference": saved.get("reference")}
-
-
 def same_reference(finished: dict, fitted: dict, path) -> None:
     """Refuses to resume when the refitted state reference is not the one ``path``'s runs planned
     with: another transition count, or another held-out error (to 1e-6 px)."""
     saved = finished.get("reference")
-    if saved is None or not finished["runs"]:
+    if saved is None or not (finished.get("runs") or finished.get("unfinished")):
         return
     ours = [(h["buffer"], h["block_px"], h["agent_px"]) for h in fitted["heldout"]]
     theirs = [(h["buffer"], h["block_px"], h["agent_px"]) for h in saved.get("heldout", [])]
@@ -697,16 +679,24 @@ class CostVariant(NamedTuple):
                 + (f", angle weight {self.angle_weight}" if self.angle_weight != 1.0 else ""))
 
 
-def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None, search=({}, {})) -> dict:
+def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None, search=({}, {}),
+              sweep: SweepFile | None = None, key: str | None = None) -> dict:
     """Plays every pair with one cost (``variant``: the reference's weights, with ``dynamics``) and
     one ``search`` (the planner's keywords as given, and :func:`search_settings` of them); prints
-    each episode and the totals, returns them."""
+    each episode and the totals, returns them. With a ``sweep`` file, each episode is written to
+    it as it ends, and the episodes its unfinished run ``key`` already holds are kept, not replayed."""
     variant = variant or CostVariant()
     given, settings = search
     reference = (ReferenceCost(dynamics, *variant) if dynamics is not None else
                  SimulatorCost(*variant) if args.cost == "simulator" else None)
     outcomes = []
+    played = {(o.get("seed"), o["episode"]): o for o in (sweep.started(key) if sweep is not None else [])}
     for record in records:
+        kept = played.get((record.get("seed"), record["episode"]))
+        if kept is not None:
+            outcomes.append(kept)
+            print(f"episode {record['episode']}: played before, kept", flush=True)
+            continue
         start, goal = np.asarray(record["start_state"]), np.asarray(record["goal_state"])
         cost_fn = (reference if reference is not None else
                    state_costs if wm is None else LatentCost(wm, goal, PushEnv(shape=args.shape), args.proprio_weight))
@@ -714,6 +704,8 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None, s
         out = oracle_episode(start, goal, cost_fn, shape=args.shape, seed=args.seed + record["episode"], **settings)
         out.update(episode=record["episode"], seed=record.get("seed"), seconds=time.time() - t0)
         outcomes.append(out)
+        if sweep is not None:
+            sweep.episode_done(key, out)
         print(f"episode {record['episode']}: {'solved' if out['success'] else 'failed'} in {out['cycles']} cycles "
               f"(block-only test {'met' if out['block_success'] else 'not met'}; block {out['block_err_px']:.1f} px, "
               f"agent {out['agent_err_px']:.1f} px off); {out['seconds']:.0f} s", flush=True)

@@ -192,3 +192,158 @@ def test_the_object_term_regresses_the_scaled_block_and_stays_out_of_vcreg(model
     assert base_parts["var"] == pytest.approx((var_rest + var_p).item(), rel=1e-5)
     with pytest.raises(ValueError, match="^object_weight needs a model with an object block and 'object' targets in the windows$"):
         pretraining_loss(JEPAWorldModel("tiny"), windows, object_weight=1.0)
+
+
+def test_the_decoder_upsamples_through_a_gelu_before_each_stage_at_any_grid():
+    from sandwich_rl.pretraining import PixelDecoder
+
+    torch.manual_seed(0)
+    decoder = PixelDecoder(12, 64, channels=(4, 3, 2))
+    assert decoder.grid == 8 and decoder.inp.out_features == 4 * 8 * 8
+    z = torch.randn(2, 12)
+    gelu, up = torch.nn.functional.gelu, torch.nn.Upsample(scale_factor=2)
+    x = decoder.inp(z).reshape(2, 4, 8, 8)
+    for conv in [m for m in decoder.net if isinstance(m, torch.nn.Conv2d)]:
+        x = conv(up(gelu(x)))
+    torch.testing.assert_close(decoder(z), torch.sigmoid(x))
+
+
+def test_vcreg_pools_within_group_spread_over_frames_minus_groups():
+    # scene 0: (0, 0), (0.5, 0.2) -> centred (-0.25, -0.1), (0.25, 0.1); scene 1 alone: (0, 0). 3 - 2 = 1 dof
+    z = torch.tensor([[0.0, 0.0], [0.5, 0.2], [5.0, 1.0]], dtype=torch.float64)
+    variance, covariance = vcreg(z, groups=torch.tensor([0, 0, 1]))
+    std = torch.tensor([0.125, 0.02], dtype=torch.float64).add(1e-4).sqrt()
+    assert variance.item() == pytest.approx(torch.relu(1.0 - std).mean().item(), rel=1e-12)
+    assert covariance.item() == pytest.approx(2 * 0.05**2 / 2, rel=1e-12)
+
+
+def test_straightening_over_longer_trajectories_with_small_steps():
+    from sandwich_rl.pretraining import straightening
+
+    line = torch.tensor([[[0.0, 0.0], [0.01, 0.0], [0.02, 0.0], [0.03, 0.0], [0.04, 0.0]]])
+    assert straightening(line).item() == pytest.approx(0.0, abs=1e-6)  # steps of norm 0.01 are still a line
+    # differences (1, 0), (1, 0), (0, 1), (0, -1): 1 - cos = 0, 1, 2
+    turns = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 1.0], [2.0, 0.0]]])
+    assert straightening(turns).item() == pytest.approx(1.0)
+
+
+def test_rollout_error_of_a_model_without_proprio_is_the_visual_error():
+    from sandwich_rl.pretraining import rollout_error
+
+    torch.manual_seed(0)
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).eval()
+    c = wm.config
+    windows = TensorDict(
+        pixels=torch.randint(0, 256, (4, 3, c.image_size, c.image_size, 3), dtype=torch.uint8),
+        action=torch.rand(4, 3, c.frameskip, c.action_in) * 2 - 1,
+        batch_size=[4, 3],
+    )
+    with torch.no_grad():
+        z_v, _ = wm.encode_obs(windows["pixels"], None)
+        pred_v, pred_p = wm.rollout(z_v[:, :1], None, wm.encode_action_raw(windows["action"][:, :2]), 2)
+        assert pred_p is None
+        expected = (pred_v - z_v[:, 1:]).pow(2).mean()
+        assert rollout_error(wm, windows, 2).item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def _windows(c, batch, frames, seed=0):
+    torch.manual_seed(seed)
+    return TensorDict(
+        pixels=torch.randint(0, 256, (batch, frames, c.image_size, c.image_size, 3), dtype=torch.uint8),
+        proprio=torch.randn(batch, frames, c.proprio_in),
+        action=torch.rand(batch, frames, c.frameskip, c.action_in) * 2 - 1,
+        layout=(torch.arange(batch) % 3)[:, None].expand(batch, frames).clone(),
+        batch_size=[batch, frames],
+    )
+
+
+def test_the_loss_defaults_are_the_documented_settings():
+    """Defaults: targets not detached, no reconstruction weight, 64 reconstruction frames, rollout weights 1."""
+    from sandwich_rl.pretraining import PixelDecoder, rollout_error
+
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    windows = _windows(wm.config, 24, wm.config.history + 1)  # 96 frames: more than 64
+    torch.manual_seed(1)
+    decoder = PixelDecoder(wm.config.visual_dim, wm.config.image_size, channels=(8, 8, 8))
+    explicit = dict(variance_weight=10.0, covariance_weight=1.0, detach_targets=False, reconstruction_weight=0.0,
+                    reconstruction_frames=64, rollout_steps=2, rollout_weight=1.0, rollout_proprio_weight=1.0)
+    default, parts = pretraining_loss(wm, windows, decoder=decoder, rollout_steps=2)
+    same, same_parts = pretraining_loss(wm, windows, decoder=decoder, **explicit)
+    assert default.item() == pytest.approx(same.item(), rel=1e-6) and parts == pytest.approx(same_parts, rel=1e-6)
+    base, base_parts = pretraining_loss(wm, windows)
+    assert default.item() == pytest.approx(base.item() + parts["rollout"], rel=1e-5)  # recon weighs 0 by default
+    with torch.no_grad():
+        assert parts["rollout"] == pytest.approx(rollout_error(wm, windows, 2).item(), rel=1e-5)
+        assert pretraining_loss(wm, windows, rollout_steps=2, rollout_proprio_weight=5.0)[1]["rollout"] == pytest.approx(
+            rollout_error(wm, windows, 2, proprio_weight=5.0).item(), rel=1e-5)
+    # every frame once when fewer than asked: 96 frames, not 100 picks of them
+    more = pretraining_loss(wm, windows, decoder=decoder, reconstruction_frames=100)[1]["recon"]
+    every = pretraining_loss(wm, windows, decoder=decoder, reconstruction_frames=96)[1]["recon"]
+    assert more == pytest.approx(every, rel=1e-6) != pytest.approx(parts["recon"], rel=1e-6)
+
+    def grads(**kw):
+        wm.zero_grad()
+        pretraining_loss(wm, windows, **kw)[0].backward()
+        return torch.cat([p.grad.flatten() for p in wm.image_encoder.parameters()])
+
+    torch.testing.assert_close(grads(), grads(detach_targets=False))
+    assert not torch.allclose(grads(), grads(detach_targets=True))  # the targets' own gradient
+
+
+def test_the_teacher_forced_terms_read_only_the_first_history_plus_one_frames():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    k = wm.config.history
+    long = _windows(wm.config, 6, k + 3)
+    with torch.no_grad():
+        assert pretraining_loss(wm, long)[1] == pytest.approx(pretraining_loss(wm, long[:, : k + 1])[1], rel=1e-6)
+
+
+def test_scene_groups_centre_the_vcreg_terms_of_both_latents():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    windows = _windows(wm.config, 12, wm.config.history + 1)
+    frames, _ = window_frames(windows, wm.config.history)
+    with torch.no_grad():
+        z_v, z_p = wm.encode_obs(frames["pixels"], frames["proprio"])
+        _, parts = pretraining_loss(wm, windows, group_key="layout")
+        plain = pretraining_loss(wm, windows)[1]
+    groups = frames["layout"]
+    (vv, cv), (vp, cp) = vcreg(z_v, groups=groups), vcreg(z_p, groups=groups)
+    assert parts["var"] == pytest.approx((vv + vp).item(), rel=1e-5)
+    assert parts["cov"] == pytest.approx((cv + cp).item(), rel=1e-5)
+    assert parts["cov"] != pytest.approx(plain["cov"], rel=1e-3)
+
+
+def test_scene_groups_reach_every_patch_token_of_a_frame():
+    from sandwich_rl import PatchWorldModel
+
+    torch.manual_seed(0)
+    wm = PatchWorldModel("tiny-cube").eval()
+    c = wm.config
+    windows = _windows(c, 6, c.history + 1).exclude("proprio")
+    frames, _ = window_frames(windows, c.history)
+    with torch.no_grad():
+        z_v, _ = wm.encode_obs(frames["pixels"], None)  # (F, P, Dv)
+        _, parts = pretraining_loss(wm, windows, group_key="layout")
+    assert z_v.dim() == 3 and z_v.shape[1] < z_v.shape[2]
+    variance, covariance = vcreg(z_v.flatten(0, 1), groups=frames["layout"].repeat_interleave(z_v.shape[1]))
+    assert parts["var"] == pytest.approx(variance.item(), rel=1e-5)
+    assert parts["cov"] == pytest.approx(covariance.item(), rel=1e-5)
+
+
+def test_the_mlp_dynamics_loss_sums_its_parts_and_refuses_a_transformer_predictor():
+    from sandwich_rl.networks import Predictor
+    from sandwich_rl.pretraining import mlp_dynamics_loss
+
+    torch.manual_seed(0)
+    for dynamics in ("mlp", "mlp+proprio"):
+        cfg = WorldModelConfig.preset("tiny", object_dims=2, object_scale=3.0, object_dynamics=dynamics)
+        pred = Predictor(cfg)
+        obj, z_p, z_a = torch.randn(6, 2), torch.randn(6, cfg.proprio_dim), torch.randn(6, cfg.action_dim)
+        loss, parts = mlp_dynamics_loss(pred, obj, z_p, z_a, obj + 1.0, z_p - 1.0)
+        assert sorted(parts) == (["object"] if dynamics == "mlp" else ["object", "proprio"])
+        assert loss.item() == pytest.approx(sum(parts.values()), rel=1e-6)
+    with pytest.raises(ValueError, match=r"^this predictor has no MLP dynamics to fit \(its config's object_dynamics is 'transformer'\)$"):
+        mlp_dynamics_loss(Predictor(WorldModelConfig.preset("tiny")), obj, z_p, z_a, obj, z_p)

@@ -133,6 +133,41 @@ def test_a_resumed_sweep_plays_only_the_runs_its_file_lacks_and_refuses_other_se
         same_reference(saved, {"transitions": 11, "heldout": saved["reference"]["heldout"]}, out)
 
 
+def test_a_sweep_stopped_mid_run_keeps_its_played_episodes_and_plays_the_rest(tmp_path, capsys):
+    from scripts.diagnostics.oracle_planning import main
+
+    start, _, _ = expert_pair(4)
+    near = start.copy()
+    near[2] += 15.0
+    cell = tmp_path / "seed0.jsonl"
+    cell.write_text("".join(json.dumps({"seed": 0, "episode": e, "success": False, "start_state": start.tolist(),
+                                        "goal_state": near.tolist(), "success_tests": {"block": False}}) + "\n"
+                            for e in range(2)))
+    out = tmp_path / "sweep.json"
+    common = ["--pairs", str(cell), "--cost", "simulator", "--episodes", "2", "--json", str(out),
+              "--search", '{"num_candidates": 4, "top_k": 2, "optim_steps": 1}']
+    main(common)
+    whole = json.loads(out.read_text())
+    assert "unfinished" not in whole and len(whole["runs"][0]["episodes"]) == 2
+    stopped = dict(whole, runs=[])  # as the file stood after the run's first episode
+    stopped["unfinished"] = {"key": json.dumps([{"num_candidates": 4, "optim_steps": 1, "top_k": 2},
+                                                {"agent_weight": 1.0, "schedule": "staged", "velocity_weight": 0.0,
+                                                 "goal_velocity": "goal", "angle_weight": 1.0}], sort_keys=True),
+                             "episodes": whole["runs"][0]["episodes"][:1]}
+    out.write_text(json.dumps(stopped))
+    capsys.readouterr()
+    main(common + ["--resume"])
+    printed = capsys.readouterr().out
+    assert "holds 0 finished run(s) and 1 episode(s) of an unfinished one" in printed
+    assert printed.count("played before, kept") == 1
+    resumed = json.loads(out.read_text())
+    assert "unfinished" not in resumed
+    first, second = resumed["runs"][0]["episodes"]
+    assert first == whole["runs"][0]["episodes"][0]  # kept as it was, its time too
+    drop = lambda o: {k: v for k, v in o.items() if k != "seconds"}  # noqa: E731
+    assert drop(second) == drop(whole["runs"][0]["episodes"][1])  # the rest replayed as the whole run played it
+
+
 def test_probe_cost_reports_both_cost_terms_per_perturbation():
     from scripts.diagnostics.probe_cost import PERTURBATIONS, cost_sensitivity
 
@@ -572,6 +607,26 @@ def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_ex
     assert run["episodes"][1]["success"] and run["episodes"][1]["cycles"] == 1  # the goal is the start
     with pytest.raises(SystemExit, match="no episode records"):
         main(["--pairs", str(tmp_path / "none.jsonl"), "--data", str(out), "--heldout", str(expert)])
+    # stopped after its first episode: --resume keeps it and plays the second
+    args = ["--pairs", str(cell), "--data", str(out), "--heldout", str(expert), "--model-steps", "20", "--width", "16",
+            "--cycles", "1", "--json", str(result)]
+    stopped = dict(written, runs=[], unfinished={"key": json.dumps([{}, 0.0]), "episodes": run["episodes"][:1]})
+    result.write_text(json.dumps(stopped))
+    capsys.readouterr()
+    main(args + ["--resume"])
+    assert capsys.readouterr().out.count("played before, kept") == 1
+    resumed = json.loads(result.read_text())["runs"]
+    assert len(resumed) == 1 and resumed[0]["episodes"][0] == run["episodes"][0]
+    assert resumed[0]["totals"]["episodes"] == 2 and resumed[0]["episodes"][1]["success"]
+    main(args + ["--resume", "--effector-weight", "0", "1"])  # a finished run kept, a new one played
+    assert [r["effector_weight"] for r in json.loads(result.read_text())["runs"]] == [0.0, 1.0]
+    tampered = json.loads(result.read_text())
+    tampered["heldout_errors"]["cube_after_1"] += 1e-3
+    result.write_text(json.dumps(tampered))
+    with pytest.raises(SystemExit, match=r"^--resume: the refitted cube reference differs from the one"):
+        main(args + ["--resume"])
+    with pytest.raises(SystemExit, match=r"--resume: .* was written with other settings: cycles 1 there, 2 here"):
+        main(args[:-4] + ["--cycles", "2", "--json", str(result), "--resume"])
 
 
 def test_ladder_paired_count_never_prints_a_p_that_reads_as_zero():
