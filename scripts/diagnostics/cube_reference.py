@@ -271,7 +271,7 @@ def main(argv=None):
                         help="--json holds runs of this command: keep its finished runs and episodes, play the rest")
     args = parser.parse_args(argv)
     searches = parsed_searches(parser, args.search)
-    sweep = SweepFile(args.json, args, RESUMABLE, key_of=lambda run: run_key(run["search"], run["effector_weight"]))
+    sweep = SweepFile(args.json, args, RESUMABLE, key_of=lambda run: run_key(run.get("search", {}), run["effector_weight"]))
     torch.set_num_threads(1)
     pairs = read_pairs(args.pairs, args.episodes)
     if not pairs:
