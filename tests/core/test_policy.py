@@ -229,3 +229,17 @@ def test_imagining_decodes_the_proprio_along_the_whole_plan():
     torch.testing.assert_close(first["imagined_proprio"], policy.planner.model.decode_proprio(pred_p[0]))
     policy.imagine = False
     assert "imagined_proprio" not in policy(make_env(max_steps=2).reset()).keys()
+
+
+def test_imagining_after_the_first_block_rolls_out_from_the_executed_context():
+    policy, _ = make_policy("frozen")
+    policy.imagine = True
+    rollout = make_env(max_steps=2).rollout(2, policy)
+    (h0, a0), _ = policy._history  # the first step's frame and block: the second plan's context
+    second = rollout[1].select(*policy.planner.in_keys).clone(False)
+    alone = policy.planner.predict_sequences(second, policy.planner.plan.unsqueeze(0))[1]
+    second["context"] = torch.stack([h0.clone().set("action", a0)])
+    _, pred_p = policy.planner.predict_sequences(second, policy.planner.plan.unsqueeze(0))
+    torch.testing.assert_close(rollout[1]["imagined_proprio"], policy.planner.model.decode_proprio(pred_p[0]))
+    assert not torch.allclose(pred_p, alone)  # the context changes what is imagined
+    assert "context" not in rollout[1].keys()
