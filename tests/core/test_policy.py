@@ -5,7 +5,7 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs import InitTracker, StepCounter, TransformedEnv
 
-from sandwich_rl import AdaptivePlanningPolicy, JEPAWorldModel, LatentCEMPlanner, TestTimeAdapter, make_arm
+from sandwich_rl import AdaptivePlanningPolicy, JEPAWorldModel, LatentCEMPlanner, TestTimeAdapter, WorldModelConfig, make_arm
 from sandwich_rl.policy import episode_seed
 from tests.core.mock_env import MockGoalEnv
 
@@ -243,3 +243,53 @@ def test_imagining_after_the_first_block_rolls_out_from_the_executed_context():
     torch.testing.assert_close(rollout[1]["imagined_proprio"], policy.planner.model.decode_proprio(pred_p[0]))
     assert not torch.allclose(pred_p, alone)  # the context changes what is imagined
     assert "context" not in rollout[1].keys()
+
+
+def _steps(policy, env, n, view=lambda td: td):
+    """Plays ``n`` blocks of ``env`` by hand, ``policy`` seeing ``view`` of each observation."""
+    td, actions = env.reset().set("is_init", torch.ones(1, dtype=torch.bool)), []
+    for _ in range(n):
+        actions.append(policy(view(td.clone()))["action"])
+        td = env.step(td.set("action", actions[-1]))["next"].set("is_init", torch.zeros(1, dtype=torch.bool))
+    return torch.stack(actions)
+
+
+def test_nested_observation_keys_plan_as_the_flat_ones():
+    wm = JEPAWorldModel("tiny").eval()
+    flat, _ = make_policy("frozen", wm=wm)
+    planner = LatentCEMPlanner(make_arm("frozen", wm).model, num_candidates=8, top_k=2, optim_steps=2, horizon=3)
+    key = lambda name: ("obs", "camera", name)  # noqa: E731  three levels: the last names the observation
+    nested = AdaptivePlanningPolicy(planner, TestTimeAdapter(make_arm("frozen", wm)), pixels_key=key("pixels"),
+                                    proprio_key=key("proprio"))
+    assert nested._names == ["pixels", "proprio"]
+
+    def moved(td):
+        for name in ("pixels", "proprio"):
+            td.set(key(name), td.pop(name))
+        return td
+
+    torch.testing.assert_close(_steps(nested, MockGoalEnv(), 3, moved), _steps(flat, MockGoalEnv(), 3))
+
+
+def test_a_model_without_proprio_plans_from_pixels_alone():
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).eval()
+    policy, _ = make_policy("frozen", wm=wm)
+    assert policy.obs_keys == ["pixels"]
+    blind = lambda td: td.exclude("proprio", "goal_proprio")  # noqa: E731
+    actions = _steps(policy, MockGoalEnv(), 3, blind)
+    again, _ = make_policy("frozen", wm=wm)
+    torch.testing.assert_close(_steps(again, MockGoalEnv(), 3), actions)  # the env's proprio, unread
+    assert actions.shape == (3, 5, 2) and actions.abs().max() <= 1.0
+
+
+def test_the_executed_block_is_the_plans_first_and_episodes_start_at_is_init():
+    policy, _ = make_policy("frozen")
+    env = MockGoalEnv()
+    first = policy(env.reset().set("is_init", torch.ones(1, dtype=torch.bool)))
+    torch.testing.assert_close(first["action"], policy.planner.action_spec.project(policy.planner.plan[0]))
+    started = policy.episode
+    policy(env.reset().set("is_init", torch.ones(1, dtype=torch.bool)))  # the next episode, no explicit reset
+    assert policy.episode == started + 1 and len(policy._history) == 1  # this block alone, the last episode's dropped
+    fresh, _ = make_policy("frozen")
+    fresh(env.reset().set("is_init", torch.zeros(1, dtype=torch.bool)))  # a policy's first call starts an episode
+    assert fresh.episode == started
