@@ -401,6 +401,17 @@ def test_a_fit_that_never_improves_stops_after_its_patience_and_keeps_the_initia
                                    "seed": 0, "max_transitions": None}
     assert summary["fit_episodes"] == list(result.split.fit_episodes) and summary["num_val_windows"] == result.num_val_windows
     assert json.loads(json.dumps(summary)) == summary
+    # every figure under the name the recipes and the offline study read it by
+    split = result.split
+    assert {k: v for k, v in summary.items() if k not in ("epochs", "best_epoch", "skipped_steps", "settings",
+                                                          "final_relative_error", "frozen_relative_error")} == {
+        "transitions": split.fit_transitions, "val_transitions": split.val_transitions,
+        "frozen_val_error": result.frozen_val_error, "final_val_error": result.final_val_error,
+        "frozen_target_variance": result.frozen_target_variance, "final_target_variance": result.final_target_variance,
+        "val_errors": list(result.val_errors), "train_losses": list(result.train_losses),
+        "num_fit_windows": result.num_fit_windows, "num_val_windows": result.num_val_windows,
+        "fit_episodes": list(split.fit_episodes), "val_episodes": list(split.val_episodes)}
+    assert split.fit_transitions > 0 and split.val_transitions > 0 and result.num_fit_windows > 0
 
 
 def test_saved_parameters_are_found_or_refused_with_what_is_missing(tmp_path):
