@@ -4,7 +4,9 @@
         [--against 0] [--plot docs/pusht_reference_scaling.png]
 
 Reads the ``--json`` files of ``scripts.diagnostics.oracle_planning --cost reference`` (one
-reference fitted per file, one run per search and cost in it) and prints one row per run: the
+reference fitted per file, one run per search and cost in it), or of
+``scripts.diagnostics.cube_reference`` (the cube's: success, the pick-ups, the table → air pairs,
+counted apart), and prints one row per run: the
 data it was fitted on (transitions, fit steps, its 5-block error on held-out windows), the
 search, both success tests, the paired wins and losses against a baseline run (``--against``:
 the index of a run in the order printed, by default the first; exact McNemar p) and the seconds
@@ -29,6 +31,11 @@ def load_runs(paths: list[Path]) -> list[dict]:
             raise SystemExit(f"{path}: no such file (an oracle_planning --json output)")
         data = json.loads(path.read_text())
         ref = data.get("reference")
+        if ref is None and "heldout_errors" in data:  # a cube_reference file
+            errors = data["heldout_errors"]
+            runs += [{"file": str(path), "task": "cube", "cube_mm": 1e3 * errors[f"cube_after_{CUBE_HORIZON}"], **run}
+                     for run in data["runs"]]
+            continue
         if ref is None:
             raise SystemExit(f"{path}: not a state reference's runs (no 'reference' entry: --cost reference, "
                              "written by the current oracle_planning)")
@@ -39,14 +46,19 @@ def load_runs(paths: list[Path]) -> list[dict]:
     return runs
 
 
-def outcomes(run: dict, test: str) -> dict[tuple, bool]:
-    """``(seed, episode) -> success`` of one run under ``test`` (``success`` or ``block_success``)."""
-    return {(e.get("seed"), e["episode"]): bool(e[test]) for e in run["episodes"]}
+CUBE_HORIZON = 5  # cube_reference's held-out error after this many blocks
+PICK_UP = "table -> air"  # the cube pairs whose goal needs the cube picked up
 
 
-def paired(run: dict, base: dict, test: str) -> str:
+def outcomes(run: dict, test: str, kind: str | None = None) -> dict[tuple, bool]:
+    """``(seed, episode) -> success`` of one run under ``test`` (``success`` or ``block_success``),
+    on the pairs of one ``kind`` only (a cube pair's, e.g. ``"table -> air"``) if given."""
+    return {(e.get("seed"), e["episode"]): bool(e[test]) for e in run["episodes"] if kind is None or e["kind"] == kind}
+
+
+def paired(run: dict, base: dict, test: str, kind: str | None = None) -> str:
     """``+won / −lost (p)`` of ``run`` against ``base`` on the pairs both played."""
-    a, b = outcomes(run, test), outcomes(base, test)
+    a, b = outcomes(run, test, kind), outcomes(base, test, kind)
     if set(a) != set(b):
         raise SystemExit(f"{run['file']} and {base['file']} played other pairs: give oracle_planning the same --pairs")
     won = sum(a[k] and not b[k] for k in a)
@@ -64,8 +76,30 @@ def search_label(search: dict) -> str:
     return ", ".join(f"{k} {v}" for k, v in search.items()) or "the paper's CEM"
 
 
+def cube_table(runs: list[dict], against: int = 0) -> str:
+    """The cube reference's runs as a markdown table, paired against run ``against``: success, and
+    the pick-ups (the pairs whose goal holds the cube in the air, its start on the table) apart."""
+    base = runs[against]
+    lines = [f"| # | 5-block cube error (mm) | effector weight | search | success | pick-ups ({PICK_UP}) | lifted "
+             f"| paired against #{against} (success; pick-ups) | s per failing episode |", "|---" * 9 + "|"]
+    for i, run in enumerate(runs):
+        t = run["totals"]
+        picks = t["kinds"].get(PICK_UP, {"success": 0, "episodes": 0})
+        pair = "–" if i == against else f"{paired(run, base, 'success')}; {paired(run, base, 'success', PICK_UP)}"
+        secs = t.get("seconds_per_failing_episode")
+        lines.append(f"| {i} | {run['cube_mm']:.0f} | {run['effector_weight']:g} | {search_label(run.get('search', {}))} "
+                     f"| {t['success']}/{t['episodes']} | {picks['success']}/{picks['episodes']} "
+                     f"| {t['lifted']}/{t['episodes']} | {pair} | {'–' if secs is None else f'{secs:.1f}'} |")
+    return "\n".join(lines)
+
+
 def table(runs: list[dict], against: int = 0) -> str:
     """The runs as a markdown table, paired against run ``against``."""
+    cube = [r.get("task") == "cube" for r in runs]
+    if any(cube):
+        if not all(cube):
+            raise SystemExit("the files mix the cube reference's runs with a push reference's: give one task's")
+        return cube_table(runs, against)
     base = runs[against]
     lines = ["| # | transitions | fit steps | 5-block error: block / pusher (px) | search | AdaJEPA's test | block-only "
              f"| paired against #{against} (AdaJEPA's; block-only) | s per failing episode |",

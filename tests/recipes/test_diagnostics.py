@@ -725,6 +725,36 @@ def test_reference_runs_pairs_the_runs_of_several_references_and_plots_them(tmp_
         reference_runs([str(other)])
 
 
+def test_reference_runs_count_the_cubes_pick_ups_apart(tmp_path, capsys):
+    from scripts.tools.reference_runs import main as reference_runs
+
+    kinds = ["table -> air", "table -> air", "air -> table", "air -> table"]
+
+    def run(search, success):
+        kind = {}
+        for k, s in zip(kinds, success):
+            kind.setdefault(k, {"episodes": 0, "success": 0, "lifted": 0})
+            kind[k]["episodes"] += 1
+            kind[k]["success"] += s
+        return {"effector_weight": 1.0, "search": search, "episodes": [
+            {"seed": 0, "episode": i, "success": bool(s), "kind": kinds[i]} for i, s in enumerate(success)],
+            "totals": {"episodes": 4, "success": sum(success), "lifted": 1, "kinds": kind,
+                       "seconds_per_failing_episode": 3.0}}
+
+    path = tmp_path / "cube.json"
+    path.write_text(json.dumps({"heldout_errors": {"cube_after_5": 0.0033}, "runs": [
+        run({}, [0, 0, 1, 0]), run({"noise_beta": 2}, [1, 1, 1, 1])]}))
+    reference_runs([str(path)])
+    out = capsys.readouterr().out
+    assert "| 0 | 3 | 1 | the paper's CEM | 1/4 | 0/2 | 1/4 | – | 3.0 |" in out
+    assert "| 1 | 3 | 1 | noise_beta 2 | 4/4 | 2/2 | 1/4 | +3 / −0 (p = 0.25); +2 / −0 (p = 0.50) | 3.0 |" in out
+    push = tmp_path / "push.json"
+    push.write_text(json.dumps({"reference": {"transitions": 1, "fit_steps": 1, "heldout": []}, "runs": [
+        {"search": {}, "totals": {"episodes": 0, "success": 0, "block_success": 0}, "episodes": []}]}))
+    with pytest.raises(SystemExit, match="^the files mix the cube reference's runs with a push reference's"):
+        reference_runs([str(path), str(push)])
+
+
 def test_a_model_card_names_the_pooled_data_the_fitted_dynamics_and_both_push_tests(tmp_path, capsys):
     import json
 
