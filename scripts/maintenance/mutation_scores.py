@@ -14,6 +14,9 @@ A mutant's tests get ``--timeout-multiplier`` × 2 × (their measured time + 1 s
 it counts as timed out (mutmut's default multiplier is 15; a mutant that really hangs then costs
 three times as long). With ``--workdir`` the scratch copies are kept
 there, one per module, and a rerun after an interruption tests only the mutants not yet tested.
+With ``--retest`` and the same ``--workdir``, a finished run's mutants that were not killed are
+tested again, each in a fresh pytest process, against the tests as they are now (the killed stay
+killed: tests are only added), so a score after new tests costs its survivors' runs, not the module's.
 """
 from __future__ import annotations
 
@@ -28,6 +31,8 @@ import sys
 import tempfile
 from collections import Counter
 from pathlib import Path
+
+from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -159,6 +164,31 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
 FRESH_TIMEOUT_S = 300  # a fresh interpreter's run of a module's tests under one mutant (most modules' take under a minute)
 
 
+def retest(module: str, workdir: Path) -> Counter:
+    """``--retest``: a finished run's mutants that were not killed, tested again, each in a fresh
+    pytest process, against the repository's tests as they are now (copied into the scratch copy).
+    The killed stay killed: tests are only added. The outcome counts over every mutant of the run."""
+    from mutmut.stats import status_by_exit_code
+
+    mutants = workdir / module / "mutants"
+    source = SOURCE.get(module, module)
+    meta = mutants / "sandwich_rl" / f"{source}.py.meta"
+    if not meta.exists():
+        raise SystemExit(f"--retest {module}: no finished run in {workdir / module} (score it with --workdir first)")
+    files = subprocess.run(["git", "ls-files", "tests"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    for f in files:
+        (mutants / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / f, mutants / f)
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    counts = Counter()
+    scope = SCOPES.get(module, [])
+    codes = {k: v for k, v in json.loads(meta.read_text())["exit_code_by_key"].items() if in_scope(k, scope)}
+    for name, code in tqdm(codes.items(), desc=f"retest {module}", unit="mutant", disable=None):
+        status = status_by_exit_code[code]
+        counts["killed" if status == "killed" else fresh_outcome(mutants, name, TESTS[module], env)] += 1
+    return counts
+
+
 def fresh_outcome(mutants: Path, name: str, tests: list[str], env: dict) -> str:
     """``killed``, ``survived`` or ``timeout``: the module's tests under mutant ``name`` (mutmut's
     ``MUTANT_UNDER_TEST``) in a fresh pytest process, not a forked worker."""
@@ -179,13 +209,19 @@ def main(argv=None) -> dict:
                    help="CPU time a mutant's tests get, in units of 2 x (their measured time + 1 s)")
     p.add_argument("--workdir", type=Path, help="keep the scratch copies here and resume from them")
     p.add_argument("--json", type=Path)
+    p.add_argument("--retest", action="store_true",
+                   help="with --workdir: test a finished run's surviving and timed-out mutants again, each in a "
+                        "fresh process, against the tests as they are now (after tests were added for them)")
     args = p.parse_args(argv)
+    if args.retest and args.workdir is None:
+        p.error("--retest reads a finished run's scratch copy: give its --workdir")
     if subprocess.run([sys.executable, "-c", "import mutmut"], capture_output=True).returncode:
         raise SystemExit("needs mutmut: pip install mutmut")
     rows = {}
     print("| module | mutants | killed | survived | no tests | score |\n|---|---|---|---|---|---|")
     for module in args.modules:
-        counts = score(module, args.children, args.timeout_multiplier, args.workdir)
+        counts = (retest(module, args.workdir) if args.retest else
+                  score(module, args.children, args.timeout_multiplier, args.workdir))
         total, killed = sum(counts.values()), sum(counts[k] for k in KILLED)
         rows[module] = {"mutants": total, "killed": killed, "survived": counts["survived"],
                         "no_tests": counts["no tests"], "score": killed / total if total else float("nan")}
