@@ -52,7 +52,7 @@ from sandwich_rl.evaluation import RecordStore
 from scripts.diagnostics.cube_outcomes import IN_AIR, cube_place, lift_height
 from scripts.diagnostics.oracle_planning import (BLOCK, HORIZON, StateDynamics, cem_plan, fit_state_dynamics,
                                                  parsed_searches, receding_horizon, schedule_weights)
-from scripts.diagnostics.sweep_file import SweepFile, run_key
+from scripts.diagnostics._sweep_file import SweepFile, run_key
 
 CENTRE, SCALE = np.array(TABLE_CENTRE), DM  # OGBench's state observation: positions about the table's centre, in dm
 SUCCESS_RADIUS = CubeEnv.success_radius  # m

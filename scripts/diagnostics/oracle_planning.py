@@ -67,7 +67,7 @@ from envs.push import (SHAPES, SUCCESS_ANGLE_TOL, SUCCESS_POS_TOL, PushEnv, bloc
                        feature_units, object_features, push_success, velocity_units)
 from sandwich_rl.data import load_buffer, read_rows
 from sandwich_rl.evaluation import RecordStore
-from scripts.diagnostics.sweep_file import SweepFile, run_key
+from scripts.diagnostics._sweep_file import SweepFile, run_key
 
 HORIZON, BLOCK = 5, 5
 TERMINAL_CYCLES = 5  # the staged cost's cycles on the last block alone (LatentCEMPlanner)
