@@ -96,11 +96,12 @@ class SweepFile:
         """The finished run of that key in the resumed file, or ``None``."""
         return self._finished.get(key)
 
-    def started(self, key: str) -> list[dict]:
-        """The episodes already played of the resumed file's unfinished run, if it is this run."""
+    def played(self, key: str) -> dict[tuple, dict]:
+        """The episodes already played of the resumed file's unfinished run, if it is this run, by
+        ``(seed, episode)`` (a pair's seed may be absent: ``None``)."""
         if self._unfinished is None or self._unfinished.get("key") != key:
-            return []
-        return list(self._unfinished["episodes"])
+            return {}
+        return {(o.get("seed"), o["episode"]): o for o in self._unfinished["episodes"]}
 
     def episode_done(self, key: str, outcome: dict) -> None:
         """Records one more episode of the run being played, and rewrites the file."""

@@ -334,7 +334,7 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}
     already holds are kept, not replayed (each episode is seeded by its pair alone)."""
     given, settings = search
     outcomes = []
-    played = {(o["seed"], o["episode"]): o for o in (sweep.started(key) if sweep is not None else [])}
+    played = sweep.played(key) if sweep is not None else {}
     for record in pairs:
         kept = played.get((record["seed"], record["episode"]))
         if kept is not None:

@@ -690,7 +690,7 @@ def run_pairs(records, args, wm, dynamics, variant: CostVariant | None = None, s
     reference = (ReferenceCost(dynamics, *variant) if dynamics is not None else
                  SimulatorCost(*variant) if args.cost == "simulator" else None)
     outcomes = []
-    played = {(o.get("seed"), o["episode"]): o for o in (sweep.started(key) if sweep is not None else [])}
+    played = sweep.played(key) if sweep is not None else {}
     for record in records:
         kept = played.get((record.get("seed"), record["episode"]))
         if kept is not None:

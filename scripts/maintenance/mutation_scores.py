@@ -116,7 +116,7 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     # One torch thread: mutmut forks each mutant's worker from a process whose OpenMP pool is
     # running, and a forked child that enters a parallel region can deadlock. Such a hang ran to
     # the time limit and counted as a kill: a mutant that survives was scored as killed.
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = mutmut_env()
     mutmut = [sys.executable, "-m", "mutmut"]
 
     def run(*names: str) -> None:
@@ -161,6 +161,11 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     return Counter(outcomes.values())
 
 
+def mutmut_env() -> dict:
+    """The environment mutants' tests run in: one torch thread (see :func:`_score_in`), EGL for MuJoCo."""
+    return {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 FRESH_TIMEOUT_S = 300  # a fresh interpreter's run of a module's tests under one mutant (most modules' take under a minute)
 
 
@@ -179,7 +184,7 @@ def retest(module: str, workdir: Path) -> Counter:
     for f in files:
         (mutants / f).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / f, mutants / f)
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = mutmut_env()
     counts = Counter()
     scope = SCOPES.get(module, [])
     codes = {k: v for k, v in json.loads(meta.read_text())["exit_code_by_key"].items() if in_scope(k, scope)}
