@@ -1,12 +1,15 @@
 """What one planning cycle costs with each search, on a pixel world model, one thread.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_search.py [--checkpoint checkpoints/pusht] [--repeats 3]
+    OMP_NUM_THREADS=1 python benchmarks/bench_search.py [--checkpoint checkpoints/pusht] [--task pusht]
+        [--dtype auto] [--repeats 3]
 
 Plans one cycle (the encoding of the context and goal, then every CEM iteration) with
 :class:`~sandwich_rl.LatentCEMPlanner` under each search of ``SEARCHES``: the paper's CEM
 (200 candidates, 30 elites, 10 iterations), more iterations, more candidates, and the iCEM pieces
 (colored noise, elites kept within and across cycles, the best candidate executed, a shrinking
-population). Prints each one's median seconds per cycle over ``--repeats`` and its ratio to the
+population), with the cost ``--task`` plans with (the pushing tasks' staged cost, the cube's
+terminal one) and the rollouts in ``--dtype`` (``auto``: bf16 where the CPU computes it
+natively). Prints each one's median seconds per cycle over ``--repeats`` and its ratio to the
 paper's CEM, all measured in this run, with the CPU and the dtype the planner ran in; the
 predictor's candidate-steps per cycle are printed beside, since they are what the time follows.
 """
@@ -21,7 +24,8 @@ import torch
 from tensordict import TensorDict
 
 from sandwich_rl import JEPAWorldModel, LatentCEMPlanner
-from sandwich_rl.hardware import describe
+from envs.registry import get_task
+from sandwich_rl.hardware import DTYPE_REQUESTS, choose_dtype, describe
 from sandwich_rl.planner import ICEM, population_sizes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,6 +35,8 @@ SEARCHES = {
     "CEM 300 x 30 x 30": {"num_candidates": 300, "optim_steps": 30},
     "iCEM pieces at the paper's budget (beta 2, 30% kept, best)": {**ICEM, "population_decay": 1.0},
     "iCEM, population 400 shrinking by 1.25": {**ICEM, "num_candidates": 400},
+    "iCEM pieces at 25 iterations": {**ICEM, "population_decay": 1.0, "optim_steps": 25},
+    "iCEM, 25 iterations, population 200 shrinking by 1.25": {**ICEM, "optim_steps": 25},
 }
 
 
@@ -49,8 +55,13 @@ def cycle_seconds(planner: LatentCEMPlanner, td: TensorDict, repeats: int) -> fl
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "pusht")
+    parser.add_argument("--task", default="pusht", help="the task whose planning cost the planner uses")
+    parser.add_argument("--dtype", choices=DTYPE_REQUESTS, default="float32",
+                        help="dtype of the imagined rollouts (auto: bf16 where the CPU computes it natively)")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
+    dtype = choose_dtype(args.dtype)
+    planning = dict(get_task(args.task).planning)
     torch.set_num_threads(1)
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint).eval()
     cfg = wm.config
@@ -62,10 +73,12 @@ def main(argv=None) -> None:
                                        action=torch.rand(2, cfg.frameskip, cfg.action_in, generator=g) * 2 - 1,
                                        batch_size=[2]))
     print(describe())
-    print(f"{args.checkpoint} ({wm.checkpoint_hash}), fp32, one thread, one episode, horizon 5, median of {args.repeats}")
+    print(f"{args.checkpoint} ({wm.checkpoint_hash}), {args.task}'s cost {planning}, "
+          f"{str(dtype).removeprefix('torch.')}, one thread, one episode, horizon 5, median of {args.repeats}")
     base = None
     for name, search in SEARCHES.items():
-        planner = LatentCEMPlanner(wm, cost="staged", proprio_weight=1.0, **search)
+        planner = LatentCEMPlanner(wm, **planning, **search,
+                                   autocast_dtype=None if dtype == torch.float32 else dtype)
         seconds = cycle_seconds(planner, td, args.repeats)
         base = base or seconds
         steps = sum(population_sizes(planner.num_candidates, planner.top_k, planner.optim_steps,
