@@ -49,7 +49,8 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
-from sandwich_rl import ARM_SPECS, ARMS, UPDATE_SCHEDULES, CheckpointError, JEPAWorldModel, LatentCEMPlanner  # noqa: E402
+from sandwich_rl import (ARM_SPECS, ARMS, UPDATE_SCHEDULES, CheckpointError, JEPAWorldModel, LatentCEMPlanner,  # noqa: E402
+                         WorldModelConfig)
 from sandwich_rl.cli import at_least  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, PLANNING_DTYPES, SETTINGS_BEFORE_OPTIONS, RecordStore  # noqa: E402
@@ -231,10 +232,8 @@ def main(argv=None):
                        early_stop=not args.no_early_stop, online=not args.no_online,
                        planning=tuple(sorted(args.planning.items())))
     settings = replace(settings, planning_dtype=planning_dtype(settings.planning_dtype, args.out / "grid.json"))
-    try:
-        preset = dict(num_candidates=settings.num_candidates, top_k=settings.top_k, optim_steps=settings.optim_steps,
-                      horizon=settings.horizon)  # the search build_policy starts from
-        LatentCEMPlanner(JEPAWorldModel("tiny"), **{**preset, **dict(settings.planning)})  # refuse a typo now
+    try:  # refuse a typo now (a model with an object block takes every option; each checkpoint is checked below)
+        LatentCEMPlanner(JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=1)), **search(settings))
     except (TypeError, ValueError) as e:
         raise SystemExit(f"--planning {json.dumps(args.planning)}: {e}") from None
     if args.init_params is not None:
@@ -255,6 +254,13 @@ def main(argv=None):
             "checkpoints": str(args.checkpoints)}
     with command_lock(args.out, "evaluation", min_free_mb=20):
         _run_grid(args, settings, conditions, grid, spec, argv)
+
+
+def search(settings) -> dict:
+    """The planner's options of ``settings``: the preset's CEM search with ``--planning`` over it."""
+    preset = dict(num_candidates=settings.num_candidates, top_k=settings.top_k, optim_steps=settings.optim_steps,
+                  horizon=settings.horizon)  # the search build_policy starts from
+    return {**preset, **dict(settings.planning)}
 
 
 def planning_dtype(requested: str, grid_file: Path) -> str:
@@ -303,9 +309,14 @@ def _run_grid(args, settings, conditions, grid, spec, argv):
         model = condition.model
         if model not in hashes:
             try:
-                hashes[model] = JEPAWorldModel.from_checkpoint(args.checkpoints / model).checkpoint_hash
+                wm = JEPAWorldModel.from_checkpoint(args.checkpoints / model)
             except (CheckpointError, FileNotFoundError) as e:
                 raise SystemExit(f"{c} is played on the checkpoint {args.checkpoints / model}: {e}") from None
+            hashes[model] = wm.checkpoint_hash
+            try:
+                LatentCEMPlanner(wm, **search(settings))
+            except ValueError as e:
+                raise SystemExit(f"--planning {json.dumps(args.planning)} on {args.checkpoints / model}: {e}") from None
         if store.checkpoint_hash(c) is not None:
             try:
                 store.require_checkpoint(c, hashes[model], args.checkpoints / model)

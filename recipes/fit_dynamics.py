@@ -10,7 +10,8 @@ Usage::
 A model whose object block is rolled out by its own MLP (``object_dynamics: "mlp"``, and with
 ``--proprio`` ``"mlp+proprio"``: ``z_p`` by a second MLP that reads the block and ``z_a``) plans
 the block with an MLP that never reads the transformer's output, from latents of encoders that
-are frozen by then. Those MLPs can therefore be fitted on the collection's block transitions
+are frozen by then. A patch model's object token (the cube's: ``object_dims`` 7 after the 16
+cells) is fitted the same way, its MLP reading the token's block and ``z_a``. Those MLPs can therefore be fitted on the collection's block transitions
 alone, one step at a time, batch 512, AdamW 1e-3 with a cosine schedule: the state reference's
 regime (``scripts/diagnostics/oracle_planning.py``), which sees some 10 times more transitions in
 minutes than the transformer's training does in hours. Every other weight (the encoders, the
@@ -92,8 +93,6 @@ def fitted_config(config: WorldModelConfig, proprio: bool) -> WorldModelConfig:
     """
     if not config.object_dims:
         raise SystemExit("--checkpoint: this model has no object block (object_dims = 0): there is no MLP dynamics to fit")
-    if config.object_token:
-        raise SystemExit("--checkpoint: a patch model's object token is not fitted here (its cells are the transformer's)")
     if proprio and not config.has_proprio:
         raise SystemExit("--proprio: this model has no proprio (proprio_in = 0)")
     wanted = "mlp+proprio" if proprio or config.object_dynamics == "mlp+proprio" else "mlp"
@@ -112,9 +111,11 @@ def encode_transitions(model: JEPAWorldModel, buffer_dir: Path, chunk: int = 102
     obj = []
     for i in tqdm(range(0, n, chunk), desc=desc, unit="chunk", leave=False):
         pixels = read_rows(rb, ["pixels"], torch.arange(i, min(i + chunk, n)))["pixels"]
-        obj.append(model.image_encoder(pixels)[..., -d:])
+        z_v = model.image_encoder(pixels)
+        obj.append((z_v[..., -1, :] if model.config.object_token else z_v)[..., -d:])  # a patch model's: its last token's
     obj = torch.cat(obj)
-    z_p = model.proprio_encoder(rows["proprio"].float())
+    z_p = (model.proprio_encoder(rows["proprio"].float()) if model.config.has_proprio
+           else obj.new_zeros(n, 0))  # a model without proprio: the object MLP reads z_a alone
     z_a = model.encode_action_raw(rows["action"].float())
     ok = rows["action_valid"][:-1].reshape(-1) & (rows["episode"][:-1] == rows["episode"][1:]).reshape(-1)
     return {"obj": obj[:-1][ok], "z_p": z_p[:-1][ok], "z_a": z_a[:-1][ok], "next_obj": obj[1:][ok],

@@ -154,6 +154,11 @@ class LatentCEMPlanner(MPCPlannerBase):
         num_candidates, top_k, optim_steps, horizon: CEM settings (200, 30, 10, 5).
         cost: ``"all"``, ``"terminal"`` or ``"staged"``.
         proprio_weight: α, the weight of the proprio term.
+        rest_weight: the weight of ``z_v``'s features outside its object block (a model with
+            ``object_dims``; the patch models': every feature but the object token's block); 1
+            weighs every feature alike (the paper's cost), 0 prices the object block alone, as
+            a state reference prices the object's pose. The mean over ``z_v``'s features is kept,
+            so the block's own price does not move.
         terminal_cycles: calls that use the terminal cost under ``"staged"``.
         warm_start: reuse the previous plan as the initial mean.
         noise_beta: exponent of the candidates' noise spectrum over a plan's low-level steps
@@ -198,6 +203,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         horizon: int = 5,
         cost: str = "all",
         proprio_weight: float = 0.0,
+        rest_weight: float = 1.0,
         terminal_cycles: int = 5,
         warm_start: bool = True,
         noise_beta: float = 0.0,
@@ -217,6 +223,11 @@ class LatentCEMPlanner(MPCPlannerBase):
     ):
         if cost not in COSTS:
             raise ValueError(f"cost must be one of {COSTS}, got {cost!r}")
+        if not (isinstance(rest_weight, (int, float)) and math.isfinite(rest_weight) and rest_weight >= 0):
+            raise ValueError(f"rest_weight must be a finite number >= 0 (1: the paper's cost), got {rest_weight!r}")
+        if rest_weight != 1 and not model.config.object_dims:
+            raise ValueError("rest_weight weighs z_v outside its object block, and this model's latent has none "
+                             "(its config has object_dims = 0)")
         if not 0 < top_k <= num_candidates:
             raise ValueError(f"need 0 < top_k <= num_candidates, got top_k={top_k}, num_candidates={num_candidates}")
         if not (isinstance(noise_beta, (int, float)) and math.isfinite(noise_beta) and noise_beta >= 0):
@@ -236,6 +247,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.model = model
         self.num_candidates, self.top_k, self.optim_steps, self.horizon = num_candidates, top_k, optim_steps, horizon
         self.cost, self.proprio_weight, self.terminal_cycles = cost, proprio_weight, terminal_cycles
+        self.rest_weight = float(rest_weight)
         self.warm_start = warm_start
         self.noise_beta, self.keep_elites, self.shift_elites = float(noise_beta), float(keep_elites), shift_elites
         self.population_decay, self.plan_from = float(population_decay), plan_from
@@ -281,8 +293,8 @@ class LatentCEMPlanner(MPCPlannerBase):
         keys = {f"{name}_key": key for name, key in self.keys.items()}
         return dict(
             num_candidates=self.num_candidates, top_k=self.top_k, optim_steps=self.optim_steps, horizon=self.horizon,
-            cost=self.cost, proprio_weight=self.proprio_weight, terminal_cycles=self.terminal_cycles,
-            warm_start=self.warm_start, noise_beta=self.noise_beta, keep_elites=self.keep_elites,
+            cost=self.cost, proprio_weight=self.proprio_weight, rest_weight=self.rest_weight,
+            terminal_cycles=self.terminal_cycles, warm_start=self.warm_start, noise_beta=self.noise_beta, keep_elites=self.keep_elites,
             shift_elites=self.shift_elites, population_decay=self.population_decay, plan_from=self.plan_from,
             autocast_dtype=self.autocast_dtype, compile=self.compile, action_key=self.out_keys[0],
             context_key=self.context_key, **keys,
@@ -315,9 +327,29 @@ class LatentCEMPlanner(MPCPlannerBase):
         w = 2.0 ** torch.arange(h, dtype=torch.float32)
         return w / w.sum()
 
+    def feature_weights(self, shape: torch.Size) -> torch.Tensor | None:
+        """The cost's weight of each feature of a frame's ``z_v`` of ``shape`` (``(Dv,)``, a patch
+        model's ``(P + 1, Dv)``): ``rest_weight`` outside the object block, 1 in it; ``None`` when
+        every weight is 1.
+
+        Examples:
+            >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig
+            >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2)).eval()
+            >>> LatentCEMPlanner(wm, rest_weight=0.0).feature_weights(torch.Size([6])).tolist()
+            [0.0, 0.0, 0.0, 0.0, 1.0, 1.0]
+        """
+        if self.rest_weight == 1:
+            return None
+        w = torch.full(shape, self.rest_weight)
+        block = w[-1] if len(shape) > 1 else w  # a patch model's object token is its last
+        block[-self.model.config.object_dims :] = 1.0
+        return w
+
     def rollout_cost(self, pred_v, pred_p, goal_v, goal_p) -> torch.Tensor:
         """Cost ``(N,)`` of predicted latents ``(N, H, ...)`` against goal latents."""
-        c = (pred_v - goal_v.unsqueeze(1)).pow(2).flatten(2).mean(-1)  # (N, H)
+        d = (pred_v - goal_v.unsqueeze(1)).pow(2)
+        w = self.feature_weights(d.shape[2:])
+        c = (d if w is None else d * w.to(d)).flatten(2).mean(-1)  # (N, H)
         if self.proprio_weight and pred_p is not None:
             c = c + self.proprio_weight * (pred_p - goal_p.unsqueeze(1)).pow(2).mean(-1)
         return (c * self.step_weights().to(c)).sum(-1)

@@ -5,7 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sandwich_rl import JEPAWorldModel, LatentCEMPlanner, make_arm
+from sandwich_rl import JEPAWorldModel, LatentCEMPlanner, WorldModelConfig, make_arm
 from sandwich_rl.evaluation import EVAL_PRESETS, build_policy
 from sandwich_rl.planner import ICEM, colored_noise, plan_noise, population_sizes
 from tests.core.test_planner import GOAL, ToyLatentModel
@@ -134,6 +134,10 @@ def test_episodes_planned_together_with_icem_plan_as_each_alone():
     ({"shift_elites": True}, "shift_elites carries the kept elites into the next cycle: it needs keep_elites > 0"),
     ({"plan_from": "median"}, "plan_from must be one of ('mean', 'best')"),
     ({"population_decay": 0.8}, "population_decay must be a finite number >= 1"),
+    ({"rest_weight": -0.5}, "rest_weight must be a finite number >= 0 (1: the paper's cost), got -0.5"),
+    ({"rest_weight": math.nan}, "rest_weight must be a finite number >= 0"),
+    ({"rest_weight": 0.0}, "rest_weight weighs z_v outside its object block, and this model's latent has none "
+                           "(its config has object_dims = 0)"),
 ])
 def test_bad_search_settings_are_refused_naming_the_setting(setting, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
@@ -157,11 +161,32 @@ def test_a_planners_settings_build_it_again_with_every_option():
     another model (the batched player's) plans as the original was asked to."""
     import inspect
 
-    wm = JEPAWorldModel("tiny")
+    wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2))
     changed = dict(num_candidates=40, top_k=5, optim_steps=3, horizon=4, cost="staged", proprio_weight=2.0,
-                   terminal_cycles=2, warm_start=False, noise_beta=1.5, keep_elites=0.4, shift_elites=True,
+                   rest_weight=0.25, terminal_cycles=2, warm_start=False, noise_beta=1.5, keep_elites=0.4, shift_elites=True,
                    population_decay=1.25, plan_from="best", autocast_dtype=torch.bfloat16, compile=True,
                    action_key="act", pixels_key="px", proprio_key="pp", goal_pixels_key="gpx",
                    goal_proprio_key="gpp", context_key="ctx")
     assert set(changed) == set(inspect.signature(LatentCEMPlanner).parameters) - {"model", "seed"}
     assert LatentCEMPlanner(wm, **LatentCEMPlanner(wm, **changed).settings()).settings() == changed
+
+
+@pytest.mark.parametrize("preset, frame", [("tiny", (32,)), ("tiny-cube", (5, 32))])
+def test_rest_weight_prices_the_object_block_alone_at_zero_and_is_the_papers_cost_at_one(preset, frame):
+    """A one-token model's block is its last features; a patch model's, its object token's last
+    ones. At 0 the cost is the block's squared error over all of z_v's features (its own price
+    unchanged); at 1 the paper's cost bit for bit; between, the rest at that weight."""
+    wm = JEPAWorldModel.for_config(WorldModelConfig.preset(preset, object_dims=3, visual_dim=32)).eval()
+    g = torch.Generator().manual_seed(0)
+    pred, goal = torch.randn(6, 5, *frame, generator=g), torch.randn(*frame, generator=g)
+    d = (pred - goal.unsqueeze(0).unsqueeze(1)).pow(2)[:, -1]  # the terminal step's
+    block = d[..., -1, -3:] if len(frame) > 1 else d[..., -3:]
+    plain = LatentCEMPlanner(wm, cost="terminal")
+    torch.testing.assert_close(plain.rollout_cost(pred, None, goal[None], None), d.flatten(1).mean(-1), rtol=0, atol=0)
+    torch.testing.assert_close(LatentCEMPlanner(wm, cost="terminal", rest_weight=1.0).rollout_cost(pred, None, goal[None], None),
+                               plain.rollout_cost(pred, None, goal[None], None), rtol=0, atol=0)
+    alone = LatentCEMPlanner(wm, cost="terminal", rest_weight=0.0).rollout_cost(pred, None, goal[None], None)
+    torch.testing.assert_close(alone, block.sum(-1) / d[0].numel())
+    half = LatentCEMPlanner(wm, cost="terminal", rest_weight=0.5).rollout_cost(pred, None, goal[None], None)
+    rest = d.flatten(1).sum(-1) - block.sum(-1)
+    torch.testing.assert_close(half, (block.sum(-1) + 0.5 * rest) / d[0].numel())

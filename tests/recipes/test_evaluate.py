@@ -151,6 +151,11 @@ def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_pa
         evaluate(monkeypatch, *base)
     with pytest.raises(SystemExit, match="--planning"):
         evaluate(monkeypatch, *base[:-1], tmp_path / "typo", "--planning", '{"proprio_wieght": 7.0}')
+    # an option the checkpoint cannot take is refused before any cell runs, naming the checkpoint
+    with pytest.raises(SystemExit, match=r'--planning \{"rest_weight": 0\} on .*pusht: rest_weight weighs z_v outside '
+                                         r"its object block, and this model's latent has none"):
+        evaluate(monkeypatch, *base[:-1], tmp_path / "no_block", "--planning", '{"rest_weight": 0}')
+    assert not (tmp_path / "no_block" / "records").exists()
 
 
 def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypatch, tmp_path, checkpoints, cpu_reports):

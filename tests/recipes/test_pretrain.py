@@ -257,6 +257,18 @@ def test_patch_token_model_pretrains_from_a_cube_buffer(monkeypatch, tmp_path):
     with pytest.raises(SystemExit, match="mlp_dim"):  # any other field than the ones adding the token is refused
         run(monkeypatch, "pretrain.py", *common, "--config-override", json.dumps({**json.loads(token), "mlp_dim": 64}),
             "--init-from", tmp_path / "ckpt", "--run-dir", tmp_path / "run_bad", "--out", tmp_path / "ckpt_bad")
+    # the token's MLP is then fitted on the collection's block transitions alone, as the push models' are:
+    # every other weight stays, the MLP's held-out loss falls
+    run(monkeypatch, "fit_dynamics.py", "--checkpoint", tmp_path / "ckpt_obj", "--data", data, "--steps", 30,
+        "--batch-size", 8, "--lr", "3e-3", "--val-every", 10, "--ckpt-every", 10, "--threads", 1,
+        "--run-dir", tmp_path / "run_fit", "--out", tmp_path / "ckpt_fit")
+    fitted = JEPAWorldModel.from_checkpoint(tmp_path / "ckpt_fit").state_dict()
+    assert all(torch.equal(v, fitted[k]) for k, v in after.items() if "object_dynamics" not in k)
+    mlp = [k for k in after if "object_dynamics" in k]
+    assert mlp and not all(torch.equal(after[k], fitted[k]) for k in mlp)
+    val = [json.loads(line)["val_object"] for line in (tmp_path / "run_fit" / "log.jsonl").read_text().splitlines()
+           if "val_object" in line]
+    assert len(val) == 3 and val[-1] < val[0]
 
 
 def test_diagnose_planning_compares_cem_with_the_expert(monkeypatch, tmp_path, capsys):
