@@ -59,6 +59,24 @@ SUCCESS_RADIUS = CubeEnv.success_radius  # m
 # the features of cube_features, by position
 EFFECTOR, CUBE = slice(12, 15), slice(19, 22)
 NUM_FEATURES = 29
+# --features grasp: what a cube model's object token holds (envs.cube:grasp_features): the effector's
+# position, the gripper's opening, the cube's position; the other features held at 0
+GRASP = (12, 13, 14, 17, 19, 20, 21)
+KEPT: tuple[int, ...] | None = None  # the features the reference sees (None: all), set by --features
+
+
+def kept(feats: torch.Tensor) -> torch.Tensor:
+    """``feats`` with the features outside :data:`KEPT` set to 0 (all kept while it is ``None``).
+
+    Examples:
+        >>> kept(torch.ones(NUM_FEATURES)).sum().item()  # every feature kept by default
+        29.0
+    """
+    if KEPT is None:
+        return feats
+    mask = torch.zeros(feats.shape[-1], dtype=feats.dtype)
+    mask[list(KEPT)] = 1
+    return feats * mask
 
 
 def cube_features(state: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
@@ -88,13 +106,13 @@ def cube_features(state: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
 
 
 def cube_row_features(rows) -> torch.Tensor:
-    """:func:`cube_features` of a collected cube buffer's rows."""
-    return cube_features(rows["state"], rows["proprio"])
+    """:func:`cube_features` of a collected cube buffer's rows (those :data:`KEPT`)."""
+    return kept(cube_features(rows["state"], rows["proprio"]))
 
 
 def env_features(env) -> torch.Tensor:
-    """:func:`cube_features` of a ``CubeEnv``'s current state ``(29,)``."""
-    return cube_features(torch.as_tensor(env.get_state()), torch.as_tensor(env.proprio()))
+    """:func:`cube_features` of a ``CubeEnv``'s current state ``(29,)`` (those :data:`KEPT`)."""
+    return kept(cube_features(torch.as_tensor(env.get_state()), torch.as_tensor(env.proprio())))
 
 
 def positions(feats: torch.Tensor, part: slice = CUBE) -> torch.Tensor:
@@ -264,12 +282,24 @@ def main(argv=None):
                         help="the planner's search in LatentCEMPlanner's keywords (default {}: the paper's CEM), e.g. "
                              "'{\"noise_beta\": 2, \"keep_elites\": 0.3, \"shift_elites\": true, \"plan_from\": "
                              "\"best\"}'; several: one run each (as oracle_planning --search)")
+    parser.add_argument("--features", choices=["all", "grasp"], default="all",
+                        help="the state the reference sees: all 29 features, or the 7 a cube model's object token "
+                             "holds (the effector's position, the gripper's opening, the cube's position)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the measurements and the per-episode outcomes here "
                         "(rewritten after every episode)")
     parser.add_argument("--resume", action="store_true",
                         help="--json holds runs of this command: keep its finished runs and episodes, play the rest")
     args = parser.parse_args(argv)
+    global KEPT
+    KEPT = GRASP if args.features == "grasp" else None
+    try:
+        _run(parser, args)
+    finally:
+        KEPT = None  # the module's functions see every feature again
+
+
+def _run(parser, args):
     searches = parsed_searches(parser, args.search)
     sweep = SweepFile(args.json, args, RESUMABLE, key_of=lambda run: run_key(run.get("search", {}), run["effector_weight"]))
     torch.set_num_threads(1)

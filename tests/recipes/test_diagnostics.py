@@ -627,6 +627,20 @@ def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_ex
         main(args + ["--resume"])
     with pytest.raises(SystemExit, match=r"--resume: .* was written with other settings: cycles 1 there, 2 here"):
         main(args[:-4] + ["--cycles", "2", "--json", str(result), "--resume"])
+    # --features grasp: the reference sees what a cube model's object token holds, the rest held at 0
+    import scripts.diagnostics.cube_reference as reference
+    from sandwich_rl.data import read_rows
+
+    load_rows = lambda path: read_rows(load_buffer(path), ["state", "proprio"])  # noqa: E731
+    seen = []
+    fit = reference.fit_state_dynamics
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(reference, "fit_state_dynamics",
+                   lambda *a, features, **k: seen.append(features(load_rows(out))) or fit(*a, features=features, **k))
+        main(args[:-2] + ["--features", "grasp", "--json", str(tmp_path / "grasp.json")])
+    assert seen[0].abs().sum(0).nonzero().flatten().tolist() == [12, 13, 14, 17, 19, 20, 21]
+    assert json.loads((tmp_path / "grasp.json").read_text())["args"]["features"] == "grasp"
+    assert reference.KEPT is None  # every feature again after the run
 
 
 def test_ladder_paired_count_never_prints_a_p_that_reads_as_zero():
