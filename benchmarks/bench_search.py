@@ -37,6 +37,7 @@ SEARCHES = {
     "iCEM, population 400 shrinking by 1.25": {**ICEM, "num_candidates": 400},
     "iCEM pieces at 25 iterations": {**ICEM, "population_decay": 1.0, "optim_steps": 25},
     "iCEM, 25 iterations, population 200 shrinking by 1.25": {**ICEM, "optim_steps": 25},
+    "iCEM, 25 iterations, population 300 shrinking by 1.25": {**ICEM, "num_candidates": 300, "optim_steps": 25},
 }
 
 
