@@ -95,7 +95,7 @@ from envs.push import SHAPES, STATE_DIM, PushEnv  # noqa: E402
 from envs.registry import get_task, list_tasks, resolve  # noqa: E402
 from sandwich_rl.cli import at_least  # noqa: E402
 from sandwich_rl.data import PROGRESS_FILE  # noqa: E402
-from sandwich_rl.locking import command_lock  # noqa: E402
+from sandwich_rl.locking import command_lock, replace_file  # noqa: E402
 from sandwich_rl.policy import episode_seed  # noqa: E402
 
 log = logging.getLogger("collect")
@@ -348,9 +348,7 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
             if len(rb):
                 rb.dumps(paths[split])
         # progress is written last and atomically: it only ever names fully dumped trajectories
-        tmp = progress_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"config": config, "completed": n_done}))
-        tmp.replace(progress_path)
+        replace_file(progress_path, json.dumps({"config": config, "completed": n_done}))
 
     need = (args.episodes - completed) * rows_per_traj * row_bytes(envs[0], args.image_size, play is not None)
     check_disk(args.out, need, args.episodes - completed)

@@ -51,7 +51,7 @@ from sandwich_rl.cli import at_least  # noqa: E402
 from sandwich_rl.data import load_buffer  # noqa: E402
 from envs.benchmark import run_cell  # noqa: E402
 from sandwich_rl.evaluation import EVAL_PRESETS, RecordStore  # noqa: E402
-from sandwich_rl.locking import command_lock  # noqa: E402
+from sandwich_rl.locking import command_lock, replace_file  # noqa: E402
 from sandwich_rl.offline import (  # noqa: E402
     PARAMS_FILE, PROVENANCE_FILE, fit_arm, load_arm_parameters, read_provenance, save_arm_parameters, score_arm,
 )
@@ -129,9 +129,7 @@ def scored(prov: dict, fit: Path, wm, buffer, frozen_scores: dict) -> dict:
     arm = make_arm(prov["arm"], wm)
     load_arm_parameters(arm, fit)
     score = {"arm": score_arm(arm, buffer, episodes, history=history), "frozen": frozen_scores[episodes]}
-    tmp = file.with_suffix(".tmp")
-    tmp.write_text(json.dumps(score, indent=2))
-    tmp.replace(file)
+    replace_file(file, json.dumps(score, indent=2))
     return {**prov, "score": score}
 
 

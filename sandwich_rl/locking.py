@@ -25,7 +25,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["LOCK_FILE", "MIN_FREE_MB_ENV", "RunDirectoryError", "RunLock", "RunLockedError",
-           "check_run_directory", "command_lock"]
+           "check_run_directory", "command_lock", "replace_file"]
 
 LOCK_FILE = ".lock"
 _PARTIAL_GRACE_S = 30.0  # a lock file still empty or half-written this long after its creation is stale
@@ -33,6 +33,30 @@ _PARTIAL_GRACE_S = 30.0  # a lock file still empty or half-written this long aft
 
 MIN_FREE_MB_ENV = "SANDWICH_RL_MIN_FREE_MB"  # overrides every command's free-space floor
 _DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
+
+
+def replace_file(path: str | Path, text: str) -> Path:
+    """Writes ``text`` to ``path`` through ``PATH.tmp`` beside it, fsync'd, then renamed over
+    ``path``: a kill at any moment leaves the previous file whole or the new one, never a part.
+
+    The progress files, scores and sweep files that a resumed command reads back are written so.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "progress.json"
+        >>> replace_file(path, '{"completed": 3}').read_text()
+        '{"completed": 3}'
+        >>> sorted(p.name for p in path.parent.iterdir())
+        ['progress.json']
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+    return path
 
 
 class RunLockedError(RuntimeError):

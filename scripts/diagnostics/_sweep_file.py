@@ -29,6 +29,8 @@ import json
 from pathlib import Path
 from typing import Callable
 
+from sandwich_rl.locking import replace_file
+
 __all__ = ["SweepFile", "run_key", "write_json"]
 
 
@@ -47,9 +49,7 @@ def write_json(path: Path, payload: dict) -> None:
     """``payload`` as indented JSON at ``path``, through a temporary file, so a kill mid-write
     leaves the previous file whole."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload, indent=1) + "\n")
-    tmp.replace(path)
+    replace_file(path, json.dumps(payload, indent=1) + "\n")
 
 
 class SweepFile:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from sandwich_rl.evaluation import RecordStore, record_line
+from sandwich_rl.locking import replace_file
 
 
 def pack(root: Path) -> int:
@@ -34,12 +35,7 @@ def pack(root: Path) -> int:
         cond, arm, seed = cell_dir.parent.parent.name, cell_dir.parent.name, int(cell_dir.name[len("seed"):])
         records = store.cell(cond, arm, seed)  # legacy files and any packed lines, by episode
         file = store.cell_file(cond, arm, seed)
-        tmp = file.with_name(file.name + ".tmp")
-        with open(tmp, "w") as f:
-            f.writelines(json.dumps(records[e]) + "\n" for e in sorted(records))
-            f.flush()
-            os.fsync(f.fileno())
-        tmp.replace(file)
+        replace_file(file, "".join(json.dumps(records[e]) + "\n" for e in sorted(records)))
         files = sorted(cell_dir.glob("ep*.json"))
         for p in files:
             p.unlink()
@@ -72,10 +68,9 @@ def compact(root: Path) -> int:
             continue
         if not all(_same_in_float32(a, b) for a, b in zip(records, [json.loads(line) for line in text.splitlines()])):
             raise SystemExit(f"{file}: a value would change beyond float32 precision")
-        tmp = file.with_name(file.name + ".tmp")
-        tmp.write_text(text)
-        saved += file.stat().st_size - tmp.stat().st_size
-        tmp.replace(file)
+        old = file.stat().st_size
+        replace_file(file, text)
+        saved += old - file.stat().st_size
     return saved
 
 

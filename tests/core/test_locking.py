@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from sandwich_rl.locking import LOCK_FILE, MIN_FREE_MB_ENV, RunLock, RunLockedError, _start_time, command_lock
+from sandwich_rl.locking import LOCK_FILE, MIN_FREE_MB_ENV, RunLock, RunLockedError, _start_time, command_lock, replace_file
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
@@ -365,3 +365,31 @@ def test_a_pid_that_now_belongs_to_an_older_process_is_reclaimed_even_for_pid_1(
     _write_lock(tmp_path, pid=0)
     with pytest.raises(RunLockedError, match="in use by pid 0"):  # names no process: cannot tell
         RunLock(tmp_path).acquire()
+
+
+def test_replace_file_writes_the_text_whole_through_a_synced_temporary(tmp_path, monkeypatch):
+    path = tmp_path / "progress.json"
+    path.write_text("old")
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(Path(f"/proc/self/fd/{fd}").resolve().name),
+                                                 real_fsync(fd)))
+    assert replace_file(path, "new ✓") == path
+    assert path.read_text() == "new ✓"
+    assert synced == ["progress.json.tmp"]  # the temporary, before the rename
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["progress.json"]
+    replace_file(str(tmp_path / "other.json"), "")
+    assert (tmp_path / "other.json").read_text() == ""
+
+
+def test_a_write_killed_before_its_rename_leaves_the_previous_file_whole(tmp_path, monkeypatch):
+    path = tmp_path / "sweep.json"
+    path.write_text('{"runs": [1, 2]}')
+
+    def disk_full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        replace_file(path, '{"runs": [1, 2, 3]}')
+    assert path.read_text() == '{"runs": [1, 2]}'
