@@ -57,7 +57,8 @@ TESTS = {  # module → the fast tests that exercise it
     "batched": ["tests/core/test_batched.py"],
     "policy": ["tests/core/test_policy.py", "tests/core/test_batched.py"],
     "data": ["tests/core/test_data.py"],
-    "evaluation": ["tests/core/test_evaluation.py", "tests/core/test_batched.py", "tests/core/test_policy.py"],
+    "evaluation": ["tests/core/test_evaluation.py", "tests/core/test_batched.py", "tests/core/test_policy.py",
+                   "tests/recipes/test_evaluate.py::test_a_filmed_episode_shows_the_imagined_path_and_records_what_an_unfilmed_one_does"],
     "offline": ["tests/core/test_offline.py"],
     "patch_model": ["tests/core/test_patch_model.py"],
 }
@@ -84,6 +85,20 @@ def in_scope(name: str, scope: list[str]) -> bool:
     drop = [p[1:] for p in scope if p.startswith("!")]
     return ((not keep or any(fnmatch.fnmatch(name, p) for p in keep))
             and not any(fnmatch.fnmatch(name, p) for p in drop))
+
+
+# Appended to the scratch copy's tests/conftest.py. mutmut runs the selected tests once unmutated
+# in its own process before it forks a worker per mutant; a test there that renders with MuJoCo's
+# EGL leaves the parent in a state its forked workers hang on, so every mutant those tests reach
+# timed out and was decided, one slow fresh interpreter each. The stats run (a process of its own)
+# has already shown the tests pass unmutated, so that run skips them and the parent renders nothing.
+CLEAN_RUN_HOOK = """
+
+def pytest_collection_modifyitems(items):  # mutation_scores: mutmut's unmutated run in its parent
+    if os.environ.get("MUTANT_UNDER_TEST") == "":
+        for item in items:
+            item.add_marker(pytest.mark.skip(reason="mutmut's clean run: shown passing by its stats run"))
+"""
 
 
 def score(module: str, children: int, timeout_multiplier: float = 5.0, workdir: Path | None = None) -> Counter:
@@ -113,6 +128,10 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
                     f'pytest_add_cli_args_test_selection = [{tests}]\n'
                     f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts"]\n'
                     f'timeout_multiplier = {timeout_multiplier}\n')
+    for conftest in (scratch / "tests" / "conftest.py", scratch / "mutants" / "tests" / "conftest.py"):
+        if conftest.is_file() and CLEAN_RUN_HOOK not in conftest.read_text():
+            with open(conftest, "a") as f:
+                f.write(CLEAN_RUN_HOOK)
     # One torch thread: mutmut forks each mutant's worker from a process whose OpenMP pool is
     # running, and a forked child that enters a parallel region can deadlock. Such a hang ran to
     # the time limit and counted as a kill: a mutant that survives was scored as killed.

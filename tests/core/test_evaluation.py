@@ -86,9 +86,15 @@ def test_the_code_version_names_the_commit_or_only_the_package_without_git(monke
         def __init__(self, out):
             self.stdout = out
 
+    calls = []
     answers = iter([Done("abc1234\n"), Done(" M sandwich_rl/x.py\n")])
-    monkeypatch.setattr(evaluation.subprocess, "run", lambda cmd, **kw: next(answers))
+    monkeypatch.setattr(evaluation.subprocess, "run", lambda cmd, **kw: calls.append((cmd, kw)) or next(answers))
     assert code_version() == f"{__version__}+abc1234.dirty"
+    root = Path(evaluation.__file__).resolve().parents[1]  # git asked of the package's checkout, text captured
+    assert calls == [(["git", "rev-parse", "--short", "HEAD"], {"cwd": root, "capture_output": True, "text": True,
+                                                                 "check": True}),
+                     (["git", "status", "--porcelain", "--untracked-files=no"],
+                      {"cwd": root, "capture_output": True, "text": True})]
     answers = iter([Done("abc1234\n"), Done("")])
     assert code_version() == f"{__version__}+abc1234"
 
@@ -135,6 +141,23 @@ def test_a_write_cuts_a_torn_line_and_is_fsynced_before_it_returns(tmp_path, mon
     assert [json.loads(line)["episode"] for line in file.read_text().splitlines()] == [0, 1]
     store.write({**rec, "episode": 2})  # a whole file: nothing cut
     assert [r["episode"] for r in store.load()] == [0, 1, 2] and len(synced) == 3
+
+
+def test_a_line_that_does_not_parse_is_left_out_wherever_it_is(tmp_path):
+    file = tmp_path / "seed0.jsonl"  # two runs appended to it, the first killed mid-line by an older writer
+    file.write_text('{"episode": 0}\n{"episode": 1, "v": "to\n{"episode": 1}\n{"episode": 2}\n')
+    assert [r["episode"] for r in RecordStore.read_cell(file)] == [0, 1, 2]
+
+
+def test_an_archived_cell_is_found_and_stray_files_beside_cells_are_not_cells(tmp_path):
+    store = RecordStore(tmp_path)
+    store.write({"condition": "pusht/none", "arm": "frozen", "seed": 0, "episode": 0, "v": "plain"})
+    cell = store.cell_file("pusht/none", "frozen", 3)  # archived by pack_records --archive, its .jsonl removed
+    RecordStore.archive_file(cell).write_bytes(gzip.compress(b'{"episode": 0, "v": "archived"}\n'))
+    (cell.parent / "seed7.jsonl.tmp").write_text('{"episode": 0, "v": "half-packed"}\n')  # a pack killed mid-way
+    (cell.parent / "seed9.notes").write_text("not a cell")
+    assert store._cells() == [("pusht__none", "frozen", 0), ("pusht__none", "frozen", 3)]
+    assert [r["v"] for r in store.load()] == ["plain", "archived"]
 
 
 def test_cells_merge_legacy_packed_and_archived_records_in_episode_order(tmp_path):
