@@ -126,7 +126,7 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
         with open(scratch / "pyproject.toml", "a") as f:
             f.write(f'\n[tool.mutmut]\nsource_paths = ["sandwich_rl/"]\ndo_not_mutate = [{", ".join(others)}]\n'
                     f'pytest_add_cli_args_test_selection = [{tests}]\n'
-                    f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts"]\n'
+                    f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts", "docs"]\n'
                     f'timeout_multiplier = {timeout_multiplier}\n')
     for conftest in (scratch / "tests" / "conftest.py", scratch / "mutants" / "tests" / "conftest.py"):
         if conftest.is_file() and CLEAN_RUN_HOOK not in conftest.read_text():

@@ -4,14 +4,19 @@ import json
 import math
 import re
 import subprocess
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import torch
+from torchrl.data import Bounded, Unbounded
+from torchrl.envs import InitTracker, TransformedEnv
 
 from sandwich_rl import evaluation
 from sandwich_rl.evaluation import (EVAL_PRESETS, RECORD_FIELDS, EvalSettings, RecordStore, build_policy,
-                                    code_version, episode_record, record_line)
+                                    code_version, episode_record, record_line, run_episode)
+from tests.core.mock_env import MockGoalEnv
 
 
 def test_settings_refuse_unknown_dtypes_and_schedules_word_for_word():
@@ -41,9 +46,11 @@ def test_the_paper_protocol_is_the_default_and_the_presets_are_its_sizes():
     assert RECORD_FIELDS[-1] == "machine" and len(set(RECORD_FIELDS)) == len(RECORD_FIELDS) == 23
 
 
-def test_auto_resolves_to_the_devices_dtype_and_an_explicit_one_is_kept(cpu_reports):
+def test_auto_resolves_to_the_devices_dtype_and_an_explicit_one_is_kept(cpu_reports, caplog):
     cpu_reports("AVX512", amx=True)
-    assert EVAL_PRESETS["cpu"].resolve().planning_dtype == "bfloat16"
+    with caplog.at_level("INFO", logger="sandwich_rl.hardware"):
+        assert EVAL_PRESETS["cpu"].resolve().planning_dtype == "bfloat16"
+    assert caplog.messages[-1].startswith("planning in bfloat16: ")
     cpu_reports("AVX2")
     resolved = EVAL_PRESETS["cpu"].resolve()
     assert resolved.planning_dtype == "float32" and resolved.episodes == 10  # the rest unchanged
@@ -219,43 +226,51 @@ def test_the_policy_plans_with_the_presets_cem_the_tasks_cost_and_the_grids_over
     assert (planner.num_candidates, planner.top_k, planner.optim_steps, planner.horizon) == (12, 3, 2, 3)
     assert planner.cost == "all" and planner.autocast_dtype is torch.bfloat16 and policy.seed == 7
     assert policy.adapter.reset_mode == "never" and policy.adapter.update is False
+    searched = build_policy(arm, replace(EVAL_PRESETS["smoke"], num_candidates=9, planning_compile=True), seed=0)
+    assert searched.planner.num_candidates == 9 and searched.planner.compile is True  # the settings' own CEM
+    assert build_policy(arm, EVAL_PRESETS["smoke"], seed=0).planner.compile is False
+
+
+class ReachEnv(MockGoalEnv):
+    """The mock env with the benchmark's task keys: success within ``radius`` of the goal, ending
+    the episode there unless told otherwise (as the benchmark's envs are built)."""
+
+    def __init__(self, radius, terminate_on_success=True, excluded_starts=None):
+        super().__init__()
+        self.radius, self.terminate_on_success, self.excluded_starts = radius, terminate_on_success, excluded_starts
+        for key, shape in (("state", (2,)), ("goal_state", (2,)), ("distance", (1,))):
+            self.observation_spec[key] = Unbounded(shape)
+        self.observation_spec["success"] = Bounded(0, 1, (1,), dtype=torch.bool)
+        if excluded_starts is not None:  # the cube's count of redrawn starts
+            self.observation_spec["excluded_starts"] = Unbounded((1,), dtype=torch.int64)
+
+    def _obs(self):
+        d = (self.pos - self.goal).norm().reshape(1)
+        out = {**super()._obs(), "state": self.pos.clone(), "goal_state": self.goal.clone(), "distance": d,
+               "success": d < self.radius}
+        if self.excluded_starts is not None:
+            out["excluded_starts"] = torch.tensor([self.excluded_starts])
+        return out
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict)
+        if self.terminate_on_success:
+            out["done"] = out["terminated"] = out["success"].clone()
+        return out
+
+
+def _frozen_tiny():
+    from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
+
+    return make_arm("frozen", JEPAWorldModel(WorldModelConfig.preset("tiny")).eval())
 
 
 def test_an_episode_is_seeded_whole_ends_at_its_first_success_and_films_nothing_by_default():
     """``run_episode`` seeds the env, the global RNG and the planner with the episode's seed, ends at
     the first success unless ``early_stop`` is off (then it plays every cycle), and records the
     start, each cycle's state and the plan costs; it leaves the policy not imagining."""
-    from dataclasses import replace
-
-    from torchrl.data import Bounded, Unbounded
-    from torchrl.envs import InitTracker, TransformedEnv
-
-    from sandwich_rl import JEPAWorldModel, WorldModelConfig, make_arm
-    from sandwich_rl.evaluation import run_episode
-    from tests.core.mock_env import MockGoalEnv
-
-    class ReachEnv(MockGoalEnv):
-        def __init__(self, radius, terminate_on_success=True):  # as the benchmark's envs are built
-            super().__init__()
-            self.radius, self.terminate_on_success = radius, terminate_on_success
-            for key, shape in (("state", (2,)), ("goal_state", (2,)), ("distance", (1,))):
-                self.observation_spec[key] = Unbounded(shape)
-            self.observation_spec["success"] = Bounded(0, 1, (1,), dtype=torch.bool)
-
-        def _obs(self):
-            d = (self.pos - self.goal).norm().reshape(1)
-            return {**super()._obs(), "state": self.pos.clone(), "goal_state": self.goal.clone(), "distance": d,
-                    "success": d < self.radius}
-
-        def _step(self, tensordict):
-            out = super()._step(tensordict)
-            if self.terminate_on_success:
-                out["done"] = out["terminated"] = out["success"].clone()
-            return out
-
-    arm = make_arm("frozen", JEPAWorldModel(WorldModelConfig.preset("tiny")).eval())
     settings = replace(EVAL_PRESETS["smoke"], cycles=2, num_candidates=8, top_k=2, optim_steps=1)
-    policy = build_policy(arm, settings, seed=0)
+    policy = build_policy(_frozen_tiny(), settings, seed=0)
     reached = run_episode(TransformedEnv(ReachEnv(10.0), InitTracker()), policy, 5, settings)
     assert torch.initial_seed() == 5 and policy.planner.generator.initial_seed() == 5 and policy.imagine is False
     assert reached["success"] is True and reached["cycles_used"] == 1 and len(reached["states"]) == 2
@@ -271,3 +286,65 @@ def test_an_episode_is_seeded_whole_ends_at_its_first_success_and_films_nothing_
     assert never["start_state"] == reached["start_state"] == never["states"][0]
     assert never["final_distance"] == pytest.approx(float(torch.tensor(never["states"][-1]).sub(
         torch.tensor([0.5, -0.5])).norm()), rel=1e-5)
+
+
+def test_without_early_stop_an_episode_plays_every_cycle_even_where_success_ends_the_env():
+    settings = replace(EVAL_PRESETS["smoke"], cycles=2, num_candidates=8, top_k=2, optim_steps=1, early_stop=False)
+    policy = build_policy(_frozen_tiny(), settings, seed=0)
+    record = run_episode(TransformedEnv(ReachEnv(10.0), InitTracker()), policy, 5, settings)
+    assert record["success"] is True and record["cycles_used"] == 1 and len(record["states"]) == 3
+
+
+def test_an_episode_records_its_own_skips_its_wall_time_and_the_starts_its_env_redrew():
+    settings = replace(EVAL_PRESETS["smoke"], cycles=2, num_candidates=8, top_k=2, optim_steps=1)
+    policy = build_policy(_frozen_tiny(), settings, seed=0)
+    policy.adapter.skipped_steps = 4  # skipped in earlier episodes of this policy
+    start = time.perf_counter()
+    record = run_episode(TransformedEnv(ReachEnv(0.0, excluded_starts=3), InitTracker()), policy, 5, settings)
+    assert 0 < record["wall_time"] <= time.perf_counter() - start
+    assert record["skipped_steps"] == 0 and record["excluded_starts"] == 3 and len(record["plan_cost"]) == 2
+
+
+def test_a_filmed_episode_imagines_along_its_plan_and_films_with_the_envs_proprio_pixels(tmp_path, monkeypatch):
+    import sandwich_rl.video as video
+
+    class PixelEnv(ReachEnv):
+        def proprio_pixels(self, proprio):
+            return proprio[..., :2]
+
+        def _step(self, tensordict):
+            imagining.append(policy.imagine)  # what the policy did while it planned this block
+            return super()._step(tensordict)
+
+    class BarePixelEnv(PixelEnv):  # an env that marks its own episode starts, played without transforms
+        def __init__(self, radius):
+            super().__init__(radius)
+            self.observation_spec["is_init"] = Bounded(0, 1, (1,), dtype=torch.bool)
+
+        def _reset(self, tensordict=None):
+            return super()._reset(tensordict).set("is_init", torch.ones(1, dtype=torch.bool))
+
+        def _step(self, tensordict):
+            return super()._step(tensordict).set("is_init", torch.zeros(1, dtype=torch.bool))
+
+    class PlainEnv(ReachEnv):
+        def _step(self, tensordict):
+            imagining.append(policy.imagine)
+            return super()._step(tensordict)
+
+    imagining, filmed = [], []
+    monkeypatch.setattr(video, "episode_frames",
+                        lambda rollout, title, to_pixels=None: filmed.append((title, to_pixels)) or ["frames"])
+    monkeypatch.setattr(video, "write_gif", lambda path, frames: filmed.append((path, frames)))
+    settings = replace(EVAL_PRESETS["smoke"], cycles=2, num_candidates=8, top_k=2, optim_steps=1)
+    policy = build_policy(_frozen_tiny(), settings, seed=0)
+    for env in (TransformedEnv(PixelEnv(0.0), InitTracker()), BarePixelEnv(0.0)):  # wrapped, as the benchmark's, or bare
+        base = getattr(env, "base_env", env)
+        filmed.clear(), imagining.clear()
+        record = run_episode(env, policy, 5, settings, video=tmp_path / "ep.gif", title="frozen, seed 5")
+        assert imagining == [True, True] and policy.imagine is False
+        assert filmed == [("frozen, seed 5", base.proprio_pixels), (tmp_path / "ep.gif", ["frames"])]
+        assert record["cycles_used"] == 2
+    imagining.clear()
+    run_episode(TransformedEnv(PlainEnv(0.0), InitTracker()), policy, 5, settings, video=tmp_path / "plain.gif")
+    assert imagining == [False, False]  # an env that cannot draw proprio: filmed without the imagined path
