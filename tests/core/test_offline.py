@@ -470,3 +470,78 @@ def test_steps_on_a_non_finite_loss_are_skipped_counted_and_warned_of_word_for_w
     messages = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "sandwich_rl.offline"]
     assert messages[-2:] == [("INFO", f"epoch 1: train nan, val {result.val_errors[1]:.5f}"),
                              ("WARNING", "4 offline steps skipped for a non-finite loss or gradient")]
+
+
+def test_two_trajectories_split_into_one_to_fit_and_one_to_validate():
+    split = split_trajectories(torch.tensor([4, 4, 4, 9, 9]), val_fraction=0.5, seed=0)
+    assert sorted(split.fit_episodes + split.val_episodes) == [4, 9] and len(split.val_episodes) == 1
+
+
+def test_exactly_one_window_of_history_plus_one_rows_is_found():
+    from sandwich_rl.offline import _windows_of
+
+    rb = in_memory(trajectories(1, 3, NOMINAL_GAIN, seed=0))
+    meta = rb.storage.get(torch.arange(3)).select("episode", "step")
+    assert _windows_of(rb, torch.arange(3), meta, ["pixels"], history=2)[1].tolist() == [0]
+
+
+def test_the_target_variance_is_each_features_population_variance_averaged():
+    from sandwich_rl.offline import _mean_variance
+
+    features = torch.tensor([[0.0, 10.0, 5.0], [2.0, 16.0, 5.0]], dtype=torch.float64)  # per feature: 1, 9, 0
+    assert _mean_variance(features) == pytest.approx(10 / 3)
+
+
+def _fit_settings():
+    wm = JEPAWorldModel("tiny").eval()
+    return wm, in_memory(trajectories(6, 6, NOMINAL_GAIN, seed=0))
+
+
+def test_a_fit_takes_a_context_of_one_frame_a_transition_budget_and_a_model_without_proprio():
+    from sandwich_rl import WorldModelConfig
+
+    wm, rb = _fit_settings()
+    one = fit_arm(make_arm("sandwich", wm), rb, history=1, epochs=1, batch_size=4, progress=False)
+    assert one.settings["history"] == 1 and one.num_fit_windows == 5 * len(one.split.fit_episodes)
+    budget = fit_arm(make_arm("sandwich", wm), rb, epochs=1, batch_size=4, max_transitions=5, progress=False)
+    episodes = rb.storage.get(torch.arange(len(rb)))["episode"]
+    assert budget.split == split_trajectories(episodes, val_fraction=0.2, seed=0, max_transitions=5)
+    assert budget.split.fit_transitions == 5 and budget.num_fit_windows == 3
+    blind = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).eval()
+    pixels_only = in_memory(trajectories(6, 6, NOMINAL_GAIN, seed=0).exclude("proprio"))
+    assert fit_arm(make_arm("sandwich", blind), pixels_only, epochs=1, batch_size=4, progress=False).epochs_run == 1
+
+
+def test_a_fit_needs_windows_on_both_sides_and_one_each_is_enough():
+    wm, _ = _fit_settings()
+    rows = trajectories(6, 6, NOMINAL_GAIN, seed=0)
+    split = split_trajectories(rows["episode"], val_fraction=0.2, seed=0)
+    val = torch.isin(rows["episode"], torch.tensor(split.val_episodes))
+    short_val = rows[~val | (rows["step"] < 3)]  # validation trajectories of 3 rows: no window of 4
+    with pytest.raises(ValueError, match=r"^no window of 4 consecutive frames in the fit or validation trajectories$"):
+        fit_arm(make_arm("sandwich", wm), in_memory(short_val), epochs=1, progress=False)
+    one_each = rows[rows["step"] < 4]  # 4 rows a trajectory: one window each
+    tight = fit_arm(make_arm("sandwich", wm), in_memory(one_each), val_fraction=0.5, epochs=1, max_transitions=0,
+                    progress=False)
+    assert (tight.num_fit_windows, tight.num_val_windows) == (1, 3)
+    one_val = rows[val & (rows["step"] < 4) | ~val]
+    assert fit_arm(make_arm("sandwich", wm), in_memory(one_val), epochs=1, progress=False).num_val_windows == 1
+
+
+def test_a_fit_draws_its_batches_from_its_seed_alone():
+    wm, rb = _fit_settings()
+    fitted = []
+    for global_seed in (1, 2):
+        torch.manual_seed(global_seed)
+        arm = make_arm("sandwich", wm)
+        fit_arm(arm, rb, epochs=2, batch_size=4, progress=False)
+        fitted.append({k: v.clone() for k, v in arm.state_dict().items()})
+    assert all(torch.equal(fitted[0][k], fitted[1][k]) for k in fitted[0])
+
+
+def test_a_fit_shows_a_progress_bar_named_after_its_arm_by_default(capsys):
+    wm, rb = _fit_settings()
+    fit_arm(make_arm("sandwich", wm), rb, epochs=1, batch_size=4)
+    assert "fit sandwich: 100%" in capsys.readouterr().err
+    fit_arm(make_arm("sandwich", wm), rb, epochs=1, batch_size=4, progress=False)
+    assert capsys.readouterr().err == ""
