@@ -12,6 +12,7 @@ from tests.core.configs import config_with
 
 def test_a_tensor_of_the_wrong_trailing_shape_is_refused_naming_both_shapes():
     check_trailing_shape("proprio", torch.zeros(2, 3, 4), (3, 4))
+    check_trailing_shape("proprio", torch.zeros(3, 4), (3, 4))  # no leading dimensions: one of them
     for bad in (torch.zeros(2, 4, 3), torch.zeros(4)):
         with pytest.raises(ValueError) as refused:
             check_trailing_shape("proprio", bad, (3, 4))
@@ -28,7 +29,8 @@ def test_frames_become_channels_first_floats_in_the_unit_range():
     torch.testing.assert_close(image_batch(torch.ones(1, 4, 4, 3), 4)[0], torch.ones(1, 3, 4, 4))  # 1 is in range
     assert image_batch(torch.zeros(0, 4, 4, 3), 4)[0].shape == (0, 3, 4, 4)  # an empty batch: nothing to check
     assert image_batch(torch.full((1, 4, 4, 3), 7.0, device="meta"), 4)[0].shape == (1, 3, 4, 4)  # no values to read
-    for low, high in ((-0.5, 0.5), (0.0, 255.0)):
+    assert image_batch(frames[0, 0], 4)[1] == ()  # one frame
+    for low, high in ((-0.5, 0.5), (0.0, 255.0), (0.0, 1.5)):
         bad = torch.zeros(1, 4, 4, 3)
         bad[0, 0, 0, 0], bad[0, 1, 1, 1] = low, high
         with pytest.raises(ValueError) as refused:
@@ -49,6 +51,10 @@ def test_a_residual_stage_halves_the_grid_and_adds_its_shortcut():
     assert out.shape == (2, 4, 4, 4) and block.conv1.bias is None and block.conv2.bias is None
     torch.testing.assert_close(out, want)
     assert (out < 0).any()  # leaky: the negative side is kept at 0.2
+    bn = {f"{name}.{part}": (4,) for name in ("bn1", "bn2", "shortcut.1") for part in ("weight", "bias", "running_mean",
+                                                                                  "running_var")}
+    assert {k: tuple(v.shape) for k, v in block.state_dict().items() if v.dim()} == {  # what a checkpoint holds
+        "conv1.weight": (4, 3, 3, 3), "conv2.weight": (4, 4, 3, 3), "shortcut.0.weight": (4, 3, 1, 1), **bn}
     stage = conv_stage(3, 16)
     assert stage(x).shape == (2, 16, 4, 4) and stage[1].num_groups == 8 and conv_stage(3, 4)[1].num_groups == 4
 
@@ -179,3 +185,41 @@ def test_an_object_dynamics_readout_without_the_input_tokens_is_refused_word_for
     with pytest.raises(ValueError, match=r"^a predictor with object_dynamics 'mlp' reads the input tokens: pass tok$"):
         predictor.readout(x)
     assert predictor.readout(x, torch.randn(2, 3, 1, cfg.token_dim))[0].shape == (2, 3, cfg.visual_dim)
+
+
+def test_the_object_blocks_keep_a_bf16_block_in_bf16_under_autocast():
+    torch.manual_seed(0)
+    head = ObjectBlockHead(nn.Linear(5, 3), nn.Linear(5, 2), scale=(10.0, 0.5))
+    token, dyn = ObjectToken(nn.Linear(5, 2), visual_dim=6, scale=(3.0, 2.0)), ObjectDynamics(2, 3, 8, scale=(4.0, 2.0))
+    h = torch.randn(4, 5).bfloat16()  # an earlier layer's output under autocast; the weights stay fp32
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert head(h).dtype == token(h).dtype == torch.bfloat16
+        assert dyn(torch.randn(4, 2).bfloat16(), torch.randn(4, 3).bfloat16()).dtype == torch.bfloat16
+
+
+def test_attention_drops_attention_weights_in_train_mode_only():
+    from sandwich_rl.networks import Attention
+
+    torch.manual_seed(0)
+    attention = Attention(dim=8, heads=2, head_dim=4, dropout=0.5)
+    attention.to_out[1].p = 0.0  # the output's own dropout off: only the attention weights' is left
+    x = torch.randn(1, 6, 8)
+    outs = []
+    for mode in (True, False):
+        attention.train(mode)
+        for seed in (1, 2):
+            torch.manual_seed(seed)
+            outs.append(attention(x, None)[0])
+    assert not torch.allclose(outs[0], outs[1]) and torch.equal(outs[2], outs[3])
+
+
+def test_the_last_prediction_alone_is_the_last_of_all_with_mlp_object_dynamics():
+    torch.manual_seed(0)
+    cfg = WorldModelConfig.preset("tiny", object_dims=2, object_dynamics="mlp")
+    predictor = Predictor(cfg).eval()
+    z_v, z_p, z_a = (torch.randn(2, cfg.history, d) for d in (cfg.visual_dim, cfg.proprio_dim, cfg.action_dim))
+    all_v, all_p = predictor(z_v, z_p, z_a)
+    last_v, last_p = predictor(z_v, z_p, z_a, last_only=True)
+    assert last_v.shape == (2, 1, cfg.visual_dim)
+    torch.testing.assert_close(last_v[:, 0], all_v[:, -1], atol=1e-5, rtol=0)
+    torch.testing.assert_close(last_p[:, 0], all_p[:, -1], atol=1e-5, rtol=0)
