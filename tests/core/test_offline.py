@@ -539,9 +539,31 @@ def test_a_fit_draws_its_batches_from_its_seed_alone():
     assert all(torch.equal(fitted[0][k], fitted[1][k]) for k in fitted[0])
 
 
-def test_a_fit_shows_a_progress_bar_named_after_its_arm_by_default(capsys):
+def test_a_fit_shows_a_progress_bar_named_after_its_arm_with_its_last_losses_by_default(capsys, caplog):
+    import logging
+    import re
+
+    caplog.set_level(logging.INFO, logger="sandwich_rl.offline")
     wm, rb = _fit_settings()
-    fit_arm(make_arm("sandwich", wm), rb, epochs=1, batch_size=4)
-    assert "fit sandwich: 100%" in capsys.readouterr().err
+    result = fit_arm(make_arm("sandwich", wm), rb, epochs=2, batch_size=4, patience=5)
+    last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert last.startswith("fit sandwich: 100%") and " 2/2 [" in last and re.search(r"(epoch/s|s/epoch)", last)
+    assert last.endswith(f"train={result.train_losses[-1]:.4g}, val={result.val_errors[-1]:.4g}]")
+    assert result.val_errors[2] != result.val_errors[1]
+    assert caplog.messages[-1] == f"epoch 2: train {result.train_losses[1]:.5f}, val {result.val_errors[2]:.5f}"
     fit_arm(make_arm("sandwich", wm), rb, epochs=1, batch_size=4, progress=False)
     assert capsys.readouterr().err == ""
+
+
+def test_an_epochs_train_loss_is_the_mean_of_its_steps_over_every_fit_window():
+    wm = JEPAWorldModel("tiny").eval()
+    rb = in_memory(trajectories(5, 6, NOMINAL_GAIN, seed=0))  # 4 trajectories fit: 12 windows, 2 steps of 6
+    arm = make_arm("sandwich", wm)
+    for group in arm.param_groups:
+        group["lr"] = 0.0  # both steps see the same parameters
+    result = fit_arm(arm, rb, epochs=1, batch_size=6, progress=False)
+    assert result.num_fit_windows == 12
+    assert result.train_losses[0] == pytest.approx(score_arm(arm, rb, result.split.fit_episodes)["error"], rel=1e-5)
+    rows = trajectories(6, 6, NOMINAL_GAIN, seed=0)
+    rows["proprio"][:] = float("nan")  # every step skipped: one a window with batches of one
+    assert fit_arm(make_arm("sandwich", wm), in_memory(rows), epochs=1, batch_size=1, progress=False).skipped_steps == 15
