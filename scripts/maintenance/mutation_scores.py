@@ -48,8 +48,9 @@ TESTS = {  # module → the fast tests that exercise it
                 "tests/core/test_bad_inputs.py"],
     "world_model": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py"],
     "world_model_rest": ["tests/core/test_world_model.py", "tests/core/test_checkpoints.py"],
-    "networks": ["tests/core/test_world_model.py", "tests/core/test_layers.py", "tests/core/test_fast_planning.py",
-                 "tests/core/test_networks.py"],
+    "networks": ["tests/core/test_networks.py", "tests/core/test_world_model.py", "tests/core/test_layers.py",
+                 "tests/core/test_fast_planning.py",
+                 "tests/core/test_patch_model.py::test_an_object_token_follows_the_cells_and_the_rollout_carries_it"],
     "pretraining": ["tests/core/test_pretraining.py",
                     "tests/recipes/test_fit_dynamics.py::test_the_loss_is_what_the_predictor_rolls_out"],
     "hardware": ["tests/core/test_hardware.py"],
@@ -61,6 +62,10 @@ TESTS = {  # module → the fast tests that exercise it
                    "tests/recipes/test_evaluate.py::test_a_filmed_episode_shows_the_imagined_path_and_records_what_an_unfilmed_one_does"],
     "offline": ["tests/core/test_offline.py"],
     "patch_model": ["tests/core/test_patch_model.py"],
+}
+SLOW = {  # module → tests left out of its scoring: minutes a mutant under them on a 2-core CPU
+    "networks": ["tests/core/test_fast_planning.py::test_bf16_planning_picks_the_fp32_first_block",
+                 "tests/core/test_fast_planning.py::test_a_compiled_planner_plans_as_the_eager_one_and_follows_the_arms_updates"],
 }
 SCOPES = {  # module → the functions mutated (fnmatch on mutmut's names), where not the whole module
     # the world model's rollout path: what planning and adaptation call every cycle
@@ -127,7 +132,8 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
             f.write(f'\n[tool.mutmut]\nsource_paths = ["sandwich_rl/"]\ndo_not_mutate = [{", ".join(others)}]\n'
                     f'pytest_add_cli_args_test_selection = [{tests}]\n'
                     f'also_copy = ["envs", "tests", "checkpoints", "recipes", "scripts", "docs"]\n'
-                    f'timeout_multiplier = {timeout_multiplier}\n')
+                    f'timeout_multiplier = {timeout_multiplier}\n'
+                    f'pytest_add_cli_args = {json.dumps(deselect_args(tests_of))}\n')
     for conftest in (scratch / "tests" / "conftest.py", scratch / "mutants" / "tests" / "conftest.py"):
         if conftest.is_file() and CLEAN_RUN_HOOK not in conftest.read_text():
             with open(conftest, "a") as f:
@@ -176,8 +182,13 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     # itself (a worker forked after its parent rendered with MuJoCo's EGL hangs on it): its
     # tests run once more in a fresh interpreter, which decides.
     for name in [k for k, v in outcomes.items() if v == "timeout"]:
-        outcomes[name] = fresh_outcome(scratch / "mutants", name, TESTS[tests_of], env)
+        outcomes[name] = fresh_outcome(scratch / "mutants", name, TESTS[tests_of] + deselect_args(tests_of), env)
     return Counter(outcomes.values())
+
+
+def deselect_args(module: str) -> list[str]:
+    """pytest's arguments that leave :data:`SLOW`'s tests of ``module`` out."""
+    return [arg for test in SLOW.get(module, []) for arg in ("--deselect", test)]
 
 
 def mutmut_env() -> dict:
@@ -209,7 +220,8 @@ def retest(module: str, workdir: Path) -> Counter:
     codes = {k: v for k, v in json.loads(meta.read_text())["exit_code_by_key"].items() if in_scope(k, scope)}
     for name, code in tqdm(codes.items(), desc=f"retest {module}", unit="mutant", disable=None):
         status = status_by_exit_code[code]
-        counts["killed" if status == "killed" else fresh_outcome(mutants, name, TESTS[module], env)] += 1
+        counts["killed" if status == "killed" else fresh_outcome(mutants, name, TESTS[module] + deselect_args(module),
+                                                                  env)] += 1
     return counts
 
 

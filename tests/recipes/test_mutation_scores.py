@@ -27,3 +27,45 @@ def test_a_retest_keeps_the_killed_and_decides_the_rest_in_fresh_processes(tmp_p
     with pytest.raises(SystemExit):
         mutation_scores.main(["--modules", "policy", "--retest"])
     assert "--retest reads a finished run's scratch copy: give its --workdir" in capsys.readouterr().err
+
+
+def test_mutmuts_unmutated_run_in_its_parent_skips_the_tests_and_no_other_run_does(monkeypatch):
+    import os
+
+    from scripts.maintenance import mutation_scores
+
+    namespace = {"os": os, "pytest": pytest}
+    exec(mutation_scores.CLEAN_RUN_HOOK, namespace)
+
+    class Item:
+        def __init__(self):
+            self.markers = []
+
+        def add_marker(self, marker):
+            self.markers.append(marker)
+
+    for value, skipped in (("", True), ("sandwich_rl.policy.x_f__mutmut_1", False), ("stats", False), (None, False)):
+        if value is None:
+            monkeypatch.delenv("MUTANT_UNDER_TEST", raising=False)
+        else:
+            monkeypatch.setenv("MUTANT_UNDER_TEST", value)
+        items = [Item(), Item()]
+        namespace["pytest_collection_modifyitems"](items)
+        assert all(bool(item.markers) == skipped for item in items)
+        assert all(m.name == "skip" for item in items for m in item.markers)
+
+
+def test_a_modules_slow_tests_are_deselected_in_its_runs_and_retests(tmp_path, monkeypatch):
+    pytest.importorskip("mutmut")
+    from scripts.maintenance import mutation_scores
+
+    assert mutation_scores.deselect_args("policy") == []
+    slow = mutation_scores.SLOW["networks"]
+    assert mutation_scores.deselect_args("networks") == ["--deselect", slow[0], "--deselect", slow[1]]
+    meta = tmp_path / "networks" / "mutants" / "sandwich_rl" / "networks.py.meta"
+    meta.parent.mkdir(parents=True)
+    meta.write_text(json.dumps({"exit_code_by_key": {"m__mutmut_1": 0}}))
+    given = []
+    monkeypatch.setattr(mutation_scores, "fresh_outcome", lambda mutants, name, tests, env: given.append(tests) or "killed")
+    mutation_scores.main(["--modules", "networks", "--workdir", str(tmp_path), "--retest"])
+    assert given == [mutation_scores.TESTS["networks"] + mutation_scores.deselect_args("networks")]
