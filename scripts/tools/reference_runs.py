@@ -33,7 +33,8 @@ def load_runs(paths: list[Path]) -> list[dict]:
         ref = data.get("reference")
         if ref is None and "heldout_errors" in data:  # a cube_reference file
             errors = data["heldout_errors"]
-            runs += [{"file": str(path), "task": "cube", "cube_mm": 1e3 * errors[f"cube_after_{CUBE_HORIZON}"], **run}
+            seen = {"data": data["args"]["data"], "features": data["args"].get("features") or "all"}  # older files: all
+            runs += [{"file": str(path), "task": "cube", "cube_mm": 1e3 * errors[f"cube_after_{CUBE_HORIZON}"], **seen, **run}
                      for run in data["runs"]]
             continue
         if ref is None:
@@ -80,14 +81,16 @@ def cube_table(runs: list[dict], against: int = 0) -> str:
     """The cube reference's runs as a markdown table, paired against run ``against``: success, and
     the pick-ups (the pairs whose goal holds the cube in the air, its start on the table) apart."""
     base = runs[against]
-    lines = [f"| # | 5-block cube error (mm) | effector weight | search | success | pick-ups ({PICK_UP}) | lifted "
-             f"| paired against #{against} (success; pick-ups) | s per failing episode |", "|---" * 9 + "|"]
+    lines = [f"| # | data, state features | 5-block cube error (mm) | effector weight | search | success "
+             f"| pick-ups ({PICK_UP}) | lifted | paired against #{against} (success; pick-ups) | s per failing episode |",
+             "|---" * 10 + "|"]
     for i, run in enumerate(runs):
         t = run["totals"]
         picks = t["kinds"].get(PICK_UP, {"success": 0, "episodes": 0})
         pair = "–" if i == against else f"{paired(run, base, 'success')}; {paired(run, base, 'success', PICK_UP)}"
         secs = t.get("seconds_per_failing_episode")
-        lines.append(f"| {i} | {run['cube_mm']:.0f} | {run['effector_weight']:g} | {search_label(run.get('search', {}))} "
+        lines.append(f"| {i} | {run['data']}, {run['features']} | {run['cube_mm']:.0f} | {run['effector_weight']:g} "
+                     f"| {search_label(run.get('search', {}))} "
                      f"| {t['success']}/{t['episodes']} | {picks['success']}/{picks['episodes']} "
                      f"| {t['lifted']}/{t['episodes']} | {pair} | {'–' if secs is None else f'{secs:.1f}'} |")
     return "\n".join(lines)
