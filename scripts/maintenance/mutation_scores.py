@@ -196,13 +196,15 @@ def mutmut_env() -> dict:
     return {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+SURVIVORS_FILE = "survivors.txt"  # written by --retest beside a module's scratch copy
 FRESH_TIMEOUT_S = 300  # a fresh interpreter's run of a module's tests under one mutant (most modules' take under a minute)
 
 
 def retest(module: str, workdir: Path) -> Counter:
     """``--retest``: a finished run's mutants that were not killed, tested again, each in a fresh
     pytest process, against the repository's tests as they are now (copied into the scratch copy).
-    The killed stay killed: tests are only added. The outcome counts over every mutant of the run."""
+    The killed stay killed: tests are only added. The outcome counts over every mutant of the run;
+    the names of those not killed go to ``survivors.txt`` beside the scratch copy."""
     from mutmut.stats import status_by_exit_code
 
     mutants = workdir / module / "mutants"
@@ -218,10 +220,15 @@ def retest(module: str, workdir: Path) -> Counter:
     counts = Counter()
     scope = SCOPES.get(module, [])
     codes = {k: v for k, v in json.loads(meta.read_text())["exit_code_by_key"].items() if in_scope(k, scope)}
+    survivors = []
     for name, code in tqdm(codes.items(), desc=f"retest {module}", unit="mutant", disable=None):
         status = status_by_exit_code[code]
-        counts["killed" if status == "killed" else fresh_outcome(mutants, name, TESTS[module] + deselect_args(module),
-                                                                  env)] += 1
+        outcome = "killed" if status == "killed" else fresh_outcome(mutants, name, TESTS[module] + deselect_args(module), env)
+        counts[outcome] += 1
+        if outcome != "killed":
+            survivors.append(f"{name}: {outcome}")
+    # the mutants still standing, to read one by one (``mutmut show NAME`` in the scratch copy)
+    (workdir / module / SURVIVORS_FILE).write_text("".join(line + "\n" for line in survivors))
     return counts
 
 

@@ -22,6 +22,7 @@ def test_a_retest_keeps_the_killed_and_decides_the_rest_in_fresh_processes(tmp_p
     assert retested == ["m__mutmut_2", "m__mutmut_3", "m__mutmut_4"]
     assert rows["policy"] == {"mutants": 4, "killed": 2, "survived": 2, "no_tests": 0, "score": 0.5}
     assert (tmp_path / "policy" / "mutants" / "tests" / "core" / "test_policy.py").is_file()  # today's tests
+    assert (tmp_path / "policy" / "survivors.txt").read_text() == "m__mutmut_3: survived\nm__mutmut_4: survived\n"
     with pytest.raises(SystemExit, match=r"^--retest offline: no finished run in "):
         mutation_scores.main(["--modules", "offline", "--workdir", str(tmp_path), "--retest"])
     with pytest.raises(SystemExit):
