@@ -303,6 +303,8 @@ def test_an_episode_records_its_own_skips_its_wall_time_and_the_starts_its_env_r
     record = run_episode(TransformedEnv(ReachEnv(0.0, excluded_starts=3), InitTracker()), policy, 5, settings)
     assert 0 < record["wall_time"] <= time.perf_counter() - start
     assert record["skipped_steps"] == 0 and record["excluded_starts"] == 3 and len(record["plan_cost"]) == 2
+    at_once = run_episode(TransformedEnv(ReachEnv(10.0, excluded_starts=2), InitTracker()), policy, 5, settings)
+    assert at_once["cycles_used"] == 1 and at_once["excluded_starts"] == 2  # a one-cycle episode too
 
 
 def test_a_filmed_episode_imagines_along_its_plan_and_films_with_the_envs_proprio_pixels(tmp_path, monkeypatch):
@@ -345,6 +347,10 @@ def test_a_filmed_episode_imagines_along_its_plan_and_films_with_the_envs_propri
         assert imagining == [True, True] and policy.imagine is False
         assert filmed == [("frozen, seed 5", base.proprio_pixels), (tmp_path / "ep.gif", ["frames"])]
         assert record["cycles_used"] == 2
-    imagining.clear()
+    imagining.clear(), filmed.clear()
     run_episode(TransformedEnv(PlainEnv(0.0), InitTracker()), policy, 5, settings, video=tmp_path / "plain.gif")
     assert imagining == [False, False]  # an env that cannot draw proprio: filmed without the imagined path
+    assert filmed[0] == ("", None)  # and without a caption unless one is given
+    imagining.clear()
+    run_episode(TransformedEnv(PixelEnv(0.0), InitTracker()), policy, 5, settings)
+    assert imagining == [False, False]  # not filmed: nothing imagined
