@@ -182,13 +182,18 @@ def _score_in(scratch: Path, module: str, children: int, timeout_multiplier: flo
     # itself (a worker forked after its parent rendered with MuJoCo's EGL hangs on it): its
     # tests run once more in a fresh interpreter, which decides.
     for name in [k for k, v in outcomes.items() if v == "timeout"]:
-        outcomes[name] = fresh_outcome(scratch / "mutants", name, TESTS[tests_of] + deselect_args(tests_of), env)
+        outcomes[name] = fresh_outcome(scratch / "mutants", name, fresh_selection(tests_of), env)
     return Counter(outcomes.values())
 
 
 def deselect_args(module: str) -> list[str]:
     """pytest's arguments that leave :data:`SLOW`'s tests of ``module`` out."""
     return [arg for test in SLOW.get(module, []) for arg in ("--deselect", test)]
+
+
+def fresh_selection(module: str) -> list[str]:
+    """The tests and pytest arguments a fresh interpreter runs for a mutant of ``module``."""
+    return TESTS[module] + deselect_args(module)
 
 
 def mutmut_env() -> dict:
@@ -223,7 +228,7 @@ def retest(module: str, workdir: Path) -> Counter:
     survivors = []
     for name, code in tqdm(codes.items(), desc=f"retest {module}", unit="mutant", disable=None):
         status = status_by_exit_code[code]
-        outcome = "killed" if status == "killed" else fresh_outcome(mutants, name, TESTS[module] + deselect_args(module), env)
+        outcome = "killed" if status == "killed" else fresh_outcome(mutants, name, fresh_selection(module), env)
         counts[outcome] += 1
         if outcome != "killed":
             survivors.append(f"{name}: {outcome}")
