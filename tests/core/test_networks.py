@@ -223,3 +223,29 @@ def test_the_last_prediction_alone_is_the_last_of_all_with_mlp_object_dynamics()
     assert last_v.shape == (2, 1, cfg.visual_dim)
     torch.testing.assert_close(last_v[:, 0], all_v[:, -1], atol=1e-5, rtol=0)
     torch.testing.assert_close(last_p[:, 0], all_p[:, -1], atol=1e-5, rtol=0)
+
+
+def test_a_resnet_encoder_stacks_residual_stages_and_a_conv_encoder_plain_ones():
+    cfg = WorldModelConfig.preset("tiny")
+    resnet, conv = (ImageEncoder(config_with(cfg, encoder=name)).backbone for name in ("resnet", "conv"))
+    assert len(resnet) == len(conv) == len(cfg.encoder_channels)
+    assert all(isinstance(stage, ResBlock) for stage in resnet)  # AdaJEPA's residual blocks with BatchNorm
+    assert not any(isinstance(m, ResBlock) for m in conv.modules())
+
+
+def test_a_blocks_mlp_drops_its_output_units_in_train_mode_only():
+    from sandwich_rl.networks import Block
+
+    torch.manual_seed(0)
+    block = Block(dim=8, heads=2, head_dim=4, mlp_dim=16, dropout=0.5)
+    x = torch.randn(1, 500, 8)
+    dropped = block.train().mlp(x).eq(0).float().mean()  # the last layer's dropout zeroes outputs, not only hidden units
+    assert 0.4 < dropped < 0.6 and not block.eval().mlp(x).eq(0).any()
+
+
+def test_the_predictors_position_embeddings_start_small_as_vits_do():
+    torch.manual_seed(0)
+    predictor = Predictor(WorldModelConfig.preset("tiny-cube", object_dims=7))
+    for table in (predictor.pos_embedding, predictor.object_pos_embedding):
+        table = table.detach()
+        assert 0.015 < float(table.std()) < 0.025 and abs(float(table.mean())) < 0.005  # N(0, 0.02²)

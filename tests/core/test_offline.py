@@ -233,6 +233,29 @@ def test_saved_parameters_hold_only_the_arm_and_its_provenance(pretrained, tmp_p
     assert json.loads((tmp_path / "arm.json").read_text()) == prov
 
 
+def test_saved_parameters_make_their_directory_and_write_arm_json_sorted_and_indented(pretrained, tmp_path):
+    arm = make_arm("sandwich", JEPAWorldModel.from_checkpoint(pretrained))
+    nested = tmp_path / "new" / "fits" / "sandwich"  # parents that do not exist yet
+    save_arm_parameters(arm, nested, {"zeta": 1, "buffer": "data/x"})
+    text = (nested / "arm.json").read_text()
+    record = json.loads(text)
+    assert list(record) == sorted(record)  # provenance's own order was zeta, buffer, then the arm's keys
+    assert text == json.dumps(record, indent=2, sort_keys=True)  # diffable: one key a line, two spaces
+
+
+def test_the_best_epoch_is_the_lowest_validation_error_and_patience_counts_from_it(monkeypatch):
+    import sandwich_rl.offline as offline
+
+    # epoch 0 (frozen) 1.0, epoch 1 0.5, then 0.7 / 0.9 / 0.95: worse than epoch 1 but better than epoch 0
+    scripted = iter([1.0, 0.5, 0.7, 0.9, 0.95, 0.1, 0.1])
+    monkeypatch.setattr(offline, "_validation_error", lambda *args, **kwargs: next(scripted))
+    wm, rb = _fit_settings()
+    result = fit_arm(make_arm("sandwich", wm), rb, epochs=6, batch_size=4, patience=3, progress=False)
+    assert result.best_epoch == 1 and result.final_val_error == 0.5
+    assert result.val_errors == [1.0, 0.5, 0.7, 0.9, 0.95]  # three epochs without a lower error, then stop
+    assert result.epochs_run == 4
+
+
 def test_saved_parameters_refuse_another_checkpoint_or_arm(pretrained, tmp_path):
     wm = JEPAWorldModel.from_checkpoint(pretrained)
     save_arm_parameters(make_arm("sandwich", wm), tmp_path / "fit")
@@ -507,6 +530,7 @@ def test_a_fit_takes_a_context_of_one_frame_a_transition_budget_and_a_model_with
     episodes = rb.storage.get(torch.arange(len(rb)))["episode"]
     assert budget.split == split_trajectories(episodes, val_fraction=0.2, seed=0, max_transitions=5)
     assert budget.split.fit_transitions == 5 and budget.num_fit_windows == 3
+    assert budget.settings["max_transitions"] == 5 and budget.summary()["settings"]["max_transitions"] == 5
     blind = JEPAWorldModel(WorldModelConfig.preset("tiny", proprio_in=0)).eval()
     pixels_only = in_memory(trajectories(6, 6, NOMINAL_GAIN, seed=0).exclude("proprio"))
     assert fit_arm(make_arm("sandwich", blind), pixels_only, epochs=1, batch_size=4, progress=False).epochs_run == 1
