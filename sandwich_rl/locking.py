@@ -21,6 +21,7 @@ import shutil
 import socket
 import sys
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -35,11 +36,18 @@ MIN_FREE_MB_ENV = "SANDWICH_RL_MIN_FREE_MB"  # overrides every command's free-sp
 _DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
 
 
-def replace_file(path: str | Path, text: str) -> Path:
-    """Writes ``text`` to ``path`` through ``PATH.tmp`` beside it, fsync'd, then renamed over
-    ``path``: a kill at any moment leaves the previous file whole or the new one, never a part.
+def replace_file(path: str | Path, data: str | bytes, *, tmp_suffix: str = ".tmp",
+                 check: Callable[[Path], None] | None = None) -> Path:
+    """Writes ``data`` (text, or bytes written as they are) to ``path`` through ``PATH<tmp_suffix>``
+    beside it, fsync'd, then renamed over ``path``: a kill at any moment leaves the previous file
+    whole or the new one, never a part.
 
-    The progress files, scores and sweep files that a resumed command reads back are written so.
+    ``check(tmp)`` may read the synced temporary before the rename and raise to refuse it (an
+    archive that does not read back, say): the temporary is removed, ``path`` is left as it was
+    and the error goes on to the caller.
+
+    The progress files, scores, sweep files and record archives that a resumed command reads
+    back are written so.
 
     Examples:
         >>> import tempfile
@@ -48,13 +56,27 @@ def replace_file(path: str | Path, text: str) -> Path:
         '{"completed": 3}'
         >>> sorted(p.name for p in path.parent.iterdir())
         ['progress.json']
+        >>> def refuse(tmp):
+        ...     raise ValueError(f"{tmp.name} refused")
+        >>> replace_file(path, b"{}", check=refuse)
+        Traceback (most recent call last):
+        ...
+        ValueError: progress.json.tmp refused
+        >>> path.read_text(), sorted(p.name for p in path.parent.iterdir())
+        ('{"completed": 3}', ['progress.json'])
     """
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
+    tmp = path.with_name(path.name + tmp_suffix)
+    with open(tmp, "wb" if isinstance(data, bytes) else "w") as f:
+        f.write(data)
         f.flush()
         os.fsync(f.fileno())
+    if check is not None:
+        try:
+            check(tmp)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
     tmp.replace(path)
     return path
 

@@ -16,7 +16,6 @@ them to a new plain file beside it, and archiving again folds them in.
 import argparse
 import gzip
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -84,15 +83,14 @@ def archive(root: Path) -> int:
         records = RecordStore.read_cell(file)  # an earlier archive's records first, then the file's
         target = RecordStore.archive_file(file)
         old = file.stat().st_size + (target.stat().st_size if target.is_file() else 0)
-        tmp = target.with_name(file.name + ".tmp.gz")  # read as an archive, not taken for a cell
-        with open(tmp, "wb") as f:
-            f.write(gzip.compress("".join(json.dumps(r) + "\n" for r in records).encode(), compresslevel=9, mtime=0))
-            f.flush()
-            os.fsync(f.fileno())
-        if RecordStore.read_cell(tmp) != records:
-            tmp.unlink()
-            raise SystemExit(f"{target} would not read back as the records of {file}")
-        tmp.replace(target)
+
+        def reads_back(tmp: Path, file=file, target=target, records=records) -> None:
+            if RecordStore.read_cell(tmp) != records:
+                raise SystemExit(f"{target} would not read back as the records of {file}")
+
+        data = gzip.compress("".join(json.dumps(r) + "\n" for r in records).encode(), compresslevel=9, mtime=0)
+        # the temporary ends in .gz: read back as an archive, never taken for a cell
+        replace_file(target, data, tmp_suffix=".tmp.gz", check=reads_back)
         file.unlink()
         saved += old - target.stat().st_size
     if store.load() != before:

@@ -393,3 +393,20 @@ def test_a_write_killed_before_its_rename_leaves_the_previous_file_whole(tmp_pat
     with pytest.raises(OSError, match="No space left"):
         replace_file(path, '{"runs": [1, 2, 3]}')
     assert path.read_text() == '{"runs": [1, 2]}'
+
+
+def test_replace_file_writes_bytes_and_gives_its_check_the_temporary_before_the_rename(tmp_path):
+    path = tmp_path / "seed0.jsonl.gz"
+    path.write_bytes(b"old")
+    seen = []
+    assert replace_file(path, b"\x1f\x8b new", tmp_suffix=".tmp.gz", check=lambda tmp: seen.append(
+        (tmp.name, tmp.read_bytes(), path.read_bytes()))) == path
+    assert seen == [("seed0.jsonl.gz.tmp.gz", b"\x1f\x8b new", b"old")]  # synced whole, not yet renamed
+    assert path.read_bytes() == b"\x1f\x8b new" and sorted(p.name for p in tmp_path.iterdir()) == ["seed0.jsonl.gz"]
+
+    def refuse(tmp):
+        raise SystemExit(f"{tmp.name} would not read back")
+
+    with pytest.raises(SystemExit, match=r"^seed0.jsonl.gz.tmp.gz would not read back$"):
+        replace_file(path, b"torn", tmp_suffix=".tmp.gz", check=refuse)
+    assert path.read_bytes() == b"\x1f\x8b new" and sorted(p.name for p in tmp_path.iterdir()) == ["seed0.jsonl.gz"]

@@ -41,3 +41,19 @@ def test_an_archived_cell_reads_as_the_plain_one_and_takes_later_episodes_beside
         again.write(r)
     pack_records([str(tmp_path / "again"), "--archive"])
     assert RecordStore.archive_file(again.cell_file("pusht/none", "frozen", 0)).read_bytes() == archive.read_bytes()
+
+
+def test_an_archive_that_would_not_read_back_is_refused_and_the_cell_left_as_it_was(tmp_path, monkeypatch):
+    import pytest
+
+    store = RecordStore(tmp_path)
+    for e in range(2):
+        store.write(_record(e))
+    plain = store.cell_file("pusht/none", "frozen", 0)
+    text = plain.read_text()
+    read_cell = RecordStore.read_cell
+    monkeypatch.setattr(RecordStore, "read_cell", staticmethod(  # the archive loses its last record
+        lambda file, archived=True: read_cell(file, archived)[:-1] if str(file).endswith(".tmp.gz") else read_cell(file, archived)))
+    with pytest.raises(SystemExit, match=r"seed0.jsonl.gz would not read back as the records of .*seed0.jsonl$"):
+        pack_records([str(tmp_path), "--archive"])
+    assert plain.read_text() == text and sorted(p.name for p in plain.parent.iterdir()) == ["seed0.jsonl"]
