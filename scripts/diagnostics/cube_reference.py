@@ -32,6 +32,14 @@ the one the simulator gives when the plan is played open loop. A cheaper predict
 expert's plan than for CEM's is a search failure; a predicted error far from the played one, the
 model's. An episode of 20 failing cycles takes ~3 s of a free core (Xeon, fp32), the fit under 10 minutes.
 
+``--reading-noise CUBE_MM EFFECTOR_MM`` plays the reference as a pixel model reads: every
+reading of the cube's and the effector's positions (the goal's once per episode, the current
+state's at every cycle) gets fresh isotropic Gaussian noise whose median error is the given
+millimetres (what ``cube_probe`` reports of a model's latent: rung a's object token reads the
+cube to 6 mm and the effector to 12 mm), seeded by the episode. The simulator and the learned
+dynamics are untouched, so the run measures how accurate a token's reading must be for this
+planner to grasp.
+
 ``--json`` is rewritten after every episode; ``--resume`` keeps its finished runs and the
 episodes of the run it stopped in, refits the reference and refuses to go on if the refit's
 held-out errors differ from the file's (the fit is seeded: one machine and dtype give the same).
@@ -40,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -63,6 +72,37 @@ NUM_FEATURES = 29
 # position, the gripper's opening, the cube's position; the other features held at 0
 GRASP = (12, 13, 14, 17, 19, 20, 21)
 KEPT: tuple[int, ...] | None = None  # the features the reference sees (None: all), set by --features
+
+
+# the median of |x| for x ~ N(0, I_3): a 3-D Gaussian of per-axis sigma s has median error 1.5382 s
+MEDIAN_NORM_3D = 1.5382
+
+
+class ReadingNoise:
+    """Fresh Gaussian noise on the cube's and the effector's positions of every reading of the
+    features, of median error ``cube_mm`` and ``effector_mm`` (isotropic, per reading).
+
+    Examples:
+        >>> read, feats = ReadingNoise(6.0, 12.0, seed=0), torch.zeros(NUM_FEATURES)
+        >>> errors = [(positions(read(feats)) - positions(feats)).norm().item() * 1e3 for _ in range(2001)]
+        >>> round(sorted(errors)[1000])  # the median error, in mm
+        6
+        >>> bool(read(torch.zeros(NUM_FEATURES))[:12].eq(0).all())  # the other features read exactly
+        True
+    """
+
+    def __init__(self, cube_mm: float, effector_mm: float, seed: int):
+        if not all(math.isfinite(v) and v >= 0 for v in (cube_mm, effector_mm)):
+            raise ValueError(f"--reading-noise takes two finite millimetres >= 0, got {cube_mm} and {effector_mm}")
+        self.sigma = [(CUBE, cube_mm / MEDIAN_NORM_3D), (EFFECTOR, effector_mm / MEDIAN_NORM_3D)]  # mm per axis
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, feats: torch.Tensor) -> torch.Tensor:
+        out = feats.clone()
+        for part, sigma in self.sigma:
+            noise = torch.randn(*feats.shape[:-1], 3, generator=self.generator, dtype=feats.dtype)
+            out[..., part] += noise * sigma * 1e-3 * SCALE  # mm to the features' dm
+        return out
 
 
 def kept(feats: torch.Tensor) -> torch.Tensor:
@@ -153,10 +193,11 @@ class CubeReferenceCost:
         return (per_block * schedule_weights(self.schedule, per_block.shape[1], cycle)).sum(-1).numpy()
 
 
-def reference_episode(env, start, goal, cost: CubeReferenceCost, *, cycles=20, seed=0, **cem) -> dict:
+def reference_episode(env, start, goal, cost: CubeReferenceCost, *, cycles=20, seed=0, read=None, **cem) -> dict:
     """One receding-horizon episode in ``env`` (a ``CubeEnv``) from ``start`` to ``goal`` (states
     ``(48,)``); returns its success, the cycles used, the final cube distance (m) and whether the
-    cube was lifted (higher than at the start and than resting, by 1 cm, after some block)."""
+    cube was lifted (higher than at the start and than resting, by 1 cm, after some block). Each
+    cycle plans from ``read(features)`` (a :class:`ReadingNoise`; the features themselves if ``None``)."""
     env.set_state(start)
     floor = lift_height(float(np.asarray(start)[CUBE_QPOS][2]))
     lifted = False
@@ -168,7 +209,16 @@ def reference_episode(env, start, goal, cost: CubeReferenceCost, *, cycles=20, s
         lifted |= float(env.get_state()[CUBE_QPOS][2]) > floor
         return env.is_success(env.get_state(), goal)
 
-    used = receding_horizon(lambda plans, cycle: cost(env_features(env), plans, cycle), step, (BLOCK, ACTION_DIM),
+    read = read or (lambda feats: feats)
+    readings = {}
+
+    def reading(cycle: int) -> torch.Tensor:  # one reading per cycle, however many times CEM prices plans in it
+        if cycle not in readings:
+            readings.clear()
+            readings[cycle] = read(env_features(env))
+        return readings[cycle]
+
+    used = receding_horizon(lambda plans, cycle: cost(reading(cycle), plans, cycle), step, (BLOCK, ACTION_DIM),
                             rng=np.random.default_rng(seed), cycles=cycles, **cem)
     final = env.get_state()
     return {"success": env.is_success(final, goal), "cycles": used, "lifted": lifted,
@@ -285,6 +335,9 @@ def main(argv=None):
     parser.add_argument("--features", choices=["all", "grasp"], default="all",
                         help="the state the reference sees: all 29 features, or the 7 a cube model's object token "
                              "holds (the effector's position, the gripper's opening, the cube's position)")
+    parser.add_argument("--reading-noise", type=float, nargs=2, metavar=("CUBE_MM", "EFFECTOR_MM"),
+                        help="plan from readings of the cube's and the effector's positions with fresh Gaussian "
+                             "noise of these median errors (mm), as a pixel model's latent reads them")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the measurements and the per-episode outcomes here "
                         "(rewritten after every episode)")
@@ -372,11 +425,13 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}
             print(f"seed {record['seed']} episode {record['episode']}: played before, kept", flush=True)
             continue
         start, goal = np.asarray(record["start_state"], float), np.asarray(record["goal_state"], float)
-        env.set_state(goal)
-        cost = CubeReferenceCost(model, env_features(env), effector_weight, args.schedule)
         seed = args.seed + 1000 * record["seed"] + record["episode"]
+        read = ReadingNoise(*args.reading_noise, seed=seed) if args.reading_noise else None
+        env.set_state(goal)
+        goal_features = env_features(env) if read is None else read(env_features(env))
+        cost = CubeReferenceCost(model, goal_features, effector_weight, args.schedule)
         t0 = time.time()
-        out = reference_episode(env, start, goal, cost, cycles=args.cycles, seed=seed, **settings)
+        out = reference_episode(env, start, goal, cost, cycles=args.cycles, seed=seed, read=read, **settings)
         out.update(seed=record["seed"], episode=record["episode"], seconds=time.time() - t0,
                    kind=f"{cube_place(start[CUBE_QPOS][2])} -> {cube_place(goal[CUBE_QPOS][2])}",
                    recorded_success=record.get("success"))  # None: a pairs file's pair, never played

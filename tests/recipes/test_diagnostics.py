@@ -641,6 +641,26 @@ def test_the_cube_reference_plans_with_learned_state_dynamics_and_replays_the_ex
     assert seen[0].abs().sum(0).nonzero().flatten().tolist() == [12, 13, 14, 17, 19, 20, 21]
     assert json.loads((tmp_path / "grasp.json").read_text())["args"]["features"] == "grasp"
     assert reference.KEPT is None  # every feature again after the run
+    # --reading-noise: the goal read once with noise, the state once per cycle, the simulator untouched
+    goals, reads = [], []
+    with pytest.MonkeyPatch.context() as mp:
+        cost_class, noise_class = reference.CubeReferenceCost, reference.ReadingNoise
+        mp.setattr(reference, "CubeReferenceCost", lambda m, goal, *a: goals.append(goal) or cost_class(m, goal, *a))
+
+        class Counted(noise_class):
+            def __call__(self, feats):
+                reads.append(feats)
+                return super().__call__(feats)
+
+        mp.setattr(reference, "ReadingNoise", Counted)
+        main(args[:-2] + ["--reading-noise", "6", "12", "--json", str(tmp_path / "noisy.json")])
+    noisy = json.loads((tmp_path / "noisy.json").read_text())
+    assert noisy["args"]["reading_noise"] == "[6.0, 12.0]" and noisy["runs"][0]["totals"]["episodes"] == 2
+    assert noisy["runs"][0]["episodes"][1]["success"]  # the goal is the start: the simulator says so, not the reading
+    assert len(goals) == 2 and len(reads) == 2 + 2  # each episode: its goal, then its one cycle's state
+    assert not torch.equal(positions(goals[0]), positions(reads[0])) and torch.equal(goals[0][:12], reads[0][:12])
+    with pytest.raises(ValueError, match="--reading-noise takes two finite millimetres >= 0, got -1.0 and 12.0"):
+        reference.ReadingNoise(-1.0, 12.0, seed=0)
 
 
 def test_ladder_paired_count_never_prints_a_p_that_reads_as_zero():
