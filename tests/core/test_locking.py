@@ -410,3 +410,12 @@ def test_replace_file_writes_bytes_and_gives_its_check_the_temporary_before_the_
     with pytest.raises(SystemExit, match=r"^seed0.jsonl.gz.tmp.gz would not read back$"):
         replace_file(path, b"torn", tmp_suffix=".tmp.gz", check=refuse)
     assert path.read_bytes() == b"\x1f\x8b new" and sorted(p.name for p in tmp_path.iterdir()) == ["seed0.jsonl.gz"]
+
+
+    def remove_then_refuse(tmp):  # a check that cleans up after itself: its own error still reaches the caller
+        tmp.unlink()
+        raise ValueError("refused")
+
+    with pytest.raises(ValueError, match="^refused$"):
+        replace_file(path, b"torn", check=remove_then_refuse)
+    assert path.read_bytes() == b"\x1f\x8b new"
