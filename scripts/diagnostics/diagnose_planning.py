@@ -17,13 +17,21 @@ plan is also executed in the simulator and the model's last predicted latent com
 encoding of the frame actually reached: an error much larger on CEM's (or random) plans than on
 the expert's means CEM goes where the model is wrong (actions unlike the training data's).
 Prints both fractions, median costs and the simulated outcome of CEM's plans (push tasks:
-block position and angle and agent position errors, success).
+block position and angle and agent position errors, success; the cube: the cube's distance to the
+goal's, success, and whether the plan ends with the cube in the air, for CEM's plan and the expert's).
+
+On the cube, ``--kind "table -> air"`` keeps the windows of one kind (where the start's and the
+goal's cube are: table or air), e.g. the pick-ups, which a model must price right to grasp:
+
+    python -m scripts.diagnostics.diagnose_planning checkpoints/cube --buffer data/cube_500/heldout --task cube \
+        --kind "table -> air" --pairs 16
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -80,6 +88,26 @@ def push_outcome(final, goal) -> dict:
             "success": bool(push_success(final, goal))}
 
 
+def cube_outcome(env, final, goal, start) -> dict:
+    """The cube's distance (m) to the goal's after a plan, the env's success, and whether the cube
+    ends in the air (1 cm above its start and above resting)."""
+    from envs.cube import CUBE_QPOS
+    from scripts.diagnostics.cube_outcomes import lift_height
+
+    return {"cube_err_m": float(np.linalg.norm(final[CUBE_QPOS] - goal[CUBE_QPOS])),
+            "success": env.is_success(final, goal),
+            "in_air": bool(final[CUBE_QPOS][2] > lift_height(float(start[CUBE_QPOS][2])))}
+
+
+def window_kind(w: TensorDict) -> str:
+    """``"table -> air"`` and the like: where a cube window's start (row 2) and goal (row 7) hold the cube."""
+    from envs.cube import CUBE_QPOS
+    from scripts.diagnostics.cube_outcomes import cube_place
+
+    start, goal = (float(w["state"][r][CUBE_QPOS][2]) for r in (2, 7))
+    return f"{cube_place(start)} -> {cube_place(goal)}"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("checkpoint")
@@ -88,13 +116,30 @@ def main(argv=None):
     p.add_argument("--pairs", type=int, default=20)
     p.add_argument("--planning", type=json.loads, default={}, help="JSON planner arguments over the task's")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, help="write every pair's costs, model errors and outcomes here")
+    p.add_argument("--kind", choices=["table -> table", "table -> air", "air -> table", "air -> air"],
+                   help="the cube: only windows of this kind (where the start's and the goal's cube are)")
     args = p.parse_args(argv)
+    if args.kind and args.task != "cube":
+        p.error("--kind reads where the cube is: it needs --task cube")
     torch.set_num_threads(1)
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint)
-    rb = load_buffer(args.buffer, SliceSampler(slice_len=8, traj_key="episode"), 8 * args.pairs)
+    drawn = args.pairs * (8 if args.kind else 1)  # a kind is a share of the windows: draw more, keep those
+    rb = load_buffer(args.buffer, SliceSampler(slice_len=8, traj_key="episode"), 8 * drawn)
     torch.manual_seed(args.seed)
-    windows = rb.sample().reshape(args.pairs, 8)
+    windows = rb.sample().reshape(drawn, 8)
+    if args.kind:
+        windows = torch.stack([w for w in windows if window_kind(w) == args.kind][: args.pairs]) if any(
+            window_kind(w) == args.kind for w in windows) else None
+        if windows is None:
+            raise SystemExit(f"{args.buffer}: no {args.kind!r} window among {drawn} drawn")
+        args.pairs = len(windows)
     push = args.task in ("pusht", "pushobj")
+    cube_env = None
+    if args.task == "cube":
+        from envs.cube import CubeEnv
+
+        cube_env = CubeEnv(image_size=wm.config.image_size)
     envs_by_shape = {}
     rows = []
     gen = torch.Generator().manual_seed(args.seed)
@@ -109,16 +154,23 @@ def main(argv=None):
         random = torch.rand(64, *expert.shape, generator=gen) * 2 - 1
         costs = planner.sequence_cost(td, torch.cat([full_plan[None], expert[None], random]))
         row = {"cem": float(costs[0]), "expert": float(costs[1]), "random": float(costs[2:].median())}
+        env = cube_env
         if push:
             from envs.push import SHAPES, PushEnv
 
             shape = SHAPES[int(w["layout"][2])]  # the collector records the block shape as the variant
             env = envs_by_shape.setdefault(shape, PushEnv(shape, image_size=wm.config.image_size))
-            errors, finals = final_latent_errors(
-                planner, td, env, w["state"][2].numpy(), torch.cat([full_plan[None], expert[None], random[:8]]))
+        if env is not None:  # every plan executed open loop in the simulator
+            start, goal = w["state"][2].numpy(), w["state"][7].numpy()
+            errors, finals = final_latent_errors(planner, td, env, start,
+                                                 torch.cat([full_plan[None], expert[None], random[:8]]))
             row["err_cem"], row["err_expert"], *rnd = errors
             row["err_random"] = tuple(np.median(rnd, axis=0))
-            row.update(push_outcome(finals[0], w["state"][7].numpy()))  # CEM's plan, executed
+            if push:
+                row.update(push_outcome(finals[0], goal))  # CEM's plan, executed
+            else:
+                row.update(cube_outcome(env, finals[0], goal, start), kind=window_kind(w))
+                row["expert_outcome"] = cube_outcome(env, finals[1], goal, start)
         rows.append(row)
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
     med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
@@ -127,19 +179,26 @@ def main(argv=None):
     print(f"  median cost: CEM plan {med('cem'):.4f}   expert {med('expert'):.4f}   random {med('random'):.4f}")
     print(f"  CEM's plan costs less than the expert's in {100 * cem_lower:.0f}% of pairs")
     if push:
-        ok = [r for r in rows if r["cem"] < r["expert"]]
         print(f"  CEM's plan executed open-loop: success {100 * np.mean([r['success'] for r in rows]):.0f}%, "
               f"median block error {med('block_err_px'):.0f} px, angle {med('angle_err'):.2f} rad, "
               f"agent {med('agent_err_px'):.0f} px from its goal position")
+    elif cube_env is not None:
+        for name, outs in (("CEM's plan", rows), ("the expert's", [r["expert_outcome"] for r in rows])):
+            print(f"  {name} executed open-loop: success {100 * np.mean([o['success'] for o in outs]):.0f}%, "
+                  f"the cube in the air at its end in {100 * np.mean([o['in_air'] for o in outs]):.0f}%, median cube "
+                  f"error {1e3 * float(np.median([o['cube_err_m'] for o in outs])):.0f} mm")
+    if push or cube_env is not None:
         err = lambda k, j: float(np.median([r[k][j] for r in rows]))  # noqa: E731
         print("  model error at the plan's end (MSE of the last predicted latent against the encoded frame the "
               "simulator reaches), visual / proprio:")
         for k in ("expert", "cem", "random"):
             print(f"    {k:7s} {err('err_' + k, 0):.4f} / {err('err_' + k, 1):.4f}")
+        ok = [r for r in rows if r["cem"] < r["expert"]]
         if ok:
             print(f"  of the pairs where CEM beat the expert's cost, {100 * np.mean([r['success'] for r in ok]):.0f}% "
                   f"succeed in the simulator (the rest: the cost ranks a miss above the expert)")
-
+    if args.json:
+        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "pairs": rows}, indent=1))
 
 if __name__ == "__main__":
     main()

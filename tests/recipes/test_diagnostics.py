@@ -844,3 +844,36 @@ def test_a_model_card_names_the_machine_each_stage_ran_on_and_appends_its_notes(
     assert card.rstrip().endswith("## Departures\n\nThe object block is grounded in the simulator state.")
     with pytest.raises(SystemExit):
         model_card([str(tmp_path / "pusht"), "--notes", str(tmp_path / "missing.md")])
+
+
+def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_both_plans(tmp_path, capsys):
+    pytest.importorskip("ogbench")
+    from sandwich_rl import PatchWorldModel
+    from scripts.diagnostics.diagnose_planning import main as diagnose, window_kind
+
+    data = tmp_path / "cube"
+    collect("--task", "cube", "--episodes", "3", "--blocks-per-episode", "8", "--heldout-fraction", "0.34",
+            "--image-size", "16", "--out", data)
+    PatchWorldModel("tiny-cube").eval().save(tmp_path / "ckpt")
+    args = [str(tmp_path / "ckpt"), "--buffer", str(data / "heldout"), "--task", "cube", "--pairs", "2",
+            "--planning", '{"num_candidates": 8, "top_k": 2, "optim_steps": 1}', "--json", str(tmp_path / "d.json")]
+    diagnose(args)
+    out = capsys.readouterr().out
+    assert "CEM's plan executed open-loop: success" in out and "the expert's executed open-loop: success" in out
+    rows = json.loads((tmp_path / "d.json").read_text())["pairs"]
+    assert len(rows) == 2 and {"cube_err_m", "in_air", "success"} <= set(rows[0]["expert_outcome"])
+    # the expert's 5 blocks, replayed from the window's start, end where the recorded goal is
+    assert all(r["expert_outcome"]["cube_err_m"] < 0.01 and r["expert_outcome"]["success"] for r in rows)
+    from sandwich_rl.data import load_buffer
+
+    held = load_buffer(data / "heldout").storage.get(torch.arange(9))  # one trajectory: windows from rows 0 and 1
+    kinds = {window_kind(held[s : s + 8]) for s in (0, 1)}
+    kind = sorted(kinds)[0]
+    diagnose(args + ["--kind", kind])
+    assert {r["kind"] for r in json.loads((tmp_path / "d.json").read_text())["pairs"]} == {kind}
+    absent = sorted({"table -> table", "table -> air", "air -> table", "air -> air"} - kinds)[0]
+    with pytest.raises(SystemExit, match=f"no '{absent}' window among 16 drawn"):
+        diagnose(args + ["--kind", absent])
+    with pytest.raises(SystemExit):
+        diagnose(args[:5] + ["--kind", "table -> air", "--task", "pusht"])
+    assert "--kind reads where the cube is: it needs --task cube" in capsys.readouterr().err
