@@ -154,6 +154,8 @@ def main(argv=None):
         random = torch.rand(64, *expert.shape, generator=gen) * 2 - 1
         costs = planner.sequence_cost(td, torch.cat([full_plan[None], expert[None], random]))
         row = {"cem": float(costs[0]), "expert": float(costs[1]), "random": float(costs[2:].median())}
+        if "step" in w.keys():  # which window: its trajectory and its start's step
+            row["window"] = [int(w["episode"][2]), int(w["step"][2])]
         env = cube_env
         if push:
             from envs.push import SHAPES, PushEnv
