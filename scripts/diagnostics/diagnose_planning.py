@@ -128,11 +128,14 @@ def main(argv=None):
     rb = load_buffer(args.buffer, SliceSampler(slice_len=8, traj_key="episode"), 8 * drawn)
     torch.manual_seed(args.seed)
     windows = rb.sample().reshape(drawn, 8)
-    if args.kind:
-        windows = torch.stack([w for w in windows if window_kind(w) == args.kind][: args.pairs]) if any(
-            window_kind(w) == args.kind for w in windows) else None
-        if windows is None:
+    if args.kind:  # distinct windows of the kind (the sampler draws with replacement)
+        kept = {}
+        for w in windows:
+            if window_kind(w) == args.kind:
+                kept.setdefault((int(w["episode"][2]), int(w["step"][2])), w)
+        if not kept:
             raise SystemExit(f"{args.buffer}: no {args.kind!r} window among {drawn} drawn")
+        windows = torch.stack(list(kept.values())[: args.pairs])
         args.pairs = len(windows)
     push = args.task in ("pusht", "pushobj")
     cube_env = None

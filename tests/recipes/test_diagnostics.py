@@ -871,7 +871,8 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     kinds = {window_kind(held[s : s + 8]) for s in (0, 1)}
     kind = sorted(kinds)[0]
     diagnose(args + ["--kind", kind])
-    assert {r["kind"] for r in json.loads((tmp_path / "d.json").read_text())["pairs"]} == {kind}
+    kept = json.loads((tmp_path / "d.json").read_text())["pairs"]
+    assert {r["kind"] for r in kept} == {kind} and len({tuple(r["window"]) for r in kept}) == len(kept)  # distinct
     absent = sorted({"table -> table", "table -> air", "air -> table", "air -> air"} - kinds)[0]
     with pytest.raises(SystemExit, match=f"no '{absent}' window among 16 drawn"):
         diagnose(args + ["--kind", absent])
