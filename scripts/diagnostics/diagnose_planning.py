@@ -88,15 +88,15 @@ def push_outcome(final, goal) -> dict:
             "success": bool(push_success(final, goal))}
 
 
-def cube_outcome(env, final, goal, start) -> dict:
+def cube_outcome(env, final, goal) -> dict:
     """The cube's distance (m) to the goal's after a plan, the env's success, and whether the cube
-    ends in the air (1 cm above its start and above resting)."""
+    ends in the air (its centre 1 cm above resting on the table, as the windows' kinds are told)."""
     from envs.cube import CUBE_QPOS
-    from scripts.diagnostics.cube_outcomes import lift_height
+    from scripts.diagnostics.cube_outcomes import cube_place
 
     return {"cube_err_m": float(np.linalg.norm(final[CUBE_QPOS] - goal[CUBE_QPOS])),
             "success": env.is_success(final, goal),
-            "in_air": bool(final[CUBE_QPOS][2] > lift_height(float(start[CUBE_QPOS][2])))}
+            "in_air": cube_place(float(final[CUBE_QPOS][2])) == "air"}
 
 
 def window_kind(w: TensorDict) -> str:
@@ -174,8 +174,8 @@ def main(argv=None):
             if push:
                 row.update(push_outcome(finals[0], goal))  # CEM's plan, executed
             else:
-                row.update(cube_outcome(env, finals[0], goal, start), kind=window_kind(w))
-                row["expert_outcome"] = cube_outcome(env, finals[1], goal, start)
+                row.update(cube_outcome(env, finals[0], goal), kind=window_kind(w))
+                row["expert_outcome"] = cube_outcome(env, finals[1], goal)
         rows.append(row)
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
     med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731

@@ -865,6 +865,8 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     assert all(r["window"][1] in (2, 3) for r in rows)  # the start is row 2 of a window from row 0 or 1
     # the expert's 5 blocks, replayed from the window's start, end where the recorded goal is
     assert all(r["expert_outcome"]["cube_err_m"] < 0.01 and r["expert_outcome"]["success"] for r in rows)
+    # where the expert's plan leaves the cube is where the goal holds it
+    assert all(r["expert_outcome"]["in_air"] == r["kind"].endswith("air") for r in rows)
     from sandwich_rl.data import load_buffer
 
     held = load_buffer(data / "heldout").storage.get(torch.arange(9))  # one trajectory: windows from rows 0 and 1
