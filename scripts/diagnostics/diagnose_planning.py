@@ -205,5 +205,6 @@ def main(argv=None):
     if args.json:
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "pairs": rows}, indent=1))
 
+
 if __name__ == "__main__":
     main()

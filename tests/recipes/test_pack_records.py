@@ -52,8 +52,12 @@ def test_an_archive_that_would_not_read_back_is_refused_and_the_cell_left_as_it_
     plain = store.cell_file("pusht/none", "frozen", 0)
     text = plain.read_text()
     read_cell = RecordStore.read_cell
-    monkeypatch.setattr(RecordStore, "read_cell", staticmethod(  # the archive loses its last record
-        lambda file, archived=True: read_cell(file, archived)[:-1] if str(file).endswith(".tmp.gz") else read_cell(file, archived)))
+
+    def torn_archive(file, archived=True):  # the archive loses its last record
+        records = read_cell(file, archived)
+        return records[:-1] if str(file).endswith(".tmp.gz") else records
+
+    monkeypatch.setattr(RecordStore, "read_cell", staticmethod(torn_archive))
     with pytest.raises(SystemExit, match=r"seed0.jsonl.gz would not read back as the records of .*seed0.jsonl$"):
         pack_records([str(tmp_path), "--archive"])
     assert plain.read_text() == text and sorted(p.name for p in plain.parent.iterdir()) == ["seed0.jsonl"]
