@@ -176,6 +176,7 @@ def main(argv=None):
             else:
                 row.update(cube_outcome(env, finals[0], goal), kind=window_kind(w))
                 row["expert_outcome"] = cube_outcome(env, finals[1], goal)
+                row["plan"] = [[[round(float(a), 4) for a in step] for step in block] for block in full_plan]  # replayable
         rows.append(row)
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
     med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731

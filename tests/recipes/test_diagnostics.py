@@ -863,6 +863,7 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     rows = json.loads((tmp_path / "d.json").read_text())["pairs"]
     assert len(rows) == 2 and {"cube_err_m", "in_air", "success"} <= set(rows[0]["expert_outcome"])
     assert all(r["window"][1] in (2, 3) for r in rows)  # the start is row 2 of a window from row 0 or 1
+    assert np.asarray(rows[0]["plan"]).shape == (5, 5, 5)  # CEM's whole plan: horizon × frameskip × action
     # the expert's 5 blocks, replayed from the window's start, end where the recorded goal is
     assert all(r["expert_outcome"]["cube_err_m"] < 0.01 and r["expert_outcome"]["success"] for r in rows)
     # where the expert's plan leaves the cube is where the goal holds it
