@@ -870,7 +870,20 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     assert all(r["expert_outcome"]["in_air"] == r["kind"].endswith("air") for r in rows)
     from sandwich_rl.data import load_buffer
 
+    # the saved plans replayed: the expert's blocks from the window's start retrace the recorded trajectory
+    from envs.cube import CUBE_QPOS
+    from scripts.diagnostics.cube_plan_replay import main as replay
+
     held = load_buffer(data / "heldout").storage.get(torch.arange(9))  # one trajectory: windows from rows 0 and 1
+    replayed = replay([str(tmp_path / "d.json"), "--buffer", str(data / "heldout")])
+    assert len(replayed["cem"]) == len(replayed["expert"]) == len(rows)
+    for r, run in zip(rows, replayed["expert"]):
+        recorded = held["state"][r["window"][1] + 1 : r["window"][1] + 6, CUBE_QPOS][:, 2]  # the cube's height after each block
+        assert run["highest_m"] == pytest.approx(float(recorded.max()), abs=1e-3)
+    assert "closest approach to the cube" in capsys.readouterr().out
+    (tmp_path / "bare.json").write_text(json.dumps({"pairs": [{"cem": 1.0}]}))
+    with pytest.raises(SystemExit, match="no saved plans"):
+        replay([str(tmp_path / "bare.json"), "--buffer", str(data / "heldout")])
     kinds = {window_kind(held[s : s + 8]) for s in (0, 1)}
     kind = sorted(kinds)[0]
     diagnose(args + ["--kind", kind])
