@@ -33,7 +33,11 @@ def load_runs(paths: list[Path]) -> list[dict]:
         ref = data.get("reference")
         if ref is None and "heldout_errors" in data:  # a cube_reference file
             errors = data["heldout_errors"]
-            seen = {"data": data["args"]["data"], "features": data["args"].get("features") or "all"}  # older files: all
+            args = data["args"]
+            noise = args.get("reading_noise", "None")  # older files: none
+            seen = {"data": args["data"], "features": args.get("features") or "all",  # older files: all
+                    "fit": f"{args.get('model_steps', '–')}; "
+                           + ("–" if noise == "None" else " / ".join(f"{float(v):g}" for v in json.loads(noise)))}
             runs += [{"file": str(path), "task": "cube", "cube_mm": 1e3 * errors[f"cube_after_{CUBE_HORIZON}"], **seen, **run}
                      for run in data["runs"]]
             continue
@@ -82,8 +86,8 @@ def cube_table(runs: list[dict], against: int = 0) -> str:
     the pick-ups (the pairs whose goal holds the cube in the air, its start on the table) apart."""
     base = runs[against]
     lines = [f"| # | data, state features | 5-block cube error (mm) | effector weight | search | success "
-             f"| pick-ups ({PICK_UP}) | lifted | paired against #{against} (success; pick-ups) | s per failing episode |",
-             "|---" * 10 + "|"]
+             f"| pick-ups ({PICK_UP}) | lifted | paired against #{against} (success; pick-ups) | s per failing episode "
+             f"| fit steps; reading noise (mm: cube / effector) |", "|---" * 11 + "|"]
     for i, run in enumerate(runs):
         t = run["totals"]
         picks = t["kinds"].get(PICK_UP, {"success": 0, "episodes": 0})
@@ -92,7 +96,8 @@ def cube_table(runs: list[dict], against: int = 0) -> str:
         lines.append(f"| {i} | {run['data']}, {run['features']} | {run['cube_mm']:.0f} | {run['effector_weight']:g} "
                      f"| {search_label(run.get('search', {}))} "
                      f"| {t['success']}/{t['episodes']} | {picks['success']}/{picks['episodes']} "
-                     f"| {t['lifted']}/{t['episodes']} | {pair} | {'–' if secs is None else f'{secs:.1f}'} |")
+                     f"| {t['lifted']}/{t['episodes']} | {pair} | {'–' if secs is None else f'{secs:.1f}'} "
+                     f"| {run['fit']} |")
     return "\n".join(lines)
 
 

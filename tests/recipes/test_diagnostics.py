@@ -778,13 +778,15 @@ def test_reference_runs_count_the_cubes_pick_ups_apart(tmp_path, capsys):
     path, grasp = tmp_path / "cube.json", tmp_path / "grasp.json"
     path.write_text(json.dumps({"args": {"data": "data/cube"}, "heldout_errors": {"cube_after_5": 0.0033}, "runs": [
         run({}, [0, 0, 1, 0]), run({"noise_beta": 2}, [1, 1, 1, 1])]}))  # written before --features existed
-    grasp.write_text(json.dumps({"args": {"data": "data/cube", "features": "grasp"},
+    grasp.write_text(json.dumps({"args": {"data": "data/cube", "features": "grasp", "model_steps": "150",
+                                          "reading_noise": "[6.0, 12.0]"},
                                  "heldout_errors": {"cube_after_5": 0.0041}, "runs": [run({}, [1, 0, 1, 0])]}))
     reference_runs([str(path), str(grasp)])
     out = capsys.readouterr().out
     assert "| 0 | data/cube, all | 3 | 1 | the paper's CEM | 1/4 | 0/2 | 1/4 | – | 3.0 |" in out
     assert "| 1 | data/cube, all | 3 | 1 | noise_beta 2 | 4/4 | 2/2 | 1/4 | +3 / −0 (p = 0.25); +2 / −0 (p = 0.50) | 3.0 |" in out
     assert "| 2 | data/cube, grasp | 4 | 1 | the paper's CEM | 2/4 | 1/2 | 1/4 | +1 / −0 (p = 1.00); +1 / −0 (p = 1.00) | 3.0 |" in out
+    assert out.count("| 3.0 | –; – |") == 2 and out.count("| 3.0 | 150; 6 / 12 |") == 1  # how each was fitted and read
     push = tmp_path / "push.json"
     push.write_text(json.dumps({"reference": {"transitions": 1, "fit_steps": 1, "heldout": []}, "runs": [
         {"search": {}, "totals": {"episodes": 0, "success": 0, "block_success": 0}, "episodes": []}]}))
