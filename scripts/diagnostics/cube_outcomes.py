@@ -40,6 +40,16 @@ def cube_place(z: float) -> str:
     return "air" if z > IN_AIR else "table"
 
 
+def pair_kind(start_z: float, goal_z: float) -> str:
+    """``"table -> air"`` and the like: where a pair's start and goal hold the cube (its centre's heights, m).
+
+    Examples:
+        >>> pair_kind(RESTING_Z, RESTING_Z + 0.1)
+        'table -> air'
+    """
+    return f"{cube_place(start_z)} -> {cube_place(goal_z)}"
+
+
 def outcomes(records) -> dict[tuple[str, str], dict[str, float]]:
     """``(arm, "start -> goal") -> means`` over the cube records (``start``/``goal``: table or air)."""
     from envs.cube import CUBE_QPOS
@@ -50,8 +60,7 @@ def outcomes(records) -> dict[tuple[str, str], dict[str, float]]:
             continue
         cube = np.asarray(r["states"], float)[:, CUBE_QPOS]
         goal = np.asarray(r["goal_state"], float)[CUBE_QPOS]
-        kind = f"{cube_place(cube[0, 2])} -> {cube_place(goal[2])}"
-        per[(r["arm"], kind)].append((float(r["success"]), float(cube[-1, 2] <= IN_AIR),
+        per[(r["arm"], pair_kind(cube[0, 2], goal[2]))].append((float(r["success"]), float(cube[-1, 2] <= IN_AIR),
                                       float((cube[1:, 2] > lift_height(cube[0, 2])).any()),
                                       float(np.linalg.norm(cube[-1, :2] - cube[0, :2]))))
     keys = ("success", "ends_on_table", "lifted", "travel")

@@ -58,7 +58,7 @@ import torch
 from envs.cube import ACTION_DIM, CUBE_QPOS, DM, GRIPPER_SCALE, NQ, NV, TABLE_CENTRE, CubeEnv
 from sandwich_rl.data import load_buffer, trajectory_arrays
 from sandwich_rl.evaluation import RecordStore
-from scripts.diagnostics.cube_outcomes import IN_AIR, cube_place, lift_height
+from scripts.diagnostics.cube_outcomes import IN_AIR, lift_height, pair_kind
 from scripts.diagnostics.oracle_planning import (BLOCK, HORIZON, StateDynamics, cem_plan, fit_state_dynamics,
                                                  parsed_searches, receding_horizon, schedule_weights)
 from scripts.diagnostics._sweep_file import SweepFile, run_key
@@ -433,7 +433,7 @@ def run_pairs(env, pairs, model, effector_weight, args, trajectories, search=({}
         t0 = time.time()
         out = reference_episode(env, start, goal, cost, cycles=args.cycles, seed=seed, read=read, **settings)
         out.update(seed=record["seed"], episode=record["episode"], seconds=time.time() - t0,
-                   kind=f"{cube_place(start[CUBE_QPOS][2])} -> {cube_place(goal[CUBE_QPOS][2])}",
+                   kind=pair_kind(start[CUBE_QPOS][2], goal[CUBE_QPOS][2]),
                    recorded_success=record.get("success"))  # None: a pairs file's pair, never played
         plan = expert_plan(trajectories, start)
         check = ""

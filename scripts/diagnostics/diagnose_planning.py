@@ -102,10 +102,9 @@ def cube_outcome(env, final, goal) -> dict:
 def window_kind(w: TensorDict) -> str:
     """``"table -> air"`` and the like: where a cube window's start (row 2) and goal (row 7) hold the cube."""
     from envs.cube import CUBE_QPOS
-    from scripts.diagnostics.cube_outcomes import cube_place
+    from scripts.diagnostics.cube_outcomes import pair_kind
 
-    start, goal = (float(w["state"][r][CUBE_QPOS][2]) for r in (2, 7))
-    return f"{cube_place(start)} -> {cube_place(goal)}"
+    return pair_kind(*(float(w["state"][r][CUBE_QPOS][2]) for r in (2, 7)))
 
 
 def main(argv=None):
