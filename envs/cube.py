@@ -116,14 +116,38 @@ class NoisyCubeExpert:
         env (CubeEnv): the env it acts in.
         rng (np.random.Generator): source of the noise and of the oracle's choices.
         noise (float): std of the Gaussian added to each normalised action. Defaults to 0.1.
+        feint (float): probability that a pick starts with a feint: the gripper goes down beside
+            the cube (4 to 15 cm from it, on the table), closes on nothing and lifts, then the
+            oracle picks the cube as usual. The oracle alone closes only on the cube, so a model
+            trained on its data alone can learn that closing and lifting raise the cube wherever
+            the gripper is; feints show that they do not. Defaults to 0 (no feints, and the
+            random draws of the oracle alone).
+
+    Examples:
+        >>> env = CubeEnv(image_size=16, seed=0)
+        >>> env.set_state(env.sample_random_start(np.random.default_rng(0)))
+        >>> expert = NoisyCubeExpert(env, np.random.default_rng(1), feint=1.0)
+        >>> expert.feinting, expert.actions().shape
+        (True, (5, 5))
     """
 
-    def __init__(self, env: CubeEnv, rng: np.random.Generator, noise: float = 0.1):
+    FEINT_RADIUS = (0.04, 0.15)  # m from the cube, in the table's plane
+    FEINT_STEPS = {"above": 30, "down": 20, "close": 8, "lift": 12}  # each phase's most low-level steps
+
+    def __init__(self, env: CubeEnv, rng: np.random.Generator, noise: float = 0.1, feint: float = 0.0):
         from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
 
-        self.env, self.rng, self.noise = env, rng, noise
+        if not 0.0 <= feint <= 1.0:
+            raise ValueError(f"feint is a probability in [0, 1], got {feint}")
+        self.env, self.rng, self.noise, self.feint = env, rng, noise, feint
         self.oracle = CubeMarkovOracle(env=env.ogbench_env, min_norm=0.4)
+        self._feint: dict | None = None
         self._restart()
+
+    @property
+    def feinting(self) -> bool:
+        """Whether the next action belongs to a feint."""
+        return self._feint is not None
 
     def _restart(self) -> None:
         og = self.env.ogbench_env
@@ -131,6 +155,33 @@ class NoisyCubeExpert:
         # The oracle draws these from numpy's global generator; draw them from ours instead.
         self.oracle._final_pos = self.rng.uniform(*og._arm_sampling_bounds)
         self.oracle._final_yaw = self.rng.uniform(-np.pi, np.pi)
+        if self.feint and self.rng.random() < self.feint:
+            lo, hi = self.FEINT_RADIUS
+            radius, angle = self.rng.uniform(lo, hi), self.rng.uniform(-np.pi, np.pi)
+            self._feint = {"offset": radius * np.array([np.cos(angle), np.sin(angle)]), "phase": "above", "steps": 0}
+
+    def _feint_action(self, info: dict) -> np.ndarray | None:
+        """The feint's next action, or None once it is over (each phase ends aligned or after its steps)."""
+        feint, effector = self._feint, info["proprio/effector_pos"]
+        cube = info[f"privileged/block_{info['privileged/target_block']}_pos"]
+        decoy = np.array([*(cube[:2] + feint["offset"]), cube[2]])
+        target = {"above": decoy + (0, 0, 0.18), "down": decoy, "close": decoy, "lift": decoy + (0, 0, 0.2)}
+        reached = {"above": np.linalg.norm(target["above"][:2] - effector[:2]) <= 0.04,
+                   "down": np.linalg.norm(decoy - effector) <= 0.02, "close": False,
+                   "lift": effector[2] >= decoy[2] + 0.16}
+        phase = feint["phase"]
+        if reached[phase] or feint["steps"] >= self.FEINT_STEPS[phase]:
+            phases = list(self.FEINT_STEPS)
+            if phase == phases[-1]:
+                self._feint = None
+                return None
+            phase = phases[phases.index(phase) + 1]
+            feint["phase"], feint["steps"] = phase, 0
+        feint["steps"] += 1
+        action = np.zeros(ACTION_DIM)
+        action[:3] = self.oracle.shape_diff(target[phase] - effector) * 5  # the oracle's position gain
+        action[4] = 1.0 if phase in ("close", "lift") else -1.0
+        return np.clip(action, -1.0, 1.0)
 
     def act(self) -> np.ndarray:
         """The next low-level action ``(5,)`` for the env's current state."""
@@ -138,7 +189,10 @@ class NoisyCubeExpert:
         if self.oracle.done:
             og.set_new_target(return_info=False)
             self._restart()
-        action = self.oracle.select_action(None, og.compute_ob_info())
+        info = og.compute_ob_info()
+        action = self._feint_action(info) if self._feint is not None else None
+        if action is None:
+            action = self.oracle.select_action(None, info)
         return np.clip(action + self.noise * self.rng.standard_normal(ACTION_DIM), -1.0, 1.0)
 
     def actions(self, env: CubeEnv | None = None) -> np.ndarray:
@@ -158,11 +212,15 @@ class NoisyCubeExpert:
         return block.astype(np.float32)
 
 
-def cube_explorer(envs, rng, num_blocks):
-    """Collection explorer for ``recipes/collect.py``: a random OGBench start and the noisy expert."""
+def cube_explorer(envs, rng, num_blocks, feint: float = 0.0):
+    """Collection explorer for ``recipes/collect.py``: a random OGBench start and the noisy expert.
+
+    ``feint`` is :class:`NoisyCubeExpert`'s probability of a feint before a pick
+    (``collect.py --feint``).
+    """
     env = envs[0]
     start = env.sample_random_start(rng)
-    expert = NoisyCubeExpert(env, rng)
+    expert = NoisyCubeExpert(env, rng, feint=feint)
     return env, start, expert.actions
 
 

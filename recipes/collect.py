@@ -69,6 +69,15 @@ costs about 10 s of one core::
 
     python recipes/collect.py --task pusht --planner checkpoints/pusht --planner-goals data/pusht_mix \
         --episodes 120 --blocks-per-episode 10 --out data/pusht_planner_r1
+
+Failed grasps (``--feint P``, the cube): OGBench's oracle closes the gripper only on the cube, so
+in its data closing and lifting always raise the cube, and a model can learn that they do wherever
+the gripper is. With probability ``P`` a pick starts with a feint (``envs.cube.NoisyCubeExpert``):
+the gripper goes down 4 to 15 cm beside the cube, closes on nothing and lifts, and then the oracle
+picks the cube as usual. 600 trajectories of 20 blocks take about 14 minutes of one core::
+
+    python recipes/collect.py --task cube --episodes 600 --blocks-per-episode 20 --seed 1 \
+        --heldout-fraction 0.05 --feint 0.5 --out data/cube_feint
 """
 from __future__ import annotations
 
@@ -271,6 +280,9 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
                         help="push tasks: the pusher's speed range in px per low-level step (default 15 40)")
     parser.add_argument("--action-noise", type=float, nargs=2, metavar=("LO", "HI"),
                         help="push tasks: per-trajectory std range of Gaussian noise on the pusher's actions")
+    parser.add_argument("--feint", type=float, metavar="P",
+                        help="cube: probability that the expert feints before a pick (closes on nothing beside the "
+                             "cube and lifts; envs.cube.NoisyCubeExpert)")
     parser.add_argument("--planner", type=Path, metavar="CHECKPOINT",
                         help="push tasks: trajectories of this checkpoint's Frozen CEM planner, not the explorer")
     parser.add_argument("--planner-goals", type=Path, metavar="BUFFER",
@@ -291,7 +303,7 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
     torch.set_num_threads(args.threads)
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
               if k not in ("out", "checkpoint_every", "threads")
-              and not (k in ("condition", "push_speed", "action_noise", "planner", "planner_goals") and v is None)}
+              and not (k in ("condition", "push_speed", "action_noise", "feint", "planner", "planner_goals") and v is None)}
 
     # ---- build ----
     n_heldout = int(round(args.episodes * args.heldout_fraction))
@@ -324,6 +336,13 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
             parser.error(f"--action-noise must be a range 0 <= LO <= HI, got {args.action_noise}")
         given = {"push_speed": args.push_speed, "action_noise": args.action_noise}
         explorer = functools.partial(explorer, **{k: tuple(v) for k, v in given.items() if v is not None})
+
+    if args.feint is not None:
+        if task.simulator != "cube":
+            parser.error(f"--feint applies to the cube task, not {args.task}")
+        if not 0.0 <= args.feint <= 1.0:
+            parser.error(f"--feint is a probability in [0, 1], got {args.feint}")
+        explorer = functools.partial(explorer, feint=args.feint)
 
     progress_path = args.out / PROGRESS_FILE
     completed = 0

@@ -18,7 +18,8 @@ encoding of the frame actually reached: an error much larger on CEM's (or random
 the expert's means CEM goes where the model is wrong (actions unlike the training data's).
 Prints both fractions, median costs and the simulated outcome of CEM's plans (push tasks:
 block position and angle and agent position errors, success; the cube: the cube's distance to the
-goal's, success, and whether the plan ends with the cube in the air, for CEM's plan and the expert's).
+goal's, success, whether the plan ends with the cube in the air, the effector's closest approach to
+the cube and the cube's highest point, for CEM's plan and the expert's).
 
 On the cube, ``--kind "table -> air"`` keeps the windows of one kind (where the start's and the
 goal's cube are: table or air), e.g. the pick-ups, which a model must price right to grasp:
@@ -99,6 +100,33 @@ def cube_outcome(env, final, goal) -> dict:
             "in_air": cube_place(float(final[CUBE_QPOS][2])) == "air"}
 
 
+def cube_approach(env, start: np.ndarray, plan: np.ndarray) -> dict:
+    """``plan`` ``(blocks, frameskip, 5)`` played from ``start``: the effector's closest approach to
+    the cube after any block (``closest_m``), the gripper's opening there, and the cube's highest
+    centre (m). A plan priced as a pick-up that never brings the effector to the cube is one the
+    model is wrong about, not one the search missed."""
+    from envs.cube import CUBE_QPOS
+
+    env.set_state(start)
+    after = []
+    for block in plan:
+        for action in block:
+            env.step_low_level(np.asarray(action))
+        state, proprio = env.get_state(), env.proprio()
+        after.append((float(np.linalg.norm(proprio[0:3] - state[CUBE_QPOS])), float(proprio[4]), float(state[CUBE_QPOS][2])))
+    closest = int(np.argmin([a[0] for a in after]))
+    return {"closest_m": after[closest][0], "gripper_at_closest": after[closest][1], "highest_m": max(a[2] for a in after)}
+
+
+def print_approach(name: str, runs: list[dict]) -> None:
+    """One line of :func:`cube_approach`'s medians over ``runs``."""
+    closest = [1e3 * r["closest_m"] for r in runs]
+    print(f"  {name:6s} effector's closest approach to the cube: median {np.median(closest):.0f} mm "
+          f"({sum(c <= 10 for c in closest)}/{len(runs)} within 1 cm); gripper opening there, median "
+          f"{np.median([r['gripper_at_closest'] for r in runs]):.2f}; the cube's highest centre, median "
+          f"{np.median([r['highest_m'] for r in runs]):.3f} m")
+
+
 def window_kind(w: TensorDict) -> str:
     """``"table -> air"`` and the like: where a cube window's start (row 2) and goal (row 7) hold the cube."""
     from envs.cube import CUBE_QPOS
@@ -173,8 +201,9 @@ def main(argv=None):
             if push:
                 row.update(push_outcome(finals[0], goal))  # CEM's plan, executed
             else:
-                row.update(cube_outcome(env, finals[0], goal), kind=window_kind(w))
-                row["expert_outcome"] = cube_outcome(env, finals[1], goal)
+                row.update(cube_outcome(env, finals[0], goal), kind=window_kind(w),
+                           **cube_approach(env, start, full_plan.numpy()))
+                row["expert_outcome"] = {**cube_outcome(env, finals[1], goal), **cube_approach(env, start, expert.numpy())}
                 row["plan"] = [[[round(float(a), 4) for a in step] for step in block] for block in full_plan]  # replayable
         rows.append(row)
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
@@ -192,6 +221,8 @@ def main(argv=None):
             print(f"  {name} executed open-loop: success {100 * np.mean([o['success'] for o in outs]):.0f}%, "
                   f"the cube in the air at its end in {100 * np.mean([o['in_air'] for o in outs]):.0f}%, median cube "
                   f"error {1e3 * float(np.median([o['cube_err_m'] for o in outs])):.0f} mm")
+        print_approach("CEM", rows)
+        print_approach("expert", [r["expert_outcome"] for r in rows])
     if push or cube_env is not None:
         err = lambda k, j: float(np.median([r[k][j] for r in rows]))  # noqa: E731
         print("  model error at the plan's end (MSE of the last predicted latent against the encoded frame the "

@@ -126,6 +126,44 @@ def test_expert_blocks_replay_exactly_and_feed_the_collector(env):
     assert env.get_state().shape == (48,) and env.proprio().shape == (5,)
 
 
+def test_a_feint_closes_and_lifts_beside_the_cube_without_raising_it_then_the_oracle_picks_it(env):
+    from envs.cube import CUBE_QPOS, effector_positions
+
+    rng = np.random.default_rng(0)
+    env.set_state(env.sample_random_start(rng))
+    expert = NoisyCubeExpert(env, rng, feint=1.0)
+    table = env.get_state()[CUBE_QPOS][2]
+    closed_away, phases = 0, []
+    while expert.feinting:
+        phases.append(expert._feint["phase"])
+        action = expert.act()
+        env.step_low_level(action)
+        state = env.get_state()
+        effector, cube = effector_positions(state[None])[0], state[CUBE_QPOS]
+        assert cube[2] < table + 0.005  # the cube never leaves the table during the feint
+        closed_away += action[4] > 0.5 and np.linalg.norm(effector[:2] - cube[:2]) >= 0.03
+    assert sorted(set(phases), key=phases.index) == ["above", "down", "close", "lift"]
+    assert closed_away >= NoisyCubeExpert.FEINT_STEPS["close"]  # it closed beside the cube, on nothing
+    assert len(phases) <= sum(NoisyCubeExpert.FEINT_STEPS.values())
+    highest = table
+    for _ in range(120):  # then the oracle picks the cube up as it would have
+        env.step_low_level(expert.act())
+        highest = max(highest, env.get_state()[CUBE_QPOS][2])
+    assert highest > table + 0.05
+
+
+def test_no_feint_leaves_the_oracles_draws_as_they_were_and_a_bad_probability_is_refused(env):
+    start = env.sample_random_start(np.random.default_rng(3))
+    blocks = []
+    for kwargs in ({}, {"feint": 0.0}):
+        env.set_state(start)
+        expert = NoisyCubeExpert(env, np.random.default_rng(4), **kwargs)
+        blocks.append(np.stack([expert.act() for _ in range(10)]))
+    np.testing.assert_array_equal(*blocks)
+    with pytest.raises(ValueError, match=r"feint is a probability in \[0, 1\], got 1.5"):
+        NoisyCubeExpert(env, np.random.default_rng(0), feint=1.5)
+
+
 def test_register_cube_adds_the_four_table_iv_conditions(monkeypatch):
     monkeypatch.setattr(registry, "_CONDITIONS", dict(registry._CONDITIONS))
     monkeypatch.setattr(registry, "_ON_DEMAND", dict(registry._ON_DEMAND))  # the real registry stays on demand

@@ -136,6 +136,15 @@ def test_a_collection_of_another_configuration_is_refused_naming_the_difference(
     assert (_rows(out) == before).all()
 
 
+def test_feint_is_the_cubes_and_a_probability(tmp_path, monkeypatch):
+    base = ["--episodes", "1", "--blocks-per-episode", "1", "--image-size", "16"]
+    with pytest.raises(SystemExit):
+        _run(monkeypatch, "--task", "pusht", *base, "--feint", "0.5", "--out", tmp_path / "pusht")
+    with pytest.raises(SystemExit):
+        _run(monkeypatch, "--task", "cube", *base, "--feint", "-0.1", "--out", tmp_path / "cube")
+    assert not (tmp_path / "pusht" / "collect_progress.json").exists()
+
+
 def test_the_disk_a_collection_needs_is_its_rows_bytes_and_too_little_is_refused_before_any_work(tmp_path, monkeypatch):
     import shutil
     from collections import namedtuple

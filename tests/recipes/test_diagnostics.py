@@ -870,6 +870,7 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     assert all(r["expert_outcome"]["cube_err_m"] < 0.01 and r["expert_outcome"]["success"] for r in rows)
     # where the expert's plan leaves the cube is where the goal holds it
     assert all(r["expert_outcome"]["in_air"] == r["kind"].endswith("air") for r in rows)
+    assert "effector's closest approach to the cube" in out
     from sandwich_rl.data import load_buffer
 
     # the saved plans replayed: the expert's blocks from the window's start retrace the recorded trajectory
@@ -879,9 +880,12 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     held = load_buffer(data / "heldout").storage.get(torch.arange(9))  # one trajectory: windows from rows 0 and 1
     replayed = replay([str(tmp_path / "d.json"), "--buffer", str(data / "heldout")])
     assert len(replayed["cem"]) == len(replayed["expert"]) == len(rows)
-    for r, run in zip(rows, replayed["expert"]):
+    for r, run, cem in zip(rows, replayed["expert"], replayed["cem"]):
         recorded = held["state"][r["window"][1] + 1 : r["window"][1] + 6, CUBE_QPOS][:, 2]  # the cube's height after each block
         assert run["highest_m"] == pytest.approx(float(recorded.max()), abs=1e-3)
+        # the diagnosis recorded the same approach when it played both plans (CEM's is saved to 4 decimals)
+        assert r["expert_outcome"]["closest_m"] == pytest.approx(run["closest_m"])
+        assert r["closest_m"] == pytest.approx(cem["closest_m"], abs=1e-4)
     assert "closest approach to the cube" in capsys.readouterr().out
     (tmp_path / "bare.json").write_text(json.dumps({"pairs": [{"cem": 1.0}]}))
     with pytest.raises(SystemExit, match="no saved plans"):
