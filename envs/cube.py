@@ -122,6 +122,12 @@ class NoisyCubeExpert:
             trained on its data alone can learn that closing and lifting raise the cube wherever
             the gripper is; feints show that they do not. Defaults to 0 (no feints, and the
             random draws of the oracle alone).
+        wander (float): probability, before each block, that the next ``WANDER_BLOCKS`` blocks are
+            CEM's first samples instead of the oracle's: colored noise of exponent
+            ``WANDER_BETA`` over their low-level steps, unit variance, clipped to the action
+            range (:func:`sandwich_rl.planner.plan_noise`). The oracle's data hold only its own
+            purposeful actions; a planner proposes these, and its model must know where they go.
+            Defaults to 0.
 
     Examples:
         >>> env = CubeEnv(image_size=16, seed=0)
@@ -134,14 +140,19 @@ class NoisyCubeExpert:
     FEINT_RADIUS = (0.04, 0.15)  # m from the cube, in the table's plane
     FEINT_STEPS = {"above": 30, "down": 20, "close": 8, "lift": 12}  # each phase's most low-level steps
 
-    def __init__(self, env: CubeEnv, rng: np.random.Generator, noise: float = 0.1, feint: float = 0.0):
+    WANDER_BLOCKS, WANDER_BETA = 5, 2.0  # a plan's horizon, and the cube's search's noise
+
+    def __init__(self, env: CubeEnv, rng: np.random.Generator, noise: float = 0.1, feint: float = 0.0,
+                 wander: float = 0.0):
         from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
 
-        if not 0.0 <= feint <= 1.0:
-            raise ValueError(f"feint is a probability in [0, 1], got {feint}")
-        self.env, self.rng, self.noise, self.feint = env, rng, noise, feint
+        for name, value in (("feint", feint), ("wander", wander)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} is a probability in [0, 1], got {value}")
+        self.env, self.rng, self.noise, self.feint, self.wander = env, rng, noise, feint, wander
         self.oracle = CubeMarkovOracle(env=env.ogbench_env, min_norm=0.4)
         self._feint: dict | None = None
+        self._wander: list[np.ndarray] = []  # the random blocks still to play
         self._restart()
 
     @property
@@ -203,6 +214,14 @@ class NoisyCubeExpert:
         executing the returned block reproduces exactly what the oracle did.
         """
         env = env or self.env
+        if self.wander and not self._wander and self.rng.random() < self.wander:
+            from sandwich_rl.planner import plan_noise
+
+            randn = lambda *size: torch.from_numpy(self.rng.standard_normal(size))  # noqa: E731
+            noise = plan_noise(self.WANDER_BETA, 1, self.WANDER_BLOCKS, (env.frameskip, ACTION_DIM), randn)[0]
+            self._wander = list(np.clip(noise.numpy(), -1.0, 1.0).astype(np.float32))
+        if self._wander:
+            return self._wander.pop(0)
         saved = env.save_sim()
         block = np.empty((env.frameskip, ACTION_DIM))
         for i in range(env.frameskip):
@@ -212,15 +231,15 @@ class NoisyCubeExpert:
         return block.astype(np.float32)
 
 
-def cube_explorer(envs, rng, num_blocks, feint: float = 0.0):
+def cube_explorer(envs, rng, num_blocks, feint: float = 0.0, wander: float = 0.0):
     """Collection explorer for ``recipes/collect.py``: a random OGBench start and the noisy expert.
 
-    ``feint`` is :class:`NoisyCubeExpert`'s probability of a feint before a pick
-    (``collect.py --feint``).
+    ``feint`` and ``wander`` are :class:`NoisyCubeExpert`'s probabilities of a feint before a
+    pick and of CEM-like random blocks before a block (``collect.py --feint``, ``--wander``).
     """
     env = envs[0]
     start = env.sample_random_start(rng)
-    expert = NoisyCubeExpert(env, rng, feint=feint)
+    expert = NoisyCubeExpert(env, rng, feint=feint, wander=wander)
     return env, start, expert.actions
 
 

@@ -78,6 +78,12 @@ picks the cube as usual. 600 trajectories of 20 blocks take about 14 minutes of 
 
     python recipes/collect.py --task cube --episodes 600 --blocks-per-episode 20 --seed 1 \
         --heldout-fraction 0.05 --feint 0.5 --out data/cube_feint
+
+CEM's own proposals (``--wander P``, the cube): before each block, with probability ``P``, the next
+five blocks (a plan's length) are colored noise of exponent 2 over their low-level steps, unit
+variance, clipped to the action range, as the cube's search draws its first samples; then the
+oracle goes on from wherever they left the arm and the cube. A planner's model is asked where
+such actions go, and the oracle's data never show it.
 """
 from __future__ import annotations
 
@@ -283,6 +289,9 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
     parser.add_argument("--feint", type=float, metavar="P",
                         help="cube: probability that the expert feints before a pick (closes on nothing beside the "
                              "cube and lifts; envs.cube.NoisyCubeExpert)")
+    parser.add_argument("--wander", type=float, metavar="P",
+                        help="cube: probability, before each block, of a plan's length of CEM-like random blocks "
+                             "(colored noise) instead of the expert's")
     parser.add_argument("--planner", type=Path, metavar="CHECKPOINT",
                         help="push tasks: trajectories of this checkpoint's Frozen CEM planner, not the explorer")
     parser.add_argument("--planner-goals", type=Path, metavar="BUFFER",
@@ -303,7 +312,7 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
     torch.set_num_threads(args.threads)
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
               if k not in ("out", "checkpoint_every", "threads")
-              and not (k in ("condition", "push_speed", "action_noise", "feint", "planner", "planner_goals") and v is None)}
+              and not (k in ("condition", "push_speed", "action_noise", "feint", "wander", "planner", "planner_goals") and v is None)}
 
     # ---- build ----
     n_heldout = int(round(args.episodes * args.heldout_fraction))
@@ -337,12 +346,14 @@ def _collect(argv, stack: contextlib.ExitStack) -> None:
         given = {"push_speed": args.push_speed, "action_noise": args.action_noise}
         explorer = functools.partial(explorer, **{k: tuple(v) for k, v in given.items() if v is not None})
 
-    if args.feint is not None:
+    cube_given = {k: v for k, v in (("feint", args.feint), ("wander", args.wander)) if v is not None}
+    for name, value in cube_given.items():
         if task.simulator != "cube":
-            parser.error(f"--feint applies to the cube task, not {args.task}")
-        if not 0.0 <= args.feint <= 1.0:
-            parser.error(f"--feint is a probability in [0, 1], got {args.feint}")
-        explorer = functools.partial(explorer, feint=args.feint)
+            parser.error(f"--{name} applies to the cube task, not {args.task}")
+        if not 0.0 <= value <= 1.0:
+            parser.error(f"--{name} is a probability in [0, 1], got {value}")
+    if cube_given:
+        explorer = functools.partial(explorer, **cube_given)
 
     progress_path = args.out / PROGRESS_FILE
     completed = 0

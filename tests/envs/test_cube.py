@@ -152,16 +152,38 @@ def test_a_feint_closes_and_lifts_beside_the_cube_without_raising_it_then_the_or
     assert highest > table + 0.05
 
 
-def test_no_feint_leaves_the_oracles_draws_as_they_were_and_a_bad_probability_is_refused(env):
+def test_no_feint_and_no_wander_leave_the_oracles_draws_as_they_were_and_a_bad_probability_is_refused(env):
     start = env.sample_random_start(np.random.default_rng(3))
     blocks = []
-    for kwargs in ({}, {"feint": 0.0}):
+    for kwargs in ({}, {"feint": 0.0, "wander": 0.0}):
         env.set_state(start)
         expert = NoisyCubeExpert(env, np.random.default_rng(4), **kwargs)
-        blocks.append(np.stack([expert.act() for _ in range(10)]))
+        blocks.append(np.stack([expert.actions() for _ in range(3)]))
     np.testing.assert_array_equal(*blocks)
-    with pytest.raises(ValueError, match=r"feint is a probability in \[0, 1\], got 1.5"):
-        NoisyCubeExpert(env, np.random.default_rng(0), feint=1.5)
+    for name in ("feint", "wander"):
+        with pytest.raises(ValueError, match=rf"{name} is a probability in \[0, 1\], got 1.5"):
+            NoisyCubeExpert(env, np.random.default_rng(0), **{name: 1.5})
+
+
+def test_wandering_plays_a_plans_length_of_cems_colored_noise_then_the_oracle_again(env):
+    from sandwich_rl.planner import plan_noise
+
+    env.set_state(env.sample_random_start(np.random.default_rng(5)))
+    expert = NoisyCubeExpert(env, np.random.default_rng(6), wander=1.0)
+    probe = np.random.default_rng(6)  # the same draws: the oracle's construction, the coin, the noise
+    probe.uniform(size=3), probe.uniform(-np.pi, np.pi), probe.random()
+    randn = lambda *size: torch.from_numpy(probe.standard_normal(size))  # noqa: E731
+    expected = np.clip(plan_noise(2.0, 1, 5, (5, 5), randn)[0].numpy(), -1, 1)
+    played = np.stack([expert.actions() for _ in range(NoisyCubeExpert.WANDER_BLOCKS)])
+    np.testing.assert_allclose(played, expected, atol=1e-6)
+    assert (np.abs(played) == 1).mean() > 0.1  # unit-variance noise, clipped: CEM's first samples
+    # low-level steps are correlated across blocks (colored, not white)
+    steps = played.reshape(-1, 5)
+    assert np.mean([np.corrcoef(steps[:-1, d], steps[1:, d])[0, 1] for d in range(5)]) > 0.5
+    expert.wander = 0.0
+    saved = env.save_sim()
+    expert.actions()
+    np.testing.assert_array_equal(env.save_sim(), saved)  # the oracle's block again: planned and undone
 
 
 def test_register_cube_adds_the_four_table_iv_conditions(monkeypatch):

@@ -136,12 +136,15 @@ def test_a_collection_of_another_configuration_is_refused_naming_the_difference(
     assert (_rows(out) == before).all()
 
 
-def test_feint_is_the_cubes_and_a_probability(tmp_path, monkeypatch):
+@pytest.mark.parametrize("option", ["--feint", "--wander"])
+def test_feint_and_wander_are_the_cubes_and_probabilities(tmp_path, monkeypatch, capsys, option):
     base = ["--episodes", "1", "--blocks-per-episode", "1", "--image-size", "16"]
     with pytest.raises(SystemExit):
-        _run(monkeypatch, "--task", "pusht", *base, "--feint", "0.5", "--out", tmp_path / "pusht")
+        _run(monkeypatch, "--task", "pusht", *base, option, "0.5", "--out", tmp_path / "pusht")
+    assert f"{option} applies to the cube task, not pusht" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        _run(monkeypatch, "--task", "cube", *base, "--feint", "-0.1", "--out", tmp_path / "cube")
+        _run(monkeypatch, "--task", "cube", *base, option, "-0.1", "--out", tmp_path / "cube")
+    assert f"{option} is a probability in [0, 1], got -0.1" in capsys.readouterr().err
     assert not (tmp_path / "pusht" / "collect_progress.json").exists()
 
 
