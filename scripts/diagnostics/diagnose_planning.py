@@ -26,6 +26,10 @@ goal's cube are: table or air), e.g. the pick-ups, which a model must price righ
 
     python -m scripts.diagnostics.diagnose_planning checkpoints/cube --buffer data/cube_500/heldout --task cube \
         --kind "table -> air" --pairs 16
+
+``--bang-gripper`` (the cube) snaps every sampled gripper command to -1 or +1 (its sign) before the
+model sees it, as OGBench's oracle commands it: the search then proposes no half-closed gripper the
+data never show.
 """
 from __future__ import annotations
 
@@ -127,6 +131,17 @@ def print_approach(name: str, runs: list[dict]) -> None:
           f"{np.median([r['highest_m'] for r in runs]):.3f} m")
 
 
+class BangGripperPlanner(LatentCEMPlanner):
+    """The planner with the cube's gripper command (the last action dimension) snapped to its sign."""
+
+    def to_actions(self, units: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        units, actions = super().to_actions(units)
+        actions = actions.clone()
+        actions[..., -1] = torch.where(actions[..., -1] >= 0, 1.0, -1.0)
+        loc, scale = self._action_units()
+        return (actions - loc) / scale, actions
+
+
 def window_kind(w: TensorDict) -> str:
     """``"table -> air"`` and the like: where a cube window's start (row 2) and goal (row 7) hold the cube."""
     from envs.cube import CUBE_QPOS
@@ -146,9 +161,13 @@ def main(argv=None):
     p.add_argument("--json", type=Path, help="write every pair's costs, model errors and outcomes here")
     p.add_argument("--kind", choices=["table -> table", "table -> air", "air -> table", "air -> air"],
                    help="the cube: only windows of this kind (where the start's and the goal's cube are)")
+    p.add_argument("--bang-gripper", action="store_true",
+                   help="the cube: snap each sampled gripper command to -1 or +1, as the oracle's data hold it")
     args = p.parse_args(argv)
     if args.kind and args.task != "cube":
         p.error("--kind reads where the cube is: it needs --task cube")
+    if args.bang_gripper and args.task != "cube":
+        p.error("--bang-gripper snaps the cube's gripper command: it needs --task cube")
     torch.set_num_threads(1)
     wm = JEPAWorldModel.from_checkpoint(args.checkpoint)
     drawn = args.pairs * (8 if args.kind else 1)  # a kind is a share of the windows: draw more, keep those
@@ -176,7 +195,8 @@ def main(argv=None):
     for i in range(args.pairs):
         w = windows[i]
         td = window_td(w, wm.config.has_proprio)
-        planner = LatentCEMPlanner(wm, seed=args.seed + i, **{**get_task(args.task).planning, **args.planning})
+        planner_class = BangGripperPlanner if args.bang_gripper else LatentCEMPlanner
+        planner = planner_class(wm, seed=args.seed + i, **{**get_task(args.task).planning, **args.planning})
         planner(td.clone())
         full_plan = planner.plan  # (horizon, frameskip, action_in): the whole plan, not only its first block
         planner.cycle = 0  # score with the weights of the call that planned

@@ -890,6 +890,9 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     (tmp_path / "bare.json").write_text(json.dumps({"pairs": [{"cem": 1.0}]}))
     with pytest.raises(SystemExit, match="no saved plans"):
         replay([str(tmp_path / "bare.json"), "--buffer", str(data / "heldout")])
+    diagnose(args + ["--bang-gripper"])  # the sampled gripper commands snapped to -1 / +1
+    assert {abs(step[-1]) for r in json.loads((tmp_path / "d.json").read_text())["pairs"]
+            for block in r["plan"] for step in block} == {1.0}
     kinds = {window_kind(held[s : s + 8]) for s in (0, 1)}
     kind = sorted(kinds)[0]
     diagnose(args + ["--kind", kind])
@@ -901,3 +904,6 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     with pytest.raises(SystemExit):
         diagnose(args[:5] + ["--kind", "table -> air", "--task", "pusht"])
     assert "--kind reads where the cube is: it needs --task cube" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        diagnose(args[:5] + ["--bang-gripper", "--task", "pusht"])
+    assert "--bang-gripper snaps the cube's gripper command: it needs --task cube" in capsys.readouterr().err
