@@ -74,7 +74,8 @@ Failed grasps (``--feint P``, the cube): OGBench's oracle closes the gripper onl
 in its data closing and lifting always raise the cube, and a model can learn that they do wherever
 the gripper is. With probability ``P`` a pick starts with a feint (``envs.cube.NoisyCubeExpert``):
 the gripper goes down 4 to 15 cm beside the cube, closes on nothing and lifts, and then the oracle
-picks the cube as usual. 600 trajectories of 20 blocks take about 14 minutes of one core::
+picks the cube as usual. 600 trajectories of 20 blocks take about 14 minutes of one core (AMD EPYC
+with AVX2; rendering is most of it)::
 
     python recipes/collect.py --task cube --episodes 600 --blocks-per-episode 20 --seed 1 \
         --heldout-fraction 0.05 --feint 0.5 --out data/cube_feint

@@ -58,12 +58,15 @@ def window_td(w: TensorDict, has_proprio: bool) -> TensorDict:
     return td
 
 
-def simulate(env, start, plan) -> np.ndarray:
-    """Executes ``plan`` (blocks of low-level actions) open-loop from ``start``; the final state."""
+def simulate(env, start, plan, after_block=None) -> np.ndarray:
+    """Executes ``plan`` (blocks of low-level actions) open-loop from ``start``; the final state.
+    ``after_block(env)``, given, is called after each block."""
     env.set_state(start)
     for block in plan:
         for action in block:
-            env.step_low_level(action)
+            env.step_low_level(np.asarray(action))
+        if after_block is not None:
+            after_block(env)
     return env.get_state()
 
 
@@ -111,13 +114,13 @@ def cube_approach(env, start: np.ndarray, plan: np.ndarray) -> dict:
     model is wrong about, not one the search missed."""
     from envs.cube import CUBE_QPOS
 
-    env.set_state(start)
     after = []
-    for block in plan:
-        for action in block:
-            env.step_low_level(np.asarray(action))
+
+    def record(env) -> None:
         state, proprio = env.get_state(), env.proprio()
         after.append((float(np.linalg.norm(proprio[0:3] - state[CUBE_QPOS])), float(proprio[4]), float(state[CUBE_QPOS][2])))
+
+    simulate(env, start, plan, record)
     closest = int(np.argmin([a[0] for a in after]))
     return {"closest_m": after[closest][0], "gripper_at_closest": after[closest][1], "highest_m": max(a[2] for a in after)}
 
