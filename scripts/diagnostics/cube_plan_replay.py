@@ -1,6 +1,6 @@
 """Where a cube plan takes the gripper: CEM's saved plans and the expert's blocks, replayed.
 
-    python -m scripts.diagnostics.cube_plan_replay results/reference/search/diagnose_cube_pickups_plans.json \\
+    python -m scripts.diagnostics.cube_plan_replay results/reference/search/diagnose_cube_pickups_plans.json.gz \\
         --buffer data/cube_500/heldout
 
 Reads a ``diagnose_planning --task cube --json`` file (each pair names its window and keeps CEM's
@@ -12,7 +12,6 @@ A diagnosis run now records these itself; this reads the files written before it
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -20,15 +19,15 @@ import torch
 
 from envs.cube import CubeEnv
 from sandwich_rl.data import load_buffer
-from scripts.diagnostics.diagnose_planning import cube_approach, print_approach
+from scripts.diagnostics.diagnose_planning import cube_approach, print_approach, read_diagnosis
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("diagnosis", type=Path, help="a diagnose_planning --task cube --json file")
+    p.add_argument("diagnosis", type=Path, help="a diagnose_planning --task cube --json file (plain or .gz)")
     p.add_argument("--buffer", type=Path, required=True, help="the held-out buffer the diagnosis drew its windows from")
     args = p.parse_args(argv)
-    pairs = json.loads(args.diagnosis.read_text())["pairs"]
+    pairs = read_diagnosis(args.diagnosis)["pairs"]
     if not pairs or "plan" not in pairs[0] or "window" not in pairs[0]:
         raise SystemExit(f"{args.diagnosis}: no saved plans (diagnose_planning --task cube --json writes them)")
     rb = load_buffer(args.buffer)

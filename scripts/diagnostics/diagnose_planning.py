@@ -30,10 +30,15 @@ goal's cube are: table or air), e.g. the pick-ups, which a model must price righ
 ``--bang-gripper`` (the cube) snaps every sampled gripper command to -1 or +1 (its sign) before the
 model sees it, as OGBench's oracle commands it: the search then proposes no half-closed gripper the
 data never show.
+
+``--json`` writes every pair (costs, errors, outcomes and, on the cube, CEM's whole plan); a name
+ending in ``.gz`` writes it gzip-compressed (the plans make a cube file ~50 KB, ~10 KB packed),
+and :func:`read_diagnosis` reads either.
 """
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import math
 from pathlib import Path
@@ -70,14 +75,15 @@ def simulate(env, start, plan, after_block=None) -> np.ndarray:
     return env.get_state()
 
 
-def final_latent_errors(planner, td, env, start, plans) -> tuple[list[tuple[float, float]], list[np.ndarray]]:
+def final_latent_errors(planner, td, env, start, plans, watch=None) -> tuple[list[tuple[float, float]], list[np.ndarray]]:
     """Per plan, the (visual, proprio) MSE between the model's last predicted latent and the
     encoding of the frame the simulator reaches (how wrong the model is where the plan goes),
-    and the final simulated states."""
+    and the final simulated states. ``watch(i)``, given, is plan ``i``'s ``after_block`` callback
+    for :func:`simulate` (or ``None``), so what else a plan's play records costs no second play."""
     pred_v, pred_p = planner.predict_sequences(td, plans)
     model, errors, finals = planner.model, [], []
     for i, plan in enumerate(plans.numpy()):
-        finals.append(simulate(env, start, plan))
+        finals.append(simulate(env, start, plan, watch(i) if watch is not None else None))
         pixels = torch.from_numpy(np.ascontiguousarray(env.render_frame()).copy())[None]  # (1, H, W, 3)
         proprio = torch.as_tensor(env.proprio(), dtype=torch.float32)[None]
         with torch.inference_mode():
@@ -107,22 +113,35 @@ def cube_outcome(env, final, goal) -> dict:
             "in_air": cube_place(float(final[CUBE_QPOS][2])) == "air"}
 
 
+class CubeApproach:
+    """An ``after_block`` callback for :func:`simulate` that reads, after every block, the effector's
+    distance to the cube, the gripper's opening and the cube's height; :meth:`summary` gives
+    :func:`cube_approach`'s record."""
+
+    def __init__(self) -> None:
+        self.after: list[tuple[float, float, float]] = []
+
+    def __call__(self, env) -> None:
+        from envs.cube import CUBE_QPOS
+
+        state, proprio = env.get_state(), env.proprio()
+        self.after.append((float(np.linalg.norm(proprio[0:3] - state[CUBE_QPOS])), float(proprio[4]),
+                           float(state[CUBE_QPOS][2])))
+
+    def summary(self) -> dict:
+        closest = int(np.argmin([a[0] for a in self.after]))
+        return {"closest_m": self.after[closest][0], "gripper_at_closest": self.after[closest][1],
+                "highest_m": max(a[2] for a in self.after)}
+
+
 def cube_approach(env, start: np.ndarray, plan: np.ndarray) -> dict:
     """``plan`` ``(blocks, frameskip, 5)`` played from ``start``: the effector's closest approach to
     the cube after any block (``closest_m``), the gripper's opening there, and the cube's highest
     centre (m). A plan priced as a pick-up that never brings the effector to the cube is one the
     model is wrong about, not one the search missed."""
-    from envs.cube import CUBE_QPOS
-
-    after = []
-
-    def record(env) -> None:
-        state, proprio = env.get_state(), env.proprio()
-        after.append((float(np.linalg.norm(proprio[0:3] - state[CUBE_QPOS])), float(proprio[4]), float(state[CUBE_QPOS][2])))
-
-    simulate(env, start, plan, record)
-    closest = int(np.argmin([a[0] for a in after]))
-    return {"closest_m": after[closest][0], "gripper_at_closest": after[closest][1], "highest_m": max(a[2] for a in after)}
+    watch = CubeApproach()
+    simulate(env, start, plan, watch)
+    return watch.summary()
 
 
 def print_approach(name: str, runs: list[dict]) -> None:
@@ -143,6 +162,28 @@ class BangGripperPlanner(LatentCEMPlanner):
         actions[..., -1] = torch.where(actions[..., -1] >= 0, 1.0, -1.0)
         loc, scale = self._action_units()
         return (actions - loc) / scale, actions
+
+
+def write_diagnosis(path: Path, diagnosis: dict) -> None:
+    """``diagnosis`` as JSON at ``path``; gzip-compressed (reproducibly: no timestamp) when the
+    name ends in ``.gz``."""
+    text = json.dumps(diagnosis, indent=1)
+    if path.suffix == ".gz":
+        path.write_bytes(gzip.compress(text.encode(), compresslevel=9, mtime=0))
+    else:
+        path.write_text(text)
+
+
+def read_diagnosis(path: Path) -> dict:
+    """A ``--json`` file, plain or ``.gz``.
+
+        >>> import tempfile; from pathlib import Path
+        >>> f = Path(tempfile.mkdtemp()) / "d.json.gz"; write_diagnosis(f, {"pairs": [{"cem": 1.0}]})
+        >>> read_diagnosis(f)["pairs"]
+        [{'cem': 1.0}]
+    """
+    data = path.read_bytes()
+    return json.loads(gzip.decompress(data) if path.suffix == ".gz" else data)
 
 
 def window_kind(w: TensorDict) -> str:
@@ -217,16 +258,17 @@ def main(argv=None):
             env = envs_by_shape.setdefault(shape, PushEnv(shape, image_size=wm.config.image_size))
         if env is not None:  # every plan executed open loop in the simulator
             start, goal = w["state"][2].numpy(), w["state"][7].numpy()
+            approach = [CubeApproach(), CubeApproach()]  # CEM's plan and the expert's (the cube's reading)
             errors, finals = final_latent_errors(planner, td, env, start,
-                                                 torch.cat([full_plan[None], expert[None], random[:8]]))
+                                                 torch.cat([full_plan[None], expert[None], random[:8]]),
+                                                 watch=None if push else (lambda i: approach[i] if i < 2 else None))
             row["err_cem"], row["err_expert"], *rnd = errors
             row["err_random"] = tuple(np.median(rnd, axis=0))
             if push:
                 row.update(push_outcome(finals[0], goal))  # CEM's plan, executed
             else:
-                row.update(cube_outcome(env, finals[0], goal), kind=window_kind(w),
-                           **cube_approach(env, start, full_plan.numpy()))
-                row["expert_outcome"] = {**cube_outcome(env, finals[1], goal), **cube_approach(env, start, expert.numpy())}
+                row.update(cube_outcome(env, finals[0], goal), kind=window_kind(w), **approach[0].summary())
+                row["expert_outcome"] = {**cube_outcome(env, finals[1], goal), **approach[1].summary()}
                 row["plan"] = [[[round(float(a), 4) for a in step] for step in block] for block in full_plan]  # replayable
         rows.append(row)
     cem_lower = np.mean([r["cem"] < r["expert"] for r in rows])
@@ -257,7 +299,7 @@ def main(argv=None):
             print(f"  of the pairs where CEM beat the expert's cost, {100 * np.mean([r['success'] for r in ok]):.0f}% "
                   f"succeed in the simulator (the rest: the cost ranks a miss above the expert)")
     if args.json:
-        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "pairs": rows}, indent=1))
+        write_diagnosis(args.json, {"args": {k: str(v) for k, v in vars(args).items()}, "pairs": rows})
 
 
 if __name__ == "__main__":

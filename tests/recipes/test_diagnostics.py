@@ -887,6 +887,11 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
         assert r["expert_outcome"]["closest_m"] == pytest.approx(run["closest_m"])
         assert r["closest_m"] == pytest.approx(cem["closest_m"], abs=1e-4)
     assert "closest approach to the cube" in capsys.readouterr().out
+    from scripts.diagnostics.diagnose_planning import read_diagnosis, write_diagnosis
+
+    packed = tmp_path / "d.json.gz"  # a gzip-compressed diagnosis replays as the plain file does
+    write_diagnosis(packed, read_diagnosis(tmp_path / "d.json"))
+    assert packed.read_bytes()[:2] == b"\x1f\x8b" and replay([str(packed), "--buffer", str(data / "heldout")]) == replayed
     (tmp_path / "bare.json").write_text(json.dumps({"pairs": [{"cem": 1.0}]}))
     with pytest.raises(SystemExit, match="no saved plans"):
         replay([str(tmp_path / "bare.json"), "--buffer", str(data / "heldout")])
