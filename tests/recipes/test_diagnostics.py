@@ -912,3 +912,31 @@ def test_diagnose_planning_on_the_cube_keeps_one_kind_of_window_and_executes_bot
     with pytest.raises(SystemExit):
         diagnose(args[:5] + ["--bang-gripper", "--task", "pusht"])
     assert "--bang-gripper snaps the cube's gripper command: it needs --task cube" in capsys.readouterr().err
+
+
+def test_compare_diagnoses_pairs_models_window_by_window(tmp_path, capsys):
+    from scripts.diagnostics.compare_diagnoses import main as compare
+    from scripts.diagnostics.diagnose_planning import write_diagnosis
+
+    def row(episode, closest, success=False):
+        return {"window": [episode, 2], "closest_m": closest, "success": success}
+
+    write_diagnosis(tmp_path / "a.json.gz", {"pairs": [row(0, 0.05), row(1, 0.02, True)]})
+    write_diagnosis(tmp_path / "a1.json", {"pairs": [row(1, 0.9), row(2, 0.01)]})  # window 1 again: the first file's counts
+    write_diagnosis(tmp_path / "b.json", {"pairs": [row(0, 0.09), row(1, 0.04), row(2, 0.03), row(3, 0.2)]})
+    out = compare([f"a={tmp_path / 'a.json.gz'},{tmp_path / 'a1.json'}", f"b={tmp_path / 'b.json'}"])
+    r = out[("a", "b")]
+    # a − b on windows 0, 1, 2: −40, −20, −20 mm
+    assert r["windows"] == 3 and r["mean_mm"] == pytest.approx(-80 / 3) and (r["closer"], r["further"]) == (3, 0)
+    assert r["success"] == (1, 0)
+    printed = capsys.readouterr().out
+    assert "a: 3 windows, CEM's plan succeeds in 1" in printed and "a − b: 3 windows, closest approach -26.7 ± 6.7 mm" in printed
+    with pytest.raises(SystemExit):
+        compare([f"a={tmp_path / 'b.json'}"])
+    assert "name at least two models" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        compare(["a", f"b={tmp_path / 'b.json'}"])
+    assert "give NAME=FILE" in capsys.readouterr().err
+    write_diagnosis(tmp_path / "push.json", {"pairs": [{"cem": 1.0}]})
+    with pytest.raises(SystemExit, match="without its window or closest approach"):
+        compare([f"a={tmp_path / 'push.json'}", f"b={tmp_path / 'b.json'}"])
