@@ -4,6 +4,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -171,6 +173,15 @@ class LatentCEMPlanner(MPCPlannerBase):
             ``2 top_k`` (:func:`population_sizes`; 1: a fixed population).
         plan_from: ``"mean"`` returns the final CEM mean (the paper's CEM); ``"best"`` the cheapest
             candidate scored in the cycle (iCEM). :data:`ICEM` holds the iCEM settings together.
+        ensemble: more world models that share ``model``'s image encoder (fine-tunes of one model
+            with its encoder frozen, e.g. ``recipes/pretrain.py --freeze-encoder``), or their
+            checkpoint directories: every candidate is rolled out by each from ``model``'s latents
+            with its own action encoder and predictor, and its cost is the members' mean cost plus
+            ``disagreement_weight`` times their disagreement (:meth:`ensemble_cost`). Empty: the
+            model alone, exactly as without it.
+        disagreement_weight: the price of the members' disagreement (the variance of their
+            predicted ``z_v`` across members, weighed over features and steps as the cost is);
+            0 with an ensemble prices the mean cost alone.
         autocast_dtype: run the imagined rollouts under CPU autocast in this dtype (e.g.
             ``torch.bfloat16``; ``None``: full precision). Costs are compared in fp32.
         compile: run the imagined rollouts through :func:`torch.compile` (fixed shapes: one
@@ -211,6 +222,8 @@ class LatentCEMPlanner(MPCPlannerBase):
         shift_elites: bool = False,
         population_decay: float = 1.0,
         plan_from: str = "mean",
+        ensemble: Sequence[JEPAWorldModel | str | Path] = (),
+        disagreement_weight: float = 0.0,
         autocast_dtype: torch.dtype | None = None,
         compile: bool = False,
         seed: int = 0,
@@ -240,6 +253,15 @@ class LatentCEMPlanner(MPCPlannerBase):
         if plan_from not in PLAN_FROM:
             raise ValueError(f"plan_from must be one of {PLAN_FROM}, got {plan_from!r}")
         population_sizes(num_candidates, top_k, 1, population_decay)  # refuses a decay below 1
+        if not (isinstance(disagreement_weight, (int, float)) and math.isfinite(disagreement_weight)
+                and disagreement_weight >= 0):
+            raise ValueError(f"disagreement_weight must be a finite number >= 0, got {disagreement_weight!r}")
+        if isinstance(ensemble, (str, Path)):
+            raise ValueError(f"ensemble is a list of world models or checkpoint directories, got one path {ensemble!r}: "
+                             "put it in a list")
+        if disagreement_weight and not ensemble:
+            raise ValueError("disagreement_weight prices an ensemble's disagreement: give the ensemble's members")
+        members = [_ensemble_member(model, m, i) for i, m in enumerate(ensemble)]
         self.keys = dict(
             pixels=pixels_key, proprio=proprio_key, goal_pixels=goal_pixels_key, goal_proprio=goal_proprio_key
         )
@@ -251,6 +273,9 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.warm_start = warm_start
         self.noise_beta, self.keep_elites, self.shift_elites = float(noise_beta), float(keep_elites), shift_elites
         self.population_decay, self.plan_from = float(population_decay), plan_from
+        self.ensemble = members
+        self._ensemble_sources = [str(m) if isinstance(m, (str, Path)) else m for m in ensemble]
+        self.disagreement_weight = float(disagreement_weight)
         self.autocast_dtype = autocast_dtype
         self.compile = compile
         self._compiled = None  # (model, its compiled rollout)
@@ -296,6 +321,8 @@ class LatentCEMPlanner(MPCPlannerBase):
             cost=self.cost, proprio_weight=self.proprio_weight, rest_weight=self.rest_weight,
             terminal_cycles=self.terminal_cycles, warm_start=self.warm_start, noise_beta=self.noise_beta, keep_elites=self.keep_elites,
             shift_elites=self.shift_elites, population_decay=self.population_decay, plan_from=self.plan_from,
+            **({"ensemble": list(self._ensemble_sources), "disagreement_weight": self.disagreement_weight}
+               if self.ensemble else {}),
             autocast_dtype=self.autocast_dtype, compile=self.compile, action_key=self.out_keys[0],
             context_key=self.context_key, **keys,
         )
@@ -354,6 +381,32 @@ class LatentCEMPlanner(MPCPlannerBase):
             c = c + self.proprio_weight * (pred_p - goal_p.unsqueeze(1)).pow(2).mean(-1)
         return (c * self.step_weights().to(c)).sum(-1)
 
+    def ensemble_cost(self, preds, goal_v, goal_p) -> torch.Tensor:
+        """Cost ``(N,)`` of the members' predictions ``[(pred_v, pred_p), ...]`` (the model's first):
+        the mean of their :meth:`rollout_cost` plus ``disagreement_weight`` times
+        ``Σ_t w_t · mean_features(f · Var_members(ẑ_v,t))``, with the cost's step weights ``w_t``
+        and feature weights ``f`` (``rest_weight``), so the disagreement is priced where the
+        distance is.
+
+        Examples:
+            >>> import copy, torch
+            >>> from sandwich_rl import JEPAWorldModel
+            >>> wm = JEPAWorldModel("tiny").eval()
+            >>> member = copy.deepcopy(wm)  # shares wm's image encoder, as a fine-tune on its frozen latents does
+            >>> planner = LatentCEMPlanner(wm, ensemble=[member], disagreement_weight=2.0, cost="terminal")
+            >>> goal = torch.zeros(1, 8)
+            >>> a, b = torch.ones(1, 5, 8), 3 * torch.ones(1, 5, 8)  # costs 1 and 9, variance 1
+            >>> planner.ensemble_cost([(a, None), (b, None)], goal, None).tolist()
+            [7.0]
+        """
+        cost = torch.stack([self.rollout_cost(v, p, goal_v, goal_p) for v, p in preds]).mean(0)
+        if self.disagreement_weight:
+            var = torch.stack([v for v, _ in preds]).var(0, unbiased=False)  # (N, H, ...)
+            w = self.feature_weights(var.shape[2:])
+            d = (var if w is None else var * w.to(var)).flatten(2).mean(-1)  # (N, H)
+            cost = cost + self.disagreement_weight * (d * self.step_weights().to(d)).sum(-1)
+        return cost
+
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         z_v, z_p, actions, goal_v, goal_p = self._encode(tensordict)
         plan = self.optimize(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, actions, goal_v, goal_p)
@@ -386,6 +439,9 @@ class LatentCEMPlanner(MPCPlannerBase):
             torch.Size([3])
         """
         encoded = self._encode(tensordict)
+        if self.ensemble:
+            preds = [self._predict(encoded, actions, m) for m in [self.model, *self.ensemble]]
+            return self.ensemble_cost(preds, *encoded[3:])
         pred_v, pred_p = self._predict(encoded, actions)
         return self.rollout_cost(pred_v, pred_p, *encoded[3:])
 
@@ -395,13 +451,14 @@ class LatentCEMPlanner(MPCPlannerBase):
         in ``tensordict``: what :meth:`sequence_cost` scores."""
         return self._predict(self._encode(tensordict), actions)
 
-    def _predict(self, encoded, actions: torch.Tensor):
+    def _predict(self, encoded, actions: torch.Tensor, model=None):
+        model = self.model if model is None else model  # an ensemble member rolls out the model's latents
         z_v, z_p, past, _, _ = encoded
         m, h = actions.shape[0], actions.shape[1]
         with torch.inference_mode():
             expand = lambda x: x.unsqueeze(0).expand(m, *x.shape)  # noqa: E731
-            z_a = torch.cat([expand(self.model.encode_action_raw(past)), self.model.encode_action_raw(actions)], 1)
-            pred_v, pred_p = self.model.rollout(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, z_a, h)
+            z_a = torch.cat([expand(model.encode_action_raw(past)), model.encode_action_raw(actions)], 1)
+            pred_v, pred_p = model.rollout(z_v.unsqueeze(0), z_p.unsqueeze(0) if z_p is not None else None, z_a, h)
         return pred_v.float(), pred_p.float() if pred_p is not None else None
 
     def _encode(self, tensordict: TensorDictBase):
@@ -562,12 +619,13 @@ class LatentCEMPlanner(MPCPlannerBase):
         std = torch.ones_like(mean)
         autocast = (contextlib.nullcontext() if self.autocast_dtype is None
                     else torch.autocast(device.type, self.autocast_dtype))
-        past = self.model.encode_action_raw(past_actions)  # (E, T-1, Da)
+        members = [self.model, *self.ensemble]
+        pasts = [m.encode_action_raw(past_actions) for m in members]  # (E, T-1, Da), each member's own
         if e == 1:  # one episode: its context broadcasts over the candidates
-            past = past.expand(n, -1, -1)
+            pasts = [past.expand(n, -1, -1) for past in pasts]
         else:  # episode-major rows: episode i's N candidates are rows [i N, (i + 1) N)
             rep = lambda x: None if x is None else x.repeat_interleave(n, 0)  # noqa: E731
-            z_v, z_p, goal_v, goal_p, past = rep(z_v), rep(z_p), rep(goal_v), rep(goal_p), rep(past)
+            z_v, z_p, goal_v, goal_p, pasts = rep(z_v), rep(z_p), rep(goal_v), rep(goal_p), [rep(p) for p in pasts]
         grouped = {"groups": e} if e > 1 else {}  # a one-episode model needs only rollout(z_v, z_p, z_a, h)
         pick = torch.arange(e, device=device)[:, None]
         rollout = self._rollout()
@@ -586,11 +644,16 @@ class LatentCEMPlanner(MPCPlannerBase):
                 candidates[:, n_i - m:] = carried[:, :m]
             candidates, actions = self.to_actions(candidates)
             rows_of = (lambda x: x) if n_i == n else (lambda x: _first_of_groups(x, e, n, n_i))  # noqa: E731
-            z_a = torch.cat([rows_of(past), self.model.encode_action_raw(actions.flatten(0, 1))], dim=1)  # (E N, T-1+H, Da)
-            with autocast:
-                pred_v, pred_p = rollout(rows_of(z_v), rows_of(z_p), z_a, h, **grouped)
-            cost = self.rollout_cost(pred_v.float(), pred_p.float() if pred_p is not None else None,
-                                     rows_of(goal_v), rows_of(goal_p))
+            preds = []
+            for i, (member, past) in enumerate(zip(members, pasts)):
+                z_a = torch.cat([rows_of(past), member.encode_action_raw(actions.flatten(0, 1))], dim=1)  # (E N, T-1+H, Da)
+                with autocast:
+                    pred_v, pred_p = (rollout if i == 0 else member.rollout)(rows_of(z_v), rows_of(z_p), z_a, h, **grouped)
+                preds.append((pred_v.float(), pred_p.float() if pred_p is not None else None))
+            if len(preds) == 1:
+                cost = self.rollout_cost(*preds[0], rows_of(goal_v), rows_of(goal_p))
+            else:
+                cost = self.ensemble_cost(preds, rows_of(goal_v), rows_of(goal_p))
             best = torch.topk(cost.reshape(e, n_i), self.top_k, largest=False)
             elites = candidates[pick, best.indices]
             if self.plan_from == "best":  # no data-dependent indexing: any device, the meta one too
@@ -632,3 +695,21 @@ def _first_of_groups(x: torch.Tensor | None, e: int, n: int, n_i: int) -> torch.
     if x.shape[0] != e * n:  # one episode: (1, ...) contexts broadcast over the candidates
         return x
     return x.reshape(e, n, *x.shape[1:])[:, :n_i].flatten(0, 1)
+
+
+def _ensemble_member(model: JEPAWorldModel, member, i: int) -> JEPAWorldModel:
+    """Ensemble member ``i`` (a world model or its checkpoint directory), checked to share
+    ``model``'s configuration and image encoder: the members roll out ``model``'s latents."""
+    if isinstance(member, (str, Path)):
+        member = JEPAWorldModel.from_checkpoint(member)
+    if not isinstance(member, JEPAWorldModel):
+        raise ValueError(f"ensemble member {i}: a world model or a checkpoint directory, got {type(member).__name__}")
+    if member.config != model.config:
+        diff = {k: (v, member.config.to_dict()[k]) for k, v in model.config.to_dict().items()
+                if member.config.to_dict()[k] != v}
+        raise ValueError(f"ensemble member {i} has another config than the model (model's, member's): {diff}")
+    ours, theirs = model.image_encoder.state_dict(), member.image_encoder.state_dict()
+    if any(not torch.equal(ours[k], theirs[k].to(ours[k])) for k in ours):
+        raise ValueError(f"ensemble member {i}: its image encoder differs from the model's; an ensemble's members "
+                         "roll out the model's latents, so they share its encoder (fine-tunes with --freeze-encoder)")
+    return member.eval().requires_grad_(False)

@@ -1,4 +1,5 @@
 """The planner's search options (iCEM's pieces): colored noise, elite memory, population schedule."""
+import copy
 import math
 
 import pytest
@@ -164,7 +165,8 @@ def test_a_planners_settings_build_it_again_with_every_option():
     wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2))
     changed = dict(num_candidates=40, top_k=5, optim_steps=3, horizon=4, cost="staged", proprio_weight=2.0,
                    rest_weight=0.25, terminal_cycles=2, warm_start=False, noise_beta=1.5, keep_elites=0.4, shift_elites=True,
-                   population_decay=1.25, plan_from="best", autocast_dtype=torch.bfloat16, compile=True,
+                   population_decay=1.25, plan_from="best", ensemble=[copy.deepcopy(wm)], disagreement_weight=0.5,
+                   autocast_dtype=torch.bfloat16, compile=True,
                    action_key="act", pixels_key="px", proprio_key="pp", goal_pixels_key="gpx",
                    goal_proprio_key="gpp", context_key="ctx")
     assert set(changed) == set(inspect.signature(LatentCEMPlanner).parameters) - {"model", "seed"}
@@ -190,3 +192,81 @@ def test_rest_weight_prices_the_object_block_alone_at_zero_and_is_the_papers_cos
     half = LatentCEMPlanner(wm, cost="terminal", rest_weight=0.5).rollout_cost(pred, None, goal[None], None)
     rest = d.flatten(1).sum(-1) - block.sum(-1)
     torch.testing.assert_close(half, (block.sum(-1) + 0.5 * rest) / d[0].numel())
+
+
+def ensemble_task(cfg):
+    torch.manual_seed(0)
+    z_v, z_p = torch.randn(2, 2, cfg.visual_dim), torch.randn(2, 2, cfg.proprio_dim)
+    past, goal_v, goal_p = torch.rand(2, 1, 5, 2) * 2 - 1, torch.randn(2, cfg.visual_dim), torch.randn(2, cfg.proprio_dim)
+    return z_v, z_p, past, goal_v, goal_p
+
+
+def other_predictor(wm, seed=1):
+    """A copy of ``wm`` (its encoders) with a fresh predictor: what a fine-tune on ``wm``'s frozen latents is."""
+    member = copy.deepcopy(wm)
+    torch.manual_seed(seed)
+    fresh = JEPAWorldModel(wm.config)
+    member.predictor.load_state_dict(fresh.predictor.state_dict())
+    return member.eval()
+
+
+def test_an_ensemble_of_the_models_copies_plans_what_the_model_plans():
+    wm = JEPAWorldModel("tiny").eval()
+    kw = dict(num_candidates=16, top_k=4, optim_steps=3, horizon=3, **ICEM)
+    z_v, z_p, past, goal_v, goal_p = ensemble_task(wm.config)
+    plans = {}
+    for name, extra in [("alone", {}), ("copies", {"ensemble": [copy.deepcopy(wm), copy.deepcopy(wm)]}),
+                        ("copies, priced", {"ensemble": [copy.deepcopy(wm)], "disagreement_weight": 3.0})]:
+        planner = LatentCEMPlanner(wm, **kw, **extra)
+        planner.reset(seeds=[5, 6])
+        plans[name] = planner.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(2))
+    torch.testing.assert_close(plans["copies"], plans["alone"], atol=1e-6, rtol=0)  # the same costs, so the same search
+    torch.testing.assert_close(plans["copies, priced"], plans["alone"], atol=1e-6, rtol=0)  # copies never disagree
+
+
+def test_an_ensembles_cost_is_its_members_mean_cost_plus_their_priced_disagreement():
+    wm = JEPAWorldModel("tiny").eval()
+    members = [other_predictor(wm, 1), other_predictor(wm, 2)]
+    frame = torch.zeros(16, 16, 3, dtype=torch.uint8)
+    td = TensorDict(pixels=frame, proprio=torch.zeros(4), goal_pixels=frame + 40, goal_proprio=torch.ones(4))
+    actions = torch.rand(6, 5, 5, 2) * 2 - 1
+    alone = [LatentCEMPlanner(m, cost="all") for m in [wm, *members]]
+    costs = torch.stack([p.sequence_cost(td, actions) for p in alone])
+    preds = torch.stack([p.predict_sequences(td, actions)[0] for p in alone])  # (3, 6, H, Dv)
+    weights = alone[0].step_weights()
+    disagreement = (preds.var(0, unbiased=False).mean(-1) * weights).sum(-1)
+    assert disagreement.min() > 0
+    for w in (0.0, 2.5):
+        planner = LatentCEMPlanner(wm, cost="all", ensemble=members, disagreement_weight=w)
+        torch.testing.assert_close(planner.sequence_cost(td, actions), costs.mean(0) + w * disagreement)
+    # episodes planned together with an ensemble plan as each alone
+    kw = dict(num_candidates=16, top_k=4, optim_steps=2, horizon=3, ensemble=members, disagreement_weight=1.0, **ICEM)
+    z_v, z_p, past, goal_v, goal_p = ensemble_task(wm.config)
+    together = LatentCEMPlanner(wm, **kw)
+    together.reset(seeds=[5, 6])
+    plans = together.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(2))
+    for i, seed in enumerate([5, 6]):
+        single = LatentCEMPlanner(wm, **kw)
+        single.reset(seed=seed)
+        plan = single.optimize(z_v[i : i + 1], z_p[i : i + 1], past[i], goal_v[i : i + 1], goal_p[i : i + 1])
+        torch.testing.assert_close(plans[i], plan, atol=1e-5, rtol=0)
+
+
+def test_ensemble_members_load_from_checkpoints_and_must_share_the_models_encoder(tmp_path):
+    wm = JEPAWorldModel("tiny").eval()
+    other_predictor(wm).save(tmp_path / "member")
+    planner = LatentCEMPlanner(wm, ensemble=[str(tmp_path / "member")], disagreement_weight=1.0)
+    assert planner.settings()["ensemble"] == [str(tmp_path / "member")]  # a record names the members it planned with
+    assert len(LatentCEMPlanner(wm, **planner.settings()).ensemble) == 1
+    with pytest.raises(ValueError, match="its image encoder differs from the model's"):
+        LatentCEMPlanner(wm, ensemble=[JEPAWorldModel("tiny")])
+    with pytest.raises(ValueError, match="ensemble member 0 has another config than the model"):
+        LatentCEMPlanner(wm, ensemble=[JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2))])
+    with pytest.raises(ValueError, match="disagreement_weight prices an ensemble's disagreement"):
+        LatentCEMPlanner(wm, disagreement_weight=1.0)
+    with pytest.raises(ValueError, match="disagreement_weight must be a finite number >= 0"):
+        LatentCEMPlanner(wm, ensemble=[copy.deepcopy(wm)], disagreement_weight=-1.0)
+    with pytest.raises(ValueError, match="put it in a list"):
+        LatentCEMPlanner(wm, ensemble=str(tmp_path / "member"))
+    with pytest.raises(ValueError, match="a world model or a checkpoint directory, got int"):
+        LatentCEMPlanner(wm, ensemble=[3])
