@@ -110,21 +110,26 @@ def test_the_population_shrinks_by_the_decay_to_twice_the_elites():
     assert [len(s) for s in model.seen] == population_sizes(100, 10, 6, 1.5) == [100, 67, 44, 30, 20, 20]
 
 
-def test_episodes_planned_together_with_icem_plan_as_each_alone():
-    torch.manual_seed(0)
-    wm = JEPAWorldModel("tiny").eval()
-    cfg, kw = wm.config, dict(num_candidates=16, top_k=4, optim_steps=3, horizon=3, **ICEM)
+def assert_episodes_together_plan_as_each_alone(wm, kw, cycles):
+    """Two episodes planned in one call for ``cycles`` cycles plan what each planned alone plans."""
+    cfg = wm.config
     z_v, z_p = torch.randn(2, 2, cfg.visual_dim), torch.randn(2, 2, cfg.proprio_dim)
     past, goal_v, goal_p = torch.rand(2, 1, 5, 2) * 2 - 1, torch.randn(2, cfg.visual_dim), torch.randn(2, cfg.proprio_dim)
     together = LatentCEMPlanner(wm, **kw)
     together.reset(seeds=[5, 6])
-    plans = [together.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(2)) for _ in range(2)]
+    plans = [together.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(2)) for _ in range(cycles)]
     for i, seed in enumerate([5, 6]):
         alone = LatentCEMPlanner(wm, **kw)
         alone.reset(seed=seed)
-        for cycle in range(2):  # the second cycle starts from the shifted elites of the first
+        for cycle in range(cycles):  # a second cycle starts from the shifted elites of the first
             plan = alone.optimize(z_v[i : i + 1], z_p[i : i + 1], past[i], goal_v[i : i + 1], goal_p[i : i + 1])
             torch.testing.assert_close(plans[cycle][i], plan, atol=1e-5, rtol=0)
+
+
+def test_episodes_planned_together_with_icem_plan_as_each_alone():
+    torch.manual_seed(0)
+    wm = JEPAWorldModel("tiny").eval()
+    assert_episodes_together_plan_as_each_alone(wm, dict(num_candidates=16, top_k=4, optim_steps=3, horizon=3, **ICEM), 2)
 
 
 @pytest.mark.parametrize("setting, message", [
@@ -241,15 +246,7 @@ def test_an_ensembles_cost_is_its_members_mean_cost_plus_their_priced_disagreeme
         torch.testing.assert_close(planner.sequence_cost(td, actions), costs.mean(0) + w * disagreement)
     # episodes planned together with an ensemble plan as each alone
     kw = dict(num_candidates=16, top_k=4, optim_steps=2, horizon=3, ensemble=members, disagreement_weight=1.0, **ICEM)
-    z_v, z_p, past, goal_v, goal_p = ensemble_task(wm.config)
-    together = LatentCEMPlanner(wm, **kw)
-    together.reset(seeds=[5, 6])
-    plans = together.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(2))
-    for i, seed in enumerate([5, 6]):
-        single = LatentCEMPlanner(wm, **kw)
-        single.reset(seed=seed)
-        plan = single.optimize(z_v[i : i + 1], z_p[i : i + 1], past[i], goal_v[i : i + 1], goal_p[i : i + 1])
-        torch.testing.assert_close(plans[i], plan, atol=1e-5, rtol=0)
+    assert_episodes_together_plan_as_each_alone(wm, kw, 2)
 
 
 def test_ensemble_members_load_from_checkpoints_and_must_share_the_models_encoder(tmp_path):
