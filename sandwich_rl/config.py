@@ -201,6 +201,17 @@ class WorldModelConfig:
             out["object_scale"] = list(self.object_scale)
         return out
 
+    def differences(self, other: WorldModelConfig) -> dict[str, tuple[Any, Any]]:
+        """The fields where ``other`` differs: ``{name: (self's, other's)}`` (as :meth:`to_dict` holds them).
+
+        Examples:
+            >>> a = WorldModelConfig.preset("tiny")
+            >>> a.differences(a.replace(history=2))
+            {'history': (3, 2)}
+        """
+        ours, theirs = self.to_dict(), other.to_dict()
+        return {k: (v, theirs[k]) for k, v in ours.items() if theirs[k] != v}
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> WorldModelConfig:
         known = {f.name for f in dataclasses.fields(cls)}

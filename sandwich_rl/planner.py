@@ -382,7 +382,8 @@ class LatentCEMPlanner(MPCPlannerBase):
         return (c * self.step_weights().to(c)).sum(-1)
 
     def ensemble_cost(self, preds, goal_v, goal_p) -> torch.Tensor:
-        """Cost ``(N,)`` of the members' predictions ``[(pred_v, pred_p), ...]`` (the model's first):
+        """Cost ``(N,)`` of the members' predictions ``[(pred_v, pred_p), ...]`` (the model's first;
+        the model's alone without an ensemble, priced by :meth:`rollout_cost`):
         the mean of their :meth:`rollout_cost` plus ``disagreement_weight`` times
         ``Σ_t w_t · mean_features(f · Var_members(ẑ_v,t))``, with the cost's step weights ``w_t``
         and feature weights ``f`` (``rest_weight``), so the disagreement is priced where the
@@ -399,6 +400,8 @@ class LatentCEMPlanner(MPCPlannerBase):
             >>> planner.ensemble_cost([(a, None), (b, None)], goal, None).tolist()
             [7.0]
         """
+        if len(preds) == 1:  # the model alone: its own cost, as without an ensemble
+            return self.rollout_cost(*preds[0], goal_v, goal_p)
         cost = torch.stack([self.rollout_cost(v, p, goal_v, goal_p) for v, p in preds]).mean(0)
         if self.disagreement_weight:
             var = torch.stack([v for v, _ in preds]).var(0, unbiased=False)  # (N, H, ...)
@@ -439,11 +442,8 @@ class LatentCEMPlanner(MPCPlannerBase):
             torch.Size([3])
         """
         encoded = self._encode(tensordict)
-        if self.ensemble:
-            preds = [self._predict(encoded, actions, m) for m in [self.model, *self.ensemble]]
-            return self.ensemble_cost(preds, *encoded[3:])
-        pred_v, pred_p = self._predict(encoded, actions)
-        return self.rollout_cost(pred_v, pred_p, *encoded[3:])
+        preds = [self._predict(encoded, actions, m) for m in [self.model, *self.ensemble]]
+        return self.ensemble_cost(preds, *encoded[3:])
 
     def predict_sequences(self, tensordict: TensorDictBase, actions: torch.Tensor):
         """The latents ``(M, horizon, ...)`` (visual, proprio or ``None``) the model predicts for
@@ -650,10 +650,7 @@ class LatentCEMPlanner(MPCPlannerBase):
                 with autocast:
                     pred_v, pred_p = (rollout if i == 0 else member.rollout)(rows_of(z_v), rows_of(z_p), z_a, h, **grouped)
                 preds.append((pred_v.float(), pred_p.float() if pred_p is not None else None))
-            if len(preds) == 1:
-                cost = self.rollout_cost(*preds[0], rows_of(goal_v), rows_of(goal_p))
-            else:
-                cost = self.ensemble_cost(preds, rows_of(goal_v), rows_of(goal_p))
+            cost = self.ensemble_cost(preds, rows_of(goal_v), rows_of(goal_p))
             best = torch.topk(cost.reshape(e, n_i), self.top_k, largest=False)
             elites = candidates[pick, best.indices]
             if self.plan_from == "best":  # no data-dependent indexing: any device, the meta one too
@@ -705,9 +702,8 @@ def _ensemble_member(model: JEPAWorldModel, member, i: int) -> JEPAWorldModel:
     if not isinstance(member, JEPAWorldModel):
         raise ValueError(f"ensemble member {i}: a world model or a checkpoint directory, got {type(member).__name__}")
     if member.config != model.config:
-        diff = {k: (v, member.config.to_dict()[k]) for k, v in model.config.to_dict().items()
-                if member.config.to_dict()[k] != v}
-        raise ValueError(f"ensemble member {i} has another config than the model (model's, member's): {diff}")
+        raise ValueError(f"ensemble member {i} has another config than the model (model's, member's): "
+                         f"{model.config.differences(member.config)}")
     ours, theirs = model.image_encoder.state_dict(), member.image_encoder.state_dict()
     if any(not torch.equal(ours[k], theirs[k].to(ours[k])) for k in ours):
         raise ValueError(f"ensemble member {i}: its image encoder differs from the model's; an ensemble's members "

@@ -437,8 +437,8 @@ class JEPAWorldModel(TensorDictSequential):
         weights = path / WEIGHTS_FILE
         stored = cls.read_config(path)
         if config is not None and config != stored:
-            diff = {k: (v, stored.to_dict()[k]) for k, v in config.to_dict().items() if stored.to_dict()[k] != v}
-            raise CheckpointError(f"checkpoint {path} was made with another config; (expected, stored): {diff}")
+            raise CheckpointError(f"checkpoint {path} was made with another config; (expected, stored): "
+                                  f"{config.differences(stored)}")
         model = cls.for_config(stored)
         model.load_weights(read_safetensors(weights), source=str(weights))
         model.checkpoint_hash = file_hash(weights)

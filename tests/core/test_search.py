@@ -110,11 +110,16 @@ def test_the_population_shrinks_by_the_decay_to_twice_the_elites():
     assert [len(s) for s in model.seen] == population_sizes(100, 10, 6, 1.5) == [100, 67, 44, 30, 20, 20]
 
 
-def assert_episodes_together_plan_as_each_alone(wm, kw, cycles):
-    """Two episodes planned in one call for ``cycles`` cycles plan what each planned alone plans."""
-    cfg = wm.config
+def two_episodes(cfg):
+    """Two episodes' encoded contexts ``(2, 2, ...)``, executed blocks and goals, drawn from torch's generator."""
     z_v, z_p = torch.randn(2, 2, cfg.visual_dim), torch.randn(2, 2, cfg.proprio_dim)
     past, goal_v, goal_p = torch.rand(2, 1, 5, 2) * 2 - 1, torch.randn(2, cfg.visual_dim), torch.randn(2, cfg.proprio_dim)
+    return z_v, z_p, past, goal_v, goal_p
+
+
+def assert_episodes_together_plan_as_each_alone(wm, kw, cycles):
+    """Two episodes planned in one call for ``cycles`` cycles plan what each planned alone plans."""
+    z_v, z_p, past, goal_v, goal_p = two_episodes(wm.config)
     together = LatentCEMPlanner(wm, **kw)
     together.reset(seeds=[5, 6])
     plans = [together.optimize_episodes(z_v, z_p, past, goal_v, goal_p, torch.arange(2)) for _ in range(cycles)]
@@ -199,13 +204,6 @@ def test_rest_weight_prices_the_object_block_alone_at_zero_and_is_the_papers_cos
     torch.testing.assert_close(half, (block.sum(-1) + 0.5 * rest) / d[0].numel())
 
 
-def ensemble_task(cfg):
-    torch.manual_seed(0)
-    z_v, z_p = torch.randn(2, 2, cfg.visual_dim), torch.randn(2, 2, cfg.proprio_dim)
-    past, goal_v, goal_p = torch.rand(2, 1, 5, 2) * 2 - 1, torch.randn(2, cfg.visual_dim), torch.randn(2, cfg.proprio_dim)
-    return z_v, z_p, past, goal_v, goal_p
-
-
 def other_predictor(wm, seed=1):
     """A copy of ``wm`` (its encoders) with a fresh predictor: what a fine-tune on ``wm``'s frozen latents is."""
     member = copy.deepcopy(wm)
@@ -218,7 +216,8 @@ def other_predictor(wm, seed=1):
 def test_an_ensemble_of_the_models_copies_plans_what_the_model_plans():
     wm = JEPAWorldModel("tiny").eval()
     kw = dict(num_candidates=16, top_k=4, optim_steps=3, horizon=3, **ICEM)
-    z_v, z_p, past, goal_v, goal_p = ensemble_task(wm.config)
+    torch.manual_seed(0)
+    z_v, z_p, past, goal_v, goal_p = two_episodes(wm.config)
     plans = {}
     for name, extra in [("alone", {}), ("copies", {"ensemble": [copy.deepcopy(wm), copy.deepcopy(wm)]}),
                         ("copies, priced", {"ensemble": [copy.deepcopy(wm)], "disagreement_weight": 3.0})]:
