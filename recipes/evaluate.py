@@ -232,8 +232,10 @@ def main(argv=None):
                        early_stop=not args.no_early_stop, online=not args.no_online,
                        planning=tuple(sorted(args.planning.items())))
     settings = replace(settings, planning_dtype=planning_dtype(settings.planning_dtype, args.out / "grid.json"))
+    weights = args.planning.get("object_weights")
+    dims = len(weights) if isinstance(weights, list) and weights else 1  # object_weights' length is the model's to check
     try:  # refuse a typo now (a model with an object block takes every option; each checkpoint is checked below)
-        LatentCEMPlanner(JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=1)), **search(settings))
+        LatentCEMPlanner(JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=dims)), **search(settings))
     except (TypeError, ValueError) as e:
         raise SystemExit(f"--planning {json.dumps(args.planning)}: {e}") from None
     if args.init_params is not None:

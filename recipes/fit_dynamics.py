@@ -17,7 +17,19 @@ regime (``scripts/diagnostics/oracle_planning.py``), which sees some 10 times mo
 minutes than the transformer's training does in hours. Every other weight (the encoders, the
 transformer) is the checkpoint's, unchanged; the transformer still predicts the rest of ``z_v``.
 
-Every frame is encoded once with the checkpoint's frozen encoders (the object block, ``z_p`` and
+``--object-target MODULE:FUNCTION`` fits the object MLP on the simulator's state instead of the
+encoder's readings: the block of each row and the next is ``function(state)`` times the block's
+scale, the features pretraining grounds the block in (``recipes/pretrain.py --object-target``;
+the cube's ``envs.cube:grasp_features``), as the state reference fits its dynamics. The MLP then
+learns how the grounded quantities move, not how the encoder's reading of them drifts; at
+planning time it rolls out from the encoder's reading of the current frame, the only place the
+image is read. No frame is encoded, so a fit on many collections takes minutes::
+
+    python recipes/fit_dynamics.py --checkpoint checkpoints_candidates/cube_tok_control/cube \
+        --data data/cube_500 --object-target envs.cube:grasp_features --steps 6000 \
+        --run-dir runs/fit/cube_tok_state --out checkpoints_candidates/cube_tok_state/cube
+
+Otherwise every frame is encoded once with the checkpoint's frozen encoders (the object block, ``z_p`` and
 ``z_a`` of each row, ~100 bytes) and cached in the run directory, so a resumed run does not
 encode again (a run killed while it encodes a collection encodes that one again). The run directory holds ``args.json``, ``latents/`` (one file per collection and
 checkpoint hash; ``--cache`` puts them elsewhere, to share between runs), ``log.jsonl`` and ``last.pt`` (written atomically every
@@ -43,6 +55,7 @@ import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from envs.registry import resolve  # noqa: E402
 from sandwich_rl import CheckpointError, JEPAWorldModel, WorldModelConfig  # noqa: E402
 from sandwich_rl.cli import at_least  # noqa: E402
 from sandwich_rl.data import collection_differences, load_buffer, read_rows  # noqa: E402
@@ -61,6 +74,9 @@ def parse_args(argv=None):
                    help="collections of recipes/collect.py (one task and frame size), pooled")
     p.add_argument("--proprio", action="store_true",
                    help="also roll z_p out by its own MLP (object_dynamics 'mlp+proprio'), fitted from scratch")
+    p.add_argument("--object-target", default=None, metavar="MODULE:FUNCTION",
+                   help="fit the object MLP on these state features (times the block's scale) of each row and the "
+                        "next, not on the encoder's readings (the cube's: envs.cube:grasp_features)")
     p.add_argument("--fresh", action="store_true", help="fit the object MLP from its initialisation, not the checkpoint's")
     p.add_argument("--steps", type=at_least(1), default=24000)
     p.add_argument("--batch-size", type=at_least(1), default=512, help="transitions per step")
@@ -100,20 +116,30 @@ def fitted_config(config: WorldModelConfig, proprio: bool) -> WorldModelConfig:
 
 
 @torch.no_grad()
-def encode_transitions(model: JEPAWorldModel, buffer_dir: Path, chunk: int = 1024, desc: str = "encode") -> dict:
+def encode_transitions(model: JEPAWorldModel, buffer_dir: Path, chunk: int = 1024, desc: str = "encode",
+                       target=None) -> dict:
     """Every block transition of a collected buffer as frozen latents (``KEYS``): the object block
     and ``z_p`` of each frame and the next, and the encoded action block between them (rows
-    whose action is valid and whose next row is of the same trajectory)."""
+    whose action is valid and whose next row is of the same trajectory). With ``target`` (a
+    function of the simulator's state) the object block is ``target(state)`` times the block's
+    scale instead of the encoder's reading, and no frame is encoded."""
     rb = load_buffer(buffer_dir)
     n = len(rb)
-    rows = read_rows(rb, ["proprio", "action", "action_valid", "episode"])
+    rows = read_rows(rb, ["proprio", "action", "action_valid", "episode"] + (["state"] if target else []))
     d = model.config.object_dims
-    obj = []
-    for i in tqdm(range(0, n, chunk), desc=desc, unit="chunk", leave=False):
-        pixels = read_rows(rb, ["pixels"], torch.arange(i, min(i + chunk, n)))["pixels"]
-        z_v = model.image_encoder(pixels)
-        obj.append((z_v[..., -1, :] if model.config.object_token else z_v)[..., -d:])  # a patch model's: its last token's
-    obj = torch.cat(obj)
+    if target is not None:
+        scale = torch.as_tensor(model.config.object_scale, dtype=torch.float32)
+        obj = torch.as_tensor(target(rows["state"])).float() * scale
+        if obj.shape != (n, d):
+            raise SystemExit(f"--object-target gives {tuple(obj.shape[1:])} features per state, the model's object "
+                             f"block has {d}")
+    else:
+        obj = []
+        for i in tqdm(range(0, n, chunk), desc=desc, unit="chunk", leave=False):
+            pixels = read_rows(rb, ["pixels"], torch.arange(i, min(i + chunk, n)))["pixels"]
+            z_v = model.image_encoder(pixels)
+            obj.append((z_v[..., -1, :] if model.config.object_token else z_v)[..., -d:])  # a patch model's: its last token's
+        obj = torch.cat(obj)
     z_p = (model.proprio_encoder(rows["proprio"].float()) if model.config.has_proprio
            else obj.new_zeros(n, 0))  # a model without proprio: the object MLP reads z_a alone
     z_a = model.encode_action_raw(rows["action"].float())
@@ -122,15 +148,20 @@ def encode_transitions(model: JEPAWorldModel, buffer_dir: Path, chunk: int = 102
             "next_z_p": z_p[1:][ok]}
 
 
-def cached_transitions(model: JEPAWorldModel, buffer_dir: Path, cache: Path, chunk: int) -> dict:
-    """:func:`encode_transitions`, read from ``cache`` when it holds this buffer's for this model."""
+def cached_transitions(model: JEPAWorldModel, buffer_dir: Path, cache: Path, chunk: int,
+                       target: str | None = None) -> dict:
+    """:func:`encode_transitions`, read from ``cache`` when it holds this buffer's for this model
+    (and the same ``target``, ``"module:function"``)."""
     if cache.is_file():
         stored = torch.load(cache, weights_only=False)
-        if stored.get("checkpoint_hash") == model.checkpoint_hash and stored.get("buffer") == str(buffer_dir):
+        if (stored.get("checkpoint_hash") == model.checkpoint_hash and stored.get("buffer") == str(buffer_dir)
+                and stored.get("object_target") == target):
             return stored["transitions"]
-    transitions = encode_transitions(model, buffer_dir, chunk, desc=f"encode {buffer_dir}")
+    transitions = encode_transitions(model, buffer_dir, chunk, desc=f"encode {buffer_dir}",
+                                     target=resolve(target) if target else None)
     tmp = cache.with_suffix(".tmp")
-    torch.save({"checkpoint_hash": model.checkpoint_hash, "buffer": str(buffer_dir), "transitions": transitions}, tmp)
+    torch.save({"checkpoint_hash": model.checkpoint_hash, "buffer": str(buffer_dir), "object_target": target,
+                "transitions": transitions}, tmp)
     tmp.replace(cache)
     return transitions
 
@@ -164,7 +195,13 @@ def _fit(args, argv):
     config = fitted_config(source.config, args.proprio)
     run_dir = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
-    record = {k: str(v) for k, v in vars(args).items() if k != "threads"}
+    if args.object_target:
+        try:
+            resolve(args.object_target)
+        except (ImportError, AttributeError, ValueError) as e:
+            raise SystemExit(f"--object-target {args.object_target!r}: {e}") from None
+    # (a run without --object-target records the arguments it did before the option existed, so it resumes)
+    record = {k: str(v) for k, v in vars(args).items() if k != "threads" and not (k == "object_target" and v is None)}
     args_file = run_dir / "args.json"
     if args_file.exists() and json.loads(args_file.read_text()) != record:
         stored = json.loads(args_file.read_text())
@@ -199,11 +236,13 @@ def _fit(args, argv):
 
     cache = args.cache if args.cache is not None else run_dir / "latents"
     cache.mkdir(parents=True, exist_ok=True)
-    name = lambda d: f"{model.checkpoint_hash}_{str(d).strip('/').replace('/', '_')}.pt"  # noqa: E731
-    parts = [cached_transitions(model, d, cache / name(d), args.chunk) for d in args.data]
+    tag = f"_state_{args.object_target.replace(':', '.')}" if args.object_target else ""
+    name = lambda d: f"{model.checkpoint_hash}_{str(d).strip('/').replace('/', '_')}{tag}.pt"  # noqa: E731
+    parts = [cached_transitions(model, d, cache / name(d), args.chunk, args.object_target) for d in args.data]
     train = {k: torch.cat([p[k] for p in parts]) for k in KEYS}
     heldout = args.heldout if args.heldout is not None else args.data[0] / "heldout"
-    val = cached_transitions(model, heldout, cache / name(heldout), args.chunk) if heldout.is_dir() else None
+    val = (cached_transitions(model, heldout, cache / name(heldout), args.chunk, args.object_target)
+           if heldout.is_dir() else None)
     n = len(train["obj"])
     log.info("%d transitions from %d collection(s)%s", n, len(parts), f", {len(val['obj'])} held out" if val else "")
 
@@ -263,7 +302,8 @@ def _fit(args, argv):
         **json.loads((args.checkpoint / "config.json").read_text()).get("metadata", {}),
         "dynamics_fit": {
             "source": str(args.checkpoint), "source_hash": source.checkpoint_hash,
-            "data": [str(d) for d in args.data], "transitions": n, "steps": args.steps, "batch": args.batch_size,
+            "data": [str(d) for d in args.data], "transitions": n, "object_target": args.object_target,
+            "steps": args.steps, "batch": args.batch_size,
             "seconds": round(final["time"], 1), "machine": describe(), "fresh": fresh,
             **{k: v for k, v in final.items() if k.startswith("val_")},
             "recipe": shlex.join(["recipes/fit_dynamics.py", *map(str, sys.argv[1:] if argv is None else argv)]),

@@ -161,6 +161,13 @@ class LatentCEMPlanner(MPCPlannerBase):
             weighs every feature alike (the paper's cost), 0 prices the object block alone, as
             a state reference prices the object's pose. The mean over ``z_v``'s features is kept,
             so the block's own price does not move.
+        object_weights: one weight per feature of the object block (``object_dims`` of them), in
+            the block's grounded units: feature ``i`` costs ``w_i × (error_i / scale_i)²``, its
+            squared error as :meth:`JEPAWorldModel.object_block` reads it, instead of its squared
+            error as ``z_v`` holds it (``None``, the default). The cube's token holds the
+            effector, the gripper's opening and the cube (``envs.cube:grasp_features``):
+            ``[1, 1, 1, 0, 1, 1, 1]`` prices the cube and the effector alike, in decimetres, and
+            leaves the opening free, as the cube's state reference does.
         terminal_cycles: calls that use the terminal cost under ``"staged"``.
         warm_start: reuse the previous plan as the initial mean.
         noise_beta: exponent of the candidates' noise spectrum over a plan's low-level steps
@@ -215,6 +222,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         cost: str = "all",
         proprio_weight: float = 0.0,
         rest_weight: float = 1.0,
+        object_weights: Sequence[float] | None = None,
         terminal_cycles: int = 5,
         warm_start: bool = True,
         noise_beta: float = 0.0,
@@ -241,6 +249,17 @@ class LatentCEMPlanner(MPCPlannerBase):
         if rest_weight != 1 and not model.config.object_dims:
             raise ValueError("rest_weight weighs z_v outside its object block, and this model's latent has none "
                              "(its config has object_dims = 0)")
+        if object_weights is not None:
+            dims = model.config.object_dims
+            if not dims:
+                raise ValueError("object_weights weighs the object block's features, and this model's latent has none "
+                                 "(its config has object_dims = 0)")
+            if isinstance(object_weights, (str, bytes)) or not hasattr(object_weights, "__len__") or len(object_weights) != dims:
+                raise ValueError(f"object_weights needs one weight per feature of the object block ({dims}), "
+                                 f"got {object_weights!r}")
+            if not all(isinstance(w, (int, float)) and math.isfinite(w) and w >= 0 for w in object_weights):
+                raise ValueError(f"object_weights must be finite numbers >= 0, got {list(object_weights)!r}")
+            object_weights = tuple(float(w) for w in object_weights)
         if not 0 < top_k <= num_candidates:
             raise ValueError(f"need 0 < top_k <= num_candidates, got top_k={top_k}, num_candidates={num_candidates}")
         if not (isinstance(noise_beta, (int, float)) and math.isfinite(noise_beta) and noise_beta >= 0):
@@ -270,6 +289,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         self.num_candidates, self.top_k, self.optim_steps, self.horizon = num_candidates, top_k, optim_steps, horizon
         self.cost, self.proprio_weight, self.terminal_cycles = cost, proprio_weight, terminal_cycles
         self.rest_weight = float(rest_weight)
+        self.object_weights = object_weights
         self.warm_start = warm_start
         self.noise_beta, self.keep_elites, self.shift_elites = float(noise_beta), float(keep_elites), shift_elites
         self.population_decay, self.plan_from = float(population_decay), plan_from
@@ -319,6 +339,7 @@ class LatentCEMPlanner(MPCPlannerBase):
         return dict(
             num_candidates=self.num_candidates, top_k=self.top_k, optim_steps=self.optim_steps, horizon=self.horizon,
             cost=self.cost, proprio_weight=self.proprio_weight, rest_weight=self.rest_weight,
+            **({"object_weights": list(self.object_weights)} if self.object_weights is not None else {}),
             terminal_cycles=self.terminal_cycles, warm_start=self.warm_start, noise_beta=self.noise_beta, keep_elites=self.keep_elites,
             shift_elites=self.shift_elites, population_decay=self.population_decay, plan_from=self.plan_from,
             **({"ensemble": list(self._ensemble_sources), "disagreement_weight": self.disagreement_weight}
@@ -356,20 +377,26 @@ class LatentCEMPlanner(MPCPlannerBase):
 
     def feature_weights(self, shape: torch.Size) -> torch.Tensor | None:
         """The cost's weight of each feature of a frame's ``z_v`` of ``shape`` (``(Dv,)``, a patch
-        model's ``(P + 1, Dv)``): ``rest_weight`` outside the object block, 1 in it; ``None`` when
-        every weight is 1.
+        model's ``(P + 1, Dv)``): ``rest_weight`` outside the object block, 1 in it (or
+        ``object_weights`` over the block's scale squared); ``None`` when every weight is 1.
 
         Examples:
             >>> from sandwich_rl import JEPAWorldModel, WorldModelConfig
-            >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2)).eval()
+            >>> wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2, object_scale=(2.0, 4.0))).eval()
             >>> LatentCEMPlanner(wm, rest_weight=0.0).feature_weights(torch.Size([6])).tolist()
             [0.0, 0.0, 0.0, 0.0, 1.0, 1.0]
+            >>> LatentCEMPlanner(wm, rest_weight=0.0, object_weights=[1, 0]).feature_weights(torch.Size([6])).tolist()
+            [0.0, 0.0, 0.0, 0.0, 0.25, 0.0]
         """
-        if self.rest_weight == 1:
+        if self.rest_weight == 1 and self.object_weights is None:
             return None
         w = torch.full(shape, self.rest_weight)
         block = w[-1] if len(shape) > 1 else w  # a patch model's object token is its last
-        block[-self.model.config.object_dims :] = 1.0
+        if self.object_weights is None:
+            block[-self.model.config.object_dims :] = 1.0
+        else:
+            scale = torch.tensor(self.model.config.object_scales)
+            block[-self.model.config.object_dims :] = torch.tensor(self.object_weights) / scale.pow(2)
         return w
 
     def rollout_cost(self, pred_v, pred_p, goal_v, goal_p) -> torch.Tensor:

@@ -149,6 +149,7 @@ def test_episodes_planned_together_with_icem_plan_as_each_alone():
     ({"rest_weight": math.nan}, "rest_weight must be a finite number >= 0"),
     ({"rest_weight": 0.0}, "rest_weight weighs z_v outside its object block, and this model's latent has none "
                            "(its config has object_dims = 0)"),
+    ({"object_weights": [1.0]}, "object_weights weighs the object block's features, and this model's latent has none"),
 ])
 def test_bad_search_settings_are_refused_naming_the_setting(setting, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
@@ -174,7 +175,8 @@ def test_a_planners_settings_build_it_again_with_every_option():
 
     wm = JEPAWorldModel(WorldModelConfig.preset("tiny", object_dims=2))
     changed = dict(num_candidates=40, top_k=5, optim_steps=3, horizon=4, cost="staged", proprio_weight=2.0,
-                   rest_weight=0.25, terminal_cycles=2, warm_start=False, noise_beta=1.5, keep_elites=0.4, shift_elites=True,
+                   rest_weight=0.25, object_weights=[1.0, 0.0], terminal_cycles=2, warm_start=False, noise_beta=1.5,
+                   keep_elites=0.4, shift_elites=True,
                    population_decay=1.25, plan_from="best", ensemble=[copy.deepcopy(wm)], disagreement_weight=0.5,
                    autocast_dtype=torch.bfloat16, compile=True,
                    action_key="act", pixels_key="px", proprio_key="pp", goal_pixels_key="gpx",
@@ -202,6 +204,32 @@ def test_rest_weight_prices_the_object_block_alone_at_zero_and_is_the_papers_cos
     half = LatentCEMPlanner(wm, cost="terminal", rest_weight=0.5).rollout_cost(pred, None, goal[None], None)
     rest = d.flatten(1).sum(-1) - block.sum(-1)
     torch.testing.assert_close(half, (block.sum(-1) + 0.5 * rest) / d[0].numel())
+
+
+@pytest.mark.parametrize("preset, frame", [("tiny", (32,)), ("tiny-cube", (5, 32))])
+def test_object_weights_price_the_blocks_features_in_grounded_units(preset, frame):
+    """Each block feature's squared error divided by its scale squared, times its weight: the
+    error ``object_block`` reads; a weight of 0 leaves a feature unpriced."""
+    cfg = WorldModelConfig.preset(preset, object_dims=3, visual_dim=32, object_scale=(2.0, 4.0, 5.0))
+    wm = JEPAWorldModel.for_config(cfg).eval()
+    g = torch.Generator().manual_seed(0)
+    pred, goal = torch.randn(6, 5, *frame, generator=g), torch.randn(*frame, generator=g)
+    d = (pred - goal.unsqueeze(0).unsqueeze(1)).pow(2)[:, -1]
+    block = d[..., -1, -3:] if len(frame) > 1 else d[..., -3:]
+    planner = LatentCEMPlanner(wm, cost="terminal", rest_weight=0.0, object_weights=[1.0, 0.0, 2.0])
+    got = planner.rollout_cost(pred, None, goal[None], None)
+    torch.testing.assert_close(got, (block[:, 0] / 4.0 + 2.0 * block[:, 2] / 25.0) / d[0].numel())
+    read = lambda v: wm.object_block(v)  # noqa: E731  (the grounded units)
+    grounded = (read(pred[:, -1]) - read(goal)).pow(2)
+    torch.testing.assert_close(got, (grounded[:, 0] + 2.0 * grounded[:, 2]) / d[0].numel())
+    with_rest = LatentCEMPlanner(wm, cost="terminal", rest_weight=0.5, object_weights=[1.0, 0.0, 2.0])
+    rest = d.flatten(1).sum(-1) - block.sum(-1)
+    torch.testing.assert_close(with_rest.rollout_cost(pred, None, goal[None], None), got + 0.5 * rest / d[0].numel())
+    for bad, message in (([1.0, 1.0], r"one weight per feature of the object block \(3\), got \[1.0, 1.0\]"),
+                         ("abc", "one weight per feature"), ([1.0, -1.0, 0.0], "finite numbers >= 0"),
+                         ([1.0, math.nan, 0.0], "finite numbers >= 0")):
+        with pytest.raises(ValueError, match=message):
+            LatentCEMPlanner(wm, object_weights=bad)
 
 
 def other_predictor(wm, seed=1):

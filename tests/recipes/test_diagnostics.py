@@ -244,13 +244,45 @@ def test_cube_outcomes_splits_episodes_by_where_the_cube_starts_and_ends(tmp_pat
     ]
     got = outcomes(records)
     assert got[("frozen", "air -> table")] == {"episodes": 1, "success": 1.0, "ends_on_table": 1.0, "lifted": 0.0,
-                                               "travel": 0.1}
+                                               "dropped_at_once": 1.0, "travel": 0.1}
     assert got[("frozen", "table -> air")]["lifted"] == 1.0 and got[("frozen", "table -> air")]["travel"] == 0.0
     store = RecordStore(tmp_path)
     for r in records:
         store.write(r)
     main([str(tmp_path)])
-    assert "| frozen | table -> air | 1 | 0% | 100% | 100% | 0.000 |" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "| frozen | table -> air | 1 | 0% | 100% | 100% | – | 0.000 |" in out
+    assert "| frozen | air -> table | 1 | 100% | 100% | 0% | 100% | 0.100 |" in out
+
+
+def test_cube_outcomes_counts_starts_on_training_trajectories_apart(tmp_path, capsys, monkeypatch):
+    import scripts.diagnostics.cube_outcomes as co
+    from sandwich_rl.evaluation import RecordStore
+
+    def state(x):
+        return [0.0] * 14 + [x, 0.0, 0.02] + [0.0] * 31
+
+    store = RecordStore(tmp_path / "run")
+    for e, (x, ok) in enumerate([(0.3, True), (0.4, False), (0.5, True)]):
+        store.write({"condition": "cube/none", "arm": "frozen", "seed": 0, "episode": e, "success": ok,
+                     "start_state": state(x), "states": [state(x), state(x)], "goal_state": state(x + 0.01)})
+    training = np.array([state(0.4), state(0.5 + 1e-6), state(0.9)], np.float32)  # 0.5 up to JSON rounding
+    monkeypatch.setattr(co, "training_states", lambda data: training if data.name == "train" else training[:0])
+    co.main([str(tmp_path / "run"), "--seen", str(tmp_path / "train"), str(tmp_path / "other")])
+    out = capsys.readouterr().out
+    assert "| frozen | held out | 1 | 1/1 |" in out
+    assert "| frozen | on a training trajectory | 2 | 1/2 |" in out
+
+    reference = {"runs": [{"episodes": [{"seed": 0, "episode": e, "success": ok, "kind": "table -> table"}
+                                        for e, ok in ((0, False), (1, True))]}]}  # episode 2: not played there
+    (tmp_path / "ref.json").write_text(json.dumps(reference))
+    co.main([str(tmp_path / "run"), "--reference", str(tmp_path / "ref.json")])
+    out = capsys.readouterr().out
+    assert "| table -> table | 2 | 1/2 | 1/2 | +1 / −1 (p = 1.00) |" in out
+    assert "| all | 2 | 1/2 | 1/2 | +1 / −1 (p = 1.00) |" in out
+    (tmp_path / "far.json").write_text(json.dumps({"runs": [{"episodes": [{**reference["runs"][0]["episodes"][0], "seed": 9}]}]}))
+    with pytest.raises(SystemExit, match="is on a pair of"):
+        co.main([str(tmp_path / "run"), "--reference", str(tmp_path / "far.json")])
 
 
 def test_ladder_table_pairs_each_rung_with_the_one_above(tmp_path, capsys):

@@ -156,6 +156,11 @@ def test_planning_overrides_reach_the_planner_and_are_pinned(monkeypatch, tmp_pa
                                          r"its object block, and this model's latent has none"):
         evaluate(monkeypatch, *base[:-1], tmp_path / "no_block", "--planning", '{"rest_weight": 0}')
     assert not (tmp_path / "no_block" / "records").exists()
+    # object_weights of any length pass the typo check; the checkpoint's block decides (this one has none)
+    with pytest.raises(SystemExit, match=r"on .*pusht: object_weights weighs the object block's features"):
+        evaluate(monkeypatch, *base[:-1], tmp_path / "weights", "--planning", '{"object_weights": [1, 0, 1, 1, 1, 1, 1]}')
+    with pytest.raises(SystemExit, match=r"--planning .*object_weights must be finite numbers >= 0"):
+        evaluate(monkeypatch, *base[:-1], tmp_path / "negative", "--planning", '{"object_weights": [1, -1]}')
 
 
 def test_the_planning_dtype_reaches_the_planner_is_recorded_and_pinned(monkeypatch, tmp_path, checkpoints, cpu_reports):

@@ -92,3 +92,31 @@ def test_bad_input_is_refused_naming_it(monkeypatch, tmp_path, source, data):  #
     with pytest.raises(SystemExit, match="task 'medium_maze', not 'pusht'"):
         run(monkeypatch, "fit_dynamics.py", "--checkpoint", source, "--data", data, maze, "--run-dir", tmp_path / "run4",
             "--out", tmp_path / "o4")
+
+
+def test_an_object_target_fits_the_mlp_on_the_state_features_not_the_readings(monkeypatch, tmp_path, source, data):  # noqa: F811
+    import importlib
+
+    from envs.push import object_features
+    from sandwich_rl.data import load_buffer, read_rows
+
+    fit_dynamics = importlib.import_module("recipes.fit_dynamics")
+    model = JEPAWorldModel.from_checkpoint(source)
+    rows = read_rows(load_buffer(data), ["state", "action_valid", "episode"])
+    exact = fit_dynamics.encode_transitions(model, data, target=object_features)
+    ok = rows["action_valid"][:-1].reshape(-1) & (rows["episode"][:-1] == rows["episode"][1:]).reshape(-1)
+    features = object_features(rows["state"]).float() * 5.0  # the block as z_v holds it: times its scale
+    torch.testing.assert_close(exact["obj"], features[:-1][ok])
+    torch.testing.assert_close(exact["next_obj"], features[1:][ok])
+    read = fit_dynamics.encode_transitions(model, data)  # the encoder's readings of the same rows
+    assert read["obj"].shape == exact["obj"].shape and not torch.allclose(read["obj"], exact["obj"])
+    torch.testing.assert_close(read["z_a"], exact["z_a"])
+
+    fit(monkeypatch, source, data, tmp_path / "run", tmp_path / "out", "--object-target", "envs.push:object_features")
+    meta = json.loads((tmp_path / "out" / "config.json").read_text())["metadata"]["dynamics_fit"]
+    assert meta["object_target"] == "envs.push:object_features"
+    assert sorted(p.name for p in (tmp_path / "run" / "latents").iterdir()) == sorted(  # apart from the readings'
+        f"{model.checkpoint_hash}_{str(d).strip('/').replace('/', '_')}_state_envs.push.object_features.pt"
+        for d in (data, data / "heldout"))
+    with pytest.raises(SystemExit, match="--object-target 'envs.push:nothing'"):
+        fit(monkeypatch, source, data, tmp_path / "run2", tmp_path / "o2", "--object-target", "envs.push:nothing")
